@@ -1,0 +1,1 @@
+"""mapquality inspector (viser web app)."""

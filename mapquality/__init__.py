@@ -1,0 +1,1 @@
+"""mapquality: where a 3D point-cloud map is wrong, and why."""

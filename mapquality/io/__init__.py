@@ -1,0 +1,1 @@
+"""Map and trajectory readers and writers."""

@@ -1,0 +1,1 @@
+"""Trained models shipped with mapquality (versioned JSON)."""

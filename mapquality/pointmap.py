@@ -1,0 +1,163 @@
+"""The in-memory map: points, per-point time and extra per-point fields.
+
+Coordinates are held in a *local* frame: ``world = points_xyz + origin_xyz``. Readers shift large
+coordinates (UTM, Lambert-93: 6e6 m) to a local origin so that nothing is lost when points are sent
+to the browser or to open3d as float32; writers shift them back (DESIGN.md, "Files").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mapquality.errors import EmptyMapError, MapFormatError
+
+#: Per-point fields the tool itself writes, with their dtypes (DESIGN.md, "Files").
+TOOL_FIELDS: dict[str, np.dtype] = {
+    "label": np.dtype(np.uint8),
+    "pred": np.dtype(np.uint8),
+    "patch": np.dtype(np.int32),
+    "confidence": np.dtype(np.float32),
+    "surface": np.dtype(np.int32),
+}
+
+
+@dataclass
+class Trajectory:
+    """Sensor poses over time.
+
+    Attributes:
+        times_s: (M,) float64, seconds, strictly increasing after construction (sorted).
+        positions_xyz: (M, 3) float64, metres, same frame as the map's world coordinates.
+        quats_xyzw: (M, 4) float64 unit quaternions (x, y, z, w), or None when unknown.
+    """
+
+    times_s: np.ndarray
+    positions_xyz: np.ndarray
+    quats_xyzw: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self.times_s = np.asarray(self.times_s, dtype=np.float64).reshape(-1)
+        self.positions_xyz = np.asarray(self.positions_xyz, dtype=np.float64).reshape(-1, 3)
+        if self.times_s.shape[0] != self.positions_xyz.shape[0]:
+            raise MapFormatError(
+                f"trajectory has {self.times_s.shape[0]} times but {self.positions_xyz.shape[0]} poses"
+            )
+        if self.times_s.shape[0] == 0:
+            raise MapFormatError("trajectory is empty: expected at least one pose")
+        order = np.argsort(self.times_s, kind="stable")
+        self.times_s = self.times_s[order]
+        self.positions_xyz = self.positions_xyz[order]
+        if self.quats_xyzw is not None:
+            self.quats_xyzw = np.asarray(self.quats_xyzw, dtype=np.float64).reshape(-1, 4)[order]
+
+    @property
+    def t_min_s(self) -> float | None:
+        """Minimum positive time between consecutive poses (eq. 8's t_min), or None if undefined."""
+        dt = np.diff(self.times_s)
+        dt = dt[dt > 0]
+        return float(dt.min()) if dt.size else None
+
+
+@dataclass
+class PointMap:
+    """A point-cloud map.
+
+    Attributes:
+        points_xyz: (N, 3) float64, metres (or the file's unit), local frame.
+        times_s: (N,) float64 seconds, or None when the map carries no time.
+        fields: extra per-point arrays of length N, by name (``label``, ``surface``, ``intensity`` ...).
+            Names never include x, y, z or the time field.
+        origin_xyz: (3,) float64; world coordinates are ``points_xyz + origin_xyz``.
+        source: where the map came from (a path, or ``synth:small:7``).
+        time_field: name of the time field in the source file, if any.
+        time_unit: unit the source time was in (``s``, ``ms``, ``us``, ``ns``), if any.
+        trajectory: optional sensor trajectory (supplies t_min for eq. 8).
+        metadata: free-form, JSON-serialisable information (reader notes, synth parameters ...).
+    """
+
+    points_xyz: np.ndarray
+    times_s: np.ndarray | None = None
+    fields: dict[str, np.ndarray] = field(default_factory=dict)
+    origin_xyz: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    source: str = ""
+    time_field: str | None = None
+    time_unit: str | None = None
+    trajectory: Trajectory | None = None
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        pts = np.asarray(self.points_xyz, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise MapFormatError(f"points must be an (N, 3) array, found shape {pts.shape}")
+        if pts.shape[0] == 0:
+            raise EmptyMapError("map is empty: expected at least one point")
+        self.points_xyz = np.ascontiguousarray(pts)
+        n = pts.shape[0]
+        if self.times_s is not None:
+            t = np.asarray(self.times_s, dtype=np.float64).reshape(-1)
+            if t.shape[0] != n:
+                raise MapFormatError(f"time has {t.shape[0]} values for {n} points")
+            self.times_s = t
+        for name, arr in list(self.fields.items()):
+            a = np.asarray(arr)
+            if a.shape[0] != n:
+                raise MapFormatError(f"field '{name}' has {a.shape[0]} values for {n} points")
+            self.fields[name] = a
+        self.origin_xyz = np.asarray(self.origin_xyz, dtype=np.float64).reshape(3)
+
+    # ------------------------------------------------------------------ views
+    @property
+    def n_points(self) -> int:
+        return int(self.points_xyz.shape[0])
+
+    @property
+    def has_time(self) -> bool:
+        return self.times_s is not None
+
+    def world_xyz(self) -> np.ndarray:
+        """(N, 3) float64 world coordinates (local + origin)."""
+        return self.points_xyz + self.origin_xyz
+
+    @property
+    def labels(self) -> np.ndarray | None:
+        """(N,) uint8 hand / ground-truth labels (field ``label``), or None."""
+        lab = self.fields.get("label")
+        return None if lab is None else lab.astype(np.uint8, copy=False)
+
+    def subset(self, index: np.ndarray) -> PointMap:
+        """A new map with the points selected by ``index`` (bool mask or integer indices)."""
+        idx = np.asarray(index)
+        return PointMap(
+            points_xyz=self.points_xyz[idx],
+            times_s=None if self.times_s is None else self.times_s[idx],
+            fields={k: v[idx] for k, v in self.fields.items()},
+            origin_xyz=self.origin_xyz.copy(),
+            source=self.source,
+            time_field=self.time_field,
+            time_unit=self.time_unit,
+            trajectory=self.trajectory,
+            metadata=dict(self.metadata),
+        )
+
+    def with_fields(self, **new_fields: np.ndarray) -> PointMap:
+        """A shallow copy with fields added or replaced (dtype of DESIGN fields enforced)."""
+        merged = dict(self.fields)
+        for name, arr in new_fields.items():
+            a = np.asarray(arr)
+            if name in TOOL_FIELDS:
+                a = a.astype(TOOL_FIELDS[name], copy=False)
+            merged[name] = a
+        return PointMap(
+            points_xyz=self.points_xyz,
+            times_s=self.times_s,
+            fields=merged,
+            origin_xyz=self.origin_xyz,
+            source=self.source,
+            time_field=self.time_field,
+            time_unit=self.time_unit,
+            trajectory=self.trajectory,
+            metadata=dict(self.metadata),
+        )

@@ -1,0 +1,1 @@
+"""Synthetic urban maps with known errors."""

@@ -1,0 +1,1 @@
+"""Package marker (data files live beside it)."""
