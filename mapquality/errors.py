@@ -33,3 +33,24 @@ class NotFittedError(MapQualityError):
 
 class TrainingDataError(MapQualityError):
     """Training labels are missing or insufficient (e.g. only one class present)."""
+
+
+class LabelStoreError(MapQualityError):
+    """A hand-label sidecar is unreadable, belongs to another map, or an edit is invalid."""
+
+
+class GraphFormatError(MapQualityError):
+    """A CRF graph sample (node features, edges, edge features, labels) has the wrong shape or values."""
+
+
+class ConfigError(MapQualityError, ValueError):
+    """A configuration value is out of range or inconsistent (also a ``ValueError``)."""
+
+
+class FeatureInputError(MapQualityError):
+    """Inputs to the patch graph or the feature computation are inconsistent or invalid (array
+    shapes, patch ids, a subset with duplicates, a non-positive noise level or time unit)."""
+
+
+class SegmentationError(MapQualityError):
+    """Segmentation cannot proceed on this input (e.g. too few planar cells to estimate sigma)."""

@@ -1,0 +1,108 @@
+"""Accuracy of the two-stage classifier on unseen synthetic maps, side by side with baselines.
+
+    .venv/bin/python bench/accuracy.py [--preset paper] [--train 1 2 3] [--test 11 12]
+
+Trains on some synthetic seeds, evaluates on others (patch level; truth = majority label of a
+patch's points) and prints, for each method, accuracy, balanced accuracy, the confusion matrix
+(rows truth plausible/local/loop, columns prediction) and time:
+
+(a) ours: transformed, standardised features + richer spatial/temporal features, two CRF stages;
+(b) paper: raw eq. 5-8 features, one (tied) edge weight per stage;
+(c) node-only: ours without edges (logistic regression per stage);
+(d) thickness: a no-reference stage-1 baseline (MPV-like: suspicious when a patch's rms
+    point-to-plane distance exceeds a threshold chosen on the training maps); no cause, so its
+    suspicious patches count as local errors (2); its stage-1 accuracy is the fair comparison.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import Timer, fmt_cm, synth_map, table  # noqa: E402
+
+from mapquality.config import CrfConfig, PipelineConfig  # noqa: E402
+from mapquality.evaluation import scores  # noqa: E402
+from mapquality.pipeline import MapQualityModel, prepare  # noqa: E402
+
+
+def stage1_scores(truth: np.ndarray, pred: np.ndarray) -> dict:
+    t = np.where(truth == 0, 0, np.where(truth == 1, 1, 2))
+    p = np.where(pred == 1, 1, 2)
+    return scores(t, p)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--preset", default="paper")
+    ap.add_argument("--train", type=int, nargs="+", default=[1, 2, 3])
+    ap.add_argument("--test", type=int, nargs="+", default=[11, 12])
+    args = ap.parse_args()
+
+    t0 = time.perf_counter()
+    train_maps = [synth_map(args.preset, s) for s in args.train]
+    test_maps = [synth_map(args.preset, s) for s in args.test]
+    print(f"synthetic {args.preset}: train seeds {args.train}, test seeds {args.test} "
+          f"({sum(m.n_points for m in train_maps + test_maps)} points, {time.perf_counter() - t0:.1f} s to make/load)")
+
+    configs = {
+        "(a) ours": PipelineConfig(flavour="ours"),
+        "(b) paper": PipelineConfig(flavour="paper", crf=CrfConfig(tied_edge_weights=True)),
+        "(c) node-only": PipelineConfig(flavour="ours", crf=CrfConfig(use_edges=False)),
+    }
+    rows, details = [], []
+    prepared_cache: dict[str, tuple[list, list]] = {}
+    for name, cfg in configs.items():
+        with Timer() as tp:
+            key = cfg.flavour
+            if key not in prepared_cache:
+                prepared_cache[key] = ([prepare(m, cfg) for m in train_maps], [prepare(m, cfg) for m in test_maps])
+            ptrain, ptest = prepared_cache[key]
+        with Timer() as tf:
+            model = MapQualityModel(cfg).fit(ptrain)
+        truth, pred = [], []
+        with Timer() as ti:
+            for pm in ptest:
+                pr = model.predict(pm)
+                truth.append(pm.point_labels_to_patch(pm.pmap.labels))
+                pred.append(pr.patch_pred)
+        t, p = np.concatenate(truth), np.concatenate(pred)
+        s, s1 = scores(t, p), stage1_scores(t, p)
+        rows.append([name, s["accuracy"], s["balanced_accuracy"], s1["accuracy"], s1["balanced_accuracy"],
+                     tp.seconds, tf.seconds, ti.seconds / len(ptest)])
+        details.append(f"{name:14s} confusion {fmt_cm(s['confusion'])}  paper-form rows inferred: "
+                       + " / ".join(" ".join(f"{v:.2f}" for v in r) for r in s["confusion_paper"]))
+
+    # (d) thickness threshold (no reference, stage 1 only)
+    ptrain, ptest = prepared_cache["ours"]
+    with Timer() as tf:
+        rms_tr = np.concatenate([np.sqrt(pm.patches.mse) for pm in ptrain])
+        y_tr = np.concatenate([pm.point_labels_to_patch(pm.pmap.labels) for pm in ptrain])
+        best, best_thr = -1.0, 0.0
+        for thr in np.quantile(rms_tr, np.linspace(0.01, 0.99, 197)):
+            b = stage1_scores(y_tr, np.where(rms_tr > thr, 2, 1))["balanced_accuracy"]
+            if b > best:
+                best, best_thr = b, float(thr)
+    with Timer() as ti:
+        t = np.concatenate([pm.point_labels_to_patch(pm.pmap.labels) for pm in ptest])
+        p = np.concatenate([np.where(np.sqrt(pm.patches.mse) > best_thr, 2, 1) for pm in ptest])
+    s, s1 = scores(t, p), stage1_scores(t, p)
+    rows.append(["(d) thickness", s["accuracy"], s["balanced_accuracy"], s1["accuracy"], s1["balanced_accuracy"],
+                 0.0, tf.seconds, ti.seconds / len(ptest)])
+    details.append(f"{'(d) thickness':14s} confusion {fmt_cm(s['confusion'])}  (rms threshold {best_thr:.4f} m)")
+
+    n_test = sum(pm.n_patches for pm in ptest)
+    print(f"\npatch-level scores on {len(ptest)} unseen maps ({n_test} patches); the paper reports 0.7967 accuracy\n")
+    print(table(rows, ["method", "acc", "bal_acc", "stage1_acc", "stage1_bal", "prepare_s", "train_s", "predict_s/map"]))
+    print()
+    print("\n".join(details))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,264 @@
+"""The ``mapquality`` command line: it parses, calls one library function per command, prints.
+
+Exit status: 0 success; 1 bad input or a known failure, with one plain line on stderr saying what
+was expected; 2 usage errors (argparse). Heavy imports happen inside the commands so that
+``mapquality --help`` is instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+logger = logging.getLogger("mapquality")
+
+TIME_UNITS = ("auto", "s", "ms", "us", "ns")
+
+
+def _add_map_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--time-field", default=None, help="name of the per-point time field (default: auto)")
+    p.add_argument("--time-unit", default="auto", choices=TIME_UNITS, help="unit of the time field")
+    p.add_argument("--trajectory", type=Path, default=None, help="TUM or KITTI trajectory (supplies t_min)")
+    p.add_argument("--trajectory-times", type=Path, default=None, help="times file for a KITTI trajectory")
+
+
+def _read(path: Path, args: argparse.Namespace) -> Any:
+    from mapquality.io import read_map, read_trajectory
+
+    pmap = read_map(path, time_field=args.time_field, time_unit=args.time_unit)
+    if getattr(args, "trajectory", None) is not None:
+        pmap.trajectory = read_trajectory(args.trajectory, times_path=args.trajectory_times)
+    return pmap
+
+
+def _config(args: argparse.Namespace) -> Any:
+    import dataclasses
+
+    from mapquality.config import PipelineConfig
+
+    cfg = PipelineConfig(flavour=getattr(args, "flavour", None) or "ours")
+    sigma = getattr(args, "sigma", None)
+    if sigma is not None:
+        cfg = dataclasses.replace(cfg, segmentation=dataclasses.replace(cfg.segmentation, sigma_m=sigma))
+    return cfg
+
+
+def _load_model(path: Path | None) -> Any:
+    from mapquality.pipeline import MapQualityModel, default_model_path
+
+    return MapQualityModel.load(path if path is not None else default_model_path())
+
+
+def _with_overrides(model: Any, args: argparse.Namespace) -> Any:
+    """Apply a --sigma override to a loaded model's segmentation settings."""
+    import dataclasses
+
+    if getattr(args, "sigma", None) is None:
+        return model
+    seg = dataclasses.replace(model.config.segmentation, sigma_m=args.sigma)
+    model.config = dataclasses.replace(model.config, segmentation=seg)
+    return model
+
+
+# ----------------------------------------------------------------------------- commands
+def cmd_info(args: argparse.Namespace) -> int:
+    from mapquality.summary import describe_map, format_summary
+
+    pmap = _read(args.map, args)
+    summary = describe_map(pmap)
+    print(json.dumps(summary, indent=1) if args.json else format_summary(summary))
+    return 0
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from mapquality.io import write_map
+    from mapquality.synth import synthesize
+
+    pmap = synthesize(preset=args.preset, seed=args.seed, n_points=args.points)
+    write_map(args.out, pmap)
+    lab = pmap.labels
+    shares = "" if lab is None else ", ".join(
+        f"{name} {100.0 * float((lab == c).mean()):.1f}%" for c, name in ((1, "plausible"), (2, "local"), (3, "loop"))
+    )
+    print(f"wrote {args.out}: {pmap.n_points} points ({shares})")
+    return 0
+
+
+def cmd_segment(args: argparse.Namespace) -> int:
+    from mapquality.io import write_map
+    from mapquality.pipeline import segment_map
+
+    pmap = _read(args.map, args)
+    out, patches = segment_map(pmap, _config(args))
+    write_map(args.out, out)
+    in_patch = int((patches.assignment >= 0).sum())
+    print(
+        f"wrote {args.out}: {patches.n_patches} patches covering {in_patch} of {pmap.n_points} points "
+        f"(noise sigma {patches.sigma_m:.4f} m, {patches.sigma_source})"
+    )
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from mapquality.labelstore import labels_for_training
+    from mapquality.pipeline import MapQualityModel
+
+    maps, labels = [], []
+    for path in args.maps:
+        pmap = _read(path, args)
+        maps.append(pmap)
+        labels.append(labels_for_training(path, pmap))
+    model = MapQualityModel(_config(args)).fit(maps, labels, provenance={"command": "mapquality train"})
+    model.save(args.out)
+    prov = model.provenance
+    print(
+        f"wrote {args.out}: trained on {len(maps)} map(s), {prov['n_patches']} patches "
+        f"(labelled: {prov['labelled_patches']}) in {prov['train_seconds']:.1f} s"
+    )
+    for notice in getattr(model, "notices_", []):
+        print(f"note: {notice}", file=sys.stderr)
+    return 0
+
+
+def cmd_classify(args: argparse.Namespace) -> int:
+    from mapquality.io import write_map
+    from mapquality.pipeline import classify_map, report
+
+    model = _with_overrides(_load_model(args.model), args)
+    pmap = _read(args.map, args)
+    out, pred, pm = classify_map(pmap, model)
+    write_map(args.out, out)
+    if args.report is not None:
+        from mapquality.pipeline import _atomic_write_text
+
+        _atomic_write_text(args.report, json.dumps(report(pm, pred, model), indent=1))
+    c = pred.counts()["patches"]
+    print(
+        f"wrote {args.out}: {pm.n_patches} patches: {c[1]} plausible, {c[2]} local error, {c[3]} loop closure"
+    )
+    for notice in pred.notices:
+        print(f"note: {notice}", file=sys.stderr)
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from mapquality.pipeline import evaluate_map
+
+    model = _with_overrides(_load_model(args.model), args)
+    pmap = _read(args.map, args)
+    res = evaluate_map(pmap, model)
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    print(f"patches: {res['n_patches']} ({res['n_patches_with_truth']} with truth)")
+    print(f"accuracy {res['accuracy']:.4f}  balanced accuracy {res['balanced_accuracy']:.4f}  "
+          f"point accuracy {res['point_accuracy']:.4f}")
+    print("confusion (rows truth plausible/local/loop, columns prediction):")
+    for row in res["confusion"]:
+        print("  " + " ".join(f"{v:7d}" for v in row))
+    for name, pc in res["per_class"].items():
+        pr = "-" if pc["precision"] is None else f"{pc['precision']:.3f}"
+        rc = "-" if pc["recall"] is None else f"{pc['recall']:.3f}"
+        print(f"  {name:13s} precision {pr}  recall {rc}  support {pc['support']}")
+    for notice in res["notices"]:
+        print(f"note: {notice}", file=sys.stderr)
+    return 0
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from app.server import run_server
+
+    run_server(args.map, args.model, host=args.host, port=args.port)
+    return 0
+
+
+# ----------------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mapquality",
+        description="Where is a 3D point-cloud map wrong, and why (plausible / local mapping error / missed loop closure).",
+    )
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("info", help="points, fields, extent, time range, labels")
+    p.add_argument("map", type=Path)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_map_options(p)
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("synth", help="write a synthetic urban map with known errors and truth labels")
+    p.add_argument("out", type=Path)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--preset", choices=("small", "paper", "large"), default="small")
+    p.add_argument("--points", type=int, default=None, help="approximate number of points")
+    p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("segment", help="add a `patch` field (plane patches by region growing)")
+    p.add_argument("map", type=Path)
+    p.add_argument("-o", "--out", type=Path, required=True)
+    p.add_argument("--sigma", type=float, default=None, help="range-noise sigma in metres (default: estimated)")
+    _add_map_options(p)
+    p.set_defaults(func=cmd_segment)
+
+    p = sub.add_parser("train", help="learn a model from labelled maps (`label` field or label sidecar)")
+    p.add_argument("maps", type=Path, nargs="+")
+    p.add_argument("-o", "--out", type=Path, required=True)
+    p.add_argument("--flavour", choices=("ours", "paper"), default="ours")
+    p.add_argument("--sigma", type=float, default=None, help="range-noise sigma in metres (default: estimated)")
+    _add_map_options(p)
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("classify", help="add patch, pred and confidence fields")
+    p.add_argument("map", type=Path)
+    p.add_argument("--model", type=Path, default=None, help="model JSON (default: the bundled model)")
+    p.add_argument("-o", "--out", type=Path, required=True)
+    p.add_argument("--report", type=Path, default=None, help="also write a JSON report")
+    p.add_argument("--sigma", type=float, default=None, help="range-noise sigma in metres (default: estimated)")
+    _add_map_options(p)
+    p.set_defaults(func=cmd_classify)
+
+    p = sub.add_parser("evaluate", help="score a model on a map with ground-truth `label`")
+    p.add_argument("map", type=Path)
+    p.add_argument("--model", type=Path, default=None, help="model JSON (default: the bundled model)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--sigma", type=float, default=None, help="range-noise sigma in metres (default: estimated)")
+    _add_map_options(p)
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("serve", help="the web inspector (viser)")
+    p.add_argument("map", type=Path, nargs="?", default=None, help="map to open (default: a bundled sample)")
+    p.add_argument("--model", type=Path, default=None, help="model JSON (default: the bundled model)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8080)
+    p.set_defaults(func=cmd_serve)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    logging.captureWarnings(True)
+    from mapquality.errors import MapQualityError
+
+    try:
+        return int(args.func(args))
+    except MapQualityError as exc:
+        print(f"mapquality: {exc}", file=sys.stderr)
+        return 1
+    except (OSError, ValueError) as exc:  # unwritable output, a bad option value ...
+        print(f"mapquality: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("mapquality: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,101 @@
+"""The top configuration: one frozen dataclass per stage, nested in :class:`PipelineConfig`.
+
+Each stage's config lives beside its code (``SegmentationConfig`` in segmentation.py,
+``GraphConfig`` in graph.py); this module adds the CRF's and nests them. Derived defaults (e.g. the
+noise sigma when not given) are filled in exactly one place: the stage that needs them, which
+records what it used (``PatchSet.sigma_m`` / ``sigma_source``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from mapquality.errors import ModelFormatError
+from mapquality.graph import GraphConfig
+from mapquality.segmentation import SegmentationConfig
+
+Flavour = Literal["ours", "paper"]
+
+
+@dataclass(frozen=True)
+class CrfConfig:
+    """Learning settings shared by both CRF stages.
+
+    Attributes:
+        l2: L2 penalty on the weights (not on the bias), in units of the summed log pseudo-likelihood.
+        class_weight: ``"balanced"`` weights each class's pseudo-likelihood terms by
+            n_labelled / (2 * n_class), so a rare class counts as much as the common one; None = 1.
+        tied_edge_weights: one weight per edge feature for both agreeing pairs (the paper's single
+            edge weight) instead of separate weights for (+,+) and (-,-) pairs.
+        max_iter: L-BFGS-B iteration cap.
+        use_edges: False drops every edge (node-only logistic regression), an ablation baseline.
+    """
+
+    l2: float = 1.0
+    class_weight: Literal["balanced"] | None = "balanced"
+    tied_edge_weights: bool = False
+    max_iter: int = 500
+    use_edges: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.l2 >= 0:
+            raise ValueError(f"CrfConfig.l2 must be >= 0, got {self.l2}")
+        if self.class_weight not in (None, "balanced"):
+            raise ValueError(f"CrfConfig.class_weight must be None or 'balanced', got {self.class_weight!r}")
+        if self.max_iter < 1:
+            raise ValueError(f"CrfConfig.max_iter must be >= 1, got {self.max_iter}")
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Everything the two-stage classifier needs, saved inside every model file.
+
+    Attributes:
+        segmentation: plane-patch region growing.
+        graph: the patch neighbourhood (k closest within radius s).
+        crf: learning settings.
+        flavour: ``"ours"`` (richer, transformed features) or ``"paper"`` (raw eqs. 5-8 features,
+            one edge weight per stage), the latter for comparison with the paper.
+    """
+
+    segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
+    graph: GraphConfig = field(default_factory=GraphConfig)
+    crf: CrfConfig = field(default_factory=CrfConfig)
+    flavour: Flavour = "ours"
+
+    def __post_init__(self) -> None:
+        if self.flavour not in ("ours", "paper"):
+            raise ValueError(f"PipelineConfig.flavour must be 'ours' or 'paper', got {self.flavour!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PipelineConfig:
+        """Inverse of :meth:`to_dict`; unknown keys are an error (a model from a newer version)."""
+        try:
+            return cls(
+                segmentation=_build(SegmentationConfig, data.get("segmentation", {})),
+                graph=_build(GraphConfig, data.get("graph", {})),
+                crf=_build(CrfConfig, data.get("crf", {})),
+                flavour=data.get("flavour", "ours"),
+            )
+        except (TypeError, ValueError) as exc:
+            raise ModelFormatError(f"model config is invalid: {exc}") from exc
+
+
+def _build(cls: type, data: dict[str, Any]) -> Any:
+    if not isinstance(data, dict):
+        raise ValueError(f"{cls.__name__} must be a JSON object, found {type(data).__name__}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"{cls.__name__} has unknown settings {unknown} (expected some of {sorted(names)})")
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name in data:
+            v = data[f.name]
+            kwargs[f.name] = tuple(v) if isinstance(v, list) else v
+    return cls(**kwargs)

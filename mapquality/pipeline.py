@@ -1,0 +1,632 @@
+"""The paper's method, step by step (section 4, steps 1-9), as a two-stage estimator.
+
+``prepare`` does the map-only work once (segmentation, patch graph, stage-1 features); a
+:class:`MapQualityModel` then learns (``fit``) or infers (``predict``) on prepared maps:
+
+1. spatial node features of every plane patch (eq. 5, plus ours);
+2. neighbourhood: the k closest patches within radius s;
+3. spatial edge features (eq. 6, plus ours);
+4. stage 1: exact MAP by graph cuts -> Y1, plausible (+1) or suspicious (-1);
+5. temporal node features of the suspicious patches (eq. 7);
+6. their own neighbourhood graph;
+7. temporal edge features (eq. 8);
+8. stage 2: exact MAP by graph cuts -> Y2, missed loop closure (+1) or local mapping error (-1);
+9. Y1 and Y2 combined into labels 1 (plausible), 2 (local error), 3 (loop closure).
+"""
+
+from __future__ import annotations
+
+import getpass
+import json
+import logging
+import os
+import platform
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mapquality.config import PipelineConfig
+from mapquality.crf import BinaryCRF
+from mapquality.errors import (
+    MissingTimeError,
+    ModelFormatError,
+    NotFittedError,
+    TrainingDataError,
+)
+from mapquality.evaluation import majority_labels, scores
+from mapquality.features import (
+    FeatureTransform,
+    compute_stage1_features,
+    compute_stage2_features,
+    estimate_t_min,
+)
+from mapquality.graph import PatchGraph, build_graph
+from mapquality.patches import PatchSet
+from mapquality.pointmap import PointMap
+from mapquality.segmentation import segment
+
+logger = logging.getLogger(__name__)
+
+MODEL_FORMAT = "mapquality-model"
+MODEL_FORMAT_VERSION = 1
+
+Progress = Callable[[str, float], None]
+
+
+def _noop(stage: str, fraction: float) -> None:
+    return None
+
+
+def default_model_path() -> Path:
+    """The model shipped with the package (trained on synthetic maps; see README)."""
+    return Path(__file__).resolve().parent / "models" / "default_model.json"
+
+
+# ----------------------------------------------------------------------------- preparation
+@dataclass
+class PreparedMap:
+    """A map with everything that does not depend on a model: patches, graph, stage-1 features.
+
+    Attributes:
+        pmap: the map.
+        patches: its plane patches.
+        graph: the stage-1 patch graph (edges over patch ids).
+        node_features: (P, F) raw stage-1 node features (before the model's transform).
+        edge_features: (E, G) stage-1 edge features in [0, 1] (1 = compatible).
+        node_feature_names, edge_feature_names: names for display.
+        t_min_s: eq. 8's t_min (trajectory, else estimated from point times), None without time.
+        t_min_source: ``"trajectory"``, ``"estimated"`` or ``""``.
+        config: the settings it was prepared with.
+        timings_s: seconds per step.
+    """
+
+    pmap: PointMap
+    patches: PatchSet
+    graph: PatchGraph
+    node_features: np.ndarray
+    edge_features: np.ndarray
+    node_feature_names: list[str]
+    edge_feature_names: list[str]
+    t_min_s: float | None
+    t_min_source: str
+    config: PipelineConfig
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def n_patches(self) -> int:
+        return self.patches.n_patches
+
+    def point_labels_to_patch(self, point_labels: np.ndarray) -> np.ndarray:
+        """(P,) uint8 majority label of each patch's labelled points (0 = none labelled)."""
+        return majority_labels(self.patches.assignment, point_labels, self.patches.n_patches)
+
+    def stage2_inputs(self, subset: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+        """Stage-2 graph and features over the patches ``subset`` (ids, ascending).
+
+        Returns:
+            node (S, F2) raw temporal node features, edges (E2, 2) int64 positions into ``subset``,
+            edge features (E2, G2) in [0, 1] (1 = looks like a missed loop closure), names.
+        """
+        if self.t_min_s is None:
+            raise MissingTimeError("stage 2 needs per-point time; the map has none")
+        sub = np.asarray(subset, dtype=np.int64)
+        g2 = build_graph(self.patches, self.pmap.points_xyz, self.config.graph, subset=sub)
+        node2, edge2, names2 = compute_stage2_features(
+            self.patches, g2, t_min_s=self.t_min_s, flavour=self.config.flavour, subset=sub
+        )
+        return node2, _edges_to_positions(g2.edges, sub), edge2, names2
+
+
+def _edges_to_positions(edges: np.ndarray, subset: np.ndarray) -> np.ndarray:
+    """Map edges given over patch ids to positions in ``subset`` (no-op if already positions)."""
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    if e.size == 0:
+        return e
+    pos = np.searchsorted(subset, e)
+    pos = np.clip(pos, 0, max(len(subset) - 1, 0))
+    if np.all(subset[pos] == e):
+        return pos
+    return e
+
+
+def prepare(
+    pmap: PointMap, config: PipelineConfig | None = None, *, progress: Progress | None = None
+) -> PreparedMap:
+    """Segment ``pmap`` into patches, build the patch graph and the stage-1 features (steps 1-3)."""
+    cfg = config or PipelineConfig()
+    prog = progress or _noop
+    timings: dict[str, float] = {}
+
+    prog("segment", 0.0)
+    t0 = time.perf_counter()
+    patches = segment(pmap.points_xyz, pmap.times_s, cfg.segmentation)
+    timings["segment"] = time.perf_counter() - t0
+    logger.info(
+        "segmented %d points into %d patches (sigma %.4g m, %s)",
+        pmap.n_points, patches.n_patches, patches.sigma_m or float("nan"), patches.sigma_source,
+    )
+    prog("graph", 0.0)
+    t0 = time.perf_counter()
+    graph = build_graph(patches, pmap.points_xyz, cfg.graph)
+    timings["graph"] = time.perf_counter() - t0
+    prog("features", 0.0)
+    t0 = time.perf_counter()
+    node, edge, names = compute_stage1_features(
+        patches, pmap.points_xyz, graph, sigma_m=patches.sigma_m, flavour=cfg.flavour
+    )
+    timings["features"] = time.perf_counter() - t0
+
+    t_min: float | None = None
+    t_src = ""
+    if pmap.times_s is not None:
+        if pmap.trajectory is not None and pmap.trajectory.t_min_s is not None:
+            t_min, t_src = pmap.trajectory.t_min_s, "trajectory"
+        else:
+            t_min, t_src = float(estimate_t_min(pmap.times_s)), "estimated"
+    prog("features", 1.0)
+    node_names, edge_names = names if isinstance(names, tuple) else (list(names), [])
+    return PreparedMap(
+        pmap=pmap,
+        patches=patches,
+        graph=graph,
+        node_features=np.asarray(node, dtype=np.float64),
+        edge_features=np.asarray(edge, dtype=np.float64).reshape(len(graph.edges), -1),
+        node_feature_names=list(node_names),
+        edge_feature_names=list(edge_names),
+        t_min_s=t_min,
+        t_min_source=t_src,
+        config=cfg,
+        timings_s=timings,
+    )
+
+
+# ----------------------------------------------------------------------------- prediction
+@dataclass
+class Prediction:
+    """A classified map.
+
+    Attributes:
+        patch_pred: (P,) uint8 label 1..3 per patch.
+        patch_confidence: (P,) float64 in [0, 1], probability of the predicted label.
+        p_suspicious: (P,) float64 stage-1 probability of "suspicious".
+        p_loop: (P,) float64 stage-2 probability of "missed loop closure"; nan outside stage 2.
+        point_pred: (N,) uint8 label per point, 0 for points in no patch.
+        point_confidence: (N,) float32, 0 for points in no patch.
+        stage1_features: (P, F) transformed stage-1 node features (what the CRF saw).
+        stage2_features: (P, F2) transformed stage-2 node features, nan outside stage 2 (or None).
+        notices: plain sentences for the user (e.g. "stage 2 needs time").
+        timings_s: seconds per stage.
+    """
+
+    patch_pred: np.ndarray
+    patch_confidence: np.ndarray
+    p_suspicious: np.ndarray
+    p_loop: np.ndarray
+    point_pred: np.ndarray
+    point_confidence: np.ndarray
+    stage1_features: np.ndarray
+    stage2_features: np.ndarray | None
+    notices: list[str] = field(default_factory=list)
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+    def counts(self) -> dict[str, dict[int, int]]:
+        """Patches and points per predicted label code."""
+        return {
+            "patches": {c: int((self.patch_pred == c).sum()) for c in (1, 2, 3)},
+            "points": {c: int((self.point_pred == c).sum()) for c in (0, 1, 2, 3)},
+        }
+
+
+@dataclass
+class _Stage:
+    transform: FeatureTransform
+    crf: BinaryCRF
+    node_names: list[str]
+    edge_names: list[str]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "transform": self.transform.to_dict(),
+            "crf": self.crf.to_dict(),
+            "node_feature_names": self.node_names,
+            "edge_feature_names": self.edge_names,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> _Stage:
+        return cls(
+            transform=FeatureTransform.from_dict(d["transform"]),
+            crf=BinaryCRF.from_dict(d["crf"]),
+            node_names=list(d.get("node_feature_names", [])),
+            edge_names=list(d.get("edge_feature_names", [])),
+        )
+
+
+def _balanced_ok(y: np.ndarray) -> bool:
+    return bool((y == 1).any() and (y == -1).any())
+
+
+class MapQualityModel:
+    """The two-stage classifier (scikit-learn style: ``fit`` returns self, state ends in ``_``).
+
+    Args:
+        config: settings for segmentation, graph, features and learning.
+    """
+
+    def __init__(self, config: PipelineConfig | None = None) -> None:
+        self.config = config or PipelineConfig()
+
+    # ------------------------------------------------------------------ learning
+    def _crf(self) -> BinaryCRF:
+        """The stage estimator. The paper flavour uses the paper's single edge weight per stage,
+        ``lambda * x_ij * y_i * y_j`` (Ising form); ours rewards agreeing pairs separately."""
+        c = self.config.crf
+        paper = self.config.flavour == "paper"
+        return BinaryCRF(
+            l2=c.l2,
+            tied_edge_weights=c.tied_edge_weights or paper,
+            class_weight=c.class_weight,
+            max_iter=c.max_iter,
+            pairwise="ising" if paper else "agreement",
+        )
+
+    def _sample(
+        self, node: np.ndarray, edges: np.ndarray, edge_features: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A CRF graph sample; without edges when the config asks for the node-only ablation."""
+        if self.config.crf.use_edges:
+            return node, edges, edge_features
+        return node, edges[:0], edge_features[:0]
+
+    def fit(
+        self,
+        maps: Sequence[PointMap | PreparedMap],
+        labels: Sequence[np.ndarray | None] | None = None,
+        *,
+        progress: Progress | None = None,
+        provenance: dict[str, Any] | None = None,
+    ) -> MapQualityModel:
+        """Learn both stages by maximum pseudo-likelihood.
+
+        Args:
+            maps: training maps (prepared or not; unprepared ones are prepared with ``config``).
+            labels: per map, (N,) uint8 point labels 0..3 (0 = unlabelled); None = the map's own
+                ``label`` field. A patch's label is the majority of its labelled points.
+            progress: callback(stage, fraction).
+            provenance: extra fields for the model's provenance record.
+
+        Raises:
+            TrainingDataError: no labels, or stage 1 lacks one of its two classes.
+        """
+        prog = progress or _noop
+        t_start = time.perf_counter()
+        if len(maps) == 0:
+            raise TrainingDataError("no training maps given")
+        if labels is not None and len(labels) != len(maps):
+            raise TrainingDataError(f"{len(labels)} label arrays for {len(maps)} maps")
+        prepared: list[PreparedMap] = []
+        truths: list[np.ndarray] = []
+        for k, m in enumerate(maps):
+            pm = m if isinstance(m, PreparedMap) else prepare(m, self.config)
+            lab = labels[k] if labels is not None else None
+            if lab is None:
+                lab = pm.pmap.labels
+            if lab is None:
+                raise TrainingDataError(
+                    f"map {pm.pmap.source or k} has no labels: expected a per-point 'label' field or a label sidecar"
+                )
+            lab = np.asarray(lab)
+            if lab.shape[0] != pm.pmap.n_points:
+                raise TrainingDataError(f"{lab.shape[0]} labels for {pm.pmap.n_points} points")
+            prepared.append(pm)
+            truths.append(pm.point_labels_to_patch(lab))
+            prog("prepare", (k + 1) / len(maps))
+
+        # Stage 1: plausible (+1) vs suspicious (-1).
+        prog("stage1", 0.0)
+        y1 = [np.where(t == 1, 1, np.where(t >= 2, -1, 0)).astype(np.int64) for t in truths]
+        y1_all = np.concatenate(y1)
+        if not _balanced_ok(y1_all):
+            raise TrainingDataError(
+                "stage 1 needs patches of both kinds: plausible (1) and suspicious (2 or 3); found "
+                f"{int((y1_all == 1).sum())} plausible and {int((y1_all == -1).sum())} suspicious labelled patches"
+            )
+        lab_rows = np.concatenate([pm.node_features[y != 0] for pm, y in zip(prepared, y1)])
+        transform1 = FeatureTransform().fit(lab_rows)
+        samples1 = [self._sample(transform1.transform(pm.node_features), pm.graph.edges, pm.edge_features) for pm in prepared]
+        crf1 = self._crf().fit(samples1, y1)
+        stage1 = _Stage(transform1, crf1, prepared[0].node_feature_names, prepared[0].edge_feature_names)
+        prog("stage1", 1.0)
+
+        # Stage 2, on the truly suspicious patches of each map with time: loop (+1) vs local (-1).
+        prog("stage2", 0.0)
+        stage2: _Stage | None = None
+        samples2, y2, names2 = [], [], ([], [])
+        for pm, t in zip(prepared, truths):
+            if pm.t_min_s is None:
+                continue
+            sub = np.flatnonzero(t >= 2)
+            if sub.size == 0:
+                continue
+            node2, edges2, edge2, names = pm.stage2_inputs(sub)
+            samples2.append((node2, edges2, edge2))
+            y2.append(np.where(t[sub] == 3, 1, -1).astype(np.int64))
+            names2 = names if isinstance(names, tuple) else (list(names), [])
+        self.notices_: list[str] = []
+        if y2 and _balanced_ok(np.concatenate(y2)):
+            transform2 = FeatureTransform().fit(np.concatenate([s[0] for s in samples2]))
+            crf2 = self._crf().fit([self._sample(transform2.transform(s[0]), s[1], s[2]) for s in samples2], y2)
+            stage2 = _Stage(transform2, crf2, list(names2[0]), list(names2[1]))
+        else:
+            self.notices_.append(
+                "stage 2 was not trained: it needs maps with per-point time and labelled patches of "
+                "both causes (2 = local error, 3 = loop closure)"
+            )
+        prog("stage2", 1.0)
+
+        self.stage1_ = stage1
+        self.stage2_ = stage2
+        counts = np.bincount(np.concatenate(truths), minlength=4)
+        self.version_ = int((provenance or {}).get("version", 1))
+        self.provenance_ = {
+            "trained_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "maps": [pm.pmap.source for pm in prepared],
+            "n_patches": int(sum(pm.n_patches for pm in prepared)),
+            "labelled_patches": {str(c): int(counts[c]) for c in (1, 2, 3)},
+            "train_seconds": round(time.perf_counter() - t_start, 3),
+            "host": platform.node(),
+            "user": _user(),
+            **{k: v for k, v in (provenance or {}).items() if k != "version"},
+        }
+        return self
+
+    # ------------------------------------------------------------------ inference
+    def _check(self) -> None:
+        if not hasattr(self, "stage1_"):
+            raise NotFittedError("the model is not fitted: call fit() or load a model file first")
+
+    def predict(self, m: PointMap | PreparedMap, *, progress: Progress | None = None) -> Prediction:
+        """Label every patch (steps 4-9) and project the labels back to the points."""
+        self._check()
+        prog = progress or _noop
+        pm = m if isinstance(m, PreparedMap) else prepare(m, self.config, progress=progress)
+        timings: dict[str, float] = {}
+        notices: list[str] = []
+        P = pm.n_patches
+
+        prog("stage1", 0.0)
+        t0 = time.perf_counter()
+        phi1 = self.stage1_.transform.transform(pm.node_features)
+        sample1 = self._sample(phi1, pm.graph.edges, pm.edge_features)
+        y1 = self.stage1_.crf.predict(sample1) if P else np.zeros(0, dtype=np.int64)
+        p_plaus = self.stage1_.crf.predict_proba(sample1) if P else np.zeros(0)
+        timings["stage1"] = time.perf_counter() - t0
+        prog("stage1", 1.0)
+
+        prog("stage2", 0.0)
+        t0 = time.perf_counter()
+        pred = np.where(y1 == 1, 1, 2).astype(np.uint8)
+        p_loop = np.full(P, np.nan)
+        phi2_full: np.ndarray | None = None
+        sub = np.flatnonzero(y1 == -1)
+        if sub.size:
+            if pm.t_min_s is None:
+                notices.append(
+                    "the map has no per-point time: stage 2 (loop closure vs local error) needs it, "
+                    "so suspicious patches are shown as local mapping errors (2) without a cause"
+                )
+            elif self.stage2_ is None:
+                notices.append("the model has no stage 2: suspicious patches are shown as local errors (2)")
+            else:
+                node2, edges2, edge2, _ = pm.stage2_inputs(sub)
+                phi2 = self.stage2_.transform.transform(node2)
+                sample2 = self._sample(phi2, edges2, edge2)
+                y2 = self.stage2_.crf.predict(sample2)
+                p_loop[sub] = self.stage2_.crf.predict_proba(sample2)
+                pred[sub] = np.where(y2 == 1, 3, 2).astype(np.uint8)
+                phi2_full = np.full((P, phi2.shape[1]), np.nan)
+                phi2_full[sub] = phi2
+        timings["stage2"] = time.perf_counter() - t0
+        prog("stage2", 1.0)
+
+        p_susp = 1.0 - p_plaus
+        conf = np.where(pred == 1, p_plaus, p_susp)
+        in2 = np.isfinite(p_loop)
+        conf = np.where(in2 & (pred == 3), p_susp * p_loop, conf)
+        conf = np.where(in2 & (pred == 2), p_susp * (1.0 - p_loop), conf)
+
+        assign = pm.patches.assignment
+        inside = assign >= 0
+        point_pred = np.zeros(pm.pmap.n_points, dtype=np.uint8)
+        point_pred[inside] = pred[assign[inside]]
+        point_conf = np.zeros(pm.pmap.n_points, dtype=np.float32)
+        point_conf[inside] = conf[assign[inside]]
+        return Prediction(
+            patch_pred=pred,
+            patch_confidence=conf,
+            p_suspicious=p_susp,
+            p_loop=p_loop,
+            point_pred=point_pred,
+            point_confidence=point_conf,
+            stage1_features=phi1,
+            stage2_features=phi2_full,
+            notices=notices,
+            timings_s=timings,
+        )
+
+    # ------------------------------------------------------------------ persistence
+    @property
+    def version(self) -> int:
+        self._check()
+        return self.version_
+
+    @property
+    def provenance(self) -> dict[str, Any]:
+        self._check()
+        return self.provenance_
+
+    def to_json(self) -> dict[str, Any]:
+        self._check()
+        return {
+            "format": MODEL_FORMAT,
+            "format_version": MODEL_FORMAT_VERSION,
+            "version": self.version_,
+            "config": self.config.to_dict(),
+            "stage1": self.stage1_.to_dict(),
+            "stage2": None if self.stage2_ is None else self.stage2_.to_dict(),
+            "provenance": self.provenance_,
+        }
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> MapQualityModel:
+        if not isinstance(data, dict) or data.get("format") != MODEL_FORMAT:
+            raise ModelFormatError(f"not a mapquality model: expected \"format\": \"{MODEL_FORMAT}\"")
+        fv = data.get("format_version")
+        if fv != MODEL_FORMAT_VERSION:
+            raise ModelFormatError(
+                f"model format version {fv} is not supported (this mapquality reads version {MODEL_FORMAT_VERSION})"
+            )
+        try:
+            model = cls(PipelineConfig.from_dict(data["config"]))
+            model.stage1_ = _Stage.from_dict(data["stage1"])
+            model.stage2_ = None if data.get("stage2") is None else _Stage.from_dict(data["stage2"])
+            model.version_ = int(data.get("version", 1))
+            model.provenance_ = dict(data.get("provenance", {}))
+            model.notices_ = []
+        except ModelFormatError:
+            raise
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ModelFormatError(f"model file is malformed: {type(exc).__name__}: {exc}") from exc
+        return model
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write the model as JSON, atomically (temp file + rename)."""
+        _atomic_write_text(Path(path), json.dumps(self.to_json(), indent=1))
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> MapQualityModel:
+        p = Path(path)
+        try:
+            text = p.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise ModelFormatError(f"model file not found: {p}") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ModelFormatError(f"cannot read model file {p}: {exc}") from exc
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ModelFormatError(f"model file {p} is not valid JSON ({exc.msg} at line {exc.lineno})") from None
+        return cls.from_json(data)
+
+
+def _user() -> str:
+    try:
+        return getpass.getuser()
+    except (KeyError, OSError):
+        return "unknown"
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+# ----------------------------------------------------------------------------- whole-map helpers
+def segment_map(pmap: PointMap, config: PipelineConfig | None = None) -> tuple[PointMap, PatchSet]:
+    """The map with a ``patch`` field (int32, -1 = in no patch), same point order, and its patches."""
+    cfg = config or PipelineConfig()
+    patches = segment(pmap.points_xyz, pmap.times_s, cfg.segmentation)
+    return pmap.with_fields(patch=patches.assignment), patches
+
+
+def classify_map(
+    pmap: PointMap, model: MapQualityModel, *, progress: Progress | None = None
+) -> tuple[PointMap, Prediction, PreparedMap]:
+    """Classify a map; returns the map with ``patch``, ``pred`` and ``confidence`` fields."""
+    pm = prepare(pmap, model.config, progress=progress)
+    pred = model.predict(pm, progress=progress)
+    out = pmap.with_fields(
+        patch=pm.patches.assignment, pred=pred.point_pred, confidence=pred.point_confidence
+    )
+    return out, pred, pm
+
+
+def report(pm: PreparedMap, pred: Prediction, model: MapQualityModel) -> dict[str, Any]:
+    """A JSON-serialisable summary of a classification, with a per-patch table."""
+    counts = pred.counts()
+    patches = pm.patches
+    table = []
+    for p in range(pm.n_patches):
+        table.append(
+            {
+                "patch": p,
+                "n_points": int(patches.n_points[p]),
+                "centroid": [round(float(v), 4) for v in (patches.centroids[p] + pm.pmap.origin_xyz)],
+                "pred": int(pred.patch_pred[p]),
+                "confidence": round(float(pred.patch_confidence[p]), 4),
+                "p_suspicious": round(float(pred.p_suspicious[p]), 4),
+                "p_loop": None if not np.isfinite(pred.p_loop[p]) else round(float(pred.p_loop[p]), 4),
+            }
+        )
+    return {
+        "map": pm.pmap.source,
+        "n_points": pm.pmap.n_points,
+        "n_patches": pm.n_patches,
+        "points_in_patches": int((patches.assignment >= 0).sum()),
+        "sigma_m": patches.sigma_m,
+        "sigma_source": patches.sigma_source,
+        "t_min_s": pm.t_min_s,
+        "t_min_source": pm.t_min_source,
+        "model_version": model.version,
+        "patch_counts": {str(k): v for k, v in counts["patches"].items()},
+        "point_counts": {str(k): v for k, v in counts["points"].items()},
+        "notices": pred.notices,
+        "timings_s": {**pm.timings_s, **pred.timings_s},
+        "patches": table,
+    }
+
+
+def evaluate_map(
+    pmap: PointMap, model: MapQualityModel, *, labels: np.ndarray | None = None
+) -> dict[str, Any]:
+    """Patch- and point-level scores of ``model`` on a map with ground-truth labels.
+
+    Returns the DESIGN keys: ``accuracy`` (patch level), ``balanced_accuracy``, ``confusion``,
+    ``confusion_paper``, ``n_patches``, ``point_accuracy``, plus ``per_class``, ``point`` (the
+    point-level scores), ``notices`` and ``timings_s``.
+    """
+    truth_points = labels if labels is not None else pmap.labels
+    if truth_points is None:
+        raise TrainingDataError("evaluate needs ground truth: expected a per-point 'label' field")
+    _, pred, pm = classify_map(pmap, model)
+    truth_patch = pm.point_labels_to_patch(truth_points)
+    s_patch = scores(truth_patch, pred.patch_pred)
+    s_point = scores(truth_points, pred.point_pred)
+    return {
+        "accuracy": s_patch["accuracy"],
+        "balanced_accuracy": s_patch["balanced_accuracy"],
+        "confusion": s_patch["confusion"],
+        "confusion_paper": s_patch["confusion_paper"],
+        "per_class": s_patch["per_class"],
+        "n_patches": pm.n_patches,
+        "n_patches_with_truth": s_patch["n"],
+        "point_accuracy": s_point["accuracy"],
+        "point": s_point,
+        "notices": pred.notices,
+        "timings_s": {**pm.timings_s, **pred.timings_s},
+    }

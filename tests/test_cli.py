@@ -1,0 +1,106 @@
+"""The command line as a user runs it: exit codes, one-line errors, every sample map."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLES = sorted((REPO / "sample_maps").glob("*.ply"))
+MQ = [sys.executable, "-m", "mapquality.cli"]
+
+
+def run(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([*MQ, *map(str, args)], capture_output=True, text=True, timeout=timeout)
+
+
+def assert_one_line_error(res: subprocess.CompletedProcess) -> None:
+    assert res.returncode == 1, res
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1, res.stderr
+    assert lines[0].startswith("mapquality: ")
+    assert "Traceback" not in res.stderr
+
+
+def test_help_and_usage_errors():
+    assert run("--help").returncode == 0
+    assert run().returncode == 2
+    assert run("info").returncode == 2
+    assert run("synth", "x.ply", "--preset", "huge").returncode == 2
+
+
+def test_bad_files_give_one_line_errors(tmp_path):
+    missing = tmp_path / "missing.ply"
+    assert_one_line_error(run("info", missing))
+    garbage = tmp_path / "garbage.ply"
+    garbage.write_bytes(b"\x00\xff garbage \x13" * 100)
+    assert_one_line_error(run("info", garbage))
+    empty = tmp_path / "empty.pcd"
+    empty.write_bytes(b"")
+    assert_one_line_error(run("info", empty))
+    trunc = tmp_path / "trunc.ply"
+    trunc.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 100\nproperty float x\n"
+                      b"property float y\nproperty float z\nend_header\n" + b"\x00" * 50)
+    assert_one_line_error(run("info", trunc))
+    unknown = tmp_path / "map.xyz123"
+    unknown.write_text("1 2 3\n")
+    assert_one_line_error(run("info", unknown))
+    assert_one_line_error(run("evaluate", garbage, "--model", tmp_path / "nomodel.json"))
+
+
+@pytest.mark.skipif(not SAMPLES, reason="no sample maps in sample_maps/")
+@pytest.mark.slow
+@pytest.mark.parametrize("sample", SAMPLES, ids=[p.name for p in SAMPLES])
+def test_every_sample_map_runs_through_every_command(sample, tmp_path):
+    res = run("info", sample)
+    assert res.returncode == 0, res.stderr
+    assert "points" in res.stdout
+    res = run("info", sample, "--json")
+    info = json.loads(res.stdout)
+    assert info["n_points"] > 0
+    seg = tmp_path / "seg.ply"
+    res = run("segment", sample, "-o", seg)
+    assert res.returncode == 0, res.stderr
+    out = tmp_path / "out.ply"
+    rep = tmp_path / "rep.json"
+    res = run("classify", sample, "-o", out, "--report", rep)
+    assert res.returncode == 0, res.stderr
+    from mapquality.io import read_map
+
+    src, classified = read_map(sample), read_map(out)
+    assert classified.n_points == src.n_points
+    assert np.allclose(classified.world_xyz(), src.world_xyz())  # same points, same order
+    for name in ("patch", "pred", "confidence", "label"):
+        assert name in classified.fields
+    assert json.loads(rep.read_text())["n_patches"] > 0
+    res = run("evaluate", sample, "--json")
+    assert res.returncode == 0, res.stderr
+    ev = json.loads(res.stdout)
+    for key in ("accuracy", "balanced_accuracy", "confusion", "confusion_paper", "n_patches", "point_accuracy"):
+        assert key in ev
+
+
+@pytest.mark.slow
+def test_synth_then_train_then_evaluate(tmp_path):
+    a, b, model = tmp_path / "a.ply", tmp_path / "b.ply", tmp_path / "m.json"
+    res = run("synth", a, "--seed", "7", "--preset", "small", "--points", "60000")
+    assert res.returncode == 0, res.stderr
+    from mapquality.io import read_map
+
+    m = read_map(a)
+    assert m.times_s is not None
+    assert {"label", "surface"} <= set(m.fields)
+    assert set(np.unique(m.fields["label"])) == {1, 2, 3}
+    assert run("synth", b, "--seed", "8", "--preset", "small", "--points", "60000").returncode == 0
+    res = run("train", a, "-o", model)
+    assert res.returncode == 0, res.stderr
+    assert json.loads(model.read_text())["format"] == "mapquality-model"
+    res = run("evaluate", b, "--model", model, "--json")
+    assert res.returncode == 0, res.stderr
+    ev = json.loads(res.stdout)
+    assert 0.0 <= ev["accuracy"] <= 1.0

@@ -1,0 +1,115 @@
+"""The two-stage classifier end to end on small synthetic maps."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from mapquality.config import PipelineConfig
+from mapquality.errors import ModelFormatError, NotFittedError, TrainingDataError
+from mapquality.evaluation import scores
+from mapquality.pipeline import MapQualityModel, classify_map, evaluate_map, prepare
+
+N_POINTS = 80_000
+
+
+@pytest.fixture(scope="module")
+def maps():
+    from mapquality.synth import synthesize
+
+    return [synthesize(preset="small", seed=s, n_points=N_POINTS) for s in (3, 4)]
+
+
+@pytest.fixture(scope="module")
+def prepared(maps):
+    return [prepare(m) for m in maps]
+
+
+@pytest.fixture(scope="module")
+def model(prepared):
+    return MapQualityModel().fit([prepared[0]])
+
+
+@pytest.mark.slow
+def test_train_on_one_seed_generalises_to_another(model, prepared):
+    pm = prepared[1]
+    pred = model.predict(pm)
+    truth = pm.point_labels_to_patch(pm.pmap.labels)
+    s = scores(truth, pred.patch_pred)
+    assert set(np.unique(truth)) >= {1, 2, 3}
+    assert s["balanced_accuracy"] >= 0.70, s
+    assert s["accuracy"] >= 0.80, s
+    # points follow their patch's label; points in no patch get 0
+    assign = pm.patches.assignment
+    assert np.array_equal(pred.point_pred[assign >= 0], pred.patch_pred[assign[assign >= 0]])
+    assert np.all(pred.point_pred[assign < 0] == 0)
+    assert np.all((pred.patch_confidence >= 0) & (pred.patch_confidence <= 1))
+
+
+def test_model_json_round_trip_is_exact(model, prepared, tmp_path):
+    path = tmp_path / "m.json"
+    model.save(path)
+    loaded = MapQualityModel.load(path)
+    assert loaded.to_json() == json.loads(path.read_text())
+    assert json.dumps(loaded.to_json(), sort_keys=True) == json.dumps(model.to_json(), sort_keys=True)
+    a, b = model.predict(prepared[1]), loaded.predict(prepared[1])
+    assert np.array_equal(a.patch_pred, b.patch_pred)
+    assert np.array_equal(a.patch_confidence, b.patch_confidence)
+
+
+def test_refit_gives_the_same_model(model, prepared):
+    again = MapQualityModel().fit([prepared[0]])
+    assert again.to_json()["stage1"] == model.to_json()["stage1"]
+    assert again.to_json()["stage2"] == model.to_json()["stage2"]
+
+
+def test_map_without_time_runs_stage1_with_a_notice(model, maps):
+    m = maps[1]
+    no_time = type(m)(points_xyz=m.points_xyz, fields=dict(m.fields), source="no-time")
+    out, pred, pm = classify_map(no_time, model)
+    assert pm.t_min_s is None
+    assert any("time" in n for n in pred.notices)
+    assert set(np.unique(pred.patch_pred)) <= {1, 2}
+    assert out.fields["pred"].dtype == np.uint8 and out.fields["patch"].dtype == np.int32
+
+
+def test_evaluate_map_has_design_keys(model, maps):
+    res = evaluate_map(maps[1], model)
+    for key in ("accuracy", "balanced_accuracy", "confusion", "confusion_paper", "n_patches", "point_accuracy"):
+        assert key in res
+    assert np.array(res["confusion"]).shape == (3, 3)
+    json.dumps(res)
+
+
+def test_training_needs_both_stage1_classes(prepared):
+    pm = prepared[0]
+    only_plausible = np.where(pm.pmap.labels > 0, 1, 0).astype(np.uint8)
+    with pytest.raises(TrainingDataError, match="both kinds"):
+        MapQualityModel().fit([pm], [only_plausible])
+    with pytest.raises(TrainingDataError, match="no labels"):
+        MapQualityModel().fit([type(pm.pmap)(points_xyz=pm.pmap.points_xyz)])
+
+
+def test_unfitted_and_bad_model_files(tmp_path, prepared):
+    with pytest.raises(NotFittedError):
+        MapQualityModel().predict(prepared[0])
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(ModelFormatError, match="not valid JSON"):
+        MapQualityModel.load(bad)
+    bad.write_text(json.dumps({"format": "mapquality-model", "format_version": 99}))
+    with pytest.raises(ModelFormatError, match="version 99"):
+        MapQualityModel.load(bad)
+    with pytest.raises(ModelFormatError, match="not found"):
+        MapQualityModel.load(tmp_path / "missing.json")
+
+
+def test_config_round_trip_and_validation():
+    cfg = PipelineConfig(flavour="paper")
+    assert PipelineConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ModelFormatError, match="unknown settings"):
+        PipelineConfig.from_dict({"crf": {"nonsense": 1}})
+    with pytest.raises(ValueError):
+        PipelineConfig(flavour="other")  # type: ignore[arg-type]
