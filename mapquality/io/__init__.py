@@ -1,1 +1,49 @@
 """Map and trajectory readers and writers."""
+
+from mapquality.io.assemble import SHIFT_THRESHOLD_M as SHIFT_THRESHOLD_M
+from mapquality.io.assemble import DroppedPointsWarning as DroppedPointsWarning
+from mapquality.io.assemble import assemble_map as assemble_map
+from mapquality.io.assemble import choose_origin as choose_origin
+from mapquality.io.las import read_las as read_las
+from mapquality.io.lzf import lzf_decompress as lzf_decompress
+from mapquality.io.maps import READ_EXTENSIONS as READ_EXTENSIONS
+from mapquality.io.maps import WRITE_EXTENSIONS as WRITE_EXTENSIONS
+from mapquality.io.maps import read_map as read_map
+from mapquality.io.maps import write_map as write_map
+from mapquality.io.npz import read_npz as read_npz
+from mapquality.io.npz import write_npz as write_npz
+from mapquality.io.pcd import read_pcd as read_pcd
+from mapquality.io.ply import read_ply as read_ply
+from mapquality.io.ply import write_ply as write_ply
+from mapquality.io.times import TIME_FIELD_CANDIDATES as TIME_FIELD_CANDIDATES
+from mapquality.io.times import detect_time_unit as detect_time_unit
+from mapquality.io.times import find_time_field as find_time_field
+from mapquality.io.times import to_seconds as to_seconds
+from mapquality.io.trajectory import read_trajectory as read_trajectory
+from mapquality.io.trajectory import rotation_to_quat_xyzw as rotation_to_quat_xyzw
+from mapquality.io.trajectory import write_trajectory as write_trajectory
+
+__all__ = [
+    "READ_EXTENSIONS",
+    "SHIFT_THRESHOLD_M",
+    "TIME_FIELD_CANDIDATES",
+    "WRITE_EXTENSIONS",
+    "DroppedPointsWarning",
+    "assemble_map",
+    "choose_origin",
+    "detect_time_unit",
+    "find_time_field",
+    "lzf_decompress",
+    "read_las",
+    "read_map",
+    "read_npz",
+    "read_pcd",
+    "read_ply",
+    "read_trajectory",
+    "rotation_to_quat_xyzw",
+    "to_seconds",
+    "write_map",
+    "write_npz",
+    "write_ply",
+    "write_trajectory",
+]

@@ -1,0 +1,167 @@
+"""Finding the per-point time field of a map and the unit it is stored in.
+
+Detection order (DESIGN.md, "Files"):
+
+1. **Field**: the first of :data:`TIME_FIELD_CANDIDATES` present in the file (case-insensitive), unless
+   the caller names the field.
+2. **Unit**, unless the caller gives it:
+
+   a. the name decides when it carries a unit: a ``_ns`` / ``nsec`` suffix -> ns, ``_us`` / ``usec`` /
+      ``utime`` -> us, ``_ms`` / ``msec`` -> ms, ``_s`` / ``sec`` -> s; GPS time (``gps_time``) is
+      always seconds (LAS);
+   b. values that look like Unix time (every value within 1e9 .. 4.1e9 s, i.e. 2001 .. 2099) in s, ms,
+      us or ns decide that unit;
+   c. integer values spanning more than 1e6 ticks are nanoseconds: an integer clock must resolve
+      the microseconds between laser returns, and ns is what ROS 2, Ouster and Livox record;
+   d. otherwise the *spread* (max - min) decides, assuming a map is recorded over less than about
+      11 days: spread > 1e12 -> ns, > 1e9 -> us, > 1e6 -> ms, else s.
+
+   The rule that decided is recorded (``PointMap.metadata["time_unit_reason"]``) so a wrong guess is
+   easy to spot and to override with ``time_unit=``.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+
+from mapquality.errors import MapFormatError
+
+TimeUnit = Literal["s", "ms", "us", "ns"]
+TimeUnitArg = Literal["auto", "s", "ms", "us", "ns"]
+
+#: Names tried, in priority order, for the per-point time field (compared case-insensitively).
+TIME_FIELD_CANDIDATES: tuple[str, ...] = (
+    "time",
+    "t",
+    "timestamp",
+    "time_stamp",
+    "gps_time",
+    "gpstime",
+    "t_ns",
+    "t_us",
+    "t_ms",
+    "timestamp_ns",
+    "timestamp_us",
+    "timestamp_ms",
+    "time_ns",
+    "time_us",
+    "time_ms",
+    "offset_time",
+    "utime",
+    "stamp",
+    "times",
+)
+
+#: Ticks per second of each unit (exact in float64).
+UNIT_SCALE: dict[str, int] = {"s": 1, "ms": 1_000, "us": 1_000_000, "ns": 1_000_000_000}
+
+_UNIX_LOW_S = 1.0e9  # 2001-09-09
+_UNIX_HIGH_S = 4.1e9  # 2099-12-04
+
+
+def find_time_field(names: list[str], requested: str | None = None) -> str | None:
+    """The name of the time field among ``names``.
+
+    Args:
+        names: the per-point field names of a file, in file order.
+        requested: a field the caller names (case-insensitive); it must exist.
+
+    Returns:
+        The field's name as spelled in the file, or None when no candidate is present.
+
+    Raises:
+        MapFormatError: ``requested`` is not among ``names``.
+    """
+    lower = {n.lower(): n for n in reversed(names)}  # first spelling wins on case clashes
+    if requested is not None:
+        found = lower.get(requested.lower())
+        if found is None:
+            raise MapFormatError(
+                f"time field '{requested}' not found (fields: {', '.join(names) or 'none'})"
+            )
+        return found
+    for cand in TIME_FIELD_CANDIDATES:
+        if cand in lower:
+            return lower[cand]
+    return None
+
+
+def unit_from_name(name: str) -> TimeUnit | None:
+    """The unit a field name states, or None (rule 2a of the module docstring)."""
+    n = name.lower()
+    if n in ("gps_time", "gpstime"):
+        return "s"
+    if n.endswith(("_ns", "nsec", "nanoseconds")):
+        return "ns"
+    if n.endswith(("_us", "usec", "microseconds")) or n == "utime":
+        return "us"
+    if n.endswith(("_ms", "msec", "milliseconds")):
+        return "ms"
+    if n.endswith(("_s", "_sec", "seconds")):
+        return "s"
+    return None
+
+
+def detect_time_unit(name: str, values: np.ndarray) -> tuple[TimeUnit, str]:
+    """Guess the unit of a time field (rules 2a-2d of the module docstring).
+
+    Args:
+        name: the field name in the file.
+        values: (N,) the raw time values, any numeric dtype; non-finite values are ignored.
+
+    Returns:
+        ``(unit, reason)``, the reason being a short phrase for logs and metadata.
+    """
+    by_name = unit_from_name(name)
+    if by_name is not None:
+        return by_name, f"field name '{name}'"
+    v = np.asarray(values)
+    if v.dtype.kind == "f":
+        v = v[np.isfinite(v)]
+    if v.size == 0:
+        return "s", "no finite values (seconds assumed)"
+    lo = float(v.min())
+    hi = float(v.max())
+    for unit in ("s", "ms", "us", "ns"):
+        scale = UNIT_SCALE[unit]
+        if _UNIX_LOW_S * scale <= lo and hi <= _UNIX_HIGH_S * scale:
+            return unit, f"values look like Unix time in {unit}"  # type: ignore[return-value]
+    spread = hi - lo
+    if v.dtype.kind in "iu" and spread > 1e6:
+        return "ns", f"integer clock spanning {spread:.3g} ticks"
+    if spread > 1e12:
+        return "ns", f"spread {spread:.3g} > 1e12"
+    if spread > 1e9:
+        return "us", f"spread {spread:.3g} > 1e9"
+    if spread > 1e6:
+        return "ms", f"spread {spread:.3g} > 1e6"
+    return "s", f"spread {spread:.3g} <= 1e6"
+
+
+def to_seconds(values: np.ndarray, unit: str) -> np.ndarray:
+    """Convert raw time values to float64 seconds.
+
+    Integer ticks are split into whole seconds and a remainder before the conversion, so a 64-bit
+    nanosecond Unix stamp is rounded once (to float64's ~0.2 us at 1.7e9 s), not twice.
+
+    Args:
+        values: (N,) numeric.
+        unit: one of ``s``, ``ms``, ``us``, ``ns``.
+
+    Returns:
+        (N,) float64 seconds.
+
+    Raises:
+        MapFormatError: an unknown unit.
+    """
+    if unit not in UNIT_SCALE:
+        raise MapFormatError(f"time unit must be one of s, ms, us, ns; found '{unit}'")
+    scale = UNIT_SCALE[unit]
+    v = np.asarray(values)
+    if v.dtype.kind in "iu" and scale > 1:
+        whole, rem = np.divmod(v.astype(np.int64) if v.dtype.kind == "i" else v, scale)
+        return whole.astype(np.float64) + rem.astype(np.float64) / scale
+    out = v.astype(np.float64)
+    return out / scale if scale > 1 else out

@@ -1,0 +1,110 @@
+"""A short description of a map, for ``mapquality info`` (as text or as JSON)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from mapquality.labels import LABEL_NAMES
+from mapquality.pointmap import PointMap
+
+
+def _code_counts(values: np.ndarray) -> dict[str, dict[str, Any]]:
+    """Counts per DESIGN label code 0..3 (always listed) plus any other value found."""
+    v = np.asarray(values)
+    if v.dtype.kind == "f":
+        v = v[np.isfinite(v)]
+    v = v.astype(np.int64, copy=False)
+    inside = (v >= 0) & (v <= 3)
+    counts = np.bincount(v[inside], minlength=4)
+    out: dict[str, dict[str, Any]] = {
+        str(c): {"name": LABEL_NAMES[c], "count": int(counts[c])} for c in range(4)
+    }
+    if not inside.all():
+        other, n_other = np.unique(v[~inside], return_counts=True)
+        for code, cnt in zip(other.tolist(), n_other.tolist()):
+            out[str(code)] = {"name": "not a label code", "count": int(cnt)}
+    return out
+
+
+def describe_map(pmap: PointMap) -> dict[str, Any]:
+    """A JSON-serialisable summary of a map.
+
+    Args:
+        pmap: the map.
+
+    Returns:
+        ``{"source", "format", "n_points", "fields": {name: dtype}, "extent": {"min", "max",
+        "size"} (world coordinates, file units), "origin", "time": None | {"field", "unit",
+        "min_s", "max_s", "span_s"}, "labels": None | {code: {"name", "count"}}, "pred": same,
+        "dropped_non_finite"}``. Time values are seconds; ``pred`` counts appear when the map carries
+        the classifier's ``pred`` field.
+    """
+    lo = pmap.points_xyz.min(axis=0) + pmap.origin_xyz
+    hi = pmap.points_xyz.max(axis=0) + pmap.origin_xyz
+    time: dict[str, Any] | None = None
+    if pmap.times_s is not None:
+        t0 = float(pmap.times_s.min())
+        t1 = float(pmap.times_s.max())
+        time = {"field": pmap.time_field, "unit": pmap.time_unit, "min_s": t0, "max_s": t1, "span_s": t1 - t0}
+    return {
+        "source": pmap.source,
+        "format": pmap.metadata.get("format"),
+        "n_points": pmap.n_points,
+        "fields": {name: str(np.asarray(a).dtype) for name, a in pmap.fields.items()},
+        "extent": {"min": lo.tolist(), "max": hi.tolist(), "size": (hi - lo).tolist()},
+        "origin": pmap.origin_xyz.tolist(),
+        "time": time,
+        "labels": _code_counts(pmap.fields["label"]) if "label" in pmap.fields else None,
+        "pred": _code_counts(pmap.fields["pred"]) if "pred" in pmap.fields else None,
+        "dropped_non_finite": int(pmap.metadata.get("dropped_non_finite", 0)),
+    }
+
+
+def _fmt_duration(s: float) -> str:
+    if s < 1.0:
+        return f"{s * 1e3:.3g} ms"
+    if s < 120.0:
+        return f"{s:.3g} s"
+    if s < 7200.0:
+        return f"{s / 60:.3g} min"
+    return f"{s / 3600:.3g} h"
+
+
+def _fmt_counts(counts: dict[str, dict[str, Any]], n: int) -> str:
+    parts = []
+    for code, item in counts.items():
+        share = 100.0 * item["count"] / n if n else 0.0
+        parts.append(f"{code} {item['name']} {item['count']} ({share:.1f}%)")
+    return "; ".join(parts)
+
+
+def format_summary(d: dict[str, Any]) -> str:
+    """Human-readable lines for a :func:`describe_map` summary."""
+    n = int(d["n_points"])
+    lines = [f"{d['source'] or 'map'}: {n:,} points" + (f" ({d['format']})" if d.get("format") else "")]
+    fields = d["fields"]
+    lines.append("fields: " + (", ".join(f"{k} {v}" for k, v in fields.items()) if fields else "none"))
+    lo, hi, size = d["extent"]["min"], d["extent"]["max"], d["extent"]["size"]
+    lines.append(
+        "extent: " + " ".join(f"{a} {l:.3f}..{h:.3f}" for a, l, h in zip("xyz", lo, hi))
+        + f"  (size {size[0]:.2f} x {size[1]:.2f} x {size[2]:.2f})"
+    )
+    if any(d["origin"]):
+        lines.append("local origin: " + " ".join(f"{v:.0f}" for v in d["origin"]))
+    t = d["time"]
+    if t is None:
+        lines.append("time: none (stage 2 needs per-point time)")
+    else:
+        lines.append(
+            f"time: field '{t['field']}' in {t['unit']}, {t['min_s']:.6f} .. {t['max_s']:.6f} s "
+            f"(span {_fmt_duration(t['span_s'])})"
+        )
+    if d.get("labels") is not None:
+        lines.append("labels: " + _fmt_counts(d["labels"], n))
+    if d.get("pred") is not None:
+        lines.append("pred: " + _fmt_counts(d["pred"], n))
+    if d.get("dropped_non_finite"):
+        lines.append(f"dropped: {d['dropped_non_finite']} points with a non-finite coordinate or time")
+    return "\n".join(lines)

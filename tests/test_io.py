@@ -1,0 +1,643 @@
+"""mapquality.io: round trips of every format, the bad-input corpus, time units, origins, trajectories."""
+
+from __future__ import annotations
+
+import json
+import struct
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mapquality.errors import EmptyMapError, MapFormatError
+from mapquality.io import (
+    DroppedPointsWarning,
+    choose_origin,
+    detect_time_unit,
+    lzf_decompress,
+    read_map,
+    read_trajectory,
+    rotation_to_quat_xyzw,
+    write_map,
+    write_ply,
+    write_trajectory,
+)
+from mapquality.pointmap import PointMap, Trajectory
+from mapquality.summary import describe_map, format_summary
+
+
+# ----------------------------------------------------------------------------- test-side writers
+def lzf_compress(data: bytes) -> bytes:
+    """A small greedy LZF compressor (liblzf's format), enough to produce back-references."""
+    out = bytearray()
+    lit = bytearray()
+    table: dict[bytes, int] = {}
+    i, n = 0, len(data)
+
+    def flush() -> None:
+        while lit:
+            chunk = lit[:32]
+            out.append(len(chunk) - 1)
+            out.extend(chunk)
+            del lit[:32]
+
+    while i < n:
+        if i + 2 < n:
+            key = data[i : i + 3]
+            ref = table.get(key)
+            table[key] = i
+            if ref is not None and i - ref - 1 < 8192:
+                ln, max_ln = 3, min(264, n - i)
+                while ln < max_ln and data[ref + ln] == data[i + ln]:
+                    ln += 1
+                flush()
+                off, code = i - ref - 1, ln - 2
+                if code < 7:
+                    out.append((code << 5) | (off >> 8))
+                else:
+                    out += bytes([(7 << 5) | (off >> 8), code - 7])
+                out.append(off & 0xFF)
+                i += ln
+                continue
+        lit.append(data[i])
+        i += 1
+    flush()
+    return bytes(out)
+
+
+def write_pcd(path: Path, cols: list[tuple[str, np.ndarray]], data: str, points: int | None = None) -> None:
+    """Write a PCD file; a column of shape (N, k) is one field with COUNT k."""
+    n = cols[0][1].shape[0]
+    codes = {"i": "I", "u": "U", "f": "F"}
+    head = [
+        "# .PCD v0.7 - Point Cloud Data file format",
+        "VERSION 0.7",
+        "FIELDS " + " ".join(c for c, _ in cols),
+        "SIZE " + " ".join(str(a.dtype.itemsize) for _, a in cols),
+        "TYPE " + " ".join(codes[a.dtype.kind] for _, a in cols),
+        "COUNT " + " ".join(str(1 if a.ndim == 1 else a.shape[1]) for _, a in cols),
+        f"WIDTH {n}",
+        "HEIGHT 1",
+        "VIEWPOINT 0 0 0 1 0 0 0",
+        f"POINTS {n if points is None else points}",
+        f"DATA {data}",
+    ]
+    body = b""
+    dt = np.dtype([(c, a.dtype.newbyteorder("<"), a.shape[1:]) for c, a in cols])
+    rec = np.empty(n, dt)
+    for c, a in cols:
+        rec[c] = a
+    if data == "ascii":
+        rows = []
+        for i in range(n):
+            rows.append(" ".join(repr(v) for c, _ in cols for v in np.atleast_1d(rec[c][i]).tolist()))
+        body = ("\n".join(rows) + "\n").encode()
+    elif data == "binary":
+        body = rec.tobytes()
+    else:
+        raw = b"".join(np.ascontiguousarray(rec[c]).tobytes() for c, _ in cols)
+        comp = lzf_compress(raw)
+        assert lzf_decompress(comp, len(raw)) == raw
+        body = struct.pack("<II", len(comp), len(raw)) + comp
+    path.write_bytes(("\n".join(head) + "\n").encode() + body)
+
+
+def ply_bytes(fmt: str, props: list[tuple[str, str]], rows: list[tuple], extra_head: str = "", pre: bytes = b"",
+              post: bytes = b"", count: int | None = None) -> bytes:
+    """A PLY file with one vertex element (binary rows packed with struct)."""
+    types = {"char": "b", "int8": "b", "uchar": "B", "uint8": "B", "short": "h", "int16": "h",
+             "ushort": "H", "uint16": "H", "int": "i", "int32": "i", "uint": "I", "uint32": "I",
+             "float": "f", "float32": "f", "double": "d", "float64": "d"}  # fmt: skip
+    head = f"ply\nformat {fmt} 1.0\ncomment test\n{extra_head}element vertex {len(rows) if count is None else count}\n"
+    head += "".join(f"property {t} {n}\n" for n, t in props)
+    head_tail = "end_header\n"
+    if fmt == "ascii":
+        body = "".join(" ".join(repr(v) for v in r) + "\n" for r in rows).encode()
+    else:
+        e = "<" if fmt == "binary_little_endian" else ">"
+        body = b"".join(struct.pack(e + "".join(types[t] for _, t in props), *r) for r in rows)
+    return head.encode() + head_tail.encode() + pre + body + post
+
+
+def small_map(n: int = 50, seed: int = 0) -> PointMap:
+    rng = np.random.default_rng(seed)
+    fields = {
+        "label": rng.integers(0, 4, n).astype(np.uint8),
+        "pred": rng.integers(0, 4, n).astype(np.uint8),
+        "patch": rng.integers(-1, 10, n).astype(np.int32),
+        "confidence": rng.random(n).astype(np.float32),
+        "surface": rng.integers(0, 5, n).astype(np.int32),
+        "f_int8": rng.integers(-128, 128, n).astype(np.int8),
+        "f_int16": rng.integers(-30000, 30000, n).astype(np.int16),
+        "f_uint16": rng.integers(0, 65535, n).astype(np.uint16),
+        "f_uint32": rng.integers(0, 2**32 - 1, n, dtype=np.uint64).astype(np.uint32),
+        "f_float64": rng.normal(size=n),
+        "f_bool": rng.random(n) > 0.5,
+    }
+    return PointMap(rng.normal(size=(n, 3)) * 20, times_s=np.sort(rng.uniform(0, 60, n)), fields=fields)
+
+
+def assert_same_map(a: PointMap, b: PointMap) -> None:
+    np.testing.assert_array_equal(a.world_xyz(), b.world_xyz())
+    np.testing.assert_array_equal(a.times_s, b.times_s)
+    assert list(a.fields) == list(b.fields)
+    for k in a.fields:
+        want = a.fields[k].astype(np.uint8) if a.fields[k].dtype == bool else a.fields[k]
+        assert b.fields[k].dtype == want.dtype, k
+        np.testing.assert_array_equal(b.fields[k], want, err_msg=k)
+
+
+# ----------------------------------------------------------------------------- PLY
+@pytest.mark.parametrize("binary", [True, False])
+def test_ply_round_trip_all_dtypes(tmp_path: Path, binary: bool) -> None:
+    pm = small_map()
+    path = tmp_path / "m.ply"
+    write_ply(path, pm, binary=binary)
+    back = read_map(path)
+    assert back.time_field == "time" and back.time_unit == "s"
+    assert_same_map(pm, back)
+    assert [p.name for p in tmp_path.iterdir()] == ["m.ply"]  # no temp file left behind
+
+
+def test_ply_header_written_with_design_dtypes(tmp_path: Path) -> None:
+    pm = small_map(5).with_fields(label=np.arange(5, dtype=np.int64) % 4)
+    write_ply(tmp_path / "m.ply", pm)
+    head = (tmp_path / "m.ply").read_bytes().split(b"end_header")[0].decode()
+    assert "property double x\nproperty double y\nproperty double z\nproperty double time\n" in head
+    for line in ("uchar label", "uchar pred", "int patch", "float confidence", "int surface", "uchar f_bool"):
+        assert f"property {line}\n" in head
+
+
+@pytest.mark.parametrize("fmt", ["binary_little_endian", "binary_big_endian", "ascii"])
+def test_ply_every_scalar_type_name(tmp_path: Path, fmt: str) -> None:
+    names = ["char", "uchar", "short", "ushort", "int", "uint", "int8", "uint8", "int16", "uint16",
+             "int32", "uint32", "float32", "float64"]  # fmt: skip
+    props = [("x", "float"), ("y", "double"), ("z", "float")] + [(f"p_{t}", t) for t in names]
+    rows = [(1.5, -2.25, 3.0, -5, 200, -300, 60000, -70000, 4000000000, -1, 255, -2, 65535, 7, 9, 0.5, -0.125),
+            (0.0, 1e-3, -8.5, 127, 0, 32767, 0, 2**31 - 1, 0, 127, 0, -32768, 0, -(2**31), 2**32 - 1, 2.0, 1e300)]
+    path = tmp_path / "t.PLY"
+    path.write_bytes(ply_bytes(fmt, props, rows))
+    m = read_map(path)
+    want = {"int8", "uint8", "int16", "uint16", "int32", "uint32", "float32", "float64"}
+    assert {str(m.fields[f"p_{t}"].dtype) for t in names} == want
+    np.testing.assert_array_equal(m.points_xyz, [[1.5, -2.25, 3.0], [0.0, 1e-3, -8.5]])
+    for j, (name, _) in enumerate(props[3:], start=3):
+        np.testing.assert_array_equal(m.fields[name], np.array([rows[0][j], rows[1][j]], dtype=m.fields[name].dtype))
+    assert m.fields["p_uint"][0] == 4000000000 and m.fields["p_float64"][1] == 1e300
+    assert m.times_s is None and m.fields["p_int"].dtype.isnative
+
+
+def test_ply_faces_before_and_after_vertices_are_skipped(tmp_path: Path) -> None:
+    props = [("x", "float"), ("y", "float"), ("z", "float"), ("intensity", "ushort")]
+    rows = [(1.0, 2.0, 3.0, 10), (4.0, 5.0, 6.0, 20), (7.0, 8.0, 9.0, 30)]
+    faces = struct.pack("<BiiiBiii", 3, 0, 1, 2, 3, 2, 1, 0)
+    # element before the vertices: two triangles with a per-face float
+    pre_head = "element face 2\nproperty list uchar int vertex_indices\nproperty float q\n"
+    pre = struct.pack("<Biiif", 3, 0, 1, 2, 0.5) + struct.pack("<Biiif", 3, 2, 1, 0, 0.25)
+    data = ply_bytes("binary_little_endian", props, rows, extra_head=pre_head, pre=pre)
+    (tmp_path / "pre.ply").write_bytes(data)
+    m = read_map(tmp_path / "pre.ply")
+    np.testing.assert_array_equal(m.points_xyz[:, 0], [1, 4, 7])
+    np.testing.assert_array_equal(m.fields["intensity"], [10, 20, 30])
+    assert m.metadata["skipped_elements"] == ["face"]
+    # element after the vertices
+    head = ply_bytes("binary_little_endian", props, rows).replace(
+        b"end_header", b"element face 2\nproperty list uchar int vertex_indices\nend_header"
+    )
+    (tmp_path / "post.ply").write_bytes(head + faces)
+    m = read_map(tmp_path / "post.ply")
+    np.testing.assert_array_equal(m.points_xyz[:, 2], [3, 6, 9])
+    # ascii, faces before the vertices
+    txt = b"ply\nformat ascii 1.0\nelement face 1\nproperty list uchar int vertex_indices\n" \
+          b"element vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n" \
+          b"4 0 1 2 3\n1 2 3\n4 5 6\n"  # fmt: skip
+    (tmp_path / "a.ply").write_bytes(txt)
+    np.testing.assert_array_equal(read_map(tmp_path / "a.ply").points_xyz, [[1, 2, 3], [4, 5, 6]])
+
+
+def test_ply_list_property_on_vertex_is_refused(tmp_path: Path) -> None:
+    txt = b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\n" \
+          b"property list uchar float extra\nend_header\n1 2 3 2 4 5\n"  # fmt: skip
+    (tmp_path / "l.ply").write_bytes(txt)
+    with pytest.raises(MapFormatError, match="vertex element has list properties \\(extra\\)"):
+        read_map(tmp_path / "l.ply")
+
+
+def test_ply_without_xyz_names_what_it_found(tmp_path: Path) -> None:
+    (tmp_path / "n.ply").write_bytes(ply_bytes("ascii", [("a", "float"), ("b", "float")], [(1.0, 2.0)]))
+    with pytest.raises(MapFormatError, match=r"no x, y, z vertex properties \(found: a, b\)"):
+        read_map(tmp_path / "n.ply")
+
+
+# ----------------------------------------------------------------------------- PCD
+def test_lzf_known_stream_with_overlapping_back_reference() -> None:
+    # literal "ab", then a back-reference of length 6 at distance 2 (overlapping), then literal "c"
+    stream = bytes([1]) + b"ab" + bytes([(4 << 5) | 0, 1]) + bytes([0]) + b"c"
+    assert lzf_decompress(stream, 9) == b"abababab" + b"c"
+    with pytest.raises(MapFormatError, match="decodes to 9 bytes; expected 10"):
+        lzf_decompress(stream, 10)
+    with pytest.raises(MapFormatError, match="truncated"):
+        lzf_decompress(stream[:4], 9)
+    with pytest.raises(MapFormatError, match="outside the output"):
+        lzf_decompress(bytes([(1 << 5) | 0, 5]), 3)
+
+
+@pytest.mark.parametrize("data", ["ascii", "binary", "binary_compressed"])
+def test_pcd_round_trip_formats(tmp_path: Path, data: str) -> None:
+    rng = np.random.default_rng(3)
+    n = 300
+    xyz = np.round(rng.normal(size=(n, 3)) * 10, 3).astype(np.float32)
+    t = np.sort(rng.uniform(0, 0.1, n))
+    ring = rng.integers(0, 128, n).astype(np.uint16)
+    normal = rng.normal(size=(n, 3)).astype(np.float32)
+    lab = np.repeat(np.uint8(2), n)  # long runs compress to back-references
+    rgb = (np.array([10, 20, 30], np.uint32) @ [1 << 16, 1 << 8, 1]).astype(np.uint32)
+    cols = [("x", xyz[:, 0]), ("y", xyz[:, 1]), ("z", xyz[:, 2]), ("timestamp", t), ("ring", ring),
+            ("normal", normal), ("label", lab), ("rgb", np.repeat(rgb, n).view(np.float32))]  # fmt: skip
+    write_pcd(tmp_path / "m.pcd", cols, data)
+    m = read_map(tmp_path / "m.pcd")
+    assert m.metadata["format"] == f"pcd/{data}"
+    np.testing.assert_array_equal(m.points_xyz, xyz.astype(np.float64))
+    np.testing.assert_array_equal(m.times_s, t)
+    assert m.time_field == "timestamp" and m.time_unit == "s"
+    assert list(m.fields) == ["ring", "normal_0", "normal_1", "normal_2", "label", "red", "green", "blue"]
+    np.testing.assert_array_equal(m.fields["ring"], ring)
+    np.testing.assert_array_equal(m.fields["normal_1"], normal[:, 1])
+    assert m.fields["ring"].dtype == np.uint16 and m.fields["label"].dtype == np.uint8
+    assert (m.fields["red"] == 10).all() and (m.fields["green"] == 20).all() and (m.fields["blue"] == 30).all()
+
+
+def test_pcd_points_that_disagree_with_width_or_data(tmp_path: Path) -> None:
+    cols = [("x", np.zeros(4, np.float32)), ("y", np.zeros(4, np.float32)), ("z", np.ones(4, np.float32))]
+    write_pcd(tmp_path / "w.pcd", cols, "binary", points=5)
+    with pytest.raises(MapFormatError, match=r"POINTS 5 does not match WIDTH\*HEIGHT = 4\*1"):
+        read_map(tmp_path / "w.pcd")
+    write_pcd(tmp_path / "d.pcd", cols, "binary")
+    raw = (tmp_path / "d.pcd").read_bytes().replace(b"WIDTH 4", b"WIDTH 6").replace(b"POINTS 4", b"POINTS 6")
+    (tmp_path / "d.pcd").write_bytes(raw)
+    with pytest.raises(MapFormatError, match=r"declares 6 points \(72 bytes\); found 48 bytes"):
+        read_map(tmp_path / "d.pcd")
+    write_pcd(tmp_path / "a.pcd", cols, "ascii")
+    raw = (tmp_path / "a.pcd").read_bytes().replace(b"WIDTH 4", b"WIDTH 5").replace(b"POINTS 4", b"POINTS 5")
+    (tmp_path / "a.pcd").write_bytes(raw)
+    with pytest.raises(MapFormatError, match="declares 5 points of 3 numbers; found 12 numbers"):
+        read_map(tmp_path / "a.pcd")
+    write_pcd(tmp_path / "c.pcd", cols, "binary_compressed")
+    raw = (tmp_path / "c.pcd").read_bytes().replace(b"WIDTH 4", b"WIDTH 5").replace(b"POINTS 4", b"POINTS 5")
+    (tmp_path / "c.pcd").write_bytes(raw)
+    with pytest.raises(MapFormatError, match=r"declares 5 points \(60 bytes\) but its data decompresses to 48"):
+        read_map(tmp_path / "c.pcd")
+
+
+def test_pcd_binary_compressed_written_by_open3d(tmp_path: Path) -> None:
+    o3d = pytest.importorskip("open3d")
+    rng = np.random.default_rng(5)
+    xyz = rng.normal(size=(2000, 3)) * 5
+    xyz[:500] = xyz[0]  # repeated values: back-references in the LZF stream
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    pc.colors = o3d.utility.Vector3dVector(np.tile([1.0, 0.5, 0.0], (2000, 1)))
+    assert o3d.io.write_point_cloud(str(tmp_path / "o.pcd"), pc, write_ascii=False, compressed=True)
+    assert b"DATA binary_compressed" in (tmp_path / "o.pcd").read_bytes()[:400]
+    m = read_map(tmp_path / "o.pcd")
+    np.testing.assert_allclose(m.points_xyz, xyz.astype(np.float32), rtol=0, atol=0)
+    assert (m.fields["red"] == 255).all() and (m.fields["blue"] == 0).all()
+
+
+# ----------------------------------------------------------------------------- LAS / LAZ
+@pytest.mark.parametrize("ext", [".las", ".laz"])
+def test_las_round_trip_with_extra_bytes(tmp_path: Path, ext: str) -> None:
+    laspy = pytest.importorskip("laspy")
+    rng = np.random.default_rng(4)
+    n = 400
+    hdr = laspy.LasHeader(point_format=3, version="1.2")
+    hdr.scales = np.array([0.001, 0.001, 0.001])
+    hdr.offsets = np.array([600000.0, 6800000.0, 0.0])
+    hdr.add_extra_dim(laspy.ExtraBytesParams(name="range_m", type=np.float32))
+    las = laspy.LasData(hdr)
+    xi = rng.integers(0, 100000, (n, 3))
+    las.X, las.Y, las.Z = xi[:, 0], xi[:, 1], xi[:, 2]
+    las.gps_time = 3.5e8 + np.sort(rng.uniform(0, 30, n))
+    las.intensity = rng.integers(0, 65535, n).astype(np.uint16)
+    las.classification = rng.integers(0, 10, n).astype(np.uint8)
+    las.point_source_id = rng.integers(1, 4, n).astype(np.uint16)
+    las.return_number = rng.integers(1, 4, n).astype(np.uint8)
+    las.red = rng.integers(0, 65535, n).astype(np.uint16)
+    las.range_m = rng.random(n).astype(np.float32)
+    las.write(str(tmp_path / f"m{ext}"))
+    m = read_map(tmp_path / f"m{ext}")
+    np.testing.assert_array_equal(m.world_xyz(), xi * 0.001 + [600000.0, 6800000.0, 0.0])
+    assert m.origin_xyz[0] != 0 and m.origin_xyz[1] != 0  # large coordinates shifted
+    assert m.time_field == "gps_time" and m.time_unit == "s"
+    np.testing.assert_array_equal(m.times_s, np.asarray(las.gps_time))
+    for name, dtype in [("intensity", np.uint16), ("classification", np.uint8), ("point_source_id", np.uint16),
+                        ("return_number", np.uint8), ("red", np.uint16), ("range_m", np.float32)]:  # fmt: skip
+        assert m.fields[name].dtype == dtype, name
+        np.testing.assert_array_equal(m.fields[name], np.asarray(las[name]))
+    assert "X" not in m.fields and "gps_time" not in m.fields
+
+
+# ----------------------------------------------------------------------------- NPZ
+def test_npz_round_trip_and_key_variants(tmp_path: Path) -> None:
+    pm = small_map(30)
+    write_map(tmp_path / "m.npz", pm)
+    assert_same_map(pm.with_fields(f_bool=pm.fields["f_bool"]), _bools_kept(read_map(tmp_path / "m.npz")))
+    np.savez(tmp_path / "sep.npz", x=np.arange(3.0), y=np.ones(3), z=np.zeros(3), timestamp_us=np.array([0, 10, 20]),
+             intensity=np.array([1, 2, 3], np.uint8), pose=np.eye(4))  # fmt: skip
+    m = read_map(tmp_path / "sep.npz")
+    assert m.time_unit == "us" and m.time_field == "timestamp_us"
+    np.testing.assert_array_equal(m.times_s, [0, 1e-5, 2e-5])
+    assert list(m.fields) == ["intensity"]  # the (4, 4) pose is not per-point
+    np.savez(tmp_path / "pts.npz", points=np.ones((2, 3), np.float32))
+    assert read_map(tmp_path / "pts.npz").n_points == 2
+    np.savez(tmp_path / "bad.npz", foo=np.ones((2, 3)))
+    with pytest.raises(MapFormatError, match="expected 'xyz' or 'points' \\(N, 3\\) or 'x', 'y', 'z'; found foo"):
+        read_map(tmp_path / "bad.npz")
+
+
+def _bools_kept(m: PointMap) -> PointMap:
+    # NPZ keeps bool as bool; compare against the bool->uint8 rule of assert_same_map
+    return m.with_fields(f_bool=m.fields["f_bool"].astype(np.uint8))
+
+
+# ----------------------------------------------------------------------------- bad input corpus
+def _valid_bytes(tmp_path: Path, ext: str) -> bytes:
+    pm = small_map(200)
+    if ext == ".pcd":
+        write_pcd(tmp_path / "v.pcd", [("x", pm.points_xyz[:, 0]), ("y", pm.points_xyz[:, 1]),
+                                       ("z", pm.points_xyz[:, 2])], "binary")  # fmt: skip
+    elif ext in (".las", ".laz"):
+        laspy = pytest.importorskip("laspy")
+        las = laspy.LasData(laspy.LasHeader(point_format=1, version="1.2"))
+        las.x, las.y, las.z = pm.points_xyz.T
+        las.write(str(tmp_path / f"v{ext}"))
+    else:
+        write_map(tmp_path / f"v{ext}", pm)
+    return (tmp_path / f"v{ext}").read_bytes()
+
+
+@pytest.mark.parametrize("ext", [".ply", ".pcd", ".las", ".laz", ".npz"])
+@pytest.mark.parametrize("case", ["empty", "garbage", "truncated", "wrong_magic"])
+def test_bad_input_raises_map_format_error(tmp_path: Path, ext: str, case: str) -> None:
+    good = _valid_bytes(tmp_path, ext)
+    if case == "empty":
+        data = b""
+    elif case == "garbage":
+        data = np.random.default_rng(1).integers(0, 256, 3000).astype(np.uint8).tobytes()
+    elif case == "truncated":
+        data = good[: len(good) * 2 // 3]
+    else:
+        data = b"hello world\n" + good[12:]
+    (tmp_path / f"bad{ext}").write_bytes(data)
+    with pytest.raises(MapFormatError) as info:
+        read_map(tmp_path / f"bad{ext}")
+    msg = str(info.value)
+    assert f"bad{ext}" in msg and "\n" not in msg
+
+
+@pytest.mark.parametrize("data", ["ascii", "binary_compressed"])
+def test_pcd_truncated_ascii_and_compressed(tmp_path: Path, data: str) -> None:
+    xyz = np.random.default_rng(0).normal(size=(100, 3))
+    write_pcd(tmp_path / "m.pcd", [("x", xyz[:, 0]), ("y", xyz[:, 1]), ("z", xyz[:, 2])], data)
+    raw = (tmp_path / "m.pcd").read_bytes()
+    (tmp_path / "t.pcd").write_bytes(raw[: len(raw) - 40])
+    with pytest.raises(MapFormatError, match="(found 29[0-9] numbers|compressed bytes \\(truncated)"):
+        read_map(tmp_path / "t.pcd")
+
+
+def test_pcd_compressed_size_that_lzf_cannot_reach(tmp_path: Path) -> None:
+    head = b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 100000000\nHEIGHT 1\n" \
+           b"POINTS 100000000\nDATA binary_compressed\n"  # fmt: skip
+    (tmp_path / "z.pcd").write_bytes(head + struct.pack("<II", 10, 1_200_000_000) + bytes(10))
+    with pytest.raises(MapFormatError, match="LZF cannot expand that much"):
+        read_map(tmp_path / "z.pcd")
+
+
+def test_ply_odd_but_valid_header_and_bad_ascii_numbers(tmp_path: Path) -> None:
+    data = ply_bytes("ascii", [("x", "float"), ("y", "float"), ("z", "float")], [(1.0, 2.0, 3.0)])
+    data = data.replace(b"comment test", "comment créé par un scanner".encode())
+    (tmp_path / "u.ply").write_bytes(data)
+    np.testing.assert_array_equal(read_map(tmp_path / "u.ply").points_xyz, [[1, 2, 3]])
+    (tmp_path / "b.ply").write_bytes(data.replace(b"1.0 2.0 3.0", b"1.0 two 3.0"))
+    with pytest.raises(MapFormatError, match="expected 1 lines of 3 numbers, found .* \\(or a non-number\\)"):
+        read_map(tmp_path / "b.ply")
+    (tmp_path / "f.ply").write_bytes(data.replace(b"format ascii", b"format binary_middle_endian"))
+    with pytest.raises(MapFormatError, match="PLY format must be ascii, binary_little_endian or binary_big_endian"):
+        read_map(tmp_path / "f.ply")
+    (tmp_path / "t.ply").write_bytes(data.replace(b"property float y", b"property float128 y"))
+    with pytest.raises(MapFormatError, match="expected 'property TYPE NAME'"):
+        read_map(tmp_path / "t.ply")
+    (tmp_path / "h.ply").write_bytes(data.replace(b"end_header", b"end_hdr"))
+    with pytest.raises(MapFormatError, match="no 'end_header' line"):
+        read_map(tmp_path / "h.ply")
+    with pytest.raises(MapFormatError, match="time unit must be auto, s, ms, us or ns; found 'h'"):
+        read_map(tmp_path / "u.ply", time_unit="h")  # type: ignore[arg-type]
+
+
+def test_missing_file_folder_and_unknown_extension(tmp_path: Path) -> None:
+    with pytest.raises(MapFormatError, match="map file not found: .*nope.ply"):
+        read_map(tmp_path / "nope.ply")
+    (tmp_path / "dir.ply").mkdir()
+    with pytest.raises(MapFormatError, match="is a folder"):
+        read_map(tmp_path / "dir.ply")
+    (tmp_path / "m.xyz").write_text("1 2 3\n")
+    with pytest.raises(MapFormatError, match=r"unknown map format '.xyz'; expected one of .ply, .pcd"):
+        read_map(tmp_path / "m.xyz")
+    with pytest.raises(MapFormatError, match="cannot write '.pcd' maps"):
+        write_map(tmp_path / "o.pcd", small_map(3))
+    with pytest.raises(MapFormatError, match="does not exist"):
+        write_map(tmp_path / "no" / "o.ply", small_map(3))
+
+
+@pytest.mark.parametrize("fmt", ["binary_little_endian", "ascii"])
+def test_ply_header_that_lies_about_the_count(tmp_path: Path, fmt: str) -> None:
+    props = [("x", "float"), ("y", "float"), ("z", "float")]
+    (tmp_path / "l.ply").write_bytes(ply_bytes(fmt, props, [(1.0, 2.0, 3.0)] * 4, count=10))
+    with pytest.raises(MapFormatError, match="declares 10 vertices .*(only 48 bytes|only 4 vertex lines)"):
+        read_map(tmp_path / "l.ply")
+
+
+def test_ply_zero_vertices_is_empty_map(tmp_path: Path) -> None:
+    (tmp_path / "e.ply").write_bytes(ply_bytes("binary_little_endian", [("x", "float"), ("y", "float"),
+                                                                         ("z", "float")], []))  # fmt: skip
+    with pytest.raises(EmptyMapError, match="0 points"):
+        read_map(tmp_path / "e.ply")
+
+
+def test_non_finite_points_dropped_with_count(tmp_path: Path) -> None:
+    props = [("x", "double"), ("y", "double"), ("z", "double"), ("time", "double"), ("i", "uchar")]
+    rows = [(0.0, 0.0, 0.0, 1.0, 1), (float("nan"), 0.0, 0.0, 2.0, 2), (1.0, float("inf"), 0.0, 3.0, 3),
+            (2.0, 2.0, 2.0, float("nan"), 4), (3.0, 3.0, 3.0, 5.0, 5)]  # fmt: skip
+    for fmt in ("binary_little_endian", "ascii"):
+        (tmp_path / "n.ply").write_bytes(ply_bytes(fmt, props, rows))
+        with pytest.warns(DroppedPointsWarning, match="dropped 3 of 5 points"):
+            m = read_map(tmp_path / "n.ply")
+        np.testing.assert_array_equal(m.fields["i"], [1, 5])
+        np.testing.assert_array_equal(m.times_s, [1.0, 5.0])
+        assert m.metadata["dropped_non_finite"] == 3
+    (tmp_path / "all.ply").write_bytes(ply_bytes("ascii", props, rows[1:4]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(EmptyMapError, match="all 3 points have a non-finite coordinate or time"):
+            read_map(tmp_path / "all.ply")
+
+
+# ----------------------------------------------------------------------------- origin
+def test_large_coordinates_round_trip_lossless(tmp_path: Path) -> None:
+    rng = np.random.default_rng(2)
+    n = 1000
+    world = np.column_stack([6e5 + rng.integers(0, 300000, n) / 1000, 6.8e6 + rng.integers(0, 300000, n) / 1000,
+                             40 + rng.integers(0, 20000, n) / 1000])  # fmt: skip
+    pm = PointMap(world, fields={"label": np.ones(n, np.uint8)})
+    for binary in (True, False):
+        write_ply(tmp_path / "a.ply", pm, binary=binary)
+        m = read_map(tmp_path / "a.ply")
+        assert (m.origin_xyz == np.round(m.origin_xyz)).all() and abs(m.origin_xyz[1] - 6.80015e6) < 1
+        assert np.abs(m.points_xyz[:, :2]).max() < 200  # local
+        np.testing.assert_array_equal(m.world_xyz(), world)
+        write_ply(tmp_path / "b.ply", m, binary=binary)
+        np.testing.assert_array_equal(read_map(tmp_path / "b.ply").world_xyz(), world)
+        np.testing.assert_array_equal(read_map(tmp_path / "b.ply", shift_origin=False).points_xyz, world)
+    write_map(tmp_path / "c.npz", m)
+    np.testing.assert_array_equal(read_map(tmp_path / "c.npz").world_xyz(), world)
+    small = PointMap(np.array([[1.0, 2.0, 3.0], [9999.0, 0.0, 0.0]]))
+    write_ply(tmp_path / "s.ply", small)
+    assert not read_map(tmp_path / "s.ply").origin_xyz.any()
+    assert read_map(tmp_path / "s.ply", shift_origin=True).origin_xyz.tolist() == [5000.0, 1.0, 2.0]
+
+
+def test_choose_origin_exact_rule() -> None:
+    pts = np.array([[612345.123, 6.8e6 + 0.001, 0.1], [612399.5, 6.8e6 + 10.0, 100.3]])
+    o = choose_origin(pts)
+    assert o[0] == 612372.0 and o[1] == 6800005.0
+    np.testing.assert_array_equal((pts - o) + o, pts)
+    # z = 0.1 .. 100.3: the centre 50 would round 0.1 - 50; floor(min) = 0 means no shift
+    assert o[2] == 0.0
+
+
+# ----------------------------------------------------------------------------- time
+def test_time_unit_detection_rules() -> None:
+    assert detect_time_unit("t_ns", np.array([0.0, 1.0]))[0] == "ns"
+    assert detect_time_unit("gps_time", np.array([0, 1e9]))[0] == "s"
+    assert detect_time_unit("utime", np.array([0, 1]))[0] == "us"
+    assert detect_time_unit("time", np.array([1.7e18, 1.7e18 + 5e8]))[0] == "ns"  # Unix ns
+    assert detect_time_unit("time", np.array([1.7e15, 1.7e15 + 5e5]))[0] == "us"  # Unix us
+    assert detect_time_unit("time", np.array([1.7e9, 1.7e9 + 30.0]))[0] == "s"  # Unix s
+    assert detect_time_unit("time", np.array([0, 300_000_000], np.int64))[0] == "ns"  # integer clock
+    assert detect_time_unit("time", np.array([0.0, 2e12]))[0] == "ns"
+    assert detect_time_unit("time", np.array([0.0, 5e9]))[0] == "us"
+    assert detect_time_unit("time", np.array([0.0, 5e6]))[0] == "ms"
+    assert detect_time_unit("time", np.array([0.0, 3600.0]))[0] == "s"
+
+
+def test_time_field_and_unit_on_read_and_override(tmp_path: Path) -> None:
+    xyz = np.zeros((3, 3))
+    np.savez(tmp_path / "ns.npz", xyz=xyz, timestamp=np.array([1_700_000_000_000_000_000, 1_700_000_000_500_000_000,
+                                                                1_700_000_001_000_000_000], np.int64))  # fmt: skip
+    m = read_map(tmp_path / "ns.npz")
+    assert (m.time_field, m.time_unit) == ("timestamp", "ns")
+    np.testing.assert_array_equal(m.times_s, [1.7e9, 1.7e9 + 0.5, 1.7e9 + 1.0])
+    np.savez(tmp_path / "us.npz", xyz=xyz, Time=np.array([0.0, 2e9, 4e9]), t=np.array([5.0, 6.0, 7.0]))
+    m = read_map(tmp_path / "us.npz")
+    assert (m.time_field, m.time_unit) == ("Time", "us") and list(m.fields) == ["t"]
+    np.testing.assert_array_equal(m.times_s, [0.0, 2000.0, 4000.0])
+    m = read_map(tmp_path / "us.npz", time_unit="ns")
+    np.testing.assert_array_equal(m.times_s, [0.0, 2.0, 4.0])
+    assert m.metadata["time_unit_reason"] == "given"
+    m = read_map(tmp_path / "us.npz", time_field="T", time_unit="s")
+    assert m.time_field == "t" and list(m.fields) == ["Time"]
+    np.testing.assert_array_equal(m.times_s, [5.0, 6.0, 7.0])
+    with pytest.raises(MapFormatError, match="time field 'stamp' not found \\(fields: Time, t\\)"):
+        read_map(tmp_path / "us.npz", time_field="stamp")
+
+
+# ----------------------------------------------------------------------------- trajectories
+def test_tum_trajectory_and_t_min(tmp_path: Path) -> None:
+    s = np.sqrt(0.5)
+    (tmp_path / "t.txt").write_text(f"# timestamp x y z qx qy qz qw\n0.2 1 2 3 0 0 {s} {s}\n0.0 0 0 0 0 0 0 1\n"
+                                    "0.05, 1, 1, 1, 0, 0, 0, 1\n")  # fmt: skip
+    tr = read_trajectory(tmp_path / "t.txt")
+    np.testing.assert_array_equal(tr.times_s, [0.0, 0.05, 0.2])
+    np.testing.assert_array_equal(tr.positions_xyz[2], [1, 2, 3])
+    assert tr.t_min_s == 0.05
+    write_trajectory(tmp_path / "w.txt", tr)
+    back = read_trajectory(tmp_path / "w.txt", fmt="tum")
+    np.testing.assert_array_equal(back.times_s, tr.times_s)
+    np.testing.assert_allclose(back.quats_xyzw, tr.quats_xyzw, atol=1e-15)
+    (tmp_path / "bad.txt").write_text("0 1 2 3 4\n")
+    with pytest.raises(MapFormatError, match="have 5 numbers; expected 8 \\(TUM"):
+        read_trajectory(tmp_path / "bad.txt")
+    (tmp_path / "q.txt").write_text("0 1 2 3 0 0 0 2\n")
+    with pytest.raises(MapFormatError, match="norm 2; expected 1"):
+        read_trajectory(tmp_path / "q.txt")
+    (tmp_path / "e.txt").write_text("# nothing\n")
+    with pytest.raises(MapFormatError, match="empty"):
+        read_trajectory(tmp_path / "e.txt")
+    with pytest.raises(MapFormatError, match="not found"):
+        read_trajectory(tmp_path / "none.txt")
+
+
+def test_kitti_trajectory_times_and_quaternions(tmp_path: Path) -> None:
+    c, s = np.cos(np.pi / 2), np.sin(np.pi / 2)
+    rz90 = np.array([[c, -s, 0, 1.0], [s, c, 0, 2.0], [0, 0, 1, 3.0]])
+    rx180 = np.array([[1, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, 0.0]])
+    eye = np.hstack([np.eye(3), np.zeros((3, 1))])
+    np.savetxt(tmp_path / "p.txt", np.stack([eye, rz90, rx180]).reshape(3, 12))
+    (tmp_path / "times.txt").write_text("0.0\n0.1\n0.25\n")
+    tr = read_trajectory(tmp_path / "p.txt", times_path=tmp_path / "times.txt")
+    np.testing.assert_allclose(tr.quats_xyzw, [[0, 0, 0, 1], [0, 0, np.sqrt(0.5), np.sqrt(0.5)], [1, 0, 0, 0]],
+                               atol=1e-15)  # fmt: skip
+    np.testing.assert_array_equal(tr.positions_xyz[1], [1, 2, 3])
+    assert tr.t_min_s == pytest.approx(0.1)
+    with pytest.raises(MapFormatError, match="pass a times file \\(one time per line\\) or period_s"):
+        read_trajectory(tmp_path / "p.txt")
+    assert read_trajectory(tmp_path / "p.txt", period_s=0.1).times_s.tolist() == [0.0, 0.1, 0.2]
+    (tmp_path / "t2.txt").write_text("0\n1\n")
+    with pytest.raises(MapFormatError, match="2 times for 3 KITTI poses"):
+        read_trajectory(tmp_path / "p.txt", times_path=tmp_path / "t2.txt")
+    np.savetxt(tmp_path / "skew.txt", (2 * eye).reshape(1, 12))
+    with pytest.raises(MapFormatError, match="not a rotation"):
+        read_trajectory(tmp_path / "skew.txt", period_s=1.0)
+
+
+def test_rotation_to_quaternion_matches_axis_angle() -> None:
+    rng = np.random.default_rng(0)
+    axis = rng.normal(size=(50, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    ang = rng.uniform(0, np.pi, 50)
+    ang[:3] = [np.pi, np.pi - 1e-9, 0.0]  # w ~ 0 and identity corner cases
+    k = np.zeros((50, 3, 3))
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    k -= k.transpose(0, 2, 1)
+    R = np.eye(3) + np.sin(ang)[:, None, None] * k + (1 - np.cos(ang))[:, None, None] * (k @ k)
+    q = rotation_to_quat_xyzw(R)
+    want = np.column_stack([axis * np.sin(ang / 2)[:, None], np.cos(ang / 2)])
+    sign = np.where(np.sum(q * want, axis=1) < 0, -1.0, 1.0)[:, None]
+    np.testing.assert_allclose(q, want * sign, atol=1e-7)
+
+
+# ----------------------------------------------------------------------------- summary
+def test_describe_map_pinned() -> None:
+    pm = PointMap(np.array([[0.0, 0.0, 0.0], [1.0, 2.0, 3.0], [0.5, -1.0, 1.0]]), times_s=np.array([10.0, 12.5, 11.0]),
+                  fields={"label": np.array([1, 3, 3], np.uint8), "intensity": np.array([1, 2, 3], np.uint16)},
+                  origin_xyz=np.array([600000.0, 0.0, 0.0]), source="m.ply", time_field="t", time_unit="s")  # fmt: skip
+    d = describe_map(pm)
+    json.dumps(d)
+    assert d["n_points"] == 3
+    assert d["fields"] == {"label": "uint8", "intensity": "uint16"}
+    assert d["extent"]["min"] == [600000.0, -1.0, 0.0] and d["extent"]["max"] == [600001.0, 2.0, 3.0]
+    assert d["origin"] == [600000.0, 0.0, 0.0]
+    assert d["time"] == {"field": "t", "unit": "s", "min_s": 10.0, "max_s": 12.5, "span_s": 2.5}
+    assert {k: v["count"] for k, v in d["labels"].items()} == {"0": 0, "1": 1, "2": 0, "3": 2}
+    assert d["pred"] is None
+    text = format_summary(d)
+    assert text.splitlines()[0] == "m.ply: 3 points"
+    assert "x 600000.000..600001.000" in text and "span 2.5 s" in text and "3 suspicious: missed loop closure 2 (66.7%)" in text
+    no_time = describe_map(PointMap(np.zeros((1, 3))))
+    assert no_time["time"] is None and no_time["labels"] is None
+    assert "time: none" in format_summary(no_time)
+
+
+def test_trajectory_class_rejects_empty() -> None:
+    with pytest.raises(MapFormatError):
+        Trajectory(np.zeros(0), np.zeros((0, 3)))

@@ -1,0 +1,87 @@
+"""Every real third-party file in ../shared/data loads with its documented point count and times."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mapquality.io import read_map, read_trajectory
+from mapquality.summary import describe_map, format_summary
+
+
+def _shared_data() -> Path:
+    env = os.environ.get("MAPQUALITY_SHARED_DATA")
+    return Path(env) if env else Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+
+
+DATA = _shared_data()
+pytestmark = pytest.mark.skipif(
+    not DATA.is_dir(), reason=f"shared test data not found at {DATA} (set MAPQUALITY_SHARED_DATA)"
+)
+
+# file -> (points, time span in seconds (approximately) or None for no time, origin shifted)
+EXPECTED: dict[str, tuple[int, float | None, bool]] = {
+    "aerial/sample_c.las": (14_408, 287.7, True),
+    "aerial/autzen-thin.las": (10_653, 74 * 60, True),
+    "aerial/autzen_trim.laz": (110_000, 6.5, True),
+    "aerial/warsaw_small.las": (3_000, 23.8 * 3600, True),
+    "aerial/las_with_several_extra_byte_bloc.laz": (697_721, 6.06, True),
+    "mobile/OS-1-128_v2.3.0_1024x10_lb_n3_map-000.ply": (155_000, None, False),
+    "mobile/OS-1-128_v2.3.0_1024x10_lb_n3_points_sensorframe.npz": (322_536, 0.3, False),
+    "mobile/fast_gicp_251370668.pcd": (69_088, None, False),
+    "mobile/fast_gicp_251371071.pcd": (69_792, None, False),
+    "mobile/vegetation_1_3.las": (10_683, 1.53, True),
+}
+
+
+def test_every_map_file_is_listed() -> None:
+    found = sorted(
+        str(p.relative_to(DATA)) for p in DATA.rglob("*") if p.suffix.lower() in (".las", ".laz", ".pcd", ".ply", ".npz")
+    )
+    assert found == sorted(EXPECTED)
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED))
+def test_shared_map_loads(name: str) -> None:
+    n, span, shifted = EXPECTED[name]
+    m = read_map(DATA / name)
+    assert m.n_points == n
+    assert np.isfinite(m.points_xyz).all()
+    assert bool(m.origin_xyz.any()) == shifted
+    assert np.abs(m.points_xyz).max() < 1e4  # local coordinates
+    if span is None:
+        assert m.times_s is None
+    else:
+        assert m.times_s is not None and m.time_unit in ("s", "ns")
+        assert np.ptp(m.times_s) == pytest.approx(span, rel=0.02)
+    text = format_summary(describe_map(m))
+    assert f"{n:,} points" in text
+
+
+def test_large_coordinate_laz_gets_a_whole_metre_origin() -> None:
+    m = read_map(DATA / "aerial/las_with_several_extra_byte_bloc.laz")
+    assert m.origin_xyz[0] == pytest.approx(6e5, rel=0.3) and m.origin_xyz[1] == pytest.approx(6.8e6, rel=0.05)
+    assert (m.origin_xyz == np.round(m.origin_xyz)).all()
+    world = m.world_xyz()
+    # LAS stores integers times 0.01 m: local + origin reproduces the centimetre grid
+    np.testing.assert_allclose(world[:, :2] * 100, np.round(world[:, :2] * 100), atol=1e-6)
+    assert {"gps_time"} & set(m.fields) == set() and {"red", "nir", "Deviation"} <= set(m.fields)
+
+
+def test_ouster_npz_time_in_nanoseconds() -> None:
+    m = read_map(DATA / "mobile/OS-1-128_v2.3.0_1024x10_lb_n3_points_sensorframe.npz")
+    assert (m.time_field, m.time_unit) == ("t_ns", "ns")
+    assert 0.29 < np.ptp(m.times_s) < 0.31
+    assert m.times_s.min() == pytest.approx(991.587364520, abs=1e-9)
+
+
+def test_kitti_poses_parse() -> None:
+    tr = read_trajectory(DATA / "mobile/OS-1-128_v2.3.0_1024x10_lb_n3_poses_kitti.txt", period_s=0.1)
+    assert tr.positions_xyz.shape == (3, 3)
+    np.testing.assert_array_equal(tr.positions_xyz[0], [0, 0, 0])
+    assert tr.positions_xyz[2, 0] == pytest.approx(0.4978255321866780)
+    np.testing.assert_allclose(np.linalg.norm(tr.quats_xyzw, axis=1), 1.0)
+    assert tr.t_min_s == pytest.approx(0.1)
