@@ -104,14 +104,21 @@ def cmd_segment(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from mapquality.labelstore import labels_for_training
+    import numpy as np
+
+    from mapquality.labelstore import load_labels
     from mapquality.pipeline import MapQualityModel
 
     maps, labels = [], []
     for path in args.maps:
         pmap = _read(path, args)
+        # hand labels from the sidecar take precedence, point by point, over the file's `label`
+        lab = pmap.labels
+        hand = load_labels(path, pmap.points_xyz, pmap.origin_xyz)
+        if hand is not None:
+            lab = hand if lab is None else np.where(hand > 0, hand, lab).astype(np.uint8)
         maps.append(pmap)
-        labels.append(labels_for_training(path, pmap))
+        labels.append(lab)
     model = MapQualityModel(_config(args)).fit(maps, labels, provenance={"command": "mapquality train"})
     model.save(args.out)
     prov = model.provenance

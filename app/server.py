@@ -1,0 +1,843 @@
+"""The viser inspector: browse a classified map, hand-label patches, retrain, download.
+
+``mapquality serve`` calls :func:`run_server`. Every browser tab is a viser client with its own GUI,
+colour mode, selection and camera; the map, the hand labels (one :class:`LabelStore`, one lock) and
+the model are shared, and every label edit recolours every client's map. Long work (loading,
+retraining) runs in a worker thread with a progress bar and its button disabled.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import viser
+
+from app import picking, views
+from app.state import MapSession, RetrainResult, retrain
+from mapquality.errors import MapQualityError
+from mapquality.labels import LABEL_COLORS, LABEL_SHORT_NAMES
+from mapquality.labelstore import LabelStore, load_labels, sidecar_path
+
+logger = logging.getLogger(__name__)
+
+UPLOAD_LIMIT_BYTES = 512 * 1024 * 1024
+PICK_TOLERANCE_PX = 8.0
+MAP_SUFFIXES = (".ply", ".pcd", ".las", ".laz", ".npz", ".e57")
+
+
+def default_work_dir() -> Path:
+    """Where uploads and copies of read-only maps go: ``$MAPQUALITY_HOME`` or ``~/.local/share/mapquality``."""
+    env = os.environ.get("MAPQUALITY_HOME")
+    return Path(env) if env else Path.home() / ".local" / "share" / "mapquality"
+
+
+def _static_text(name: str) -> str:
+    return resources.files("app.static").joinpath(name).read_text(encoding="utf-8")
+
+
+def bundled_sample_map() -> Path | None:
+    """The first ``*.ply`` shipped in ``mapquality.sample_maps``, or None."""
+    try:
+        root = resources.files("mapquality.sample_maps")
+        names = sorted(p.name for p in root.iterdir() if p.name.endswith(".ply"))
+    except (ModuleNotFoundError, FileNotFoundError):
+        return None
+    return Path(str(root.joinpath(names[0]))) if names else None
+
+
+@dataclass
+class ClientUI:
+    """One browser tab's GUI handles and view state."""
+
+    client: viser.ClientHandle
+    handles: dict[str, Any] = field(default_factory=dict)
+    selection: list[int] = field(default_factory=list)
+    visited: set[int] = field(default_factory=set)
+    cloud: Any = None
+    sel_cloud: Any = None
+    mode: str = "predicted"
+    show: str = "all"
+    point_size: float = 0.0
+
+
+class InspectorServer:
+    """The inspector; see the module docstring.
+
+    Args:
+        map_path: map file to open, or None for the bundled sample map (synthesised if none ships).
+        model_path: model JSON, or None for the bundled default model.
+        host, port: where viser listens (127.0.0.1 unless told otherwise).
+        work_dir: folder for uploads, copies of maps in read-only folders, and synthesised maps.
+        upload_limit_bytes: larger uploads are refused.
+        n_folds: spatial-block validation folds of a retrain.
+    """
+
+    def __init__(
+        self,
+        map_path: Path | None,
+        model_path: Path | None,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        *,
+        work_dir: Path | None = None,
+        upload_limit_bytes: int = UPLOAD_LIMIT_BYTES,
+        n_folds: int = 3,
+    ) -> None:
+        self.work_dir = Path(work_dir) if work_dir is not None else default_work_dir()
+        self.upload_limit_bytes = int(upload_limit_bytes)
+        self.n_folds = int(n_folds)
+        self.session: MapSession | None = None
+        self.model: Any = None
+        self.model_path: Path | None = None
+        self.model_history: list[tuple[Any, Path | None]] = []
+        self.notices: list[str] = []
+        self.last_retrain: RetrainResult | None = None
+        self.ready = threading.Event()
+        self.status_text = "Starting…"
+        self.progress = 0.0
+        self.busy: str = ""
+        self.timings: dict[str, float] = {}
+        self._t_start = time.perf_counter()
+        self._lock = threading.RLock()  # guards session/model swaps and the UI registry
+        self._edit_lock = threading.Lock()  # every label edit goes through this one lock
+        self._uis: dict[int, ClientUI] = {}
+        self._load_model(model_path)
+
+        self.server = viser.ViserServer(host=host, port=port, label="mapquality inspector")
+        self.server.scene.set_up_direction("+z")
+        self.server.gui.configure_theme(control_layout="fixed", control_width="large", dark_mode=False,
+                                        show_logo=False, brand_color=(40, 90, 230))
+        self.server.on_client_connect(self._on_connect)
+        self.server.on_client_disconnect(self._on_disconnect)
+        self._register_pointer()
+        self._worker(self._load, self._resolve_map(map_path), name="load")
+
+    # ================================================================ lifecycle
+    @property
+    def port(self) -> int:
+        return int(self.server.get_port())
+
+    def stop(self) -> None:
+        """Stop the viser server (labels are already on disk)."""
+        self.server.stop()
+
+    def wait_ready(self, timeout: float = 60.0) -> bool:
+        """Block until the first map is loaded and coloured (or ``timeout`` seconds pass)."""
+        return self.ready.wait(timeout)
+
+    def _worker(self, fn: Callable[..., None], *args: Any, name: str) -> threading.Thread:
+        def run() -> None:
+            try:
+                fn(*args)
+            except Exception:  # a worker must never take the server down; the user is told
+                logger.exception("%s failed", name)
+                self._set_status(f"{name} failed: see the server log", 0.0)
+
+        t = threading.Thread(target=run, name=f"mapquality-{name}", daemon=True)
+        t.start()
+        return t
+
+    # ================================================================ model & map loading
+    def _load_model(self, model_path: Path | None) -> None:
+        from mapquality.pipeline import MapQualityModel, default_model_path
+
+        path = Path(model_path) if model_path is not None else default_model_path()
+        try:
+            self.model = MapQualityModel.load(path)
+            self.model_path = path
+        except MapQualityError as exc:
+            if model_path is not None:
+                raise
+            self.model = None
+            self.notices.append(f"no default model ({exc}); label some patches and retrain")
+        self.model_history = [(self.model, self.model_path)] if self.model is not None else []
+
+    def _config(self) -> Any:
+        from mapquality.config import PipelineConfig
+
+        return self.model.config if self.model is not None else PipelineConfig()
+
+    def _resolve_map(self, map_path: Path | None) -> Path:
+        """A writable map path: the given one, a copy in work_dir if its folder is read-only, or a sample."""
+        if map_path is None:
+            sample = bundled_sample_map()
+            self.work_dir.mkdir(parents=True, exist_ok=True)
+            if sample is not None:
+                dest = self.work_dir / sample.name
+                if not dest.exists():
+                    shutil.copyfile(sample, dest)
+                return dest
+            from mapquality.io import write_ply
+            from mapquality.synth import synthesize
+
+            dest = self.work_dir / "synth_small_seed1.ply"
+            if not dest.exists():
+                write_ply(dest, synthesize(preset="small", seed=1))
+            return dest
+        p = Path(map_path).resolve()
+        if not os.access(p.parent, os.W_OK):
+            self.work_dir.mkdir(parents=True, exist_ok=True)
+            dest = self.work_dir / p.name
+            if not dest.exists():
+                shutil.copyfile(p, dest)
+            self.notices.append(f"{p.parent} is read-only: labels are kept next to a copy at {dest}")
+            return dest
+        return p
+
+    def _load(self, path: Path, pmap: Any = None) -> None:
+        """Read, prepare and classify ``path``; swap it in only if every step succeeds."""
+        from mapquality.io import read_map
+        from mapquality.pipeline import prepare
+
+        self.busy = "load"
+        self._set_buttons_disabled(True)
+        t0 = time.perf_counter()
+        try:
+            self._set_status(f"Loading {path.name}…", 2)
+            if pmap is None:
+                pmap = read_map(path)
+            stage_base = {"segment": 10, "graph": 45, "features": 60, "stage1": 80, "stage2": 90}
+            names = {"segment": "Segmenting into plane patches", "graph": "Building the patch graph",
+                     "features": "Computing features", "stage1": "Stage 1: plausible vs suspicious",
+                     "stage2": "Stage 2: loop closure vs local error"}
+
+            def prog(stage: str, frac: float) -> None:
+                base = stage_base.get(stage, 50)
+                span = {"segment": 35, "graph": 15, "features": 20, "stage1": 10, "stage2": 8}.get(stage, 5)
+                self._set_status(f"{names.get(stage, stage)}…", base + span * float(frac))
+
+            prepared = prepare(pmap, self._config(), progress=prog)
+            prediction = self.model.predict(prepared, progress=prog) if self.model is not None else None
+            store = LabelStore.for_map(path, pmap.points_xyz, pmap.origin_xyz)
+            session = MapSession(path, prepared, prediction, store)
+        except MapQualityError as exc:
+            self._set_status(f"Could not load {path.name}: {exc}", 0)
+            self._notify_all("Could not load map", str(exc), color="red")
+            return
+        finally:
+            self.busy = ""
+            self._set_buttons_disabled(False)
+        with self._lock:
+            self.session = session
+            self.notices = [*self.notices[-3:], *store.notices, *(prediction.notices if prediction is not None else [])]
+            uis = list(self._uis.values())
+        for ui in uis:
+            ui.selection.clear()
+            ui.visited.clear()
+            self._build_scene(ui, move_camera=True)
+        self.timings["load_s"] = time.perf_counter() - t0
+        self.timings["first_coloured_s"] = time.perf_counter() - self._t_start
+        self._set_status(
+            f"**{path.name}**: {pmap.n_points:,} points, {session.n_patches:,} patches "
+            f"(ready in {self.timings['load_s']:.1f} s)", 100)
+        for n in store.notices + (prediction.notices if prediction is not None else []):
+            self._notify_all("Note", n, color="yellow")
+        self.ready.set()
+
+    # ================================================================ status & broadcast
+    def _set_status(self, text: str, percent: float) -> None:
+        self.status_text, self.progress = text, float(np.clip(percent, 0, 100))
+        for ui in list(self._uis.values()):
+            try:
+                ui.handles["status"].content = self.status_text
+                ui.handles["progress"].value = self.progress
+                ui.handles["progress"].visible = 0 < self.progress < 100 or bool(self.busy)
+            except Exception:  # a tab that is closing must not stop the others from updating
+                logger.debug("status update failed for client %s", ui.client.client_id, exc_info=True)
+
+    def _notify_all(self, title: str, body: str, *, color: str = "blue") -> None:
+        for ui in list(self._uis.values()):
+            self._notify(ui, title, body, color=color)
+
+    @staticmethod
+    def _notify(ui: ClientUI, title: str, body: str, *, color: str = "blue") -> None:
+        try:
+            ui.client.add_notification(title, body, color=color, auto_close_seconds=8.0)  # type: ignore[arg-type]
+        except Exception:
+            logger.debug("notification failed", exc_info=True)
+
+    def _set_buttons_disabled(self, disabled: bool) -> None:
+        for ui in list(self._uis.values()):
+            for key in ("retrain", "upload"):
+                if key in ui.handles:
+                    ui.handles[key].disabled = disabled
+
+    # ================================================================ clients
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        ui = ClientUI(client)
+        self._build_gui(ui)
+        with self._lock:
+            self._uis[client.client_id] = ui
+        if self.session is not None:
+            self._build_scene(ui, move_camera=True)
+
+    def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            self._uis.pop(client.client_id, None)
+
+    def _build_gui(self, ui: ClientUI) -> None:
+        gui = ui.client.gui
+        h = ui.handles
+        h["status"] = gui.add_markdown(self.status_text)
+        h["progress"] = gui.add_progress_bar(self.progress, animated=True, visible=self.progress < 100)
+        h["legend"] = gui.add_markdown("")
+        tabs = gui.add_tab_group()
+        with tabs.add_tab("Label", viser.Icon.TAG):
+            h["selinfo"] = gui.add_markdown("_Nothing selected._")
+            colors = {1: (40, 90, 230), 2: (220, 40, 40), 3: (30, 170, 60), 0: (150, 150, 150)}
+            for code, label in ((1, "Plausible"), (2, "Local error"), (3, "Loop closure"), (0, "Unlabel")):
+                b = gui.add_button(label, color=colors[code], hint=f"label the selection '{LABEL_SHORT_NAMES[code]}'")
+                b.on_click(lambda e, c=code: self._on_label(e.client, c))
+                h[f"label{code}"] = b
+            h["undo"] = gui.add_button("Undo", icon=viser.Icon.ARROW_BACK_UP)
+            h["undo"].on_click(lambda e: self._on_undo(e.client, redo=False))
+            h["redo"] = gui.add_button("Redo", icon=viser.Icon.ARROW_FORWARD_UP)
+            h["redo"].on_click(lambda e: self._on_undo(e.client, redo=True))
+            h["next"] = gui.add_button("Next most uncertain", icon=viser.Icon.PLAYER_TRACK_NEXT)
+            h["next"].on_click(lambda e: self._on_next(e.client))
+            h["clear"] = gui.add_button("Clear selection", icon=viser.Icon.X)
+            h["clear"].on_click(lambda e: self._select(e.client, [], "replace"))
+            h["panel"] = gui.add_markdown(views.patch_panel_markdown({}))
+        with tabs.add_tab("View", viser.Icon.EYE):
+            h["mode"] = gui.add_dropdown("Colour by", views.COLOR_MODES, initial_value="predicted")
+            h["mode"].on_update(lambda e: self._on_view(e.client))
+            h["show"] = gui.add_dropdown(
+                "Show", ("all", "plausible", "local error", "loop closure", "hand-labelled", "unlabelled"),
+                initial_value="all", hint="other points are drawn dark")
+            h["show"].on_update(lambda e: self._on_view(e.client))
+            h["size"] = gui.add_slider("Point size", min=0.2, max=4.0, step=0.1, initial_value=1.0)
+            h["size"].on_update(lambda e: self._on_size(e.client))
+            h["reset"] = gui.add_button("Reset camera", icon=viser.Icon.HOME)
+            h["reset"].on_click(lambda e: self._move_camera_home(self._ui(e.client)))
+        with tabs.add_tab("Train", viser.Icon.BRAIN):
+            h["extra"] = gui.add_text("Extra labelled maps", "", hint="comma-separated paths of maps with a label field or sidecar")
+            h["retrain"] = gui.add_button("Retrain from hand labels", icon=viser.Icon.REFRESH, color="blue")
+            h["retrain"].on_click(lambda e: self._on_retrain(e.client))
+            h["revert"] = gui.add_button("Revert to previous model", icon=viser.Icon.ARROW_BACK_UP,
+                                         disabled=len(self.model_history) < 2)
+            h["revert"].on_click(lambda e: self._on_revert(e.client))
+            h["metrics"] = gui.add_markdown(self._model_markdown())
+            h["plot_holder"] = gui.add_folder("Validation confusion matrix", visible=False)
+        with tabs.add_tab("Files", viser.Icon.FILE):
+            h["upload"] = gui.add_upload_button("Open a map (upload)", icon=viser.Icon.UPLOAD,
+                                                hint=f"PLY, PCD, LAS/LAZ, NPZ up to {self.upload_limit_bytes // 2**20} MB")
+            h["upload"].on_upload(lambda e: self._on_upload(e.client, e.target.value))
+            for key, label in (("dl_map", "Download labelled map (PLY)"), ("dl_model", "Download model (JSON)"),
+                               ("dl_labels", "Download labels (NPZ)"), ("dl_html", "Export scene (HTML)")):
+                h[key] = gui.add_button(label, icon=viser.Icon.DOWNLOAD)
+                h[key].on_click(lambda e, k=key: self._on_download(e.client, k))
+        with tabs.add_tab("Help", viser.Icon.HELP):
+            gui.add_markdown(_static_text("help.md"))
+
+    def _ui(self, client: viser.ClientHandle) -> ClientUI:
+        with self._lock:
+            ui = self._uis.get(client.client_id)
+        if ui is None:  # a callback raced the connect handler: register on the fly
+            ui = ClientUI(client)
+            self._build_gui(ui)
+            with self._lock:
+                self._uis[client.client_id] = ui
+        return ui
+
+    # ================================================================ scene
+    def _colors_for(self, ui: ClientUI, s: MapSession) -> np.ndarray:
+        arr = s.display_arrays()
+        col = views.point_colors(ui.mode, **arr)
+        if ui.show != "all":
+            keep = {
+                "plausible": arr["pred"] == 1, "local error": arr["pred"] == 2, "loop closure": arr["pred"] == 3,
+                "hand-labelled": arr["hand"] > 0, "unlabelled": arr["hand"] == 0,
+            }[ui.show]
+            col = col.copy()
+            col[~keep] = (45, 45, 48)
+        return col
+
+    def _point_size(self, s: MapSession, ui: ClientUI) -> float:
+        """About 1/250 of the map's extent times the slider value (metres)."""
+        ext = float(np.max(np.ptp(s.display_xyz, axis=0))) if s.display_xyz.size else 1.0
+        return max(ext / 250.0, 1e-3) * float(ui.handles["size"].value if "size" in ui.handles else 1.0)
+
+    def _build_scene(self, ui: ClientUI, *, move_camera: bool) -> None:
+        s = self.session
+        if s is None:
+            return
+        with ui.client.atomic():
+            ui.cloud = ui.client.scene.add_point_cloud(
+                "/map", s.display_xyz, self._colors_for(ui, s), point_size=self._point_size(s, ui),
+                precision="float32", point_shape="rounded", point_shading="flat")
+            self._update_selection_cloud(ui)
+        self._update_legend(ui)
+        ui.handles["metrics"].content = self._model_markdown()
+        ui.handles["revert"].disabled = len(self.model_history) < 2
+        if move_camera:
+            self._move_camera_home(ui)
+
+    def _move_camera_home(self, ui: ClientUI) -> None:
+        s = self.session
+        if s is None:
+            return
+        lo, hi = s.display_xyz.min(axis=0).astype(np.float64), s.display_xyz.max(axis=0).astype(np.float64)
+        centre = (lo + hi) / 2
+        ext = float(np.max(hi - lo)) or 1.0
+        pos = centre + np.array([-0.8, -1.1, 0.9]) * ext
+        with ui.client.atomic():
+            ui.client.camera.far = 20 * ext
+            ui.client.camera.look_at = centre
+            ui.client.camera.position = pos
+        self.server.initial_camera.position = tuple(pos)
+        self.server.initial_camera.look_at = tuple(centre)
+
+    def _update_selection_cloud(self, ui: ClientUI) -> None:
+        s = self.session
+        if s is None:
+            return
+        mask = s.display_mask_of(np.array(ui.selection, dtype=np.int64))
+        pts = s.display_xyz[mask]
+        if pts.shape[0] == 0:
+            pts = np.zeros((1, 3), np.float32)
+        ui.sel_cloud = ui.client.scene.add_point_cloud(
+            "/selection", pts, np.array(views.SELECTION_COLOR, dtype=np.uint8),
+            point_size=1.6 * self._point_size(s, ui), precision="float32", point_shape="rounded",
+            point_shading="flat", visible=bool(mask.any()))
+
+    def _update_legend(self, ui: ClientUI) -> None:
+        s = self.session
+        if s is None:
+            return
+        ui.handles["legend"].content = views.legend_markdown(
+            None if s.prediction is None else s.prediction.patch_pred, s.patch_hand_labels(), ui.mode,
+            n_points=s.prepared.pmap.n_points, n_patches=s.n_patches)
+
+    def _recolour_all(self) -> None:
+        """Send new colours (only colours) to every client, and refresh legends and panels."""
+        s = self.session
+        if s is None:
+            return
+        for ui in list(self._uis.values()):
+            if ui.cloud is None:
+                continue
+            ui.cloud.colors = self._colors_for(ui, s)
+            self._update_legend(ui)
+            self._update_panel(ui)
+
+    # ================================================================ selection
+    def _register_pointer(self) -> None:
+        scene = self.server.scene
+        scene.on_click()(lambda e: self._on_click(e, "replace"))
+        scene.on_click(modifier="shift")(lambda e: self._on_click(e, "add"))
+        scene.on_click(modifier="cmd/ctrl")(lambda e: self._on_click(e, "remove"))
+        scene.on_rect_select(modifier="shift")(lambda e: self._on_rect(e, "add"))
+        scene.on_rect_select(modifier="cmd/ctrl+shift")(lambda e: self._on_rect(e, "remove"))
+
+    @staticmethod
+    def camera_state(client: viser.ClientHandle) -> picking.CameraState:
+        cam = client.camera
+        return picking.CameraState(np.asarray(cam.position, float), np.asarray(cam.wxyz, float),
+                                   float(cam.fov), float(cam.aspect), int(cam.image_height) or 720)
+
+    def pick(self, client: viser.ClientHandle, ray_origin: Any, ray_direction: Any) -> int:
+        """The patch under a click's ray for this client's camera; -1 if none."""
+        s = self.session
+        if s is None:
+            return -1
+        try:
+            tol = picking.angular_tolerance(PICK_TOLERANCE_PX, self.camera_state(client))
+        except (AssertionError, ValueError):
+            tol = 0.01
+        return picking.pick_patch(s.display_xyz, s.display_patch, np.asarray(ray_origin), np.asarray(ray_direction), tol)
+
+    def _on_click(self, event: Any, how: str) -> None:
+        p = self.pick(event.client, event.ray_origin, event.ray_direction)
+        if p < 0:
+            if how == "replace":
+                self._select(event.client, [], "replace")
+            return
+        self._select(event.client, [p], how)
+
+    def _on_rect(self, event: Any, how: str) -> None:
+        s = self.session
+        if s is None:
+            return
+        cam = self.camera_state(event.client)
+        inside = picking.points_in_rect(s.display_xyz, cam, event.screen_min, event.screen_max)
+        self._select(event.client, picking.patches_in_rect(inside, s.display_patch, s.n_patches).tolist(), how)
+
+    def _select(self, client: viser.ClientHandle, patches: list[int], how: str) -> None:
+        ui = self._ui(client)
+        if how == "replace":
+            ui.selection = list(dict.fromkeys(patches))
+        elif how == "add":
+            ui.selection = list(dict.fromkeys([*ui.selection, *patches]))
+        else:
+            drop = set(patches)
+            ui.selection = [p for p in ui.selection if p not in drop]
+        with client.atomic():
+            self._update_selection_cloud(ui)
+        self._update_panel(ui)
+
+    def _update_panel(self, ui: ClientUI) -> None:
+        s = self.session
+        n = len(ui.selection)
+        ui.handles["selinfo"].content = (
+            "_Nothing selected: click a patch._" if n == 0 else
+            f"**{n} patch{'es' if n > 1 else ''} selected** "
+            f"({int(sum(int(s.prepared.patches.n_points[p]) for p in ui.selection)) if s else 0:,} points)")
+        if s is None or n == 0:
+            ui.handles["panel"].content = views.patch_panel_markdown({})
+            return
+        info = s.patch_info(ui.selection[-1])
+        info["n_selected"] = n
+        ui.handles["panel"].content = views.patch_panel_markdown(info)
+
+    # ================================================================ labelling
+    def relabel(self, patches: list[int], label: int, *, client: str = "server") -> float:
+        """Give every point of ``patches`` the hand label ``label``, save, recolour all clients.
+
+        Returns:
+            Server-side seconds for the edit and the colour updates.
+        """
+        t0 = time.perf_counter()
+        s = self.session
+        if s is None or not patches:
+            return 0.0
+        with self._edit_lock:
+            s.store.set_labels(s.point_indices_of(np.asarray(patches, dtype=np.int64)), label, client=client)
+            self._recolour_all()
+        return time.perf_counter() - t0
+
+    def _on_label(self, client: viser.ClientHandle, label: int) -> None:
+        ui = self._ui(client)
+        if not ui.selection:
+            self._notify(ui, "Nothing selected", "Click a patch first (shift+drag selects a box).", color="yellow")
+            return
+        try:
+            dt = self.relabel(list(ui.selection), label, client=f"client {client.client_id}")
+        except (MapQualityError, OSError) as exc:
+            self._notify(ui, "Label not saved", str(exc), color="red")
+            return
+        self.timings["last_relabel_s"] = dt
+
+    def _on_undo(self, client: viser.ClientHandle, *, redo: bool) -> None:
+        s = self.session
+        if s is None:
+            return
+        with self._edit_lock:
+            who = f"client {client.client_id}"
+            try:
+                edit = s.store.redo(client=who) if redo else s.store.undo(client=who)
+            except OSError as exc:
+                self._notify(self._ui(client), "Not saved", str(exc), color="red")
+                return
+            if edit is None:
+                self._notify(self._ui(client), "Nothing to " + ("redo" if redo else "undo"), "", color="yellow")
+                return
+            self._recolour_all()
+
+    def _on_next(self, client: viser.ClientHandle) -> None:
+        ui = self._ui(client)
+        s = self.session
+        if s is None:
+            return
+        p = s.most_uncertain(ui.visited)
+        if p < 0:
+            self._notify(ui, "Review queue empty", "Every patch is hand-labelled or visited.", color="green")
+            return
+        ui.visited.add(p)
+        self._select(client, [p], "replace")
+        ps = s.prepared.patches
+        centre = ps.centroids[p]
+        size = float(np.max(ps.bbox_max[p] - ps.bbox_min[p])) or 1.0
+        dist = max(3.0 * size, 2.0)
+        with client.atomic():
+            client.camera.position = centre + np.array([-0.5, -0.7, 0.5]) * dist
+            client.camera.look_at = centre
+
+    # ================================================================ view
+    def _on_view(self, client: viser.ClientHandle) -> None:
+        ui = self._ui(client)
+        ui.mode = str(ui.handles["mode"].value)
+        ui.show = str(ui.handles["show"].value)
+        s = self.session
+        if s is not None and ui.cloud is not None:
+            ui.cloud.colors = self._colors_for(ui, s)
+            self._update_legend(ui)
+
+    def _on_size(self, client: viser.ClientHandle) -> None:
+        ui = self._ui(client)
+        s = self.session
+        if s is not None and ui.cloud is not None:
+            ui.cloud.point_size = self._point_size(s, ui)
+            if ui.sel_cloud is not None:
+                ui.sel_cloud.point_size = 1.6 * self._point_size(s, ui)
+
+    # ================================================================ models
+    def _model_markdown(self) -> str:
+        if self.model is None:
+            return "**Model:** none yet: label patches of every class and retrain."
+        prov = getattr(self.model, "provenance", {}) or {}
+        src = self.model_path.name if self.model_path is not None else "in memory"
+        lines = [f"**Model v{self.model.version}** ({src})"]
+        if "trained_at" in prov:
+            lines.append(f"trained {prov['trained_at']} on {prov.get('n_patches', '?')} patches")
+        r = self.last_retrain
+        if r is not None:
+            ev = r.evaluation
+            lines.append(
+                f"\n**Spatial-block validation** ({self.n_folds} folds, {r.n_validated} labelled patches): "
+                f"accuracy {_pct(ev.get('accuracy'))}, balanced {_pct(ev.get('balanced_accuracy'))} · "
+                f"**{r.n_changed} predictions changed** · {r.seconds:.1f} s")
+            lines.append("\n| class | precision | recall | support |\n|---|---:|---:|---:|")
+            for name, pc in (ev.get("per_class") or {}).items():
+                lines.append(f"| {name} | {_pct(pc.get('precision'))} | {_pct(pc.get('recall'))} | {pc.get('support', '')} |")
+            lines.extend(f"\n_{n}_" for n in r.notices)
+        return "\n".join(lines)
+
+    def _models_dir(self) -> Path:
+        s = self.session
+        base = s.map_path if s is not None else self.work_dir / "map"
+        d = base.with_name(base.name + ".models")
+        d.mkdir(parents=True, exist_ok=True)
+        return d
+
+    def _extra_maps(self, text: str) -> list[tuple[Any, np.ndarray]]:
+        from mapquality.io import read_map
+        from mapquality.pipeline import prepare
+
+        out = []
+        for part in [p.strip() for p in text.split(",") if p.strip()]:
+            pm = read_map(Path(part))
+            lab = load_labels(Path(part), pm.points_xyz, pm.origin_xyz)
+            if lab is None:
+                lab = pm.labels
+            if lab is None:
+                raise MapQualityError(f"extra map {part} has no labels: expected a 'label' field or a label sidecar")
+            out.append((prepare(pm, self._config()), lab))
+        return out
+
+    def _on_retrain(self, client: viser.ClientHandle) -> None:
+        ui = self._ui(client)
+        if self.busy:
+            self._notify(ui, "Busy", f"wait for {self.busy} to finish", color="yellow")
+            return
+        self.busy = "retrain"
+        self._set_buttons_disabled(True)
+        extra_text = str(ui.handles["extra"].value)
+        self._worker(self._retrain_job, ui, extra_text, name="retrain")
+
+    def retrain_now(self, extra_text: str = "", ui: ClientUI | None = None) -> RetrainResult | None:
+        """Retrain synchronously (the button runs this in a worker thread). None if it failed."""
+        self.busy = "retrain"
+        try:
+            return self._retrain_job(ui, extra_text)
+        finally:
+            self.busy = ""
+
+    def _retrain_job(self, ui: ClientUI | None, extra_text: str) -> RetrainResult | None:
+        s = self.session
+        try:
+            if s is None:
+                raise MapQualityError("no map loaded")
+            self._set_status("Retraining: reading extra maps…", 3)
+            extra = self._extra_maps(extra_text)
+            version = 1 + max([self.model.version if self.model is not None else 0,
+                               *[_version_of(p) for p in self._models_dir().glob("model_v*.json")]])
+
+            def prog(stage: str, frac: float) -> None:
+                self._set_status(f"Retraining: {stage}…", 5 + 90 * float(frac))
+
+            old = s.prediction.patch_pred if s.prediction is not None else None
+            result = retrain(s.prepared, s.store.labels, old, extra=extra, config=self._config(),
+                             n_folds=self.n_folds, progress=prog,
+                             provenance={"version": version, "trained_from": "inspector",
+                                         "label_maps": [str(s.map_path), *[e for e in extra_text.split(",") if e.strip()]]})
+            path = self._models_dir() / f"model_v{version}.json"
+            result.model.save(path)
+        except (MapQualityError, OSError) as exc:
+            self._set_status(f"Retrain failed: {exc}", 0)
+            if ui is not None:
+                self._notify(ui, "Retrain failed", str(exc), color="red")
+            return None
+        finally:
+            self.busy = ""
+            self._set_buttons_disabled(False)
+        with self._lock:
+            self.model, self.model_path = result.model, path
+            self.model_history.append((result.model, path))
+            s.prediction = result.prediction
+            self.last_retrain = result
+        self.timings["last_retrain_s"] = result.seconds
+        self._recolour_all()
+        fig = confusion_figure(result.evaluation)
+        for u in list(self._uis.values()):
+            self._show_metrics(u, fig)
+        self._set_status(f"Retrained: model v{version} saved as {path.name} ({result.seconds:.1f} s)", 100)
+        return result
+
+    def _show_metrics(self, ui: ClientUI, fig: Any) -> None:
+        ui.handles["metrics"].content = self._model_markdown()
+        ui.handles["revert"].disabled = len(self.model_history) < 2
+        holder = ui.handles["plot_holder"]
+        holder.visible = fig is not None
+        if fig is None:
+            return
+        if "plot" in ui.handles:
+            ui.handles["plot"].figure = fig
+        else:
+            with holder:
+                ui.handles["plot"] = ui.client.gui.add_plotly(fig, aspect=1.1, config={"displayModeBar": False})
+
+    def _on_revert(self, client: viser.ClientHandle) -> None:
+        s = self.session
+        if len(self.model_history) < 2 or s is None:
+            return
+        with self._lock:
+            self.model_history.pop()
+            self.model, self.model_path = self.model_history[-1]
+            self.last_retrain = None
+            s.prediction = self.model.predict(s.prepared)
+        self._recolour_all()
+        for u in list(self._uis.values()):
+            self._show_metrics(u, None)
+        self._set_status(f"Reverted to model v{self.model.version}", 100)
+
+    # ================================================================ files
+    def _on_upload(self, client: viser.ClientHandle, uploaded: Any) -> None:
+        ui = self._ui(client)
+        name = Path(str(getattr(uploaded, "name", "upload"))).name or "upload"
+        content = getattr(uploaded, "content", b"")
+        if self.busy:
+            self._notify(ui, "Busy", f"wait for {self.busy} to finish", color="yellow")
+            return
+        if len(content) > self.upload_limit_bytes:
+            self._notify(ui, "Upload refused", f"{name} is {len(content) / 2**20:.0f} MB; the limit is "
+                         f"{self.upload_limit_bytes / 2**20:.0f} MB", color="red")
+            return
+        if not name.lower().endswith(MAP_SUFFIXES):
+            self._notify(ui, "Upload refused", f"expected a map file ({', '.join(MAP_SUFFIXES)}), found {name}", color="red")
+            return
+        from mapquality.io import read_map
+
+        updir = self.work_dir / "uploads"
+        updir.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".upload-", suffix=Path(name).suffix, dir=updir)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(content)
+        try:
+            pmap = read_map(Path(tmp))
+        except Exception as exc:  # any unreadable file: tell the user, keep the current map
+            os.unlink(tmp)
+            msg = str(exc) if isinstance(exc, MapQualityError) else f"{type(exc).__name__}: {exc}"
+            self._notify(ui, "Could not open upload", f"{name}: {msg}. The current map is unchanged.", color="red")
+            return
+        dest = updir / name
+        os.replace(tmp, dest)
+        self._notify(ui, "Opening upload", f"{name}: {pmap.n_points:,} points", color="blue")
+        self._worker(self._load, dest, pmap, name="load")
+
+    def labelled_map_bytes(self) -> bytes:
+        """The current map as binary PLY with DESIGN fields label, pred, patch, confidence."""
+        from mapquality.io import write_ply
+
+        s = self.session
+        if s is None:
+            raise MapQualityError("no map loaded")
+        n = s.prepared.pmap.n_points
+        pred = s.prediction
+        pm = s.prepared.pmap.with_fields(
+            label=s.store.labels,
+            pred=pred.point_pred if pred is not None else np.zeros(n, np.uint8),
+            patch=s.prepared.patches.assignment,
+            confidence=pred.point_confidence if pred is not None else np.zeros(n, np.float32),
+        )
+        with tempfile.TemporaryDirectory() as d:
+            out = Path(d) / "map.ply"
+            write_ply(out, pm)
+            return out.read_bytes()
+
+    def _on_download(self, client: viser.ClientHandle, key: str) -> None:
+        ui = self._ui(client)
+        s = self.session
+        if s is None:
+            return
+        stem = s.map_path.stem
+        try:
+            if key == "dl_map":
+                client.send_file_download(f"{stem}_labelled.ply", self.labelled_map_bytes())
+            elif key == "dl_model":
+                if self.model is None:
+                    raise MapQualityError("no model yet: retrain first")
+                client.send_file_download(f"{stem}_model_v{self.model.version}.json",
+                                          json.dumps(self.model.to_json(), indent=1).encode())
+            elif key == "dl_labels":
+                s.store.save()
+                client.send_file_download(sidecar_path(s.map_path).name, sidecar_path(s.map_path).read_bytes())
+            elif key == "dl_html":
+                colors = self._colors_for(ui, s)
+                page = views.export_html(s.display_xyz, colors, title=f"{s.map_path.name} — {ui.mode}")
+                client.send_file_download(f"{stem}_scene.html", page.encode())
+        except (MapQualityError, OSError) as exc:
+            self._notify(ui, "Download failed", str(exc), color="red")
+
+
+def _pct(x: Any) -> str:
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return "–"
+    return f"{100 * v:.0f} %" if np.isfinite(v) else "–"
+
+
+def _version_of(path: Path) -> int:
+    try:
+        return int(path.stem.rsplit("_v", 1)[1])
+    except (IndexError, ValueError):
+        return 0
+
+
+def confusion_figure(evaluation: dict[str, Any]) -> Any:
+    """A plotly heatmap of the 3x3 validation confusion matrix (rows truth, columns prediction)."""
+    import plotly.graph_objects as go
+
+    cm = np.asarray(evaluation.get("confusion", np.zeros((3, 3))), dtype=np.int64)
+    names = [LABEL_SHORT_NAMES[c] for c in (1, 2, 3)]
+    fig = go.Figure(go.Heatmap(z=cm, x=names, y=names, colorscale="Blues", showscale=False,
+                               text=cm, texttemplate="%{text}", hovertemplate="truth %{y}<br>pred %{x}: %{z}<extra></extra>"))
+    fig.update_layout(margin=dict(l=80, r=10, t=30, b=60), title=dict(text="validation (patches)", x=0.5),
+                      xaxis_title="predicted", yaxis_title="truth", yaxis_autorange="reversed", height=300)
+    return fig
+
+
+def run_server(
+    map_path: Path | None,
+    model_path: Path | None,
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    *,
+    block: bool = True,
+    work_dir: Path | None = None,
+) -> InspectorServer:
+    """Start the inspector; with ``block`` serve until Ctrl-C, else return the running server."""
+    srv = InspectorServer(map_path, model_path, host, port, work_dir=work_dir)
+    logger.info("inspector at http://%s:%d", host, srv.port)
+    if block:
+        try:
+            while True:
+                time.sleep(3600)
+        except KeyboardInterrupt:
+            srv.stop()
+    return srv
+
+
+__all__ = ["LABEL_COLORS", "InspectorServer", "bundled_sample_map", "confusion_figure", "run_server"]

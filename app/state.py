@@ -1,0 +1,283 @@
+"""The inspector's data, independent of viser: the loaded map, its prediction, hand labels, models.
+
+One :class:`MapSession` per loaded map; :func:`retrain` learns a new model from hand labels with
+spatial-block validation. The server (app/server.py) only wires these to the browser.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mapquality.errors import TrainingDataError
+from mapquality.labels import LABEL_SHORT_NAMES
+from mapquality.labelstore import LabelStore
+from mapquality.pointmap import PointMap
+
+logger = logging.getLogger(__name__)
+
+Progress = Callable[[str, float], None]
+
+
+def _noop(stage: str, frac: float) -> None:
+    return None
+
+
+def spatial_block_folds(centroids_xy: np.ndarray, n_folds: int = 3, grid: int = 4) -> np.ndarray:
+    """Assign patches to validation folds by spatial block, so neighbours rarely cross folds.
+
+    The XY bounding box of the centroids is cut into ``grid`` x ``grid`` blocks; block (i, j) goes to
+    fold ``(i + j) % n_folds`` (diagonal stripes), so each fold holds blocks spread over the whole
+    map and most of a patch's neighbours share its block, hence its fold.
+
+    Args:
+        centroids_xy: (P, 2) float metres.
+        n_folds: >= 2.
+        grid: blocks per axis, >= 2.
+
+    Returns:
+        (P,) int64 fold id in 0..n_folds-1.
+    """
+    if n_folds < 2 or grid < 2:
+        raise ValueError(f"n_folds and grid must be >= 2, found {n_folds} and {grid}")
+    c = np.asarray(centroids_xy, dtype=np.float64).reshape(-1, 2)
+    if c.shape[0] == 0:
+        return np.zeros(0, dtype=np.int64)
+    lo, hi = c.min(axis=0), c.max(axis=0)
+    span = np.where(hi > lo, hi - lo, 1.0)
+    ij = np.minimum(((c - lo) / span * grid).astype(np.int64), grid - 1)
+    return ((ij[:, 0] + ij[:, 1]) % n_folds).astype(np.int64)
+
+
+@dataclass
+class RetrainResult:
+    """What a retrain produced.
+
+    Attributes:
+        model: the new model, fitted on all hand labels.
+        evaluation: :func:`mapquality.evaluation.evaluate_patches` of the spatial-block validation
+            (held-out predictions of the labelled patches of this map).
+        n_validated: labelled patches that got a held-out prediction.
+        n_changed: patches of this map whose predicted label differs from the previous model's.
+        prediction: the new model's prediction on this map.
+        notices: plain sentences (folds skipped, stage 2 not trained ...).
+        seconds: wall time.
+    """
+
+    model: Any
+    evaluation: dict[str, Any]
+    n_validated: int
+    n_changed: int
+    prediction: Any
+    notices: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def retrain(
+    prepared: Any,
+    point_labels: np.ndarray,
+    old_patch_pred: np.ndarray | None,
+    *,
+    extra: Sequence[tuple[Any, np.ndarray]] = (),
+    config: Any = None,
+    n_folds: int = 3,
+    progress: Progress | None = None,
+    provenance: dict[str, Any] | None = None,
+) -> RetrainResult:
+    """Learn a model from hand labels; validate it on spatial blocks of this map.
+
+    For each fold, the labels of this map's patches in that fold are hidden, a model is fitted on
+    the rest (plus every extra map), and the hidden labelled patches are predicted. Then the final
+    model is fitted on everything.
+
+    Args:
+        prepared: the :class:`mapquality.pipeline.PreparedMap` of this map.
+        point_labels: (N,) uint8 hand labels of this map (0 = none).
+        old_patch_pred: (P,) uint8 the current model's patch prediction, for ``n_changed``; or None.
+        extra: more (PreparedMap, (N_k,) uint8 labels) to train on.
+        config: :class:`mapquality.config.PipelineConfig` for the new model (default: the map's).
+        n_folds: spatial-block folds.
+        progress: callback(stage, fraction) with stages ``"validate"``, ``"fit"``, ``"predict"``.
+        provenance: extra provenance fields for the model (e.g. ``version``).
+
+    Raises:
+        TrainingDataError: too few labels (from the model's ``fit``).
+    """
+    from mapquality.evaluation import evaluate_patches
+    from mapquality.pipeline import MapQualityModel
+
+    prog = progress or _noop
+    t0 = time.perf_counter()
+    cfg = config if config is not None else prepared.config
+    labels = np.asarray(point_labels, dtype=np.uint8)
+    truth = prepared.point_labels_to_patch(labels)
+    if not (truth > 0).any():
+        raise TrainingDataError("no hand-labelled patches yet: label some patches first")
+    assign = prepared.patches.assignment
+    folds = spatial_block_folds(prepared.patches.centroids[:, :2], n_folds)
+    held_pred = np.zeros(prepared.n_patches, dtype=np.uint8)
+    notices: list[str] = []
+    extra_maps = [e[0] for e in extra]
+    extra_labels = [np.asarray(e[1], dtype=np.uint8) for e in extra]
+    for k in range(n_folds):
+        prog("validate", k / (n_folds + 1))
+        test = (folds == k) & (truth > 0)
+        if not test.any():
+            continue
+        point_in_test = np.zeros(labels.shape[0], dtype=bool)
+        ok = assign >= 0
+        point_in_test[ok] = test[assign[ok]]
+        train_labels = np.where(point_in_test, 0, labels).astype(np.uint8)
+        try:
+            m = MapQualityModel(cfg).fit([prepared, *extra_maps], [train_labels, *extra_labels])
+        except TrainingDataError as exc:
+            notices.append(f"validation fold {k + 1} skipped: {exc}")
+            continue
+        held_pred[test] = m.predict(prepared).patch_pred[test]
+    validated = (truth > 0) & (held_pred > 0)
+    evaluation = evaluate_patches(truth[validated], held_pred[validated])
+    prog("fit", n_folds / (n_folds + 1))
+    model = MapQualityModel(cfg).fit(
+        [prepared, *extra_maps], [labels, *extra_labels], provenance=provenance
+    )
+    notices.extend(getattr(model, "notices_", []))
+    prog("predict", 0.99)
+    pred = model.predict(prepared)
+    n_changed = int((pred.patch_pred != old_patch_pred).sum()) if old_patch_pred is not None else int(pred.patch_pred.size)
+    prog("predict", 1.0)
+    return RetrainResult(
+        model=model,
+        evaluation=evaluation,
+        n_validated=int(validated.sum()),
+        n_changed=n_changed,
+        prediction=pred,
+        notices=notices,
+        seconds=time.perf_counter() - t0,
+    )
+
+
+class MapSession:
+    """One loaded map with its patches, prediction and hand-label store.
+
+    Args:
+        map_path: the map file (the label sidecar lives next to it).
+        prepared: its :class:`mapquality.pipeline.PreparedMap`.
+        prediction: a :class:`mapquality.pipeline.Prediction` of it, or None.
+        store: its label store.
+        display_budget: at most this many points are sent to the browser (uniform subsample).
+    """
+
+    def __init__(
+        self,
+        map_path: Path,
+        prepared: Any,
+        prediction: Any,
+        store: LabelStore,
+        *,
+        display_budget: int = 2_000_000,
+    ) -> None:
+        self.map_path = Path(map_path)
+        self.prepared = prepared
+        self.prediction = prediction
+        self.store = store
+        self.lock = threading.RLock()
+        pmap: PointMap = prepared.pmap
+        n = pmap.n_points
+        if n > display_budget:
+            self.display_idx = np.sort(np.random.default_rng(0).choice(n, display_budget, replace=False))
+        else:
+            self.display_idx = np.arange(n)
+        self.display_xyz = pmap.points_xyz[self.display_idx].astype(np.float32)
+        self.display_patch = prepared.patches.assignment[self.display_idx]
+        # neighbours per patch from the stage-1 graph
+        P = prepared.n_patches
+        e = np.asarray(prepared.graph.edges, dtype=np.int64).reshape(-1, 2)
+        both = np.concatenate([e, e[:, ::-1]]) if e.size else e
+        order = np.lexsort((both[:, 1], both[:, 0])) if both.size else np.zeros(0, dtype=np.int64)
+        both = both[order]
+        self._nb_starts = np.searchsorted(both[:, 0], np.arange(P + 1)) if both.size else np.zeros(P + 1, dtype=np.int64)
+        self._nb = both[:, 1] if both.size else np.zeros(0, dtype=np.int64)
+
+    # ------------------------------------------------------------------ derived views
+    @property
+    def n_patches(self) -> int:
+        return int(self.prepared.n_patches)
+
+    def neighbours(self, p: int) -> list[int]:
+        return [int(x) for x in self._nb[self._nb_starts[p] : self._nb_starts[p + 1]]]
+
+    def patch_hand_labels(self) -> np.ndarray:
+        """(P,) uint8 majority hand label of each patch (0 = none)."""
+        return self.prepared.point_labels_to_patch(self.store.labels)
+
+    def point_indices_of(self, patches: np.ndarray) -> np.ndarray:
+        """(K,) int64 all point indices (full map) of the given patches."""
+        ps = self.prepared.patches
+        parts = [ps.indices(int(p)) for p in np.asarray(patches).reshape(-1)]
+        return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+
+    def display_mask_of(self, patches: np.ndarray) -> np.ndarray:
+        """(D,) bool displayed points in the given patches."""
+        sel = np.zeros(self.n_patches + 1, dtype=bool)
+        p = np.asarray(patches, dtype=np.int64).reshape(-1)
+        sel[p[(p >= 0) & (p < self.n_patches)]] = True
+        return sel[np.where(self.display_patch >= 0, self.display_patch, self.n_patches)]
+
+    def display_arrays(self) -> dict[str, Any]:
+        """Per displayed point: pred, hand, patch, confidence, time (inputs of views.point_colors)."""
+        idx = self.display_idx
+        pmap = self.prepared.pmap
+        pred = self.prediction
+        return {
+            "pred": pred.point_pred[idx] if pred is not None else np.zeros(idx.size, dtype=np.uint8),
+            "hand": self.store.labels[idx],
+            "patch": self.display_patch,
+            "confidence": pred.point_confidence[idx] if pred is not None else np.zeros(idx.size, np.float32),
+            "times_s": None if pmap.times_s is None else pmap.times_s[idx],
+        }
+
+    def most_uncertain(self, exclude: set[int]) -> int:
+        """The least confident patch with no hand label, not in ``exclude``; -1 if none."""
+        if self.prediction is None:
+            return -1
+        conf = np.asarray(self.prediction.patch_confidence, dtype=np.float64).copy()
+        conf[self.patch_hand_labels() > 0] = np.inf
+        if exclude:
+            conf[np.fromiter(exclude, dtype=np.int64)] = np.inf
+        p = int(np.argmin(conf)) if conf.size else -1
+        return p if p >= 0 and np.isfinite(conf[p]) else -1
+
+    def patch_info(self, p: int) -> dict[str, Any]:
+        """Everything the patch panel shows about patch ``p``."""
+        pm = self.prepared
+        ps = pm.patches
+        pred = self.prediction
+        hand = int(self.patch_hand_labels()[p])
+        raw = pm.node_features[p]
+        tr = pred.stage1_features[p] if pred is not None else np.full(raw.shape, np.nan)
+        info: dict[str, Any] = {
+            "id": int(p),
+            "n_points": int(ps.n_points[p]),
+            "pred": int(pred.patch_pred[p]) if pred is not None else 0,
+            "pred_name": LABEL_SHORT_NAMES[int(pred.patch_pred[p])] if pred is not None else "–",
+            "confidence": float(pred.patch_confidence[p]) if pred is not None else float("nan"),
+            "p_suspicious": float(pred.p_suspicious[p]) if pred is not None else float("nan"),
+            "p_loop": float(pred.p_loop[p]) if pred is not None else float("nan"),
+            "hand": hand,
+            "hand_name": LABEL_SHORT_NAMES[hand],
+            "time_span": None if ps.time_min is None else (float(ps.time_min[p]), float(ps.time_max[p])),
+            "neighbours": self.neighbours(p),
+            "features": list(zip(pm.node_feature_names, raw.tolist(), tr.tolist())),
+            "centroid": ps.centroids[p].tolist(),
+        }
+        if pred is not None and pred.stage2_features is not None and np.isfinite(pred.stage2_features[p]).any():
+            names = [f"t{k + 1}" for k in range(pred.stage2_features.shape[1])]
+            info["stage2_features"] = list(zip(names, pred.stage2_features[p].tolist()))
+        return info

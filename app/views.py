@@ -1,0 +1,187 @@
+"""What the inspector shows: point colours per mode, the legend, the patch panel, the HTML export.
+
+Pure functions of numpy arrays (no viser), so they are cheap to test and to reuse.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+from importlib import resources
+from typing import Any, Literal
+
+import numpy as np
+
+from mapquality.labels import LABEL_COLORS, LABEL_SHORT_NAMES
+
+ColorMode = Literal["predicted", "hand label", "time", "patch id", "confidence"]
+COLOR_MODES: tuple[str, ...] = ("predicted", "hand label", "time", "patch id", "confidence")
+
+#: brightness of a prediction's colour where a hand label is shown at full strength (mode "predicted")
+PRED_DIM = 0.45
+SELECTION_COLOR = (255, 200, 0)
+
+
+def _ramp(x: np.ndarray) -> np.ndarray:
+    """(N,) values in [0, 1] -> (N, 3) uint8 on a perceptually even blue-green-yellow ramp (viridis-like).
+
+    nan maps to the unlabelled grey.
+    """
+    stops = np.array(
+        [[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], dtype=np.float64
+    )
+    v = np.asarray(x, dtype=np.float64)
+    bad = ~np.isfinite(v)
+    t = np.clip(np.where(bad, 0.0, v), 0.0, 1.0) * (len(stops) - 1)
+    i = np.minimum(t.astype(np.int64), len(stops) - 2)
+    f = (t - i)[:, None]
+    out = stops[i] * (1 - f) + stops[i + 1] * f
+    out[bad] = LABEL_COLORS[0]
+    return out.astype(np.uint8)
+
+
+def patch_id_colors(patch: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8 a stable pseudo-random colour per patch id (golden-ratio hue walk); -1 is grey."""
+    p = np.asarray(patch, dtype=np.int64)
+    h = (p * 0.618033988749895) % 1.0
+    # HSV -> RGB with s = 0.65, v = 0.95
+    s, v = 0.65, 0.95
+    k = (np.array([5.0, 3.0, 1.0])[None, :] + h[:, None] * 6.0) % 6.0
+    rgb = v - v * s * np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0)
+    out = (rgb * 255).astype(np.uint8)
+    out[p < 0] = LABEL_COLORS[0]
+    return out
+
+
+def point_colors(
+    mode: str,
+    *,
+    pred: np.ndarray,
+    hand: np.ndarray,
+    patch: np.ndarray,
+    confidence: np.ndarray,
+    times_s: np.ndarray | None,
+) -> np.ndarray:
+    """Colours of the displayed points in one colour mode.
+
+    Args:
+        mode: one of :data:`COLOR_MODES`.
+        pred: (N,) uint8 predicted label 0..3.
+        hand: (N,) uint8 hand label 0..3.
+        patch: (N,) int patch id, -1 = none.
+        confidence: (N,) float confidence of the prediction in [0, 1].
+        times_s: (N,) float64 seconds, or None.
+
+    Returns:
+        (N, 3) uint8. In ``"predicted"`` mode hand-labelled points show their hand label at full
+        colour and every other point its prediction dimmed to :data:`PRED_DIM`, so what a person
+        said stands apart from what the model guessed.
+    """
+    if mode == "predicted":
+        out = (LABEL_COLORS[np.minimum(pred, 3)].astype(np.float32) * PRED_DIM + 255 * 0.12).astype(np.uint8)
+        lab = hand > 0
+        out[lab] = LABEL_COLORS[hand[lab]]
+        return out
+    if mode == "hand label":
+        out = LABEL_COLORS[np.minimum(hand, 3)].copy()
+        out[hand == 0] = (70, 70, 70)
+        return out
+    if mode == "time":
+        if times_s is None:
+            return np.broadcast_to(LABEL_COLORS[0], (pred.shape[0], 3)).copy()
+        t = np.asarray(times_s, dtype=np.float64)
+        lo, hi = float(np.min(t)), float(np.max(t))
+        return _ramp((t - lo) / (hi - lo) if hi > lo else np.zeros_like(t))
+    if mode == "patch id":
+        return patch_id_colors(patch)
+    if mode == "confidence":
+        c = np.where(np.asarray(patch) >= 0, confidence, np.nan)
+        return _ramp(c)
+    raise ValueError(f"colour mode must be one of {', '.join(COLOR_MODES)}, found {mode!r}")
+
+
+def legend_markdown(
+    patch_pred: np.ndarray | None, patch_hand: np.ndarray, mode: str, *, n_points: int, n_patches: int
+) -> str:
+    """The legend: a colour swatch, name and patch counts (predicted / hand-labelled) per class."""
+    rows = ["| | class | predicted | hand |", "|---|---|---:|---:|"]
+    for code in (1, 2, 3, 0):
+        r, g, b = (int(x) for x in LABEL_COLORS[code])
+        sw = f'<span style="display:inline-block;width:12px;height:12px;border-radius:3px;background:rgb({r},{g},{b})"></span>'
+        npred = "–" if patch_pred is None or code == 0 else str(int((patch_pred == code).sum()))
+        nhand = str(int((patch_hand == code).sum()))
+        rows.append(f"| {sw} | {LABEL_SHORT_NAMES[code]} | {npred} | {nhand} |")
+    note = {
+        "predicted": "Bright: hand label. Muted: prediction.",
+        "hand label": "Dark: no hand label.",
+        "time": "Purple → yellow: early → late point time.",
+        "patch id": "One colour per patch.",
+        "confidence": "Purple → yellow: low → high confidence.",
+    }.get(mode, "")
+    return "\n".join(rows) + f"\n\n{n_points:,} points · {n_patches:,} patches · {note}"
+
+
+def _fmt(x: Any) -> str:
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return str(x)
+    if not np.isfinite(v):
+        return "–"
+    return f"{v:.4g}"
+
+
+def patch_panel_markdown(info: dict[str, Any]) -> str:
+    """Markdown for the patch panel from :meth:`app.state.InspectorState.patch_info`."""
+    if not info:
+        return "_Click a patch (shift+click adds, ctrl+click removes, shift+drag selects a box)._"
+    lines = [
+        f"**Patch {info['id']}** · {info['n_points']:,} points",
+        f"predicted **{info['pred_name']}** ({_fmt(info['confidence'])}) · hand: **{info['hand_name']}**",
+        f"p(suspicious) {_fmt(info['p_suspicious'])} · p(loop | susp.) {_fmt(info['p_loop'])}",
+    ]
+    if info.get("time_span") is not None:
+        t0, t1 = info["time_span"]
+        lines.append(f"time {_fmt(t0)} – {_fmt(t1)} s (span {_fmt(t1 - t0)} s)")
+    lines.append(f"neighbours: {', '.join(str(n) for n in info['neighbours']) or 'none'}")
+    lines.append("\n| feature | raw | transformed |\n|---|---:|---:|")
+    for name, raw, tr in info["features"]:
+        lines.append(f"| {html.escape(name)} | {_fmt(raw)} | {_fmt(tr)} |")
+    for name, tr in info.get("stage2_features", []):
+        lines.append(f"| {html.escape(name)} (stage 2) | | {_fmt(tr)} |")
+    if info.get("n_selected", 1) > 1:
+        lines.insert(0, f"_{info['n_selected']} patches selected; showing the last clicked._\n")
+    return "\n\n".join(lines[:5]) + "\n" + "\n".join(lines[5:])
+
+
+def export_html(points_xyz: np.ndarray, colors: np.ndarray, *, title: str, budget: int = 300_000, seed: int = 0) -> str:
+    """A standalone HTML page drawing the coloured points on a canvas (no network, no three.js).
+
+    Args:
+        points_xyz: (N, 3) float, metres, local frame.
+        colors: (N, 3) uint8.
+        title: page title.
+        budget: at most this many points are embedded (uniform random subsample).
+        seed: subsampling seed.
+
+    Returns:
+        The HTML text.
+    """
+    pts = np.asarray(points_xyz, dtype=np.float64)
+    col = np.asarray(colors, dtype=np.uint8)
+    if pts.shape[0] > budget:
+        idx = np.sort(np.random.default_rng(seed).choice(pts.shape[0], budget, replace=False))
+        pts, col = pts[idx], col[idx]
+    centre = (pts.min(axis=0) + pts.max(axis=0)) / 2 if pts.size else np.zeros(3)
+    local = (pts - centre).astype(np.float32)
+    template = resources.files("app.static").joinpath("export_template.html").read_text(encoding="utf-8")
+    data = {
+        "n": int(local.shape[0]),
+        "xyz": base64.b64encode(np.ascontiguousarray(local).tobytes()).decode("ascii"),
+        "rgb": base64.b64encode(np.ascontiguousarray(col).tobytes()).decode("ascii"),
+        "legend": [
+            {"name": LABEL_SHORT_NAMES[c], "rgb": [int(v) for v in LABEL_COLORS[c]]} for c in (1, 2, 3, 0)
+        ],
+    }
+    return template.replace("__TITLE__", html.escape(title)).replace("__DATA__", json.dumps(data))

@@ -1,0 +1,188 @@
+"""The inspector driven by a real (headless) chromium, acting as a user.
+
+Needs Debian's /usr/bin/chromium and the Python playwright package; never runs ``playwright install``.
+"""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
+
+CHROMIUM = "/usr/bin/chromium"
+ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+        "--disable-component-update", "--disable-sync", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
+SHOTS = Path(tempfile.gettempdir()) / "mapquality_inspector_screenshots"  # look at them after a run
+
+if not Path(CHROMIUM).exists():
+    pytest.skip("Debian chromium (/usr/bin/chromium) is not installed", allow_module_level=True)
+sync_api = pytest.importorskip("playwright.sync_api", reason="playwright (Python) is not installed")
+pytest.importorskip("mapquality.pipeline", reason="needs the library pipeline (mapquality.pipeline)")
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from test_server import free_port, tiny_map
+
+
+def wait_for(cond: Callable[[], Any], timeout: float = 20.0, what: str = "condition") -> Any:
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        v = cond()
+        if v:
+            return v
+        time.sleep(0.1)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def srv(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
+    from app.server import run_server
+
+    d = tmp_path_factory.mktemp("inspector")
+    server = run_server(tiny_map(d / "tiny.ply"), None, port=free_port(), block=False, work_dir=d / "work")
+    assert server.wait_ready(120), server.status_text
+    yield server
+    server.stop()
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    with sync_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        yield b
+        b.close()
+
+
+def open_page(browser: Any, srv: Any) -> tuple[Any, Any]:
+    """A new tab on the inspector; returns (page, its server-side ClientUI) once the map is shown."""
+    before = set(srv._uis)
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page.goto(f"http://127.0.0.1:{srv.port}/")
+    page.wait_for_selector("canvas", timeout=30_000)
+    ui = wait_for(lambda: next((u for k, u in srv._uis.items() if k not in before and u.cloud is not None), None),
+                  30, "the client to connect")
+    page.get_by_text("points ·").first.wait_for(timeout=30_000)
+    wait_for(lambda: _camera_ready(ui), 30, "the client camera")
+    return page, ui
+
+
+def _camera_ready(ui: Any) -> bool:
+    try:
+        return ui.client.camera.image_height > 0 and np.linalg.norm(ui.client.camera.position) > 0
+    except AssertionError:
+        return False
+
+
+def click_patch(page: Any, srv: Any, ui: Any, modifiers: list[str] | None = None) -> int:
+    """Click, on the canvas, the displayed point nearest the camera; returns the patch it belongs to."""
+    from app.picking import project_points
+
+    s = srv.session
+    cam = srv.camera_state(ui.client)
+    uv, depth = project_points(s.display_xyz, cam)
+    ok = (s.display_patch >= 0) & (depth > 0) & np.all((uv > 0.2) & (uv < 0.8), axis=1)
+    # the floor patch in the middle of the view, at a point facing the camera
+    cand = np.flatnonzero(ok)
+    k = cand[np.argmin(np.linalg.norm(uv[cand] - 0.5, axis=1))]
+    box = page.locator("canvas").first.bounding_box()
+    x, y = box["x"] + uv[k, 0] * box["width"], box["y"] + uv[k, 1] * box["height"]
+    for m in modifiers or []:
+        page.keyboard.down(m)
+    page.mouse.click(x, y)
+    for m in modifiers or []:
+        page.keyboard.up(m)
+    return int(s.display_patch[k])
+
+
+def patch_labels(srv: Any, p: int) -> set[int]:
+    s = srv.session
+    return set(np.unique(s.store.labels[s.prepared.patches.indices(p)]).tolist())
+
+
+def test_load_select_label_undo_reload(browser: Any, srv: Any) -> None:
+    page, ui = open_page(browser, srv)
+    assert page.locator("canvas").count() >= 1
+    assert page.get_by_text("plausible").count() >= 1
+    p = click_patch(page, srv, ui)
+    wait_for(lambda: ui.selection == [p], 15, f"patch {p} to be selected")
+    page.get_by_text(f"Patch {p}").first.wait_for(timeout=10_000)
+    SHOTS.mkdir(exist_ok=True)
+    page.screenshot(path=str(SHOTS / "selected.png"))
+
+    colours_before = np.array(ui.cloud.colors).copy()
+    page.get_by_role("button", name="Local error").click()
+    wait_for(lambda: patch_labels(srv, p) == {2}, 15, "the label to land")
+    sidecar = srv.session.map_path.with_name(srv.session.map_path.name + ".labels.npz")
+    with np.load(sidecar) as z:
+        assert np.all(z["labels"][srv.session.prepared.patches.indices(p)] == 2)
+    mask = srv.session.display_patch == p
+    wait_for(lambda: np.all(np.array(ui.cloud.colors)[mask] == [220, 40, 40]), 10, "the new colours")
+    assert not np.array_equal(np.array(ui.cloud.colors), colours_before)
+    page.screenshot(path=str(SHOTS / "labelled.png"))
+
+    page.get_by_role("button", name="Undo").click()
+    wait_for(lambda: patch_labels(srv, p) == {0}, 15, "undo")
+    page.get_by_role("button", name="Redo").click()
+    wait_for(lambda: patch_labels(srv, p) == {2}, 15, "redo")
+
+    page.reload()
+    page.wait_for_selector("canvas", timeout=30_000)
+    page.get_by_text("points ·").first.wait_for(timeout=30_000)
+    assert patch_labels(srv, p) == {2}
+    # the legend of the reloaded page counts the hand-labelled patch
+    page.get_by_text("local error").first.wait_for(timeout=10_000)
+    legend = page.locator("table").first.inner_text()
+    assert "local error" in legend and "1" in legend
+    page.close()
+
+
+def test_two_pages_see_each_others_labels(browser: Any, srv: Any) -> None:
+    a, ua = open_page(browser, srv)
+    b, ub = open_page(browser, srv)
+    p = click_patch(a, srv, ua)
+    wait_for(lambda: ua.selection == [p], 15, "selection in page A")
+    a.get_by_role("button", name="Loop closure").click()
+    wait_for(lambda: patch_labels(srv, p) == {3}, 15, "the label from page A")
+    mask = srv.session.display_patch == p
+    wait_for(lambda: np.all(np.array(ub.cloud.colors)[mask] == [30, 170, 60]), 10, "page B's colours")
+    b.get_by_text("loop closure").first.wait_for(timeout=10_000)
+    a.close()
+    b.close()
+
+
+def test_garbage_upload_keeps_server(browser: Any, srv: Any, tmp_path: Path) -> None:
+    page, ui = open_page(browser, srv)
+    before = srv.session
+    junk = tmp_path / "junk.ply"
+    junk.write_bytes(b"this is not a point cloud\x00\x01\x02" * 10)
+    page.get_by_text("Files").first.click()
+    page.locator("input[type=file]").first.set_input_files(str(junk))
+    page.get_by_text("Could not open upload").first.wait_for(timeout=20_000)
+    page.screenshot(path=str(SHOTS / "bad_upload.png"))
+    assert srv.session is before
+    page.close()
+    page2, _ = open_page(browser, srv)  # the server still serves
+    page2.close()
+
+
+def test_retrain_shows_confusion_matrix(browser: Any, srv: Any) -> None:
+    page, ui = open_page(browser, srv)
+    s = srv.session
+    big = np.argsort(-s.prepared.patches.n_points)
+    srv.relabel([int(big[0]), int(big[3])], 1, client="test")
+    srv.relabel([int(big[1]), int(big[2])], 2, client="test")
+    page.get_by_text("Train").first.click()
+    page.get_by_role("button", name="Retrain from hand labels").click()
+    page.locator(".js-plotly-plot").first.wait_for(timeout=60_000)
+    page.get_by_text("predictions changed").first.wait_for(timeout=10_000)
+    page.screenshot(path=str(SHOTS / "retrained.png"))
+    assert srv.model is not None and srv.model_path is not None and srv.model_path.exists()
+    page.close()
+

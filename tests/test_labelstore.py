@@ -1,0 +1,167 @@
+"""The per-point hand-label sidecar: atomic writes, concurrent edits, restore, keying to the map."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mapquality import labelstore
+from mapquality.errors import LabelStoreError, MapQualityError
+from mapquality.labelstore import LabelStore, load_labels, map_key, sidecar_path
+
+
+def _points(n: int = 10, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(-5, 5, size=(n, 3))
+
+
+def _store(tmp_path: Path, pts: np.ndarray) -> LabelStore:
+    return LabelStore.for_map(tmp_path / "m.ply", pts)
+
+
+def test_sidecar_path_and_key() -> None:
+    assert sidecar_path("/a/b/scan.ply") == Path("/a/b/scan.ply.labels.npz")
+    pts = _points()
+    assert map_key(pts) == map_key(pts.copy())
+    moved = pts.copy()
+    moved[3, 1] += 1e-9
+    assert map_key(moved) != map_key(pts)
+    assert map_key(pts, np.array([1.0, 0, 0])) != map_key(pts)
+
+
+def test_edit_saves_and_restores(tmp_path: Path) -> None:
+    pts = _points()
+    s = _store(tmp_path, pts)
+    assert not (tmp_path / "m.ply.labels.npz").exists()
+    e = s.set_labels(np.array([1, 3, 3]), 2, client="client 7")
+    assert e is not None and e.seq == 1 and list(e.indices) == [1, 3]
+    assert (tmp_path / "m.ply.labels.npz").exists()
+    s.set_labels(np.array([3, 4]), 1, client="client 8")
+    s2 = _store(tmp_path, pts)
+    assert list(s2.labels) == [0, 2, 0, 1, 1, 0, 0, 0, 0, 0]
+    assert list(s2.edit_seq) == [0, 1, 0, 2, 2, 0, 0, 0, 0, 0]
+    log = s2.log
+    assert [(x["seq"], x["client"], x["label"], x["n_points"]) for x in log] == [
+        (1, "client 7", 2, 2),
+        (2, "client 8", 1, 2),
+    ]
+    assert all(x["time"] > 1.6e9 for x in log)
+    assert list(s2.counts()) == [7, 2, 1, 0]
+    np.testing.assert_array_equal(load_labels(tmp_path / "m.ply", pts), s2.labels)
+    # no temp files left behind
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.ply.labels.npz"]
+
+
+def test_unchanged_edit_is_noop(tmp_path: Path) -> None:
+    s = _store(tmp_path, _points())
+    assert s.set_labels(np.array([], dtype=np.int64), 1) is None
+    s.set_labels(np.array([2]), 1)
+    assert s.set_labels(np.array([2]), 1) is None
+    assert len(s.log) == 1
+
+
+def test_undo_redo(tmp_path: Path) -> None:
+    pts = _points()
+    s = _store(tmp_path, pts)
+    s.set_labels(np.array([0, 1]), 1)
+    s.set_labels(np.array([1, 2]), 3)
+    assert list(s.labels[:4]) == [1, 3, 3, 0]
+    s.undo()
+    assert list(s.labels[:4]) == [1, 1, 0, 0]
+    assert list(s.edit_seq[:4]) == [1, 1, 0, 0]
+    assert list(_store(tmp_path, pts).labels[:4]) == [1, 1, 0, 0]  # the undo is on disk
+    s.redo()
+    assert list(s.labels[:4]) == [1, 3, 3, 0]
+    s.undo()
+    s.undo()
+    assert not s.labels.any() and s.undo() is None and s.can_redo
+    s.set_labels(np.array([5]), 2)  # a new edit clears redo
+    assert s.redo() is None
+    assert [x["kind"] for x in s.log] == ["label", "label", "undo", "redo", "undo", "undo", "label"]
+
+
+def test_crash_mid_write_keeps_old_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    pts = _points()
+    s = _store(tmp_path, pts)
+    s.set_labels(np.array([0]), 1)
+    before = (tmp_path / "m.ply.labels.npz").read_bytes()
+
+    real_fsync = labelstore.os.fsync
+
+    def crash(fd: int) -> None:  # the temp file is half done when the process "dies"
+        raise OSError("disk full")
+
+    monkeypatch.setattr(labelstore.os, "fsync", crash)
+    with pytest.raises(OSError, match="disk full"):
+        s.set_labels(np.array([1, 2]), 3)
+    monkeypatch.setattr(labelstore.os, "fsync", real_fsync)
+    assert (tmp_path / "m.ply.labels.npz").read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.ply.labels.npz"]
+    # the failed edit is not half-applied in memory either
+    assert list(s.labels[:3]) == [1, 0, 0] and len(s.log) == 1
+    assert list(_store(tmp_path, pts).labels[:3]) == [1, 0, 0]
+
+
+def test_concurrent_edits_all_land(tmp_path: Path) -> None:
+    n = 400
+    pts = _points(n)
+    s = _store(tmp_path, pts)
+    n_threads, per = 8, 50
+
+    def work(k: int) -> None:
+        for j in range(per):
+            s.set_labels(np.array([k * per + j]), 1 + (k % 3), client=f"client {k}")
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(n_threads)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    expect = np.repeat(1 + (np.arange(n_threads) % 3), per).astype(np.uint8)
+    np.testing.assert_array_equal(s.labels, expect)
+    restored = _store(tmp_path, pts)
+    np.testing.assert_array_equal(restored.labels, expect)
+    assert sorted(x["seq"] for x in restored.log) == list(range(1, n + 1))
+
+
+def test_mismatched_sidecar_is_kept_aside(tmp_path: Path) -> None:
+    s = _store(tmp_path, _points(seed=1))
+    s.set_labels(np.array([0, 1]), 2)
+    other = _points(seed=2)
+    with pytest.raises(LabelStoreError, match="another map"):
+        load_labels(tmp_path / "m.ply", other)
+    s2 = _store(tmp_path, other)
+    assert not s2.labels.any()
+    assert len(s2.notices) == 1 and "another map" in s2.notices[0]
+    aside = [p for p in tmp_path.iterdir() if ".mismatch-" in p.name]
+    assert len(aside) == 1
+    # the old labels are intact in the file kept aside
+    with np.load(aside[0]) as z:
+        assert list(z["labels"][:3]) == [2, 2, 0]
+
+
+def test_unreadable_sidecar_is_kept_aside(tmp_path: Path) -> None:
+    (tmp_path / "m.ply.labels.npz").write_bytes(b"not an npz at all")
+    s = _store(tmp_path, _points())
+    assert "could not be read" in s.notices[0]
+    assert any(".unreadable-" in p.name for p in tmp_path.iterdir())
+    s.set_labels(np.array([0]), 1)
+    assert list(_store(tmp_path, _points()).labels[:2]) == [1, 0]
+
+
+def test_bad_input(tmp_path: Path) -> None:
+    s = _store(tmp_path, _points())
+    with pytest.raises(LabelStoreError, match="one of 0, 1, 2, 3, found 4"):
+        s.set_labels(np.array([0]), 4)
+    with pytest.raises(LabelStoreError, match=r"0\.\.9, found 0\.\.10"):
+        s.set_labels(np.array([0, 10]), 1)
+    with pytest.raises(LabelStoreError, match="must be integers"):
+        s.set_labels(np.array([0.5]), 1)
+    with pytest.raises(MapQualityError, match="does not exist"):
+        LabelStore(tmp_path / "nope" / "x.labels.npz", 3, "k")
+    mask = np.zeros(10, dtype=bool)
+    mask[[2, 5]] = True
+    s.set_labels(mask, 3)
+    assert list(np.flatnonzero(s.labels)) == [2, 5]

@@ -1,0 +1,120 @@
+"""Inspector logic without a browser: folds, colours, export, and server start / label / restart / stop."""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app import views
+from app.state import spatial_block_folds
+from mapquality.labels import LABEL_COLORS
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def tiny_map(path: Path, seed: int = 0) -> Path:
+    """A floor, two walls and a table top (about 6000 points) with times, written as PLY."""
+    from mapquality.io import write_ply
+    from mapquality.pointmap import PointMap
+
+    rng = np.random.default_rng(seed)
+    parts = []
+    u, v = rng.uniform(0, 10, (2, 2500))
+    parts.append(np.c_[u, v, rng.normal(0, 0.005, u.size)])  # floor
+    u, v = rng.uniform(0, 10, 1200), rng.uniform(0, 3, 1200)
+    parts.append(np.c_[u, rng.normal(10, 0.005, u.size), v])  # wall y = 10
+    parts.append(np.c_[rng.normal(10, 0.005, u.size), u, v])  # wall x = 10
+    u, v = rng.uniform(3, 5, (2, 600))
+    parts.append(np.c_[u, v, 0.8 + rng.normal(0, 0.005, u.size)])  # table
+    pts = np.concatenate(parts)
+    t = np.concatenate([np.linspace(0, 50, len(p)) + 100 * k for k, p in enumerate(parts)])
+    write_ply(path, PointMap(pts, t, source=str(path)))
+    return path
+
+
+def test_spatial_block_folds_exact() -> None:
+    c = np.array([[0.0, 0], [10, 0], [0, 10], [10, 10], [5, 5], [2.4, 0]])
+    # grid 4 over [0, 10]: cells 0..3; (0,0)->0, (3,0)->3, (0,3)->3, (3,3)->6, (2,2)->4, (0,0)->0
+    assert list(spatial_block_folds(c, n_folds=3, grid=4)) == [0, 0, 0, 0, 1, 0]
+    assert list(spatial_block_folds(c, n_folds=2, grid=2)) == [0, 1, 1, 0, 0, 0]
+    with pytest.raises(ValueError, match=">= 2"):
+        spatial_block_folds(c, n_folds=1)
+
+
+def test_point_colors_modes() -> None:
+    pred = np.array([1, 2, 3, 0], dtype=np.uint8)
+    hand = np.array([0, 3, 0, 0], dtype=np.uint8)
+    patch = np.array([0, 1, 2, -1])
+    conf = np.array([1.0, 0.5, 0.0, 0.0], dtype=np.float32)
+    kw = dict(pred=pred, hand=hand, patch=patch, confidence=conf, times_s=np.array([0.0, 1, 2, 4]))
+    c = views.point_colors("predicted", **kw)
+    np.testing.assert_array_equal(c[1], LABEL_COLORS[3])  # the hand label wins, at full colour
+    assert np.all(c[0] < LABEL_COLORS[1].astype(int) + 40) and c[0, 2] > c[0, 0]  # muted blue
+    h = views.point_colors("hand label", **kw)
+    np.testing.assert_array_equal(h[1], LABEL_COLORS[3])
+    np.testing.assert_array_equal(h[0], [70, 70, 70])
+    t = views.point_colors("time", **kw)
+    np.testing.assert_array_equal(t[0], [68, 1, 84])
+    np.testing.assert_array_equal(t[3], [253, 231, 37])
+    cf = views.point_colors("confidence", **kw)
+    np.testing.assert_array_equal(cf[3], LABEL_COLORS[0])  # not in a patch
+    p = views.point_colors("patch id", **kw)
+    assert len({tuple(x) for x in p[:3]}) == 3
+    with pytest.raises(ValueError, match="colour mode"):
+        views.point_colors("rainbow", **kw)
+
+
+def test_export_html_is_standalone() -> None:
+    pts = np.random.default_rng(0).uniform(size=(1000, 3))
+    page = views.export_html(pts, np.zeros((1000, 3), np.uint8), title="m <1>", budget=100)
+    assert '"n": 100' in page and "m &lt;1&gt;" in page
+    assert "<script src" not in page and "http" not in page.split("<script id")[1]
+
+
+def test_legend_counts() -> None:
+    md = views.legend_markdown(np.array([1, 1, 2]), np.array([0, 3, 0]), "predicted", n_points=10, n_patches=3)
+    assert "| plausible | 2 | 0 |" in md and "| loop closure | 0 | 1 |" in md and "| unlabelled | – | 2 |" in md
+
+
+@pytest.mark.slow
+def test_server_start_label_restart_stop(tmp_path: Path) -> None:
+    pytest.importorskip("mapquality.pipeline", reason="needs the library pipeline (mapquality.pipeline)")
+    from app.server import run_server
+
+    path = tiny_map(tmp_path / "tiny.ply")
+    srv = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work")
+    try:
+        assert srv.wait_ready(120), srv.status_text
+        s = srv.session
+        assert s is not None and s.n_patches >= 3
+        dt = srv.relabel([0, 1], 2, client="test")
+        assert dt > 0
+        labels = s.store.labels
+        assert set(np.unique(labels[s.prepared.patches.assignment == 0])) == {2}
+        assert (tmp_path / "tiny.ply.labels.npz").exists()
+        data = srv.labelled_map_bytes()
+        assert data.startswith(b"ply") and b"property uchar label" in data and b"property int patch" in data
+    finally:
+        srv.stop()
+    srv2 = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work")
+    try:
+        assert srv2.wait_ready(120)
+        np.testing.assert_array_equal(srv2.session.store.labels, labels)
+    finally:
+        srv2.stop()
+
+
+def test_bad_model_path_raises(tmp_path: Path) -> None:
+    pytest.importorskip("mapquality.pipeline", reason="needs the library pipeline (mapquality.pipeline)")
+    from app.server import run_server
+    from mapquality.errors import ModelFormatError
+
+    with pytest.raises(ModelFormatError, match="not found"):
+        run_server(tiny_map(tmp_path / "t.ply"), tmp_path / "nope.json", port=free_port(), block=False)
