@@ -1,0 +1,476 @@
+"""The patch neighbourhood graph (paper, section 4): each patch's ``k`` closest patches.
+
+"Closest" is the paper's closest point-to-point distance ``rho_ij`` between two patches (the
+shortest distance between a point of one and a point of the other). Patch ``i`` is joined to its
+``k`` closest patches with ``rho_ij <= radius_m`` and the result is symmetrised (an edge exists
+when either end chose the other), so a node can have more than ``k`` edges.
+
+The search is vectorised throughout:
+
+1. *Prune by bounding boxes*: only pairs whose axis-aligned boxes lie within ``radius_m`` of each
+   other can be neighbours (a sweep along x, then the 3D box gap).
+2. *Voxel subsamples*: every patch is thinned to one real point per voxel of side
+   ``subsample_m`` (the first point of the voxel); every point lies in its representative's
+   voxel, within ``sqrt(3) * subsample_m`` of it.
+3. *Shortlist*: distances between twice-coarser subsamples (representatives of the
+   representatives) for all candidate pairs; each patch keeps its ``k + 2`` closest.
+4. *Distances*: for the shortlisted pairs, the closest distance between the two subsamples,
+   searched only within the coarse distance of the other patch's box (which bounds it); then
+   each patch's ``k`` closest within ``radius_m``, and the union.
+
+Steps 3 and 4 evaluate all pairs at once with one KD-tree: the pairs' target points are moved
+apart along x so that pairs never see each other, and each side's points are first cut to a slab
+near the other patch's box by a binary search in points sorted by (patch, x) or (patch, y).
+
+``rho`` is the closest distance between the two subsamples; it over-estimates the full-resolution
+distance by at most ``2 * sqrt(3) * subsample_m`` (in practice about one voxel for touching
+patches, less for overlapping ones). ``subsample_m = 0`` gives exact full-resolution distances
+and an exact k-closest selection (slower).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from mapquality.errors import FeatureInputError
+from mapquality.patches import PatchSet
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """Settings of the patch neighbourhood.
+
+    Attributes:
+        k: neighbours chosen by each patch (the paper uses four).
+        radius_m: the paper's ``s``, metres: patches further apart than this (closest
+            point-to-point distance) are never neighbours. 1.0 m reaches across doubled surfaces
+            and misaligned corners (errors of a few decimetres) without joining separate
+            structures of a street scene.
+        subsample_m: voxel side (metres) of the per-patch subsample on which ``rho`` is measured;
+            small relative to ``radius_m`` (0.15 m: about 1.5 s of CPU for the 1.1 M patch points
+            of a synthetic ``paper`` map; rho within a few decimetres). 0 = exact distances on
+            all points.
+    """
+
+    k: int = 4
+    radius_m: float = 1.0
+    subsample_m: float = 0.15
+
+    def __post_init__(self) -> None:
+        if isinstance(self.k, bool) or not isinstance(self.k, (int, np.integer)) or self.k < 1:
+            raise ValueError(f"GraphConfig.k must be an integer >= 1, got {self.k!r}")
+        if not (math.isfinite(self.radius_m) and self.radius_m > 0):
+            raise ValueError(
+                f"GraphConfig.radius_m must be finite and > 0 metres, got {self.radius_m}"
+            )
+        if not (math.isfinite(self.subsample_m) and self.subsample_m >= 0):
+            raise ValueError(
+                f"GraphConfig.subsample_m must be finite and >= 0 metres, got {self.subsample_m}"
+            )
+
+
+@dataclass(frozen=True)
+class PatchGraph:
+    """An undirected graph over (a subset of) the patches.
+
+    Edges refer to *positions* in ``nodes``: for the full graph ``nodes = arange(P)`` so positions
+    are patch ids; for a subset graph (stage 2) ``edges`` index the node features of that subset
+    and ``nodes[edges]`` gives the patch ids (:attr:`patch_edges`).
+
+    Attributes:
+        nodes: (n,) int64 patch ids of the nodes.
+        edges: (E, 2) int64 node positions, ``edges[:, 0] < edges[:, 1]``, unique, sorted
+            lexicographically.
+        rho: (E,) float64 closest point-to-point distance between the two patches' subsamples,
+            metres (see the module docstring for its accuracy).
+        closest_points: (E, 2, 3) float64, a pair of points realising ``rho``: row 0 on node
+            ``edges[:, 0]``, row 1 on node ``edges[:, 1]`` (metres, local map frame).
+    """
+
+    nodes: np.ndarray
+    edges: np.ndarray
+    rho: np.ndarray
+    closest_points: np.ndarray
+
+    @property
+    def n_nodes(self) -> int:
+        return int(self.nodes.shape[0])
+
+    @property
+    def n_edges(self) -> int:
+        return int(self.edges.shape[0])
+
+    @property
+    def patch_edges(self) -> np.ndarray:
+        """(E, 2) int64 edges as patch ids."""
+        return self.nodes[self.edges]
+
+    def degree(self) -> np.ndarray:
+        """(n,) int64 number of edges at each node."""
+        return np.bincount(self.edges.reshape(-1), minlength=self.n_nodes).astype(np.int64)
+
+    def neighbours(self, i: int) -> np.ndarray:
+        """Sorted (d,) int64 node positions adjacent to node position ``i``."""
+        e = self.edges
+        return np.sort(np.concatenate([e[e[:, 0] == i, 1], e[e[:, 1] == i, 0]]))
+
+
+def _empty_graph(nodes: np.ndarray) -> PatchGraph:
+    return PatchGraph(
+        nodes=nodes,
+        edges=np.zeros((0, 2), dtype=np.int64),
+        rho=np.zeros(0),
+        closest_points=np.zeros((0, 2, 3)),
+    )
+
+
+def _ranges(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Concatenation of ``arange(s, s + c)`` for each (s, c), vectorised."""
+    counts = counts.astype(np.int64)
+    total = int(counts.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.int64)
+    ends = np.cumsum(counts)
+    shift = np.repeat(starts.astype(np.int64) - (ends - counts), counts)
+    return np.arange(total, dtype=np.int64) + shift
+
+
+def _candidate_pairs(lo: np.ndarray, hi: np.ndarray, radius: float) -> np.ndarray:
+    """(C, 2) int64 pairs a < b whose boxes are within ``radius`` (Euclidean box gap).
+
+    Sweep along x: boxes sorted by their lower x; each box is paired with the boxes whose lower x
+    falls within its x-range + radius, then the full 3D box gap is tested on those candidates.
+    """
+    valid = np.flatnonzero(np.all(np.isfinite(lo), axis=1))
+    if valid.size < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    o = valid[np.argsort(lo[valid, 0], kind="stable")]
+    lox = lo[o, 0]
+    stop = np.searchsorted(lox, hi[o, 0] + radius, side="right")
+    start = np.arange(1, o.size + 1)
+    cnt = np.maximum(stop - start, 0)
+    sec = _ranges(start, cnt)
+    fst = np.repeat(np.arange(o.size), cnt)
+    a, b = o[fst], o[sec]
+    gap = np.maximum(np.maximum(lo[b] - hi[a], lo[a] - hi[b]), 0.0)
+    near = np.einsum("ck,ck->c", gap, gap) <= radius * radius
+    a, b = a[near], b[near]
+    pairs = np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1).astype(np.int64)
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+
+
+@dataclass
+class _Subsample:
+    """Voxel subsample of the node points (internal)."""
+
+    rep_pts: np.ndarray  # (V, 3) representative (a real point) of each voxel
+    rep_node: np.ndarray  # (V,) node position of each voxel, ascending
+    rep_start: np.ndarray  # (n + 1,) voxels of node a are rep_start[a]:rep_start[a + 1]
+    err: np.ndarray  # (n,) bound on the point-to-representative distance per node, metres
+
+
+def _subsample(
+    pts: np.ndarray, node_of_pt: np.ndarray, lo: np.ndarray, hi: np.ndarray, h: float
+) -> _Subsample:
+    n = lo.shape[0]
+    counts_node = np.bincount(node_of_pt, minlength=n)
+    if h <= 0:
+        rep_start = np.zeros(n + 1, dtype=np.int64)
+        np.cumsum(counts_node, out=rep_start[1:])
+        return _Subsample(pts, node_of_pt, rep_start, np.zeros(n))
+    origin = pts.min(axis=0)
+    g = np.floor((pts - origin) / h).astype(np.int64)
+    ok = counts_node > 0
+    gmin = np.where(ok[:, None], np.floor((np.where(ok[:, None], lo, 0.0) - origin) / h), 0).astype(
+        np.int64
+    )
+    gmax = np.where(ok[:, None], np.floor((np.where(ok[:, None], hi, 0.0) - origin) / h), 0).astype(
+        np.int64
+    )
+    dims = np.where(counts_node[:, None] > 0, gmax - gmin + 1, 1)
+    size = dims[:, 0] * dims[:, 1] * dims[:, 2]
+    if float(size.astype(np.float64).sum()) > 2.0**62:
+        raise FeatureInputError(
+            f"graph subsample of {h} m is too fine for the map extent: expected fewer than 2^62 "
+            "voxels in the patch bounding boxes; raise GraphConfig.subsample_m"
+        )
+    base = np.zeros(n, dtype=np.int64)
+    np.cumsum(size[:-1], out=base[1:])
+    # linear voxel key: base + (g - gmin) . (d1 d2, d2, 1) per node, g - gmin in 0..dims-1 (the
+    # boxes come from the same points); folded into per-node constants to gather 1D arrays only
+    m0 = dims[:, 1] * dims[:, 2]
+    m1 = dims[:, 2]
+    off = base - (gmin[:, 0] * m0 + gmin[:, 1] * m1 + gmin[:, 2])
+    key = off[node_of_pt] + g[:, 0] * m0[node_of_pt] + g[:, 1] * m1[node_of_pt] + g[:, 2]
+    order = np.argsort(key)
+    ks = key[order]
+    first = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+    rep_idx = order[first]
+    rep_pts = pts[rep_idx]
+    rep_node = node_of_pt[rep_idx]
+    rep_start = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(rep_node, minlength=n), out=rep_start[1:])
+    # every point lies in its representative's voxel: within the voxel diagonal of it
+    err = np.where(ok, h * math.sqrt(3.0), 0.0)
+    return _Subsample(rep_pts, rep_node, rep_start, err)
+
+
+def _shifted(pts: np.ndarray, group: np.ndarray, spacing: float) -> np.ndarray:
+    """Points moved apart by group along x so that one KD-tree serves many independent pairs."""
+    out = pts.copy()
+    out[:, 0] += group.astype(np.float64) * spacing
+    return out
+
+
+@dataclass
+class _AxisIndex:
+    """Representatives sorted by (node, coordinate) along x and along y (internal)."""
+
+    order: list[np.ndarray]  # per axis: rep indices sorted by key
+    keys: list[np.ndarray]  # per axis: sorted keys node * span + (coord - lo)
+    lo: list[float]
+    span: list[float]
+    both: np.ndarray | None = None  # order[0] and order[1] concatenated
+
+
+def _axis_index(rep_pts: np.ndarray, rep_node: np.ndarray) -> _AxisIndex:
+    order, keys, los, spans = [], [], [], []
+    for ax in (0, 1):
+        c = rep_pts[:, ax]
+        lo = float(c.min()) if c.size else 0.0
+        span = float(c.max() - lo) + 1.0 if c.size else 1.0
+        key = rep_node.astype(np.float64) * span + (c - lo)
+        o = np.argsort(key, kind="stable")
+        order.append(o)
+        keys.append(key[o])
+        los.append(lo)
+        spans.append(span)
+    return _AxisIndex(order, keys, los, spans, np.concatenate(order))
+
+
+def _gather(
+    pair_ids: np.ndarray,
+    node: np.ndarray,
+    index: _AxisIndex,
+    lo_other: np.ndarray,
+    hi_other: np.ndarray,
+    reach: np.ndarray,
+    coords: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Representatives of ``node`` (per pair) inside the other patch's box grown by ``reach``.
+
+    Per pair, the slab of the node's representatives within the box's x-range (or y-range,
+    whichever holds fewer) comes from a binary search in the sorted keys; only that slab is
+    gathered and tested against the full box.
+
+    Returns (idx, pair): indices into ``coords`` and the pair each belongs to.
+    """
+    starts, counts = [], []
+    for ax in (0, 1):
+        lo, span = index.lo[ax], index.span[ax]
+        base = node.astype(np.float64) * span
+        k0 = base + np.clip(lo_other[:, ax] - reach - lo, 0.0, span - 1.0)
+        k1 = base + np.clip(hi_other[:, ax] + reach - lo, 0.0, span - 1.0)
+        s0 = np.searchsorted(index.keys[ax], k0, side="left")
+        s1 = np.searchsorted(index.keys[ax], k1, side="right")
+        starts.append(s0)
+        counts.append(np.maximum(s1 - s0, 0))
+    use_y = counts[1] < counts[0]
+    best_s = np.where(use_y, starts[1], starts[0])
+    best_c = np.where(use_y, counts[1], counts[0])
+    best_ax = use_y.astype(np.int64)
+    V = index.order[0].size
+    both = index.both if index.both is not None else np.r_[index.order[0], index.order[1]]
+    idx = both[_ranges(best_s + best_ax * V, best_c)]
+    pr = np.repeat(pair_ids, best_c)
+    q = coords[idx]
+    r = reach[pr][:, None]
+    m = np.all((q >= lo_other[pr] - r) & (q <= hi_other[pr] + r), axis=1)
+    return idx[m], pr[m]
+
+
+def _nearest_within_pairs(
+    q: np.ndarray, q_pair: np.ndarray, t: np.ndarray, t_pair: np.ndarray, spacing: float, ub: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """For each query point, distance to (and index of) the nearest target point of the same pair."""
+    if q.shape[0] == 0 or t.shape[0] == 0:
+        return np.full(q.shape[0], np.inf), np.full(q.shape[0], -1, dtype=np.int64)
+    tree = cKDTree(_shifted(t, t_pair, spacing), balanced_tree=False, compact_nodes=False)
+    d, j = tree.query(_shifted(q, q_pair, spacing), k=1, distance_upper_bound=ub)
+    j = np.where(np.isfinite(d), j, -1).astype(np.int64)
+    return d, j
+
+
+def _argmin_per_group(
+    group: np.ndarray, value: np.ndarray, n: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(n,) minimum of ``value`` per group (inf if none) and the first entry achieving it (-1)."""
+    best = np.full(n, np.inf)
+    arg = np.full(n, -1, dtype=np.int64)
+    if group.size == 0:
+        return best, arg
+    np.minimum.at(best, group, value)
+    hit = np.flatnonzero((value == best[group]) & np.isfinite(value))
+    big = np.iinfo(np.int64).max
+    arg[:] = big
+    np.minimum.at(arg, group[hit], hit)
+    arg[arg == big] = -1
+    return best, arg
+
+
+def build_graph(
+    patches: PatchSet,
+    points_xyz: np.ndarray,
+    config: GraphConfig | None = None,
+    *,
+    subset: np.ndarray | None = None,
+) -> PatchGraph:
+    """The k-closest-patches graph of the paper (section 4, steps 2 and 6).
+
+    Args:
+        patches: the plane patches.
+        points_xyz: (N, 3) float64 metres, the map points ``patches`` was built from.
+        config: neighbourhood settings (defaults: :class:`GraphConfig`).
+        subset: optional (n,) integer patch ids, distinct, in any order: the graph is built over
+            these patches only (stage 2 runs over the suspicious patches) and its edges are
+            positions into ``subset`` (see :class:`PatchGraph`).
+
+    Returns:
+        The symmetrised graph.
+
+    Raises:
+        FeatureInputError: ``points_xyz`` is not (N, 3) for the N points of ``patches``, or
+            ``subset`` holds duplicates or ids outside 0..P-1.
+    """
+    cfg = config or GraphConfig()
+    pts_all = np.asarray(points_xyz, dtype=np.float64)
+    if (
+        pts_all.ndim != 2
+        or pts_all.shape[1] != 3
+        or pts_all.shape[0] != patches.assignment.shape[0]
+    ):
+        raise FeatureInputError(
+            f"points must be ({patches.assignment.shape[0]}, 3) for this patch set, found shape "
+            f"{pts_all.shape}"
+        )
+    P = patches.n_patches
+    if subset is None:
+        nodes = np.arange(P, dtype=np.int64)
+    else:
+        nodes = np.asarray(subset).astype(np.int64, copy=False).reshape(-1)
+        if nodes.size and (nodes.min() < 0 or nodes.max() >= P):
+            raise FeatureInputError(
+                f"subset ids must lie in 0..{P - 1}, found range {nodes.min()}..{nodes.max()}"
+            )
+        n_dup = nodes.size - np.unique(nodes).size
+        if n_dup:
+            raise FeatureInputError(
+                f"subset must hold distinct patch ids, found {n_dup} duplicates"
+            )
+    n = int(nodes.shape[0])
+    nonempty = patches.n_points[nodes] > 0 if n else np.zeros(0, dtype=bool)
+    if n < 2 or int(nonempty.sum()) < 2:
+        return _empty_graph(nodes)
+
+    # Points of the nodes, grouped by node position.
+    counts = patches.n_points[nodes]
+    idx = patches.order[_ranges(patches.starts[nodes], counts)]
+    node_of_pt = np.repeat(np.arange(n, dtype=np.int64), counts)
+    pts = pts_all[idx]
+    lo = np.where(nonempty[:, None], patches.bbox_min[nodes], np.inf)
+    hi = np.where(nonempty[:, None], patches.bbox_max[nodes], -np.inf)
+    sub = _subsample(pts, node_of_pt, lo, hi, float(cfg.subsample_m))
+
+    # Step 1: candidate pairs by bounding boxes.
+    pairs = _candidate_pairs(lo, hi, cfg.radius_m)
+    if pairs.shape[0] == 0:
+        return _empty_graph(nodes)
+    pa, pb = pairs[:, 0], pairs[:, 1]
+    extent = float(np.max(pts.max(axis=0) - pts.min(axis=0)))
+    spacing = extent + 2.0 * cfg.radius_m + 1.0
+
+    # Step 2: coarse distances for all candidates on a twice coarser subsample (representatives
+    # of the representatives), to shortlist each patch's k + 2 closest.
+    h = float(cfg.subsample_m)
+    if h > 0:
+        coarse = _subsample(sub.rep_pts, sub.rep_node, lo, hi, 2.0 * h)
+        slack = sub.err + coarse.err  # a point lies within this of its coarse representative
+        rho1, _ = _pair_rho(pa, pb, coarse, lo, hi, np.full(pa.shape[0], cfg.radius_m), spacing)
+        keep = np.isfinite(rho1) & (rho1 - slack[pa] - slack[pb] <= cfg.radius_m)
+        pa, pb, rho1 = pa[keep], pb[keep], rho1[keep]
+        short = _k_closest(pa, pb, rho1, cfg.k + 2)
+        pa, pb, rho1 = pa[short], pb[short], rho1[short]
+        reach = np.minimum(rho1, cfg.radius_m)
+    else:
+        reach = np.full(pa.shape[0], cfg.radius_m)
+
+    # Step 3: distances on the subsample for the shortlisted pairs.
+    rho, cp = _pair_rho(pa, pb, sub, lo, hi, reach, spacing)
+    within = rho <= cfg.radius_m
+    pa, pb, rho, cp = pa[within], pb[within], rho[within], cp[within]
+    if pa.shape[0] == 0:
+        return _empty_graph(nodes)
+    chosen = _k_closest(pa, pb, rho, cfg.k)
+    logger.debug(
+        "patch graph: %d nodes, %d candidate pairs, %d edges", n, pairs.shape[0], chosen.size
+    )
+    return PatchGraph(
+        nodes=nodes,
+        edges=np.stack([pa[chosen], pb[chosen]], axis=1).astype(np.int64),
+        rho=rho[chosen].astype(np.float64),
+        closest_points=cp[chosen],
+    )
+
+
+def _pair_rho(
+    pa: np.ndarray,
+    pb: np.ndarray,
+    sub: _Subsample,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    reach: np.ndarray,
+    spacing: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Closest distance between the subsamples of each pair (inf beyond ``reach``) and its points.
+
+    Every pair at once: one KD-tree over the b-side representatives of all pairs, each pair moved
+    apart along x by ``spacing`` so that pairs never see each other, queried with the a side.
+    Only representatives within ``reach`` of the other patch's box take part.
+    """
+    C = pa.shape[0]
+    pid = np.arange(C, dtype=np.int64)
+    index = _axis_index(sub.rep_pts, sub.rep_node)
+    ia, qa = _gather(pid, pa, index, lo[pb], hi[pb], reach, sub.rep_pts)
+    ib, qb = _gather(pid, pb, index, lo[pa], hi[pa], reach, sub.rep_pts)
+    ub = float(reach.max(initial=0.0)) + 1e-9
+    da, ja = _nearest_within_pairs(sub.rep_pts[ia], qa, sub.rep_pts[ib], qb, spacing, ub)
+    rho, arg = _argmin_per_group(qa, da, C)
+    rho = np.where(rho <= reach + 1e-9, rho, np.inf)
+    cp = np.zeros((C, 2, 3))
+    ok = (arg >= 0) & np.isfinite(rho)
+    cp[ok, 0] = sub.rep_pts[ia[arg[ok]]]
+    cp[ok, 1] = sub.rep_pts[ib[ja[arg[ok]]]]
+    return rho, cp
+
+
+def _k_closest(pa: np.ndarray, pb: np.ndarray, rho: np.ndarray, k: int) -> np.ndarray:
+    """Sorted indices of the pairs that are among the k closest of either end (ties: lower id)."""
+    E1 = pa.shape[0]
+    if E1 == 0:
+        return np.zeros(0, dtype=np.int64)
+    src = np.r_[pa, pb]
+    dst = np.r_[pb, pa]
+    dd = np.r_[rho, rho]
+    eid = np.r_[np.arange(E1), np.arange(E1)]
+    o = np.lexsort((dst, dd, src))
+    s_sorted = src[o]
+    first = np.r_[0, np.flatnonzero(s_sorted[1:] != s_sorted[:-1]) + 1]
+    rank = np.arange(o.shape[0]) - np.repeat(first, np.diff(np.r_[first, o.shape[0]]))
+    return np.unique(eid[o[rank < k]])
