@@ -93,12 +93,11 @@ def cmd_segment(args: argparse.Namespace) -> int:
     from mapquality.pipeline import segment_map
 
     pmap = _read(args.map, args)
-    out, patches = segment_map(pmap, _config(args))
+    out, res = segment_map(pmap, _config(args))
     write_map(args.out, out)
-    in_patch = int((patches.assignment >= 0).sum())
     print(
-        f"wrote {args.out}: {patches.n_patches} patches covering {in_patch} of {pmap.n_points} points "
-        f"(noise sigma {patches.sigma_m:.4f} m, {patches.sigma_source})"
+        f"wrote {args.out}: {res.n_patches} patches covering {res.points_in_patches} of {pmap.n_points} "
+        f"points (noise sigma {res.sigma_m:.4f} m, {res.sigma_source})"
     )
     return 0
 

@@ -154,18 +154,22 @@ def build_patches(
     pid = np.repeat(np.arange(P), counts)
     q = pts[order]
 
-    # Centroids and covariances, vectorised over patches (centred per patch for accuracy).
+    # Centroids and covariances, vectorised over patches (centred per patch for accuracy); the
+    # points are grouped contiguously by patch, so segment reductions (reduceat) apply.
     cnt = np.maximum(counts, 1).astype(np.float64)
+    seg = starts[:-1]
     centroids = np.zeros((P, 3))
-    for d in range(3):
-        centroids[:, d] = np.bincount(pid, weights=q[:, d], minlength=P) / cnt
-    c = q - centroids[pid]
+    if P:
+        centroids = np.add.reduceat(q, seg, axis=0) / cnt[:, None]
+    c = q - np.repeat(centroids, counts, axis=0)
     cov = np.zeros((P, 3, 3))
-    for i in range(3):
-        for j in range(i, 3):
-            v = np.bincount(pid, weights=c[:, i] * c[:, j], minlength=P) / cnt
-            cov[:, i, j] = v
-            cov[:, j, i] = v
+    if P:
+        iu = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+        prod = np.column_stack([c[:, i] * c[:, j] for i, j in iu])
+        m = np.add.reduceat(prod, seg, axis=0) / cnt[:, None]
+        for col, (i, j) in enumerate(iu):
+            cov[:, i, j] = m[:, col]
+            cov[:, j, i] = m[:, col]
     evals, evecs = np.linalg.eigh(cov) if P else (np.zeros((0, 3)), np.zeros((0, 3, 3)))
     evals = np.maximum(evals, 0.0)
     normals = _orient(evecs[:, :, 0]) if P else np.zeros((0, 3))
@@ -181,9 +185,13 @@ def build_patches(
 
     bbox_min = np.full((P, 3), np.inf)
     bbox_max = np.full((P, 3), -np.inf)
-    np.minimum.at(bbox_min, pid, q)
-    np.maximum.at(bbox_max, pid, q)
+    if P:
+        bbox_min = np.minimum.reduceat(q, seg, axis=0)
+        bbox_max = np.maximum.reduceat(q, seg, axis=0)
 
+    # Hulls, per patch (Qhull). Pre-filtering to extreme candidates (Akl-Toussaint, exact) was
+    # measured on 1.3M points / 1,333 patches and did not pay: 3D slabs keep ~15-30% of their
+    # points and the per-patch overhead of the filter exceeds Qhull's own time.
     hull_volume = np.zeros(P)
     xy_area = np.zeros(P)
     plane_area = np.zeros(P)
@@ -202,10 +210,8 @@ def build_patches(
         tm = np.bincount(pid, weights=t, minlength=P) / cnt
         dt = t - tm[pid]
         tv = np.bincount(pid, weights=dt * dt, minlength=P) / cnt
-        tmin = np.full(P, np.inf)
-        tmax = np.full(P, -np.inf)
-        np.minimum.at(tmin, pid, t)
-        np.maximum.at(tmax, pid, t)
+        tmin = np.minimum.reduceat(t, starts[:-1]) if P else np.zeros(0)
+        tmax = np.maximum.reduceat(t, starts[:-1]) if P else np.zeros(0)
 
     return PatchSet(
         assignment=new_assign,

@@ -49,7 +49,7 @@ from mapquality.features import (
 from mapquality.graph import PatchGraph, build_graph
 from mapquality.patches import PatchSet
 from mapquality.pointmap import PointMap
-from mapquality.segmentation import segment
+from mapquality.segmentation import segment, segment_assignment
 
 logger = logging.getLogger(__name__)
 
@@ -547,11 +547,30 @@ def _atomic_write_text(path: Path, text: str) -> None:
 
 
 # ----------------------------------------------------------------------------- whole-map helpers
-def segment_map(pmap: PointMap, config: PipelineConfig | None = None) -> tuple[PointMap, PatchSet]:
-    """The map with a ``patch`` field (int32, -1 = in no patch), same point order, and its patches."""
+@dataclass(frozen=True)
+class SegmentResult:
+    """What ``mapquality segment`` reports: patch count, coverage and the noise sigma used."""
+
+    n_patches: int
+    points_in_patches: int
+    sigma_m: float
+    sigma_source: str
+
+
+def segment_map(pmap: PointMap, config: PipelineConfig | None = None) -> tuple[PointMap, SegmentResult]:
+    """The map with a ``patch`` field (int32, -1 = in no patch), same point order.
+
+    Only the assignment is computed (no per-patch hulls), with the same patch ids that
+    :func:`prepare` gets: ids are made contiguous in ascending order, as ``build_patches`` does.
+    """
     cfg = config or PipelineConfig()
-    patches = segment(pmap.points_xyz, pmap.times_s, cfg.segmentation)
-    return pmap.with_fields(patch=patches.assignment), patches
+    assign, sigma, source, _ = segment_assignment(pmap.points_xyz, cfg.segmentation)
+    inside = assign >= 0
+    uniq, dense = np.unique(assign[inside], return_inverse=True)
+    patch = np.full(pmap.n_points, -1, dtype=np.int32)
+    patch[inside] = dense
+    res = SegmentResult(int(uniq.shape[0]), int(inside.sum()), float(sigma), source)
+    return pmap.with_fields(patch=patch), res
 
 
 def classify_map(

@@ -1,0 +1,883 @@
+"""Plane-patch segmentation by grid-based region growing (Weingarten et al. 2003).
+
+Steps, all vectorised over cells or points (the only Python loops run over the 27 neighbour offsets
+of a voxel, the PCA axes, two-means iterations, refit passes and coarse levels):
+
+1. **Voxelise** the map into cubic cells of ``voxel_size_m`` (grown automatically for sparse maps,
+   see :class:`SegmentationConfig`).
+2. **Fit a plane per cell** by PCA. A cell is *planar* when its noise-corrected thickness
+   ``sqrt(lambda_0 * n / (n - 3))`` is at most ``planar_sigmas * sigma`` and it is not a line.
+3. **Split doubled cells.** A non-planar cell, or one thicker than ``split_sigmas * sigma``, may
+   hold two parallel layers (a wall mapped twice by a SLAM error, 0.2 m apart, inside one voxel).
+   Along each of the cell's PCA axes (smallest first) its points are split by a 1D two-means; the
+   split is accepted when both halves are planar, parallel and farther apart than
+   ``offset_sigmas * sigma``. Each half becomes its own *plane cell*: two layers stay two plane
+   cells and, after merging, two patches.
+4. **Merge** face/edge/vertex-neighbouring plane cells whose planes agree (normal angle at most
+   ``normal_angle_deg`` and each centroid within ``offset_sigmas * sigma`` of the other's plane)
+   by connected components (:mod:`scipy.sparse.csgraph`).
+5. **Tile and refit (against chaining drift).** Each component is cut into tiles of bounded
+   in-plane extent (below), each tile's plane is refitted from its cells' moments, and cells whose
+   own plane disagrees with their tile's plane (angle, or centroid farther than
+   ``region_offset_sigmas * sigma``) are taken out and regrouped among themselves; repeated
+   ``refit_passes`` times. A slowly curving surface therefore cannot chain into one "plane".
+6. **Attach points.** Every point (of planar cells, split cells, non-planar cells and cell borders
+   alike) is re-assigned: to the nearest plane among the regions of its own cell's plane cells if
+   one is within ``attach_sigmas * sigma`` (at least ``attach_min_m``); otherwise to the nearest
+   such plane among the regions of its 26 neighbour cells; otherwise it stays unassigned (``-1``).
+   Own-cell first keeps tile borders on cell borders (instead of dithering between coplanar
+   tiles); nearest-plane resolves the two layers of a split cell point by point. Regions with
+   fewer than ``min_patch_points`` points are dropped (``-1``).
+7. **Coarse level.** The points still in no patch are segmented again (steps 2-6, same sigma) on a
+   grid of twice the voxel (``coarse_levels`` times), so that sparse stretches of a map (far
+   ground, high facades) still form patches; these become additional patches.
+
+**Tiles: yes, large planes are split** into tiles of at most ``tile_size_m`` (default 6 m) along
+each in-plane axis (balanced: a 13 m facade becomes three 4.3 m tiles). Reason: the patches are the
+CRF's nodes, and a defect is local — a 0.2 m doubling over 3 m of a 60 m facade must change the
+features of a few nodes, not be averaged away in one giant node whose mse, hull volume and time
+variance then describe the whole street. Tiles also give the graph a sensible density (the paper
+has ~1,400 patches on a 1.3M-point urban map) and keep per-patch work bounded. The cost is that a
+large true surface is covered by several patches (it lowers the best-patch IoU of that surface);
+``tile_size_m=None`` disables tiling.
+
+**Noise scale.** Every distance threshold is a multiple of the range-noise ``sigma`` (a fixed 5 cm
+fails at sigma = 3 cm). ``sigma`` comes from the config, or is estimated from the data by
+:func:`estimate_sigma`; the result records which (``PatchSet.sigma_source``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from mapquality.errors import EmptyMapError, MapFormatError, SegmentationError
+from mapquality.patches import PatchSet, build_patches
+from mapquality.voxels import (
+    OFFSETS_13,
+    OFFSETS_27,
+    VoxelGrid,
+    coarsen,
+    group_moments,
+    lookup,
+    sorted_group_moments,
+    voxelize,
+)
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "SegmentationConfig",
+    "estimate_sigma",
+    "segment",
+    "segment_assignment",
+    "segmentation_scores",
+]
+
+
+@dataclass(frozen=True)
+class SegmentationConfig:
+    """Settings of :func:`segment`. Distances in metres (map units), angles in degrees.
+
+    Attributes:
+        voxel_size_m: cell side of the plane-fitting grid (m). Default 0.5: a cell of a wall then
+            holds ~30-300 points of a mobile-mapping map, enough for a stable PCA plane.
+        adapt_voxel: if True (default), a map too sparse for ``voxel_size_m`` (the median point's
+            cell holds fewer than ``target_cell_points`` points) gets the voxel doubled until it
+            does (at most 10 doublings); airborne maps need this.
+        target_cell_points: see ``adapt_voxel``. Default 8 (sparser stretches are left to the
+            coarse level, see ``coarse_levels``).
+        min_cell_points: fewest points for a cell (or a split half) to get a plane. Default 5:
+            on the synthetic ``paper`` map a quarter of the points sit in 0.5 m cells of at most 8.
+        planar_sigmas: a cell is planar when its corrected thickness is at most this many sigma.
+            Default 4.0: real maps are thicker than the sensor noise alone (pose jitter, small
+            misalignments); slightly doubled surfaces (under ``offset_sigmas`` apart) then stay
+            one thick patch, which its mse feature flags (eq. 5's x1).
+        split_sigmas: cells thicker than this many sigma (planar or not) are tested for two
+            parallel layers (step 3). Default 2.0.
+        line_ratio: a planar cell must also have ``sqrt(lambda_1) >= line_ratio * max(thickness,
+            sigma / 4)``, so a line of points (a pole, a cell grazed by a wall) does not fix a
+            normal. Default 3.0.
+        normal_angle_deg: largest angle between the normals of two plane cells that merge, and
+            between the two halves of a split cell. Default 10. (A cell may differ from its
+            refitted region by up to twice this.)
+        offset_sigmas: largest distance of a cell's centroid from a neighbour cell's plane for the
+            two to merge, in sigma. Default 3.0.
+        region_offset_sigmas: largest distance of a cell's centroid from its refitted region plane,
+            in sigma (drift check). Default 3.0.
+        refit_passes: refit-and-split passes against chaining drift. Default 1 (a second pass
+            changed 0.1% of spc on the synthetic paper map and cost ~15% of the time).
+        min_region_cells: fewest plane cells of a region that may attract points. Default 2: a
+            lone tilted cell (a corner cell whose short second arm still passes the thickness
+            test) would otherwise become a spurious diagonal patch.
+        sigma_m: range-noise standard deviation (m); None (default) = estimate from the data.
+        sigma_floor_m: lower bound on the sigma used (m), so a noise-free map still has usable
+            thresholds. Default 0.002.
+        attach_sigmas: a point joins a region whose plane is within this many sigma. Default 4.0.
+        attach_min_m: ... but never less than this distance (m). Default 0.0.
+        min_patch_points: regions with fewer points become -1. Default 50.
+        tile_size_m: largest in-plane extent of a patch along each of its axes (m), or None for no
+            tiling. Default 6.0 (see the module docstring for the reason). Never below four voxels.
+        coarse_levels: after the pass at the chosen voxel, the points still in no patch are
+            segmented again on a grid of twice the voxel, this many times. Default 1: sparse
+            stretches of a mobile-mapping map (far ground, high facades) hold too few points per
+            cell at the fine voxel but form planes at the coarse one.
+    """
+
+    voxel_size_m: float = 0.5
+    adapt_voxel: bool = True
+    target_cell_points: int = 8
+    min_cell_points: int = 5
+    planar_sigmas: float = 4.0
+    split_sigmas: float = 2.0
+    line_ratio: float = 3.0
+    normal_angle_deg: float = 10.0
+    offset_sigmas: float = 3.0
+    region_offset_sigmas: float = 3.0
+    refit_passes: int = 1
+    min_region_cells: int = 2
+    sigma_m: float | None = None
+    sigma_floor_m: float = 0.002
+    attach_sigmas: float = 4.0
+    attach_min_m: float = 0.0
+    min_patch_points: int = 50
+    tile_size_m: float | None = 6.0
+    coarse_levels: int = 1
+
+    def __post_init__(self) -> None:
+        def positive(name: str, value: float) -> None:
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, found {value!r}")
+
+        positive("voxel_size_m", self.voxel_size_m)
+        positive("planar_sigmas", self.planar_sigmas)
+        positive("line_ratio", self.line_ratio)
+        positive("offset_sigmas", self.offset_sigmas)
+        positive("region_offset_sigmas", self.region_offset_sigmas)
+        positive("attach_sigmas", self.attach_sigmas)
+        positive("split_sigmas", self.split_sigmas)
+        positive("sigma_floor_m", self.sigma_floor_m)
+        if not (0 < self.normal_angle_deg < 90):
+            raise ValueError(
+                f"normal_angle_deg must be in (0, 90), found {self.normal_angle_deg!r}"
+            )
+        if self.sigma_m is not None:
+            positive("sigma_m", self.sigma_m)
+        if self.tile_size_m is not None:
+            positive("tile_size_m", self.tile_size_m)
+        if not (math.isfinite(self.attach_min_m) and self.attach_min_m >= 0):
+            raise ValueError(f"attach_min_m must be >= 0, found {self.attach_min_m!r}")
+        for name in (
+            "target_cell_points",
+            "min_patch_points",
+            "refit_passes",
+            "min_region_cells",
+            "coarse_levels",
+        ):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ValueError(f"{name} must be an integer >= 0, found {v!r}")
+        if not isinstance(self.min_cell_points, int) or self.min_cell_points < 4:
+            raise ValueError(
+                f"min_cell_points must be an integer >= 4, found {self.min_cell_points!r}"
+            )
+
+
+# ----------------------------------------------------------------------------- input checks
+
+
+def _check_points(points_xyz: np.ndarray) -> np.ndarray:
+    pts = np.asarray(points_xyz, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise MapFormatError(f"points must be an (N, 3) array, found shape {pts.shape}")
+    if pts.shape[0] == 0:
+        raise EmptyMapError("map is empty: expected at least one point")
+    if not np.isfinite(pts).all():
+        bad = int((~np.isfinite(pts).all(axis=1)).sum())
+        raise MapFormatError(f"points must be finite, found {bad} points with NaN or inf")
+    return pts
+
+
+# ----------------------------------------------------------------------------- sigma
+
+
+def _sigma_from_grid(
+    pts_sorted: np.ndarray,
+    cell_sorted: np.ndarray,
+    counts: np.ndarray,
+    cen: np.ndarray,
+    evals: np.ndarray,
+    evecs: _Axes,
+    min_points: int,
+    min_cells: int = 3,
+) -> float | None:
+    """Robust range-noise sigma from per-cell PCA (see :func:`estimate_sigma`); None when fewer
+    than ``min_cells`` cells are usable."""
+    min_points = max(min_points, 6)
+    ok = counts >= min_points
+    # flat: thickness at most half the narrower in-plane spread, and not a line (a single scan
+    # line in a cell has a tiny lambda_0 whatever the range noise)
+    flat = ok & (evals[:, 0] <= 0.25 * evals[:, 1]) & (evals[:, 1] >= 0.04 * evals[:, 2])
+    n_l = [counts[flat]]
+    l0_l = [evals[flat, 0]]
+    # cells holding two parallel layers (a doubled wall) are not flat: split them along their
+    # smallest axis and use both halves when both are flat
+    cand = np.flatnonzero(ok & ~flat & (counts >= 2 * min_points))
+    if cand.size:
+        sel, g = _select(cell_sorted, cand, counts.shape[0])
+        cnt, _, _, ev = _two_means_halves(pts_sorted, g, sel, cen[cand], evecs[cand][:, :, 0])
+        hflat = (cnt >= min_points) & (ev[:, 0] <= 0.25 * ev[:, 1]) & (ev[:, 1] >= 0.04 * ev[:, 2])
+        both = np.repeat(hflat[0::2] & hflat[1::2], 2)
+        n_l.append(cnt[both])
+        l0_l.append(ev[both, 0])
+    n = np.concatenate(n_l).astype(np.float64)
+    l0 = np.concatenate(l0_l)
+    if n.size < max(min_cells, 3):
+        return None
+    k = n - 3.0  # residual degrees of freedom of a fitted plane
+    # sqrt(l0 * n / k) estimates sigma. Contamination (edges, corners, small structures, curved or
+    # misaligned cells) only ever inflates it, so the estimate is the lower quartile, with each
+    # cell divided by the lower quartile of sqrt(chi2_k / k) (Wilson-Hilferty, z = -0.6745): pure
+    # noise then gives sigma whatever the mix of k, and up to ~3/4 of the cells may be inflated.
+    a = 2.0 / (9.0 * k)
+    q25 = np.maximum(1.0 - a - 0.6745 * np.sqrt(a), 1e-3) ** 3
+    s = np.sqrt(l0 * n / k / q25)
+    return float(np.percentile(s, 25))
+
+
+class _Axes:
+    """PCA axes of cells, computed on demand for the few cells that need them.
+
+    ``axes[idx]`` is ``(K, 3, 3)``: eigenvectors (columns, ascending eigenvalues) of
+    ``cov[idx]``. Eigenvalues of all cells come from ``eigvalsh``, about twice as fast as ``eigh``.
+    """
+
+    def __init__(self, cov: np.ndarray) -> None:
+        self.cov = cov
+
+    def __getitem__(self, idx: np.ndarray) -> np.ndarray:
+        return np.linalg.eigh(self.cov[idx])[1]
+
+
+def _cell_pca(
+    grid: VoxelGrid, pts: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, _Axes]]:
+    cen, cov = sorted_group_moments(pts[grid.order], grid.starts)
+    evals = np.linalg.eigvalsh(cov)
+    return grid.counts, cen, cov, (np.maximum(evals, 0.0), _Axes(cov))
+
+
+def estimate_sigma(
+    points_xyz: np.ndarray, *, voxel_size_m: float = 0.5, min_cell_points: int = 10
+) -> float:
+    """Estimate the range-noise standard deviation from local plane fits.
+
+    The map is cut into cubic cells; each cell with enough points gets a PCA plane. Over the cells
+    that look flat (smallest eigenvalue at most a quarter of the middle one, and the middle one at
+    least 1/25 of the largest, so single scan lines are left out) -- and the halves of
+    cells that hold two parallel layers (split by a two-means along the smallest axis) -- the per-cell
+    residual sigma ``sqrt(lambda_0 * n / (n - 3))`` (a fitted plane uses 3 degrees of freedom) is
+    divided by the lower quartile of ``sqrt(chi2_k / k)``, ``k = n - 3`` (Wilson-Hilferty), and the
+    lower quartile over cells is returned: unbiased for pure noise, and robust to the many cells
+    that edges, corners, small structures and misalignments inflate (they only ever inflate).
+
+    Args:
+        points_xyz: (N, 3) float64 metres.
+        voxel_size_m: cell side (m).
+        min_cell_points: fewest points of a cell used.
+
+    Returns:
+        sigma in metres.
+
+    Raises:
+        EmptyMapError: no points.
+        MapFormatError: not an (N, 3) array of finite numbers.
+        SegmentationError: fewer than 3 planar cells with enough points to estimate from.
+    """
+    pts = _check_points(points_xyz)
+    if not (math.isfinite(voxel_size_m) and voxel_size_m > 0):
+        raise ValueError(f"voxel_size_m must be > 0, found {voxel_size_m!r}")
+    local = pts - pts.min(axis=0)
+    grid = voxelize(local, voxel_size_m)
+    counts, cen, _, (evals, evecs) = _cell_pca(grid, local)
+    cell_sorted = np.repeat(np.arange(grid.n_cells, dtype=np.int64), grid.counts)
+    s = _sigma_from_grid(local[grid.order], cell_sorted, counts, cen, evals, evecs, min_cell_points)
+    if s is None:
+        raise SegmentationError(
+            f"cannot estimate sigma: expected at least 3 planar cells of {voxel_size_m} m with "
+            f">= {min_cell_points} points, found fewer"
+        )
+    return s
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _thickness(evals: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    n = counts.astype(np.float64)
+    return np.sqrt(evals[:, 0] * n / np.maximum(n - 3.0, 1.0))
+
+
+def _is_planar(
+    evals: np.ndarray, counts: np.ndarray, sigma: float, cfg: SegmentationConfig
+) -> np.ndarray:
+    th = _thickness(evals, counts)
+    return (
+        (counts >= cfg.min_cell_points)
+        & (th <= cfg.planar_sigmas * sigma)
+        & (np.sqrt(evals[:, 1]) >= cfg.line_ratio * np.maximum(th, 0.25 * sigma))
+    )
+
+
+def _choose_grid(pts: np.ndarray, cfg: SegmentationConfig) -> tuple[VoxelGrid, VoxelGrid]:
+    """The grid to segment on and the grid at ``voxel_size_m`` (the same unless adapted)."""
+    grid = voxelize(pts, cfg.voxel_size_m)
+    if not cfg.adapt_voxel:
+        return grid, grid
+    # median over points of their cell's count, for 2^k times the voxel, from the fine cells
+    ijk, w = grid.ijk, grid.counts
+    factor = 1
+    for _ in range(10):
+        if factor == 1:
+            cnt = w
+        else:
+            key = (ijk - 1) // factor  # as coarsen() groups them
+            span = key.max(axis=0) + 1
+            lin = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
+            _, inv = np.unique(lin, return_inverse=True)
+            cnt = np.bincount(inv, weights=w)[inv]
+        o = np.argsort(cnt, kind="stable")
+        cum = np.cumsum(w[o])
+        med = float(cnt[o][np.searchsorted(cum, 0.5 * cum[-1])])
+        if med >= cfg.target_cell_points:
+            break
+        factor *= 2
+    return (grid if factor == 1 else coarsen(grid, factor)), grid
+
+
+def _two_means_halves(
+    pts_sorted: np.ndarray,
+    g: np.ndarray,
+    sel: np.ndarray,
+    cen_k: np.ndarray,
+    axis_k: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Split each of K cells in two by a 1D two-means along one axis per cell.
+
+    Args:
+        pts_sorted: (N, 3) points sorted by cell.
+        g: (S,) candidate index in [0, K) of each selected point.
+        sel: (S,) index into ``pts_sorted`` of the selected points.
+        cen_k: (K, 3) cell centroids.
+        axis_k: (K, 3) unit split axis per cell.
+
+    Returns:
+        Moments of the 2K halves (half ``2k + s``, s = 1 on the positive side): counts (2K,),
+        centroids (2K, 3), covariances (2K, 3, 3), eigenvalues (2K, 3) ascending.
+    """
+    K = cen_k.shape[0]
+    x = pts_sorted[sel]
+    r = np.einsum("si,si->s", x - cen_k[g], axis_k[g])
+    thr = np.zeros(K)
+    for _ in range(3):
+        grp = g * 2 + (r > thr[g])
+        c2 = np.bincount(grp, minlength=2 * K).astype(np.float64)
+        m = np.bincount(grp, weights=r, minlength=2 * K) / np.maximum(c2, 1.0)
+        both = (c2[0::2] > 0) & (c2[1::2] > 0)
+        thr = np.where(both, 0.5 * (m[0::2] + m[1::2]), thr)
+    grp = g * 2 + (r > thr[g])
+    cnt, hc, hcov = group_moments(x, grp, 2 * K)
+    ev = np.maximum(np.linalg.eigvalsh(hcov), 0.0)
+    return cnt, hc, hcov, ev
+
+
+def _select(
+    cell_sorted: np.ndarray, cand: np.ndarray, n_cells: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points (indices into the cell-sorted order) of the candidate cells, and their local index."""
+    local = np.full(n_cells, -1, dtype=np.int64)
+    local[cand] = np.arange(cand.size)
+    lc = local[cell_sorted]
+    sel = np.flatnonzero(lc >= 0)
+    return sel, lc[sel]
+
+
+def _split_layers(
+    pts_sorted: np.ndarray,
+    cell_sorted: np.ndarray,
+    cand: np.ndarray,
+    all_axes: np.ndarray,
+    cen: np.ndarray,
+    evecs: _Axes,
+    sigma: float,
+    cfg: SegmentationConfig,
+    n_cells: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Split candidate cells into two parallel layers where that makes them planar.
+
+    A split is accepted when both halves are planar, parallel (``normal_angle_deg``) and farther
+    apart along the normal than ``offset_sigmas * sigma`` -- a doubled surface, not a corner or
+    clutter (those points are attached later). Axes are tried smallest first and the first
+    accepted one wins; only the candidates with ``all_axes`` (non-planar cells, whose layers may
+    be wider apart than the cell is wide) try the two larger axes -- a planar-but-thick cell's
+    layers can only lie along its smallest axis. Returned for the halves: cell index (H,), counts
+    (H,), centroids (H, 3), covariances (H, 3, 3).
+    """
+    K = cand.size
+    if K == 0:
+        e = np.zeros(0, dtype=np.int64)
+        return e, e, np.zeros((0, 3)), np.zeros((0, 3, 3))
+    cos_t = math.cos(math.radians(cfg.normal_angle_deg))
+    cells, cnts, cens, covs = [], [], [], []
+    todo = cand
+    for axis in range(3):  # smallest axis first; later axes only for cells not yet split
+        if todo.size == 0:
+            break
+        sel, g = _select(cell_sorted, todo, n_cells)
+        cnt, hc, hcov, ev = _two_means_halves(
+            pts_sorted, g, sel, cen[todo], evecs[todo][:, :, axis]
+        )
+        planar = _is_planar(ev, cnt, sigma, cfg)
+        _, vec = np.linalg.eigh(hcov)
+        n0, n1 = vec[0::2, :, 0], vec[1::2, :, 0]
+        parallel = np.abs(np.einsum("ki,ki->k", n0, n1)) >= cos_t
+        gap = np.abs(np.einsum("ki,ki->k", hc[1::2] - hc[0::2], n0))
+        # a doubled surface: both halves planar, parallel, and apart by more than their noise
+        ok = planar[0::2] & planar[1::2] & parallel & (gap > cfg.offset_sigmas * sigma)
+        idx = np.flatnonzero(ok)
+        for half in (0, 1):
+            cells.append(todo[idx])
+            cnts.append(cnt[half::2][idx])
+            cens.append(hc[half::2][idx])
+            covs.append(hcov[half::2][idx])
+        todo = todo[~ok & all_axes]
+        all_axes = all_axes[~ok & all_axes]
+    if not cells:
+        e = np.zeros(0, dtype=np.int64)
+        return e, e, np.zeros((0, 3)), np.zeros((0, 3, 3))
+    return np.concatenate(cells), np.concatenate(cnts), np.concatenate(cens), np.concatenate(covs)
+
+
+def _orient(n: np.ndarray) -> np.ndarray:
+    flip = (n[:, 2] < 0) | ((n[:, 2] == 0) & ((n[:, 0] < 0) | ((n[:, 0] == 0) & (n[:, 1] < 0))))
+    out = n.copy()
+    out[flip] *= -1.0
+    return out
+
+
+def _region_planes(
+    label: np.ndarray, R: int, cnt: np.ndarray, cen: np.ndarray, cov: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Combine plane-cell moments into region count, centroid and unit normal (parallel axes)."""
+    w = cnt.astype(np.float64)
+    n_r = np.bincount(label, weights=w, minlength=R)
+    nn = np.maximum(n_r, 1.0)
+    c_r = (
+        np.stack([np.bincount(label, weights=w * cen[:, d], minlength=R) for d in range(3)], 1)
+        / nn[:, None]
+    )
+    dc = cen - c_r[label]
+    m = cov + dc[:, :, None] * dc[:, None, :]
+    cov_r = np.zeros((R, 3, 3))
+    for i in range(3):
+        for j in range(i, 3):
+            v = np.bincount(label, weights=w * m[:, i, j], minlength=R) / nn
+            cov_r[:, i, j] = v
+            cov_r[:, j, i] = v
+    _, vec = np.linalg.eigh(cov_r)
+    return n_r, c_r, _orient(vec[:, :, 0])
+
+
+def _tile(
+    label: np.ndarray, R: int, normals: np.ndarray, c_r: np.ndarray, cen: np.ndarray, tile: float
+) -> tuple[np.ndarray, int]:
+    """Cut each region into balanced tiles of at most ``tile`` along its in-plane axes."""
+    n = normals
+    a = np.where(
+        (np.abs(n[:, 2]) < 0.9)[:, None], np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0])
+    )
+    u = np.cross(a, n)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.cross(n, u)
+    d = cen - c_r[label]
+    pu = np.einsum("pi,pi->p", d, u[label])
+    pv = np.einsum("pi,pi->p", d, v[label])
+    idx = []
+    spans = []
+    for coord in (pu, pv):
+        lo = np.full(R, np.inf)
+        hi = np.full(R, -np.inf)
+        np.minimum.at(lo, label, coord)
+        np.maximum.at(hi, label, coord)
+        ext = np.where(np.isfinite(lo), hi - lo, 0.0)
+        nt = np.maximum(1, np.ceil(ext / tile - 1e-9)).astype(np.int64)
+        width = np.where(nt > 1, ext / nt, 1.0)
+        i = np.floor((coord - lo[label]) / width[label]).astype(np.int64)
+        idx.append(np.clip(i, 0, nt[label] - 1))
+        spans.append(int(nt.max()))
+    key = (label.astype(np.int64) * spans[0] + idx[0]) * spans[1] + idx[1]
+    uniq, inv = np.unique(key, return_inverse=True)
+    return inv.astype(np.int64), int(uniq.shape[0])
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def segment_assignment(
+    points_xyz: np.ndarray, config: SegmentationConfig | None = None
+) -> tuple[np.ndarray, float, str, dict[str, float | int | str]]:
+    """Per-point patch ids by region growing (the work of :func:`segment` before statistics).
+
+    Args:
+        points_xyz: (N, 3) float64 metres, local map frame.
+        config: settings; default :class:`SegmentationConfig()`.
+
+    Returns:
+        ``(assignment, sigma_m, sigma_source, info)``: assignment (N,) int64 region ids (not
+        necessarily contiguous), -1 = in no patch; the sigma used (m); ``"config"`` or
+        ``"estimated"``; and an info dict (voxel size, cell counts, ...).
+
+    Raises:
+        EmptyMapError, MapFormatError: bad points.
+    """
+    cfg = config if config is not None else SegmentationConfig()
+    pts0 = _check_points(points_xyz)
+    pts = pts0 - pts0.min(axis=0)  # exact enough and translation-invariant
+    tic = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal tic
+        now = time.perf_counter()
+        info["t_" + name] = round(float(info.get("t_" + name, 0.0)) + now - tic, 4)
+        tic = now
+
+    info: dict[str, float | int | str] = {}
+    grid, base = _choose_grid(pts, cfg)
+    C = grid.n_cells
+    info.update(voxel_size_m=grid.size, n_cells=C)
+    lap("voxel")
+    counts, cen, cov, (evals, evecs) = _cell_pca(grid, pts)
+    cell_sorted = np.repeat(np.arange(C, dtype=np.int64), grid.counts)
+    pts_sorted = pts[grid.order]
+
+    if cfg.sigma_m is not None:
+        sigma, source = float(cfg.sigma_m), "config"
+    else:
+        # sigma from the finest grid (coarse cells see curvature and small structures too),
+        # falling back to the adapted grid when the fine one has too few usable cells
+        est = None
+        if base is not grid:
+            b_counts, b_cen, _, (b_evals, b_evecs) = _cell_pca(base, pts)
+            b_cell_sorted = np.repeat(np.arange(base.n_cells, dtype=np.int64), base.counts)
+            est = _sigma_from_grid(
+                pts[base.order], b_cell_sorted, b_counts, b_cen, b_evals, b_evecs, 10, min_cells=50
+            )
+        if est is None:
+            est = _sigma_from_grid(
+                pts_sorted, cell_sorted, counts, cen, evals, evecs, max(cfg.min_cell_points, 10)
+            )
+        source = "estimated"
+        if est is None:
+            logger.warning("too few planar cells to estimate sigma; using sigma_floor_m")
+            est = cfg.sigma_floor_m
+        sigma = est
+    sigma = max(sigma, cfg.sigma_floor_m)
+    info["sigma_m"] = sigma
+    lap("pca_sigma")
+
+    assignment, R = _grow(pts, grid, (counts, cen, cov, evals, evecs), sigma, cfg, info, lap)
+    info["n_patches_level0"] = R
+    size = grid.size
+    for level in range(1, cfg.coarse_levels + 1):
+        rest = np.flatnonzero(assignment < 0)
+        if rest.shape[0] < max(cfg.min_patch_points, cfg.min_cell_points):
+            break
+        size *= 2.0
+        sub = pts[rest]
+        g2 = voxelize(sub, size)
+        pca2 = _cell_pca(g2, sub)
+        a2, R2 = _grow(sub, g2, (pca2[0], pca2[1], pca2[2], *pca2[3]), sigma, cfg, info, lap)
+        got = a2 >= 0
+        assignment[rest[got]] = a2[got] + R
+        R += R2
+        info[f"n_patches_level{level}"] = R2
+    info["n_patches"] = R
+    return assignment, sigma, source, info
+
+
+def _grow(
+    pts: np.ndarray,
+    grid: VoxelGrid,
+    pca: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, _Axes],
+    sigma: float,
+    cfg: SegmentationConfig,
+    info: dict[str, float | int | str],
+    lap: Callable[[str], None],
+) -> tuple[np.ndarray, int]:
+    """Steps 2-6 on one grid: plane cells, merging, tiling, refits and point attachment.
+
+    Returns (N,) int64 patch ids 0..R-1 (-1 = none; only patches of at least
+    ``min_patch_points`` points are kept, renumbered densely) and R.
+    """
+    counts, cen, cov, evals, evecs = pca
+    N = pts.shape[0]
+    C = grid.n_cells
+    cell_sorted = np.repeat(np.arange(C, dtype=np.int64), grid.counts)
+    pts_sorted = pts[grid.order]
+
+    planar = _is_planar(evals, counts, sigma, cfg)
+    # split candidates: non-planar cells, and planar ones thicker than split_sigmas (two layers a
+    # little more than offset_sigmas apart still pass the thickness test)
+    thick = _thickness(evals, counts) > cfg.split_sigmas * sigma
+    cand = np.flatnonzero((~planar | thick) & (counts >= 2 * cfg.min_cell_points))
+    s_cell, s_cnt, s_cen, s_cov = _split_layers(
+        pts_sorted, cell_sorted, cand, ~planar[cand], cen, evecs, sigma, cfg, C
+    )
+    planar[s_cell] = False  # a split cell is represented by its halves
+    pl = np.flatnonzero(planar)
+    pc_cell = np.concatenate([pl, s_cell])
+    pc_cnt = np.concatenate([counts[pl], s_cnt])
+    pc_cen = np.concatenate([cen[pl], s_cen])
+    pc_cov = np.concatenate([cov[pl], s_cov])
+    o = np.argsort(pc_cell, kind="stable")
+    pc_cell, pc_cnt, pc_cen, pc_cov = pc_cell[o], pc_cnt[o], pc_cen[o], pc_cov[o]
+    P = pc_cell.shape[0]
+    lap("split")
+    info["n_plane_cells"] = int(info.get("n_plane_cells", 0)) + P
+    info["n_split_cells"] = int(info.get("n_split_cells", 0)) + int(s_cell.shape[0])
+    if P == 0:
+        return np.full(N, -1, dtype=np.int64), 0
+    _, pc_vec = np.linalg.eigh(pc_cov)
+    pc_n = _orient(pc_vec[:, :, 0])
+    pc_key = grid.keys[pc_cell]
+
+    # --- merge edges between neighbouring plane cells
+    cos_t = math.cos(math.radians(cfg.normal_angle_deg))
+    off_t = cfg.offset_sigmas * sigma
+    ei_l, ej_l = [], []
+    for off in OFFSETS_13:
+        for qi, kj in lookup(pc_key, pc_key + grid.offset_keys(off), 2):
+            ei_l.append(qi)
+            ej_l.append(kj)
+    ei = np.concatenate(ei_l)
+    ej = np.concatenate(ej_l)
+    dcen = pc_cen[ej] - pc_cen[ei]
+    ok = (
+        (np.abs(np.einsum("ei,ei->e", pc_n[ei], pc_n[ej])) >= cos_t)
+        & (np.abs(np.einsum("ei,ei->e", dcen, pc_n[ei])) <= off_t)
+        & (np.abs(np.einsum("ei,ei->e", dcen, pc_n[ej])) <= off_t)
+    )
+    ei, ej = ei[ok], ej[ok]
+
+    # --- connected components, tiling and refit passes against drift
+    tile = None if cfg.tile_size_m is None else max(cfg.tile_size_m, 4.0 * grid.size)
+    level = np.zeros(P, dtype=np.int64)
+    reg_off_t = cfg.region_offset_sigmas * sigma
+    cos_2t = math.cos(math.radians(min(2.0 * cfg.normal_angle_deg, 89.0)))
+    for it in range(cfg.refit_passes + 1):
+        keep = level[ei] == level[ej]
+        adj = coo_matrix((np.ones(int(keep.sum())), (ei[keep], ej[keep])), shape=(P, P))
+        R, label = connected_components(adj, directed=False)
+        label = label.astype(np.int64)
+        if tile is not None:
+            _, c_r, n_r = _region_planes(label, R, pc_cnt, pc_cen, pc_cov)
+            label, R = _tile(label, R, n_r, c_r, pc_cen, tile)
+        w_r, c_r, n_r = _region_planes(label, R, pc_cnt, pc_cen, pc_cov)
+        if it == cfg.refit_passes:
+            break
+        # the centroid is the robust part of a small cell's fit; its normal only needs to be
+        # roughly right (twice the merge angle)
+        bad = (np.abs(np.einsum("pi,pi->p", pc_n, n_r[label])) < cos_2t) | (
+            np.abs(np.einsum("pi,pi->p", pc_cen - c_r[label], n_r[label])) > reg_off_t
+        )
+        if not bad.any():
+            break
+        level[bad] += 1
+    info["n_regions"] = int(info.get("n_regions", 0)) + R
+    lap("merge")
+    n_cells_r = np.bincount(label, minlength=R)
+    # hopeless regions attract no points
+    alive = (w_r >= max(cfg.min_patch_points, 1) * 0.5) & (n_cells_r >= cfg.min_region_cells)
+
+    att = max(cfg.attach_sigmas * sigma, cfg.attach_min_m)
+    off_r = np.einsum("ri,ri->r", n_r, c_r)
+
+    # --- phase 1: a point whose own cell holds a plane cell of a live region within `att` of
+    # that region's plane joins it (the nearer of the two for a split cell). Own-cell first keeps
+    # tile and patch borders on cell borders instead of dithering between coplanar planes.
+    own = np.full((C, 2), -1, dtype=np.int64)
+    first_pc = np.ones(P, dtype=bool)
+    first_pc[1:] = pc_cell[1:] != pc_cell[:-1]
+    own[pc_cell[first_pc], 0] = label[first_pc]
+    own[pc_cell[~first_pc], 1] = label[~first_pc]
+    own[own >= 0] = np.where(alive[own[own >= 0]], own[own >= 0], -1)
+    assign_sorted = np.full(N, -1, dtype=np.int64)
+    best_d = np.full(N, np.inf)
+    for col in (0, 1):
+        r_pt = own[cell_sorted, col]
+        has = np.flatnonzero(r_pt >= 0)
+        rr = r_pt[has]
+        d = np.abs(np.einsum("ni,ni->n", pts_sorted[has], n_r[rr]) - off_r[rr])
+        better = (d <= att) & (d < best_d[has])
+        assign_sorted[has[better]] = rr[better]
+        best_d[has[better]] = d[better]
+
+    # --- phase 2: the rest (non-planar cells, outliers) tries the live regions of the 26
+    # neighbour cells too, and joins the nearest plane within `att`
+    rest = np.flatnonzero(assign_sorted < 0)
+    rest_cells = np.unique(cell_sorted[rest])
+    cl, rl = [], []
+    for off in OFFSETS_27:
+        for qi, kj in lookup(pc_key, grid.keys[rest_cells] + grid.offset_keys(off), 2):
+            r = label[kj]
+            a = alive[r]
+            cl.append(rest_cells[qi[a]])
+            rl.append(r[a])
+    ck = np.unique(np.concatenate(cl) * R + np.concatenate(rl))
+    cand_r = ck % R
+    cand_c = ck // R
+    cand_count = np.bincount(cand_c, minlength=C)
+    cand_start = np.zeros(C, dtype=np.int64)
+    np.cumsum(cand_count[:-1], out=cand_start[1:])
+    kpt = cand_count[cell_sorted[rest]]
+    total = int(kpt.sum())
+    if total:
+        M = rest.shape[0]
+        blk = np.zeros(M, dtype=np.int64)
+        np.cumsum(kpt[:-1], out=blk[1:])
+        pt = np.repeat(np.arange(M, dtype=np.int64), kpt)
+        ci = np.arange(total, dtype=np.int64) - blk[pt] + cand_start[cell_sorted[rest[pt]]]
+        rr = cand_r[ci]
+        q = np.repeat(pts_sorted[rest], kpt, axis=0)
+        d = np.abs(np.einsum("ni,ni->n", q, n_r[rr]) - off_r[rr])
+        d[d > att] = np.inf
+        nonempty = kpt > 0
+        best = np.full(M, np.inf)
+        best[nonempty] = np.minimum.reduceat(d, blk[nonempty])
+        win = np.flatnonzero((d == best[pt]) & np.isfinite(d))
+        wp, first_i = np.unique(pt[win], return_index=True)
+        assign_sorted[rest[wp]] = rr[win[first_i]]
+    lap("attach")
+    assignment = np.empty(N, dtype=np.int64)
+    assignment[grid.order] = assign_sorted
+    sizes = np.bincount(assignment[assignment >= 0], minlength=R)
+    keep = sizes >= max(cfg.min_patch_points, 1)
+    dense = np.full(R + 1, -1, dtype=np.int64)
+    dense[:R][keep] = np.arange(int(keep.sum()))
+    return dense[assignment], int(keep.sum())  # index -1 hits dense[R] = -1
+
+
+def segment(
+    points_xyz: np.ndarray,
+    times_s: np.ndarray | None = None,
+    config: SegmentationConfig | None = None,
+) -> PatchSet:
+    """Segment a map into plane patches.
+
+    Args:
+        points_xyz: (N, 3) float64 metres, local map frame.
+        times_s: (N,) float64 seconds per point, or None.
+        config: settings; default :class:`SegmentationConfig()`.
+
+    Returns:
+        The :class:`~mapquality.patches.PatchSet` (``assignment`` -1 = in no patch), with
+        ``sigma_m`` and ``sigma_source`` (``"config"`` | ``"estimated"``) set and ``info`` holding
+        the voxel size used and counts.
+
+    Raises:
+        EmptyMapError: no points.
+        MapFormatError: points not (N, 3) finite, or times of the wrong length.
+    """
+    pts = _check_points(points_xyz)
+    if times_s is not None:
+        t = np.asarray(times_s, dtype=np.float64).reshape(-1)
+        if t.shape[0] != pts.shape[0]:
+            raise MapFormatError(f"times_s has {t.shape[0]} values for {pts.shape[0]} points")
+        times_s = t
+    assignment, sigma, source, info = segment_assignment(pts, config)
+    ps = build_patches(pts, assignment, times_s, sigma_m=sigma, sigma_source=source)
+    ps.info.update(info)
+    return ps
+
+
+# ----------------------------------------------------------------------------- scores
+
+
+def segmentation_scores(
+    assignment: np.ndarray, surface: np.ndarray, *, min_surface_points: int = 200
+) -> dict[str, float | int]:
+    """Score a segmentation against true surfaces.
+
+    Args:
+        assignment: (N,) integer patch id per point, -1 = in no patch.
+        surface: (N,) integer true plane id per point, -1 = on no plane (clutter).
+        min_surface_points: surfaces with fewer points are left out of the mIoU.
+
+    Returns:
+        A dict with
+
+        * ``spc``: among the points on a true surface (``surface >= 0``), the share that are in a
+          patch *and* on that patch's majority surface (majority over its points with
+          ``surface >= 0``); clutter points cannot be "on" a surface, so they are left out of the
+          denominator;
+        * ``spc_all``: the same count over all N points (clutter included in the denominator);
+        * ``purity``: the same count over the points that are in a patch;
+        * ``miou``: mean over true surfaces with at least ``min_surface_points`` points of the best
+          IoU (``|S & P| / |S | P|``) with any patch; ``nan`` when there is no such surface;
+        * ``n_patches``, ``n_surfaces`` (counted for the mIoU), ``coverage`` (share of points in a
+          patch).
+
+    Raises:
+        ValueError: the arrays differ in length.
+    """
+    a = np.asarray(assignment).astype(np.int64).reshape(-1)
+    s = np.asarray(surface).astype(np.int64).reshape(-1)
+    if a.shape != s.shape:
+        raise ValueError(f"assignment has {a.shape[0]} entries but surface has {s.shape[0]}")
+    N = a.shape[0]
+    both = (a >= 0) & (s >= 0)
+    _, ai = np.unique(a[a >= 0], return_inverse=True)
+    a_dense = np.full(N, -1, dtype=np.int64)
+    a_dense[a >= 0] = ai
+    P = int(ai.max()) + 1 if ai.size else 0
+    s_ids, si = np.unique(s[s >= 0], return_inverse=True)
+    s_dense = np.full(N, -1, dtype=np.int64)
+    s_dense[s >= 0] = si
+    S = int(s_ids.shape[0])
+    result: dict[str, float | int] = {
+        "n_patches": P,
+        "coverage": float((a >= 0).mean()) if N else 0.0,
+    }
+    if P == 0 or S == 0 or not both.any():
+        result.update(spc=0.0, spc_all=0.0, purity=0.0, miou=float("nan") if S == 0 else 0.0)
+        result["n_surfaces"] = 0
+        return result
+    pair = a_dense[both] * S + s_dense[both]
+    up, inter = np.unique(pair, return_counts=True)
+    pp, ss = up // S, up % S
+    # majority surface per patch: the largest intersection (ties: smallest surface id)
+    o = np.lexsort((ss, -inter, pp))
+    pp_o, inter_o = pp[o], inter[o]
+    firsts = np.ones(pp_o.shape[0], dtype=bool)
+    firsts[1:] = pp_o[1:] != pp_o[:-1]
+    correct = int(inter_o[firsts].sum())
+    n_surface_pts = int((s >= 0).sum())
+    result["spc"] = correct / n_surface_pts
+    result["spc_all"] = correct / N
+    result["purity"] = correct / int((a >= 0).sum())
+    size_p = np.bincount(a_dense[a_dense >= 0], minlength=P)
+    size_s = np.bincount(s_dense[s_dense >= 0], minlength=S)
+    iou = inter / (size_p[pp] + size_s[ss] - inter)
+    best = np.zeros(S)
+    np.maximum.at(best, ss, iou)
+    big = size_s >= min_surface_points
+    result["n_surfaces"] = int(big.sum())
+    result["miou"] = float(best[big].mean()) if big.any() else float("nan")
+    return result

@@ -1,0 +1,399 @@
+"""Tests of mapquality.segmentation: hand-built scenes with exact answers, invariances, errors,
+scores, and every real map in ../shared/data."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import sample_plane
+
+from mapquality.errors import EmptyMapError, MapFormatError, SegmentationError
+from mapquality.segmentation import (
+    SegmentationConfig,
+    estimate_sigma,
+    segment,
+    segment_assignment,
+    segmentation_scores,
+)
+
+X = np.array([1.0, 0.0, 0.0])
+Y = np.array([0.0, 1.0, 0.0])
+Z = np.array([0.0, 0.0, 1.0])
+
+
+def _scene(planes: list[tuple], sigma: float, seed: int = 0, spacing: float = 0.05):
+    """Points and true plane ids of rectangles ``(origin, u, v, size_u, size_v)``."""
+    rng = np.random.default_rng(seed)
+    parts = [
+        sample_plane(rng, np.asarray(o, float), u, v, su, sv, spacing=spacing, sigma=sigma)
+        for o, u, v, su, sv in planes
+    ]
+    pts = np.concatenate(parts)
+    surface = np.repeat(np.arange(len(parts)), [len(p) for p in parts])
+    return pts, surface
+
+
+def box_room(sigma: float, seed: int = 0):
+    L, W, H = 5.0, 4.0, 3.0
+    return _scene(
+        [
+            ((0, 0, 0), X, Y, L, W),
+            ((0, 0, H), X, Y, L, W),
+            ((0, 0, 0), X, Z, L, H),
+            ((0, W, 0), X, Z, L, H),
+            ((0, 0, 0), Y, Z, W, H),
+            ((L, 0, 0), Y, Z, W, H),
+        ],
+        sigma,
+        seed,
+    )
+
+
+def parallel_walls(sigma: float, gap: float = 0.2, seed: int = 0):
+    return _scene([((0, 0, 0), Y, Z, 4.0, 3.0), ((gap, 0, 0), Y, Z, 4.0, 3.0)], sigma, seed)
+
+
+def l_corner(sigma: float, seed: int = 0):
+    return _scene([((0, 0, 0), X, Z, 4.0, 3.0), ((0, 0, 0), Y, Z, 4.0, 3.0)], sigma, seed)
+
+
+def _majority_matches(assignment: np.ndarray, surface: np.ndarray) -> dict[int, int]:
+    """patch -> majority true surface."""
+    out = {}
+    for p in np.unique(assignment[assignment >= 0]):
+        s, c = np.unique(surface[assignment == p], return_counts=True)
+        out[int(p)] = int(s[np.argmax(c)])
+    return out
+
+
+def _same_partition(a: np.ndarray, b: np.ndarray) -> bool:
+    """Equal up to relabelling (and -1 maps to -1)."""
+    if not np.array_equal(a < 0, b < 0):
+        return False
+    m = a >= 0
+    pairs = np.unique(np.stack([a[m], b[m]], 1), axis=0)
+    return len(np.unique(pairs[:, 0])) == len(pairs) == len(np.unique(pairs[:, 1]))
+
+
+# ----------------------------------------------------------------------------- exact scenes
+
+
+@pytest.mark.parametrize("sigma", [0.0, 0.01, 0.03])
+def test_box_room_gives_six_patches(sigma: float) -> None:
+    pts, surface = box_room(sigma)
+    ps = segment(pts)
+    assert ps.n_patches == 6
+    assert sorted(_majority_matches(ps.assignment, surface).values()) == [0, 1, 2, 3, 4, 5]
+    sc = segmentation_scores(ps.assignment, surface)
+    assert sc["spc"] >= 0.95
+    assert ps.sigma_source == "estimated"
+
+
+def test_parallel_walls_in_one_voxel_stay_two_patches_with_config_sigma() -> None:
+    pts, surface = parallel_walls(0.01)
+    cfg = SegmentationConfig(sigma_m=0.01, adapt_voxel=False)
+    ps = segment(pts, config=cfg)
+    # both walls share voxels (x = 0 and x = 0.2 fall in one 0.5 m cell), so the split path ran
+    assert ps.info["n_split_cells"] > 0
+    assert ps.n_patches == 2
+    assert sorted(_majority_matches(ps.assignment, surface).values()) == [0, 1]
+    assert ps.sigma_m == 0.01 and ps.sigma_source == "config"
+    # the patch planes are the two walls, 0.2 m apart
+    assert np.allclose(np.abs(ps.normals[:, 0]), 1.0, atol=1e-3)
+    assert abs(abs(ps.offsets[0] - ps.offsets[1]) - 0.2) < 0.01
+    assert segmentation_scores(ps.assignment, surface)["purity"] >= 0.99
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_parallel_walls_stay_two_patches_at_sigma_3cm_estimated(seed: int) -> None:
+    pts, surface = parallel_walls(0.03, seed=seed)
+    ps = segment(pts)
+    assert ps.sigma_source == "estimated"
+    assert 0.025 <= ps.sigma_m <= 0.035
+    assert ps.n_patches == 2
+    assert sorted(_majority_matches(ps.assignment, surface).values()) == [0, 1]
+    assert segmentation_scores(ps.assignment, surface)["purity"] >= 0.99
+
+
+@pytest.mark.parametrize("sigma", [0.0, 0.01, 0.03])
+def test_l_corner_gives_two_patches(sigma: float) -> None:
+    pts, surface = l_corner(sigma)
+    ps = segment(pts)
+    assert ps.n_patches == 2
+    assert sorted(_majority_matches(ps.assignment, surface).values()) == [0, 1]
+
+
+def test_thresholds_follow_sigma() -> None:
+    # at sigma 3 cm with sigma estimated, both walls are found; with thresholds made for a
+    # 5 mm sensor (sigma_m=0.005: 1 cm thickness, 1.5 cm attach) the same noisy walls are not
+    pts, surface = parallel_walls(0.03)
+    good = segment(pts)
+    assert good.n_patches == 2
+    assert segmentation_scores(good.assignment, surface)["coverage"] >= 0.95
+    tight = segment(pts, config=SegmentationConfig(sigma_m=0.005))
+    assert segmentation_scores(tight.assignment, surface)["coverage"] < 0.5
+
+
+def test_long_wall_is_tiled_into_balanced_tiles() -> None:
+    pts, _ = _scene([((0, 0, 0), X, Z, 20.0, 3.0)], 0.01)
+    tiled = segment(pts, config=SegmentationConfig(tile_size_m=6.0))
+    assert tiled.n_patches == 4  # ceil(20 / 6) tiles of 5 m
+    ext = tiled.bbox_max[:, 0] - tiled.bbox_min[:, 0]
+    assert np.all(np.abs(ext - 5.0) < 0.6)
+    assert segment(pts, config=SegmentationConfig(tile_size_m=None)).n_patches == 1
+
+
+def test_clutter_is_left_out_and_small_regions_dropped() -> None:
+    pts, _ = box_room(0.01)
+    rng = np.random.default_rng(3)
+    blob = rng.normal([2.5, 2.0, 1.5], 0.3, (3000, 3))
+    ps = segment(np.concatenate([pts, blob]))
+    assert ps.n_patches == 6
+    assert (ps.assignment[len(pts) :] < 0).mean() > 0.9
+    assert ps.n_points.min() >= SegmentationConfig().min_patch_points
+
+
+# ----------------------------------------------------------------------------- invariances
+
+
+def _rot_z(deg: float) -> np.ndarray:
+    t = np.radians(deg)
+    return np.array([[np.cos(t), -np.sin(t), 0], [np.sin(t), np.cos(t), 0], [0, 0, 1.0]])
+
+
+@pytest.mark.parametrize("sigma", [0.01, 0.03])
+def test_invariant_to_point_order(sigma: float) -> None:
+    pts, _ = box_room(sigma, seed=4)
+    a = segment_assignment(pts)[0]
+    perm = np.random.default_rng(0).permutation(len(pts))
+    b = np.empty_like(a)
+    b[perm] = segment_assignment(pts[perm])[0]
+    assert _same_partition(a, b)
+
+
+def test_invariant_to_translation() -> None:
+    # the voxel grid is anchored at the points' minimum corner: a translation moves it along
+    pts, _ = box_room(0.01, seed=5)
+    a = segment_assignment(pts)[0]
+    b = segment_assignment(pts + np.array([123.25, -47.5, 3.0]))[0]
+    assert _same_partition(a, b)
+
+
+@pytest.mark.parametrize("turn", ["quarter", "general"])
+def test_nearly_invariant_to_a_rotation(turn: str) -> None:
+    # a rotation moves the points against the axis-aligned voxel grid: the same patches, with at
+    # most a few border points changing hands
+    pts, surface = box_room(0.01, seed=6)
+    a = segment_assignment(pts)[0]
+    if turn == "quarter":
+        R = _rot_z(90.0)
+    else:
+        R = _rot_z(33.0) @ np.array(
+            [[1, 0, 0], [0, np.cos(0.4), -np.sin(0.4)], [0, np.sin(0.4), np.cos(0.4)]]
+        )
+    b = segment_assignment(pts @ R.T + 7.0)[0]
+    assert len(np.unique(a[a >= 0])) == len(np.unique(b[b >= 0])) == 6
+    ma, mb = _majority_matches(a, surface), _majority_matches(b, surface)
+    agree = np.mean(
+        np.vectorize(ma.get)(np.maximum(a, 0)) == np.vectorize(mb.get)(np.maximum(b, 0))
+    )
+    assert agree >= 0.98
+
+
+# ----------------------------------------------------------------------------- sigma
+
+
+@pytest.mark.parametrize("sigma", [0.005, 0.02, 0.05])
+def test_estimate_sigma_on_planes(sigma: float) -> None:
+    pts, _ = box_room(sigma, seed=7)
+    assert estimate_sigma(pts) == pytest.approx(sigma, rel=0.1)
+
+
+def test_estimate_sigma_robust_to_clutter() -> None:
+    pts, _ = box_room(0.02, seed=8)
+    rng = np.random.default_rng(1)
+    clutter = rng.uniform([0, 0, 0], [5, 4, 3], (len(pts) // 5, 3))
+    assert estimate_sigma(np.concatenate([pts, clutter])) == pytest.approx(0.02, rel=0.2)
+
+
+def test_estimate_sigma_needs_planar_cells() -> None:
+    with pytest.raises(SegmentationError, match="planar cells"):
+        estimate_sigma(np.random.default_rng(0).random((5, 3)))
+
+
+def test_sigma_floor_applies_to_perfect_planes() -> None:
+    pts, _ = l_corner(0.0)
+    ps = segment(pts)
+    assert ps.sigma_m == SegmentationConfig().sigma_floor_m
+
+
+# ----------------------------------------------------------------------------- errors / config
+
+
+def test_bad_points_raise() -> None:
+    with pytest.raises(EmptyMapError):
+        segment(np.zeros((0, 3)))
+    with pytest.raises(MapFormatError, match=r"\(N, 3\)"):
+        segment(np.zeros((10, 2)))
+    bad = np.zeros((10, 3))
+    bad[3, 1] = np.nan
+    with pytest.raises(MapFormatError, match="finite"):
+        segment(bad)
+    with pytest.raises(MapFormatError, match="times_s"):
+        segment(np.zeros((10, 3)), times_s=np.zeros(9))
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"voxel_size_m": 0.0},
+        {"voxel_size_m": float("nan")},
+        {"normal_angle_deg": 95.0},
+        {"sigma_m": -0.01},
+        {"tile_size_m": 0.0},
+        {"min_patch_points": -1},
+        {"min_cell_points": 3},
+        {"attach_min_m": -1.0},
+    ],
+)
+def test_config_validation(kwargs: dict) -> None:
+    with pytest.raises(ValueError):
+        SegmentationConfig(**kwargs)
+
+
+def test_too_few_points_gives_no_patches() -> None:
+    ps = segment(np.random.default_rng(0).random((20, 3)))
+    assert ps.n_patches == 0 and np.all(ps.assignment == -1)
+
+
+def test_times_reach_the_patch_set() -> None:
+    pts, _ = l_corner(0.01)
+    t = np.linspace(0.0, 10.0, len(pts))
+    ps = segment(pts, t)
+    assert ps.time_mean is not None and ps.time_mean.shape == (2,)
+    for p in range(2):
+        assert ps.time_mean[p] == pytest.approx(t[ps.indices(p)].mean())
+
+
+# ----------------------------------------------------------------------------- voxels
+
+
+def test_voxelize_and_coarsen_group_points_exactly() -> None:
+    from mapquality.voxels import coarsen, voxelize
+
+    pts = np.array(
+        [[0.1, 0.1, 0.1], [0.4, 0.2, 0.1], [0.6, 0.1, 0.1], [1.6, 0.1, 0.1], [0.1, 0.7, 0.3]]
+    )
+    g = voxelize(pts, 0.5)
+    # cells (x, y) = (0,0), (0,0), (1,0), (3,0), (0,1): four occupied cells
+    assert g.n_cells == 4 and g.counts.sum() == 5
+    assert g.cell_of_point[0] == g.cell_of_point[1] != g.cell_of_point[2]
+    for c in range(g.n_cells):
+        assert set(np.flatnonzero(g.cell_of_point == c)) == set(
+            g.order[g.starts[c] : g.starts[c + 1]]
+        )
+    c2 = coarsen(g, 2)  # 1 m cells: points 0, 1, 2, 4 together; point 3 alone
+    assert c2.n_cells == 2 and sorted(c2.counts.tolist()) == [1, 4]
+    assert len(set(c2.cell_of_point[[0, 1, 2, 4]].tolist())) == 1
+    assert sorted(c2.order.tolist()) == [0, 1, 2, 3, 4]
+    for c in range(c2.n_cells):
+        assert set(np.flatnonzero(c2.cell_of_point == c)) == set(
+            c2.order[c2.starts[c] : c2.starts[c + 1]]
+        )
+
+
+def test_voxel_grid_too_large_raises() -> None:
+    with pytest.raises(SegmentationError, match="voxel_size_m"):
+        segment(np.array([[0.0, 0.0, 0.0], [1e7, 1e7, 1e7], [1.0, 2.0, 3.0]]))
+
+
+def test_build_patches_statistics_match_brute_force() -> None:
+    # build_patches' segment reductions (centroid, covariance, bbox, time min/max) against a
+    # per-patch numpy computation
+    from mapquality.patches import build_patches
+
+    rng = np.random.default_rng(9)
+    pts = rng.normal(size=(500, 3)) * [3.0, 2.0, 0.1]
+    t = rng.random(500) * 100.0
+    assignment = rng.integers(-1, 7, 500) * 3  # ids -3, 0, 3, ..., 18 (sparse, with -1 * 3 = -3)
+    assignment[assignment < 0] = -1
+    ps = build_patches(pts, assignment, t)
+    ids = np.unique(assignment[assignment >= 0])
+    assert ps.n_patches == len(ids)
+    for p, pid in enumerate(ids):
+        m = assignment == pid
+        assert ps.n_points[p] == m.sum()
+        assert np.allclose(ps.centroids[p], pts[m].mean(axis=0))
+        assert np.allclose(ps.eigenvalues[p], np.linalg.eigvalsh(np.cov(pts[m].T, bias=True)))
+        assert np.array_equal(ps.bbox_min[p], pts[m].min(axis=0))
+        assert np.array_equal(ps.bbox_max[p], pts[m].max(axis=0))
+        assert ps.time_min[p] == t[m].min() and ps.time_max[p] == t[m].max()
+        assert ps.time_var[p] == pytest.approx(t[m].var())
+
+
+# ----------------------------------------------------------------------------- scores
+
+
+def test_segmentation_scores_exact() -> None:
+    # surfaces: A = 0 (6 points), B = 1 (3 points), clutter -1 (1 point)
+    surface = np.array([0, 0, 0, 0, 0, 0, 1, 1, 1, -1])
+    # patch 7 = four of A + one of B; patch 9 = two of A + the clutter point; B's others unassigned
+    assignment = np.array([7, 7, 7, 7, 9, 9, 7, -1, -1, 9])
+    sc = segmentation_scores(assignment, surface, min_surface_points=3)
+    # correct: patch 7 -> A (4 points), patch 9 -> A (2 points): 6 of the 9 surface points
+    assert sc["spc"] == pytest.approx(6 / 9)
+    assert sc["spc_all"] == pytest.approx(6 / 10)
+    assert sc["purity"] == pytest.approx(6 / 8)
+    # IoU(A, 7) = 4 / (6 + 5 - 4) = 4/7; IoU(A, 9) = 2 / 7; IoU(B, 7) = 1 / (3 + 5 - 1) = 1/7
+    assert sc["miou"] == pytest.approx((4 / 7 + 1 / 7) / 2)
+    assert sc["n_patches"] == 2 and sc["n_surfaces"] == 2
+    assert segmentation_scores(assignment, surface, min_surface_points=4)["miou"] == pytest.approx(
+        4 / 7
+    )
+    perfect = segmentation_scores(
+        np.array([3, 3, 5, 5, -1]), np.array([0, 0, 1, 1, -1]), min_surface_points=1
+    )
+    assert perfect["spc"] == 1.0 and perfect["miou"] == 1.0 and perfect["purity"] == 1.0
+    with pytest.raises(ValueError):
+        segmentation_scores(np.zeros(3), np.zeros(4))
+
+
+# ----------------------------------------------------------------------------- real data
+
+
+#: map -> fewest patches expected (vegetation_1_3.las is a bush/tree scan: no plane is right).
+REAL_MAPS: dict[str, int] = {
+    "aerial/sample_c.las": 10,
+    "aerial/autzen-thin.las": 5,
+    "aerial/autzen_trim.laz": 30,
+    "aerial/warsaw_small.las": 1,
+    "aerial/las_with_several_extra_byte_bloc.laz": 300,
+    "mobile/OS-1-128_v2.3.0_1024x10_lb_n3_map-000.ply": 50,
+    "mobile/OS-1-128_v2.3.0_1024x10_lb_n3_points_sensorframe.npz": 50,
+    "mobile/fast_gicp_251370668.pcd": 20,
+    "mobile/fast_gicp_251371071.pcd": 20,
+    "mobile/vegetation_1_3.las": 0,
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(REAL_MAPS))
+def test_real_maps_segment_sensibly(shared_data: Path, name: str) -> None:
+    from mapquality.io import read_map
+
+    path = shared_data / name
+    if not path.exists():
+        pytest.skip(f"{path} is absent from the shared data folder")
+    pm = read_map(path)
+    ps = segment(pm.points_xyz, pm.times_s)
+    n = pm.n_points
+    assert ps.sigma_source == "estimated" and ps.sigma_m > 0
+    # sensible: enough patches, no more than one per min_patch_points, and the patches hold a
+    # real share of the points of these maps of buildings, ground and streets
+    assert REAL_MAPS[name] <= ps.n_patches <= n // SegmentationConfig().min_patch_points
+    if REAL_MAPS[name] > 0:
+        assert (ps.assignment >= 0).mean() >= 0.3
+    assert np.all(ps.n_points >= SegmentationConfig().min_patch_points)
+    assert np.all(np.abs(np.linalg.norm(ps.normals, axis=1) - 1.0) < 1e-9)
