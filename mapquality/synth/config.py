@@ -236,7 +236,7 @@ def preset_config(preset: str, *, n_points: int | None = None) -> SynthConfig:
     """The configuration of a named preset.
 
     Args:
-        preset: ``"small"`` (150k points, 2 x 2 blocks), ``"paper"`` (1.3M points, 2 x 2 blocks,
+        preset: ``"small"`` (150k points, 2 x 2 compact blocks of 24 m), ``"paper"`` (1.3M points, 2 x 2 blocks,
             region A driven 3 times; like the paper's 1.3M-point map, ~3,200 patches with the
             current segmenter where the paper has ~1,400) or ``"large"``
             (5M points, 3 x 3 blocks, 32 beams, ~2.5 min).
@@ -246,7 +246,12 @@ def preset_config(preset: str, *, n_points: int | None = None) -> SynthConfig:
         ConfigError: unknown preset name or invalid ``n_points`` (a ``ValueError`` too).
     """
     if preset == "small":
-        cfg = SynthConfig()
+        # A compact town (blocks of 24 m, lower buildings, 35 m range) so that 150k points are
+        # dense enough (~0.1 m spacing on facades) for plane patches to mean something.
+        cfg = SynthConfig(
+            block_size_m=24.0, street_width_m=9.0, building_height_m=(6.6, 12.0), max_range_m=35.0,
+            trees_per_block=2, n_cars=3, n_people=6, n_local_errors=6,
+        )
     elif preset == "paper":
         cfg = SynthConfig(
             blocks_x=2, blocks_y=2, n_points=1_300_000, max_range_m=50.0, oversample=2.5, n_cars=8,

@@ -143,16 +143,42 @@ def simulate(config: SynthConfig, seed: int = 0) -> SynthRun:
     drift_xyz = errors.apply(ret.xyz, ret.times_s, ret.sensor_xyz, local=False) - ret.xyz
     spacing = median_spacing(ret.xyz, rng)
     radius = config.truth_radius_eff_m(spacing)
+    err_vis, drift_vis = _visible_displacement(mesh, ret, map_xyz - ret.xyz, drift_xyz)
     labels = truth_labels(
-        ret.xyz, map_xyz - ret.xyz, ret.times_s,
+        ret.xyz, err_vis, ret.times_s,
         radius_m=radius, offset_m=config.truth_offset_eff_m,
         local_time_s=config.local_time_s, time_bin_s=config.truth_time_bin_s,
         min_points=config.truth_min_points, min_fraction=config.truth_min_fraction,
-        groups=ret.surface, drift_xyz=drift_xyz,
+        groups=ret.surface, drift_xyz=drift_vis,
     )
     sec["truth"] = time.perf_counter() - t0
     logger.info("synth: %d points, %d rays, %.1f s", ret.xyz.shape[0], ret.rays_cast, sum(sec.values()))
     return SynthRun(config, seed, mesh, movers, route, errors, ret, map_xyz, labels, sec, spacing, radius)
+
+
+def _visible_displacement(
+    mesh: SceneMesh, ret: Returns, error_xyz: np.ndarray, drift_xyz: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The part of each point's pose-error displacement that geometry can reveal.
+
+    A plane slid along itself is the same plane: a wall displaced parallel to its face, or the
+    ground displaced horizontally, makes no doubled or crossing surface, and no method that looks
+    at the map alone (ours, the paper's, a person's) can see it. So on planar surfaces only the
+    displacement along the true surface normal counts (``(e . n) n``); a rotation still shows, as
+    the normal component then varies over the surface. Clutter (surface -1, moving objects) keeps
+    its full displacement.
+    """
+    e = np.asarray(error_xyz, dtype=np.float64).copy()
+    d = np.asarray(drift_xyz, dtype=np.float64).copy()
+    planar = (ret.surface >= 0) & (ret.triangle >= 0)
+    if planar.any():
+        tri = mesh.triangles[ret.triangle[planar]]
+        v0, v1, v2 = (mesh.vertices[tri[:, k]] for k in range(3))
+        n = np.cross(v1 - v0, v2 - v0)
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        e[planar] = np.einsum("ij,ij->i", e[planar], n)[:, None] * n
+        d[planar] = np.einsum("ij,ij->i", d[planar], n)[:, None] * n
+    return e, d
 
 
 def _metadata(run: SynthRun, preset: str | None) -> dict[str, Any]:
