@@ -31,6 +31,9 @@ class CrfConfig:
             edge weight) instead of separate weights for (+,+) and (-,-) pairs.
         max_iter: L-BFGS-B iteration cap.
         use_edges: False drops every edge (node-only logistic regression), an ablation baseline.
+        pairwise: ``"agreement"`` rewards agreeing pairs, (+,+) by compatibility and (-,-) by
+            incompatibility (DESIGN's form); ``"ising"`` is the paper's ``lambda x_ij y_i y_j``.
+            The paper flavour always uses ``"ising"``.
     """
 
     l2: float = 1.0
@@ -38,8 +41,11 @@ class CrfConfig:
     tied_edge_weights: bool = False
     max_iter: int = 500
     use_edges: bool = True
+    pairwise: Literal["agreement", "ising"] = "agreement"
 
     def __post_init__(self) -> None:
+        if self.pairwise not in ("agreement", "ising"):
+            raise ValueError(f"CrfConfig.pairwise must be 'agreement' or 'ising', got {self.pairwise!r}")
         if not self.l2 >= 0:
             raise ValueError(f"CrfConfig.l2 must be >= 0, got {self.l2}")
         if self.class_weight not in (None, "balanced"):

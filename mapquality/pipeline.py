@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import copy
 import getpass
 import json
 import logging
@@ -47,6 +48,7 @@ from mapquality.features import (
     estimate_t_min,
 )
 from mapquality.graph import PatchGraph, build_graph
+from mapquality.layers import LayerStats, second_layer_stats
 from mapquality.patches import PatchSet
 from mapquality.pointmap import PointMap
 from mapquality.segmentation import segment, segment_assignment
@@ -55,6 +57,9 @@ logger = logging.getLogger(__name__)
 
 MODEL_FORMAT = "mapquality-model"
 MODEL_FORMAT_VERSION = 1
+
+#: Edge-strength scales tried when calibrating a stage for MAP inference (see ``_fit_stage``).
+EDGE_SCALES = (0.05, 0.1, 0.2, 0.35, 0.5)
 
 Progress = Callable[[str, float], None]
 
@@ -84,6 +89,7 @@ class PreparedMap:
         t_min_source: ``"trajectory"``, ``"estimated"`` or ``""``.
         config: the settings it was prepared with.
         timings_s: seconds per step.
+        layers: second-layer evidence per patch (flavour "ours"; see :mod:`mapquality.layers`).
     """
 
     pmap: PointMap
@@ -97,6 +103,7 @@ class PreparedMap:
     t_min_source: str
     config: PipelineConfig
     timings_s: dict[str, float] = field(default_factory=dict)
+    layers: LayerStats | None = None
 
     @property
     def n_patches(self) -> int:
@@ -120,6 +127,12 @@ class PreparedMap:
         node2, edge2, names2 = compute_stage2_features(
             self.patches, g2, t_min_s=self.t_min_s, flavour=self.config.flavour, subset=sub
         )
+        node2 = np.asarray(node2, dtype=np.float64).reshape(sub.size, -1)
+        if self.layers is not None:
+            # the time gap between a patch and the copy in front of / behind it (NaN = no copy)
+            gap = self.layers.doubled_gap_s[sub]
+            node2 = np.column_stack([node2, np.nan_to_num(gap, nan=0.0), np.isfinite(gap).astype(float)])
+            names2 = ([*names2[0], "doubled_gap_s", "has_copy"], list(names2[1]))
         return node2, _edges_to_positions(g2.edges, sub), edge2, names2
 
 
@@ -171,11 +184,21 @@ def prepare(
             t_min, t_src = float(estimate_t_min(pmap.times_s)), "estimated"
     prog("features", 1.0)
     node_names, edge_names = names if isinstance(names, tuple) else (list(names), [])
+    node = np.asarray(node, dtype=np.float64)
+    layers: LayerStats | None = None
+    if cfg.flavour == "ours":
+        t0 = time.perf_counter()
+        layers = second_layer_stats(
+            patches, pmap.points_xyz, pmap.times_s, sigma_m=float(patches.sigma_m or 0.02)
+        )
+        timings["layers"] = time.perf_counter() - t0
+        node = np.column_stack([node, *_layer_node_columns(layers, graph)])
+        node_names = [*node_names, *LAYER_NODE_NAMES]
     return PreparedMap(
         pmap=pmap,
         patches=patches,
         graph=graph,
-        node_features=np.asarray(node, dtype=np.float64),
+        node_features=node,
         edge_features=np.asarray(edge, dtype=np.float64).reshape(len(graph.edges), -1),
         node_feature_names=list(node_names),
         edge_feature_names=list(edge_names),
@@ -183,7 +206,22 @@ def prepare(
         t_min_source=t_src,
         config=cfg,
         timings_s=timings,
+        layers=layers,
     )
+
+
+LAYER_NODE_NAMES = ("doubled_share", "doubled_share_near", "nbr_max_doubled_share")
+
+
+def _layer_node_columns(layers: LayerStats, graph: PatchGraph) -> list[np.ndarray]:
+    """Stage-1 columns from the second-layer evidence: own shares, and the largest neighbour's."""
+    share = layers.doubled_share
+    nbr_max = np.zeros_like(share)
+    e = graph.edges
+    if len(e):
+        np.maximum.at(nbr_max, e[:, 0], share[e[:, 1]])
+        np.maximum.at(nbr_max, e[:, 1], share[e[:, 0]])
+    return [share, layers.doubled_share_near, nbr_max]
 
 
 # ----------------------------------------------------------------------------- prediction
@@ -273,7 +311,7 @@ class MapQualityModel:
             tied_edge_weights=c.tied_edge_weights or paper,
             class_weight=c.class_weight,
             max_iter=c.max_iter,
-            pairwise="ising" if paper else "agreement",
+            pairwise="ising" if paper else c.pairwise,
         )
 
     def _sample(
@@ -283,6 +321,47 @@ class MapQualityModel:
         if self.config.crf.use_edges:
             return node, edges, edge_features
         return node, edges[:0], edge_features[:0]
+
+    def _fit_stage(
+        self, samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]], labels: list[np.ndarray]
+    ) -> tuple[BinaryCRF, dict[str, Any]]:
+        """Fit one stage's CRF by pseudo-likelihood, then calibrate its edge strength for MAP.
+
+        Pseudo-likelihood conditions every node on its neighbours' *true* labels, so on maps
+        whose errors come in spatially coherent regions it learns couplings that are too strong
+        for joint MAP inference: the learnt bias compensates for the neighbour reward, and the
+        graph cut then floods whole regions with one label. So besides the PL fit (w, lambda) we
+        fit the node-only model w0 (logistic regression, the CRF without edges) and pick, by the
+        MAP balanced accuracy on the training graphs, among: w0 alone, w0 with alpha * lambda
+        for alpha in ``EDGE_SCALES``, and the plain PL fit. Ties go to the simpler model (fewer
+        edges). The choice and its scores are kept in the model's provenance.
+        """
+        if not self.config.crf.use_edges or all(len(s[1]) == 0 for s in samples):
+            crf = self._crf().fit(samples, labels)
+            return crf, {"choice": "node-only", "edge_scale": 0.0}
+        full = self._crf().fit(samples, labels)
+        node_only = self._crf().fit([(s[0], s[1][:0], s[2][:0]) for s in samples], labels)
+        candidates: list[tuple[str, float, BinaryCRF]] = []
+        for alpha in (0.0, *EDGE_SCALES):
+            c = copy.deepcopy(full)
+            c.node_weights_ = node_only.node_weights_.copy()
+            c.edge_weights_pos_ = full.edge_weights_pos_ * alpha
+            c.edge_weights_neg_ = full.edge_weights_neg_ * alpha
+            candidates.append((f"node-only weights + {alpha:g} x PL edges", alpha, c))
+        candidates.append(("pseudo-likelihood", 1.0, full))
+        truth = np.concatenate(labels)
+        known = truth != 0
+        results = []
+        for name, alpha, c in candidates:
+            pred = np.concatenate([c.predict(s) for s in samples])
+            bal = scores(np.where(truth[known] == 1, 1, 2), np.where(pred[known] == 1, 1, 2))["balanced_accuracy"]
+            results.append((round(float(bal), 4), name, alpha, c))
+        best = max(results, key=lambda r: r[0])  # first of the best: the simplest
+        return best[3], {
+            "choice": best[1],
+            "edge_scale": best[2],
+            "train_balanced_accuracy": {r[1]: r[0] for r in results},
+        }
 
     def fit(
         self,
@@ -340,8 +419,9 @@ class MapQualityModel:
         lab_rows = np.concatenate([pm.node_features[y != 0] for pm, y in zip(prepared, y1)])
         transform1 = FeatureTransform().fit(lab_rows)
         samples1 = [self._sample(transform1.transform(pm.node_features), pm.graph.edges, pm.edge_features) for pm in prepared]
-        crf1 = self._crf().fit(samples1, y1)
+        crf1, info1 = self._fit_stage(samples1, y1)
         stage1 = _Stage(transform1, crf1, prepared[0].node_feature_names, prepared[0].edge_feature_names)
+        stage_info: dict[str, Any] = {"stage1": info1}
         prog("stage1", 1.0)
 
         # Stage 2, on the truly suspicious patches of each map with time: loop (+1) vs local (-1).
@@ -361,7 +441,10 @@ class MapQualityModel:
         self.notices_: list[str] = []
         if y2 and _balanced_ok(np.concatenate(y2)):
             transform2 = FeatureTransform().fit(np.concatenate([s[0] for s in samples2]))
-            crf2 = self._crf().fit([self._sample(transform2.transform(s[0]), s[1], s[2]) for s in samples2], y2)
+            crf2, info2 = self._fit_stage(
+                [self._sample(transform2.transform(s[0]), s[1], s[2]) for s in samples2], y2
+            )
+            stage_info["stage2"] = info2
             stage2 = _Stage(transform2, crf2, list(names2[0]), list(names2[1]))
         else:
             self.notices_.append(
@@ -380,6 +463,7 @@ class MapQualityModel:
             "n_patches": int(sum(pm.n_patches for pm in prepared)),
             "labelled_patches": {str(c): int(counts[c]) for c in (1, 2, 3)},
             "train_seconds": round(time.perf_counter() - t_start, 3),
+            "edge_calibration": stage_info,
             "host": platform.node(),
             "user": _user(),
             **{k: v for k, v in (provenance or {}).items() if k != "version"},
