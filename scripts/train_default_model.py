@@ -1,0 +1,40 @@
+"""Train the bundled default model (mapquality/models/default_model.json) on synthetic maps.
+
+    .venv/bin/python scripts/train_default_model.py [--out mapquality/models/default_model.json]
+
+Training seeds (900+) are disjoint from every seed the tests, benchmarks and sample maps use, so
+no figure in the README is measured on a map the default model was trained on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from mapquality.pipeline import MapQualityModel, prepare
+from mapquality.synth import synthesize
+
+TRAINING = (("paper", 901), ("paper", 902), ("small", 903), ("small", 904), ("small", 905))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "mapquality" / "models" / "default_model.json")
+    args = ap.parse_args()
+    t0 = time.perf_counter()
+    prepared = []
+    for preset, seed in TRAINING:
+        pmap = synthesize(preset=preset, seed=seed)
+        pmap.source = f"synth:{preset}:{seed}"
+        prepared.append(prepare(pmap))
+        print(f"prepared {pmap.source}: {prepared[-1].n_patches} patches ({time.perf_counter() - t0:.0f} s)")
+    model = MapQualityModel().fit(
+        prepared, provenance={"command": "scripts/train_default_model.py", "training_maps": [f"{p}:{s}" for p, s in TRAINING]}
+    )
+    model.save(args.out)
+    print(f"wrote {args.out} ({time.perf_counter() - t0:.0f} s): {model.provenance['labelled_patches']}")
+
+
+if __name__ == "__main__":
+    main()
