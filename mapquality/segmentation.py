@@ -31,6 +31,11 @@ of a voxel, the PCA axes, two-means iterations, refit passes and coarse levels):
 7. **Coarse level.** The points still in no patch are segmented again (steps 2-6, same sigma) on a
    grid of twice the voxel (``coarse_levels`` times), so that sparse stretches of a map (far
    ground, high facades) still form patches; these become additional patches.
+8. **Final attach.** Every point still in no patch (clutter near a wall, points of regions too
+   small to be patches, points of cells no plane fitted) joins the nearest patch plane within
+   ``final_attach_sigmas * sigma`` among the patches with points in its own or a neighbouring
+   cell of the coarsest grid; otherwise it stays ``-1``. Two parallel layers farther apart than
+   that stay two patches (each point goes to the nearer plane).
 
 **Tiles: yes, large planes are split** into tiles of at most ``tile_size_m`` (default 6 m) along
 each in-plane axis (balanced: a 13 m facade becomes three 4.3 m tiles). Reason: the patches are the
@@ -43,7 +48,8 @@ large true surface is covered by several patches (it lowers the best-patch IoU o
 
 **Noise scale.** Every distance threshold is a multiple of the range-noise ``sigma`` (a fixed 5 cm
 fails at sigma = 3 cm). ``sigma`` comes from the config, or is estimated from the data by
-:func:`estimate_sigma`; the result records which (``PatchSet.sigma_source``).
+:func:`estimate_sigma` (cells sized to the point spacing, a low quantile refined by pooling the
+clean cells: robust to doubled surfaces); the result records which (``PatchSet.sigma_source``).
 """
 
 from __future__ import annotations
@@ -65,6 +71,7 @@ from mapquality.voxels import (
     OFFSETS_27,
     VoxelGrid,
     coarsen,
+    eigh3,
     group_moments,
     lookup,
     sorted_group_moments,
@@ -79,6 +86,7 @@ __all__ = [
     "segment",
     "segment_assignment",
     "segmentation_scores",
+    "sigma_cell_size",
 ]
 
 
@@ -129,6 +137,11 @@ class SegmentationConfig:
             segmented again on a grid of twice the voxel, this many times. Default 1: sparse
             stretches of a mobile-mapping map (far ground, high facades) hold too few points per
             cell at the fine voxel but form planes at the coarse one.
+        final_attach_sigmas: step 8's distance, in sigma; 0 disables the step. Default 3.0
+            (on the synthetic paper map it lifts spc from 0.70 to 0.75).
+        split_all_axes: if True, non-planar cells are also tried for two layers along their two
+            larger PCA axes (layers wider apart than the cell is wide). Default False: on the
+            synthetic paper map it changed spc by 0.001 and cost 0.35 s of ~2.5 s.
     """
 
     voxel_size_m: float = 0.5
@@ -150,6 +163,8 @@ class SegmentationConfig:
     min_patch_points: int = 50
     tile_size_m: float | None = 6.0
     coarse_levels: int = 1
+    final_attach_sigmas: float = 3.0
+    split_all_axes: bool = False
 
     def __post_init__(self) -> None:
         def positive(name: str, value: float) -> None:
@@ -172,6 +187,10 @@ class SegmentationConfig:
             positive("sigma_m", self.sigma_m)
         if self.tile_size_m is not None:
             positive("tile_size_m", self.tile_size_m)
+        if not (math.isfinite(self.final_attach_sigmas) and self.final_attach_sigmas >= 0):
+            raise ValueError(
+                f"final_attach_sigmas must be >= 0, found {self.final_attach_sigmas!r}"
+            )
         if not (math.isfinite(self.attach_min_m) and self.attach_min_m >= 0):
             raise ValueError(f"attach_min_m must be >= 0, found {self.attach_min_m!r}")
         for name in (
@@ -242,14 +261,34 @@ def _sigma_from_grid(
     if n.size < max(min_cells, 3):
         return None
     k = n - 3.0  # residual degrees of freedom of a fitted plane
-    # sqrt(l0 * n / k) estimates sigma. Contamination (edges, corners, small structures, curved or
-    # misaligned cells) only ever inflates it, so the estimate is the lower quartile, with each
-    # cell divided by the lower quartile of sqrt(chi2_k / k) (Wilson-Hilferty, z = -0.6745): pure
-    # noise then gives sigma whatever the mix of k, and up to ~3/4 of the cells may be inflated.
+    # sqrt(l0 * n / k) estimates sigma. Contamination (edges, corners, small structures, curved,
+    # doubled or misaligned cells) only ever inflates it, so the estimate is the lower decile,
+    # with each cell divided by the lower decile of sqrt(chi2_k / k) (Wilson-Hilferty,
+    # z = -1.2816): pure noise then gives sigma whatever the mix of k, and up to ~9/10 of the
+    # cells may be inflated (on synthetic maps with drift, the majority of flat cells hold two
+    # slightly offset passes; a lower quartile gave 4-8x the sigma of the same scene without
+    # pose errors, the decile 2-4x).
     a = 2.0 / (9.0 * k)
-    q25 = np.maximum(1.0 - a - 0.6745 * np.sqrt(a), 1e-3) ** 3
-    s = np.sqrt(l0 * n / k / q25)
-    return float(np.percentile(s, 25))
+    q10 = np.maximum(1.0 - a - _Z_LOW * np.sqrt(a), 1e-3) ** 3
+    raw = np.sqrt(l0 * n / k)
+    rough = float(np.percentile(raw / np.sqrt(q10), _Q_LOW))
+    # The decile alone is noisy when there are few cells (a room: ~100); refine it by pooling
+    # the residuals of the cells of the clean mode (raw sigma at most POOL_SIGMAS x the rough
+    # estimate: a pure-noise cell of k = 27 exceeds 1.5 sigma with probability ~2e-4, one of
+    # k = 7 with ~3%, so the truncation bias is small, while doubled or curved cells beyond it
+    # are left out; on hand-built planes 0.005-0.05 m this is within 6%).
+    clean = raw <= _POOL_SIGMAS * rough
+    if clean.sum() < 3:
+        return rough
+    return float(np.sqrt(np.sum(l0[clean] * n[clean]) / np.sum(k[clean])))
+
+
+#: The sigma estimate is this percentile of the per-cell residual sigmas (see _sigma_from_grid)...
+_Q_LOW = 10.0
+#: ... with each divided by the same quantile of sqrt(chi2_k / k): z of the standard normal.
+_Z_LOW = 1.2816
+#: Cells up to this many rough sigmas are pooled into the final estimate.
+_POOL_SIGMAS = 1.5
 
 
 class _Axes:
@@ -263,35 +302,116 @@ class _Axes:
         self.cov = cov
 
     def __getitem__(self, idx: np.ndarray) -> np.ndarray:
-        return np.linalg.eigh(self.cov[idx])[1]
+        return eigh3(self.cov[idx])[1]
 
 
 def _cell_pca(
     grid: VoxelGrid, pts: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, _Axes]]:
     cen, cov = sorted_group_moments(pts[grid.order], grid.starts)
-    evals = np.linalg.eigvalsh(cov)
+    evals = eigh3(cov, vectors=False)[0]
     return grid.counts, cen, cov, (np.maximum(evals, 0.0), _Axes(cov))
 
 
+#: Points a plane cell of the sigma grid should hold (the cell side adapts to the point spacing).
+SIGMA_CELL_POINTS = 30
+#: At most this many points (an order-invariant spatial subsample) are used to estimate sigma.
+SIGMA_MAX_POINTS = 150_000
+#: Cells of the sigma grid are at least this many (estimated) sigma wide.
+SIGMA_CELL_SIGMAS = 20.0
+
+
+def _spatial_subsample(local: np.ndarray, max_points: int) -> np.ndarray:
+    """Indices of about ``max_points`` points chosen by a hash of their 1 mm-quantised position.
+
+    Order-invariant (the choice depends on coordinates only), and subsampling leaves the
+    per-point noise unchanged (the sigma grid's cells just grow to hold enough points).
+    """
+    N = local.shape[0]
+    if N <= max_points:
+        return np.arange(N, dtype=np.int64)
+    q = np.floor(local * 1000.0).astype(np.int64)
+    h = (q[:, 0] * 73856093) ^ (q[:, 1] * 19349663) ^ (q[:, 2] * 83492791)
+    h = (h * 2654435761) & 0xFFFFFFFF  # mix (Knuth) and keep 32 bits
+    return np.flatnonzero(h < int(max_points / N * 2**32))
+
+
+def _median_cell_count(local: np.ndarray, size: float) -> float:
+    """Median over points of the number of points in their cubic cell of side ``size``."""
+    ijk = np.floor(local / size).astype(np.int64)
+    span = ijk.max(axis=0) + 1
+    key = (ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2]
+    _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    return float(np.median(cnt[inv]))
+
+
+def sigma_cell_size(local: np.ndarray, target_points: int = SIGMA_CELL_POINTS) -> float:
+    """The cell side (m) at which the median point's cell holds about ``target_points`` points.
+
+    Starts at 0.5 m and rescales by ``sqrt(target / median count)`` (points on surfaces: the count
+    grows with the square of the side), three times, within [0.05, 50] m.
+    """
+    size = 0.5
+    for _ in range(3):
+        med = _median_cell_count(local, size)
+        ratio = target_points / max(med, 1.0)
+        if 0.8 <= ratio <= 1.25:
+            break
+        size = float(np.clip(size * math.sqrt(ratio), 0.05, 50.0))
+    return size
+
+
+def _estimate_sigma_local(
+    local: np.ndarray, voxel_size_m: float | None, min_cell_points: int, max_points: int
+) -> tuple[float | None, float]:
+    sub = local[_spatial_subsample(local, max_points)]
+    sub = sub - sub.min(axis=0)
+    size = voxel_size_m if voxel_size_m is not None else sigma_cell_size(sub)
+    for _ in range(3):
+        grid = voxelize(sub, size)
+        counts, cen, _, (evals, evecs) = _cell_pca(grid, sub)
+        cell_sorted = np.repeat(np.arange(grid.n_cells, dtype=np.int64), grid.counts)
+        s = _sigma_from_grid(
+            sub[grid.order], cell_sorted, counts, cen, evals, evecs, min_cell_points
+        )
+        # the flatness test truncates cells whose noise is large against their in-plane spread
+        # (variance size^2 / 12): cells at least SIGMA_CELL_SIGMAS * sigma wide keep that
+        # truncation well above the decile; grow the cells (at most twice) if needed
+        if voxel_size_m is not None or s is None or size >= SIGMA_CELL_SIGMAS * s:
+            break
+        size = min(SIGMA_CELL_SIGMAS * s, 50.0)
+    return s, size
+
+
 def estimate_sigma(
-    points_xyz: np.ndarray, *, voxel_size_m: float = 0.5, min_cell_points: int = 10
+    points_xyz: np.ndarray,
+    *,
+    voxel_size_m: float | None = None,
+    min_cell_points: int = 10,
+    max_points: int = SIGMA_MAX_POINTS,
 ) -> float:
     """Estimate the range-noise standard deviation from local plane fits.
 
-    The map is cut into cubic cells; each cell with enough points gets a PCA plane. Over the cells
-    that look flat (smallest eigenvalue at most a quarter of the middle one, and the middle one at
-    least 1/25 of the largest, so single scan lines are left out) -- and the halves of
-    cells that hold two parallel layers (split by a two-means along the smallest axis) -- the per-cell
-    residual sigma ``sqrt(lambda_0 * n / (n - 3))`` (a fitted plane uses 3 degrees of freedom) is
-    divided by the lower quartile of ``sqrt(chi2_k / k)``, ``k = n - 3`` (Wilson-Hilferty), and the
-    lower quartile over cells is returned: unbiased for pure noise, and robust to the many cells
-    that edges, corners, small structures and misalignments inflate (they only ever inflate).
+    The map is cut into cubic cells whose side adapts to the point spacing
+    (:func:`sigma_cell_size`: the median point's cell holds ~30 points, so a planar cell has
+    enough points for a stable fit even on sparse maps, where fixed 0.5 m cells with >= 10
+    points exist only at corners and clutter); each cell with enough points gets a PCA plane.
+    Over the cells that look flat (smallest eigenvalue at most a quarter of the middle one, and
+    the middle one at least 1/25 of the largest, so single scan lines are left out) -- and the
+    halves of cells that hold two parallel layers (split by a two-means along the smallest axis)
+    -- the per-cell residual sigma ``sqrt(lambda_0 * n / (n - 3))`` (a fitted plane uses 3
+    degrees of freedom) is divided by the lower quartile of ``sqrt(chi2_k / k)``, ``k = n - 3``
+    (Wilson-Hilferty), and the lower quartile over cells is returned: unbiased for pure noise,
+    and robust to the many cells that edges, corners, small structures, doubled surfaces and
+    misalignments inflate (they only ever inflate). Maps of more than ``max_points`` points are
+    subsampled first (order-invariant, by a hash of the quantised position): the per-point
+    noise does not change, the cells just grow.
 
     Args:
         points_xyz: (N, 3) float64 metres.
-        voxel_size_m: cell side (m).
-        min_cell_points: fewest points of a cell used.
+        voxel_size_m: fixed cell side (m), or None (default) to adapt it to the point spacing.
+        min_cell_points: fewest points of a cell used (at least 6).
+        max_points: subsample larger maps to about this many points.
 
     Returns:
         sigma in metres.
@@ -302,16 +422,15 @@ def estimate_sigma(
         SegmentationError: fewer than 3 planar cells with enough points to estimate from.
     """
     pts = _check_points(points_xyz)
-    if not (math.isfinite(voxel_size_m) and voxel_size_m > 0):
+    if voxel_size_m is not None and not (math.isfinite(voxel_size_m) and voxel_size_m > 0):
         raise ValueError(f"voxel_size_m must be > 0, found {voxel_size_m!r}")
+    if max_points < 1000:
+        raise ValueError(f"max_points must be >= 1000, found {max_points!r}")
     local = pts - pts.min(axis=0)
-    grid = voxelize(local, voxel_size_m)
-    counts, cen, _, (evals, evecs) = _cell_pca(grid, local)
-    cell_sorted = np.repeat(np.arange(grid.n_cells, dtype=np.int64), grid.counts)
-    s = _sigma_from_grid(local[grid.order], cell_sorted, counts, cen, evals, evecs, min_cell_points)
+    s, size = _estimate_sigma_local(local, voxel_size_m, min_cell_points, max_points)
     if s is None:
         raise SegmentationError(
-            f"cannot estimate sigma: expected at least 3 planar cells of {voxel_size_m} m with "
+            f"cannot estimate sigma: expected at least 3 planar cells of {size:.3g} m with "
             f">= {min_cell_points} points, found fewer"
         )
     return s
@@ -394,7 +513,7 @@ def _two_means_halves(
         thr = np.where(both, 0.5 * (m[0::2] + m[1::2]), thr)
     grp = g * 2 + (r > thr[g])
     cnt, hc, hcov = group_moments(x, grp, 2 * K)
-    ev = np.maximum(np.linalg.eigvalsh(hcov), 0.0)
+    ev = eigh3(hcov, vectors=False)[0]
     return cnt, hc, hcov, ev
 
 
@@ -445,7 +564,7 @@ def _split_layers(
             pts_sorted, g, sel, cen[todo], evecs[todo][:, :, axis]
         )
         planar = _is_planar(ev, cnt, sigma, cfg)
-        _, vec = np.linalg.eigh(hcov)
+        _, vec = eigh3(hcov)
         n0, n1 = vec[0::2, :, 0], vec[1::2, :, 0]
         parallel = np.abs(np.einsum("ki,ki->k", n0, n1)) >= cos_t
         gap = np.abs(np.einsum("ki,ki->k", hc[1::2] - hc[0::2], n0))
@@ -491,7 +610,7 @@ def _region_planes(
             v = np.bincount(label, weights=w * m[:, i, j], minlength=R) / nn
             cov_r[:, i, j] = v
             cov_r[:, j, i] = v
-    _, vec = np.linalg.eigh(cov_r)
+    _, vec = eigh3(cov_r)
     return n_r, c_r, _orient(vec[:, :, 0])
 
 
@@ -527,6 +646,74 @@ def _tile(
     return inv.astype(np.int64), int(uniq.shape[0])
 
 
+def _attach_rest(
+    pts: np.ndarray, assignment: np.ndarray, R: int, cell_m: float, att: float
+) -> np.ndarray:
+    """Give each unassigned point to the nearest patch plane within ``att`` (metres), among the
+    patches that have points in the point's own or its 26 neighbour cells of side ``cell_m``.
+
+    Patch planes are refitted from all their points (count, centroid, PCA normal). Returns the
+    new (N,) assignment (patch ids unchanged; points with no such plane stay -1).
+    """
+    rest = np.flatnonzero(assignment < 0)
+    if rest.size == 0:
+        return assignment
+    inside = np.flatnonzero(assignment >= 0)
+    _, c_r, cov_r = group_moments(pts[inside], assignment[inside], R)
+    _, vec = eigh3(cov_r)
+    n_r = vec[:, :, 0]
+    off_r = np.einsum("ri,ri->r", n_r, c_r)
+    grid = voxelize(pts, cell_m)
+    cell = grid.cell_of_point
+    # (cell, patch) pairs of the assigned points, sorted by cell
+    ck = np.unique(cell[inside] * R + assignment[inside])
+    cand_c, cand_r = ck // R, ck % R
+    cand_key = grid.keys[cand_c]  # ascending (cells are numbered in key order)
+    # candidate patches per leftover *cell*: union over its 27 neighbour cells
+    rest_cells = np.unique(cell[rest])
+    cl, rl = [], []
+    uniq_key, first = np.unique(cand_key, return_index=True)
+    n_per = np.diff(np.append(first, cand_key.shape[0]))
+    for off in OFFSETS_27:
+        q = grid.keys[rest_cells] + grid.offset_keys(off)
+        pos = np.searchsorted(uniq_key, q)
+        pos_c = np.minimum(pos, uniq_key.shape[0] - 1)
+        hit = np.flatnonzero(uniq_key[pos_c] == q)
+        k = n_per[pos_c[hit]]
+        blk = np.repeat(first[pos_c[hit]], k) + (
+            np.arange(int(k.sum())) - np.repeat(np.cumsum(k) - k, k)
+        )
+        cl.append(np.repeat(rest_cells[hit], k))
+        rl.append(cand_r[blk])
+    if not cl or sum(x.size for x in cl) == 0:
+        return assignment
+    pair = np.unique(np.concatenate(cl) * R + np.concatenate(rl))
+    pc, pr = pair // R, pair % R
+    C = grid.n_cells
+    cnt = np.bincount(pc, minlength=C)
+    start = np.zeros(C, dtype=np.int64)
+    np.cumsum(cnt[:-1], out=start[1:])
+    kpt = cnt[cell[rest]]
+    has = kpt > 0
+    rest, kpt = rest[has], kpt[has]
+    total = int(kpt.sum())
+    if total == 0:
+        return assignment
+    M = rest.shape[0]
+    blk = np.zeros(M, dtype=np.int64)
+    np.cumsum(kpt[:-1], out=blk[1:])
+    pt = np.repeat(np.arange(M, dtype=np.int64), kpt)
+    ci = np.arange(total, dtype=np.int64) - blk[pt] + start[cell[rest[pt]]]
+    rr = pr[ci]
+    d = np.abs(np.einsum("ni,ni->n", pts[rest[pt]], n_r[rr]) - off_r[rr])
+    best = np.minimum.reduceat(d, blk)
+    win = np.flatnonzero((d == best[pt]) & (d <= att))
+    wp, fi = np.unique(pt[win], return_index=True)
+    out = assignment.copy()
+    out[rest[wp]] = rr[win[fi]]
+    return out
+
+
 # ----------------------------------------------------------------------------- main
 
 
@@ -559,30 +746,16 @@ def segment_assignment(
         tic = now
 
     info: dict[str, float | int | str] = {}
-    grid, base = _choose_grid(pts, cfg)
+    grid, _ = _choose_grid(pts, cfg)
     C = grid.n_cells
     info.update(voxel_size_m=grid.size, n_cells=C)
     lap("voxel")
     counts, cen, cov, (evals, evecs) = _cell_pca(grid, pts)
-    cell_sorted = np.repeat(np.arange(C, dtype=np.int64), grid.counts)
-    pts_sorted = pts[grid.order]
 
     if cfg.sigma_m is not None:
         sigma, source = float(cfg.sigma_m), "config"
     else:
-        # sigma from the finest grid (coarse cells see curvature and small structures too),
-        # falling back to the adapted grid when the fine one has too few usable cells
-        est = None
-        if base is not grid:
-            b_counts, b_cen, _, (b_evals, b_evecs) = _cell_pca(base, pts)
-            b_cell_sorted = np.repeat(np.arange(base.n_cells, dtype=np.int64), base.counts)
-            est = _sigma_from_grid(
-                pts[base.order], b_cell_sorted, b_counts, b_cen, b_evals, b_evecs, 10, min_cells=50
-            )
-        if est is None:
-            est = _sigma_from_grid(
-                pts_sorted, cell_sorted, counts, cen, evals, evecs, max(cfg.min_cell_points, 10)
-            )
+        est, _ = _estimate_sigma_local(pts, None, 10, SIGMA_MAX_POINTS)
         source = "estimated"
         if est is None:
             logger.warning("too few planar cells to estimate sigma; using sigma_floor_m")
@@ -608,6 +781,13 @@ def segment_assignment(
         assignment[rest[got]] = a2[got] + R
         R += R2
         info[f"n_patches_level{level}"] = R2
+    if cfg.final_attach_sigmas > 0 and R > 0:
+        n_before = int((assignment >= 0).sum())
+        assignment = _attach_rest(
+            pts, assignment, R, size, max(cfg.final_attach_sigmas * sigma, cfg.attach_min_m)
+        )
+        info["n_final_attached"] = int((assignment >= 0).sum()) - n_before
+        lap("final_attach")
     info["n_patches"] = R
     return assignment, sigma, source, info
 
@@ -638,7 +818,7 @@ def _grow(
     thick = _thickness(evals, counts) > cfg.split_sigmas * sigma
     cand = np.flatnonzero((~planar | thick) & (counts >= 2 * cfg.min_cell_points))
     s_cell, s_cnt, s_cen, s_cov = _split_layers(
-        pts_sorted, cell_sorted, cand, ~planar[cand], cen, evecs, sigma, cfg, C
+        pts_sorted, cell_sorted, cand, ~planar[cand] & cfg.split_all_axes, cen, evecs, sigma, cfg, C
     )
     planar[s_cell] = False  # a split cell is represented by its halves
     pl = np.flatnonzero(planar)
@@ -654,7 +834,7 @@ def _grow(
     info["n_split_cells"] = int(info.get("n_split_cells", 0)) + int(s_cell.shape[0])
     if P == 0:
         return np.full(N, -1, dtype=np.int64), 0
-    _, pc_vec = np.linalg.eigh(pc_cov)
+    _, pc_vec = eigh3(pc_cov)
     pc_n = _orient(pc_vec[:, :, 0])
     pc_key = grid.keys[pc_cell]
 

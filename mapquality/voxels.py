@@ -245,3 +245,76 @@ def lookup(
         qi = qi[hit]
         out.append((qi, p[qi]))
     return out
+
+
+def eigh3(cov: np.ndarray, vectors: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """Eigen-decomposition of many symmetric 3x3 matrices in closed form (vectorised).
+
+    ``numpy.linalg.eigh`` calls LAPACK once per matrix; for ~10^5 cells this closed form is
+    several times faster. Eigenvalues by the trigonometric solution of the characteristic cubic
+    (Smith 1961), clipped to >= 0 (covariances); the eigenvector of the smallest eigenvalue as
+    the largest cross product of two rows of ``cov - lambda_0 I`` (exact up to rounding when
+    ``lambda_0`` is separated from ``lambda_1``, i.e. for the planar cells where it matters), that
+    of the largest likewise, and the middle one as their cross product. Where a cross product
+    vanishes (repeated eigenvalues, e.g. isotropic or single-point cells), the result falls back
+    to ``numpy.linalg.eigh`` for those matrices only.
+
+    Args:
+        cov: (K, 3, 3) float64 symmetric matrices.
+        vectors: also return eigenvectors.
+
+    Returns:
+        eigenvalues (K, 3) ascending, and (K, 3, 3) eigenvectors as columns (or None).
+    """
+    a = cov
+    K = a.shape[0]
+    if K == 0:
+        return np.zeros((0, 3)), (np.zeros((0, 3, 3)) if vectors else None)
+    a00, a11, a22 = a[:, 0, 0], a[:, 1, 1], a[:, 2, 2]
+    a01, a02, a12 = a[:, 0, 1], a[:, 0, 2], a[:, 1, 2]
+    q = (a00 + a11 + a22) / 3.0
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1
+    p = np.sqrt(p2 / 6.0)
+    safe = p > 0
+    ip = np.where(safe, 1.0 / np.where(safe, p, 1.0), 0.0)
+    c00, c11, c22 = b00 * ip, b11 * ip, b22 * ip
+    c01, c02, c12 = a01 * ip, a02 * ip, a12 * ip
+    det = c00 * (c11 * c22 - c12 * c12) - c01 * (c01 * c22 - c12 * c02) + c02 * (c01 * c12 - c11 * c02)
+    r = np.clip(det / 2.0, -1.0, 1.0)
+    phi = np.arccos(r) / 3.0
+    l2 = q + 2.0 * p * np.cos(phi)
+    l0 = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    l1 = 3.0 * q - l0 - l2
+    evals = np.maximum(np.stack([l0, l1, l2], axis=1), 0.0)
+    if not vectors:
+        return evals, None
+
+    def null_vec(lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        m = a - lam[:, None, None] * np.eye(3)
+        r0, r1, r2 = m[:, 0], m[:, 1], m[:, 2]
+        cands = np.stack([np.cross(r0, r1), np.cross(r0, r2), np.cross(r1, r2)], axis=1)
+        nrm = np.einsum("kci,kci->kc", cands, cands)
+        best = np.argmax(nrm, axis=1)
+        v = cands[np.arange(K), best]
+        nb = np.sqrt(nrm[np.arange(K), best])
+        scale = np.einsum("kij,kij->k", m, m)  # squared Frobenius norm of m
+        ok = nb > 1e-10 * np.maximum(scale, 1e-300)
+        v = v / np.where(ok, nb, 1.0)[:, None]
+        return v, ok
+
+    v0, ok0 = null_vec(evals[:, 0])
+    v2, ok2 = null_vec(evals[:, 2])
+    v2 = v2 - np.einsum("ki,ki->k", v2, v0)[:, None] * v0  # re-orthogonalise
+    n2 = np.linalg.norm(v2, axis=1)
+    ok = ok0 & ok2 & (n2 > 0.5)
+    v2 = v2 / np.where(n2 > 0, n2, 1.0)[:, None]
+    v1 = np.cross(v2, v0)
+    vecs = np.stack([v0, v1, v2], axis=2)
+    bad = np.flatnonzero(~ok)
+    if bad.size:
+        ev_b, vec_b = np.linalg.eigh(a[bad])
+        evals[bad] = np.maximum(ev_b, 0.0)
+        vecs[bad] = vec_b
+    return evals, vecs

@@ -218,6 +218,65 @@ def test_estimate_sigma_robust_to_clutter() -> None:
     assert estimate_sigma(np.concatenate([pts, clutter])) == pytest.approx(0.02, rel=0.2)
 
 
+@pytest.mark.parametrize("sigma", [0.01, 0.02, 0.03])
+def test_estimate_sigma_on_sparse_planes(sigma: float) -> None:
+    # 0.2 m point spacing (the synthetic small map's): fixed 0.5 m cells hold ~6 points, so the
+    # cell side must adapt to the spacing
+    pts, _ = _scene(
+        [((0, 0, 0), X, Y, 8.0, 6.0), ((0, 0, 0), X, Z, 8.0, 3.0), ((0, 6, 0), X, Z, 8.0, 3.0)],
+        sigma,
+        seed=3,
+        spacing=0.2,
+    )
+    assert estimate_sigma(pts) == pytest.approx(sigma, rel=0.15)
+
+
+@pytest.mark.parametrize("sigma", [0.01, 0.02, 0.03])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_estimate_sigma_robust_to_doubled_surfaces(sigma: float, seed: int) -> None:
+    # a third of the points are second copies of the floor and both long walls, 0.2 m off along
+    # their normals (a doubled surface as a mapping error leaves it)
+    pts, surface = box_room(sigma, seed=seed)
+    rng = np.random.default_rng(seed)
+    parts = [pts]
+    for sid, normal in ((0, Z), (2, Y), (3, Y)):
+        q = pts[surface == sid]
+        q = q[: len(q) * 2 // 3]
+        parts.append(q + normal * 0.2 + rng.normal(0.0, sigma, (len(q), 1)) * normal)
+    doubled = np.concatenate(parts)
+    assert len(doubled) / len(pts) - 1 > 0.3
+    assert estimate_sigma(doubled) == pytest.approx(sigma, rel=0.2)  # measured: within 16%
+
+
+def test_estimate_sigma_order_invariant_when_subsampled() -> None:
+    pts, _ = box_room(0.02, seed=9)
+    perm = np.random.default_rng(0).permutation(len(pts))
+    a = estimate_sigma(pts, max_points=10_000)
+    assert estimate_sigma(pts[perm], max_points=10_000) == a
+    assert a == pytest.approx(0.02, rel=0.15)
+
+
+@pytest.mark.slow
+def test_estimate_sigma_on_synthetic_small_map_with_and_without_pose_errors() -> None:
+    # the same scene with and without pose errors: without, the map's across-surface noise is
+    # the range noise after the voxel filter's averaging (~5 mm here); with drift and local
+    # errors most surfaces are seen twice slightly apart, which raises the estimate (the old
+    # fixed-cell estimator gave 0.078 m on this map, a dozen times the clean scene's value)
+    import dataclasses
+
+    from mapquality.synth import preset_config, synthesize
+
+    cfg = preset_config("small")
+    clean = dataclasses.replace(
+        cfg, n_local_errors=0, drift_yaw_deg_per_min=0.0, drift_xy_m_per_min=0.0,
+        drift_z_m_per_min=0.0,
+    )
+    s_err = estimate_sigma(synthesize(config=cfg, seed=1).points_xyz)
+    s_clean = estimate_sigma(synthesize(config=clean, seed=1).points_xyz)
+    assert 0.002 <= s_clean <= 0.01
+    assert s_clean < s_err <= 0.035
+
+
 def test_estimate_sigma_needs_planar_cells() -> None:
     with pytest.raises(SegmentationError, match="planar cells"):
         estimate_sigma(np.random.default_rng(0).random((5, 3)))
@@ -256,6 +315,7 @@ def test_bad_points_raise() -> None:
         {"min_patch_points": -1},
         {"min_cell_points": 3},
         {"attach_min_m": -1.0},
+        {"final_attach_sigmas": -1.0},
     ],
 )
 def test_config_validation(kwargs: dict) -> None:
@@ -397,3 +457,29 @@ def test_real_maps_segment_sensibly(shared_data: Path, name: str) -> None:
         assert (ps.assignment >= 0).mean() >= 0.3
     assert np.all(ps.n_points >= SegmentationConfig().min_patch_points)
     assert np.all(np.abs(np.linalg.norm(ps.normals, axis=1) - 1.0) < 1e-9)
+
+
+def test_attach_rest_joins_nearest_plane_in_neighbour_cells_only() -> None:
+    # patch 0: the wall x = 0; patch 1: the floor z = 0 (x >= 0.2). Leftover points join the
+    # nearest plane of a patch with points in their own or a neighbouring 0.5 m cell, within att
+    from mapquality.segmentation import _attach_rest
+
+    rng = np.random.default_rng(0)
+    wall = sample_plane(rng, np.zeros(3), Y, Z, 2.0, 2.0, spacing=0.1)
+    floor = sample_plane(rng, np.array([0.2, 0.0, 0.0]), X, Y, 1.8, 2.0, spacing=0.1)
+    rest = np.array(
+        [
+            [0.01, 1.0, 1.5],  # 1 cm off the wall -> 0
+            [1.0, 1.0, 0.02],  # 2 cm above the floor -> 1
+            [0.02, 1.02, 0.05],  # near both planes: nearer to the wall (2 cm vs 5 cm) -> 0
+            [0.0, 1.0, 2.9],  # on the wall's plane but 0.9 m beyond its top: no neighbour -> -1
+            [0.05, 1.0, 1.0],  # 5 cm off the wall, beyond att -> -1
+        ]
+    )
+    pts = np.concatenate([wall, floor, rest])
+    assignment = np.concatenate(
+        [np.zeros(len(wall), int), np.ones(len(floor), int), np.full(len(rest), -1)]
+    )
+    out = _attach_rest(pts, assignment, 2, 0.5, 0.03)
+    assert out[-5:].tolist() == [0, 1, 0, -1, -1]
+    assert np.array_equal(out[:-5], assignment[:-5])
