@@ -195,17 +195,29 @@ def pick_point(
     if not nd > 0:
         raise ValueError("ray_direction must be non-zero")
     d = d / nd
-    v = np.asarray(points_xyz, dtype=np.float64) - np.asarray(ray_origin, dtype=np.float64)
-    along = v @ d
-    perp2 = np.einsum("ij,ij->i", v, v) - along * along
+    pts = np.asarray(points_xyz)
+    # Work in the points' own precision (float32 for displayed clouds: no 1.3M x 3 float64 copy)
+    # with a little slack, then the exact float64 test on the few survivors.
+    work = pts.dtype if pts.dtype in (np.float32, np.float64) else np.dtype(np.float64)
+    o = np.asarray(ray_origin, dtype=np.float64)
+    v = pts - o.astype(work)
+    along = v @ d.astype(work)
     tan_t = np.tan(tolerance_rad)
-    hit = (along > 0) & (perp2 <= (along * tan_t) ** 2)
+    # the hit test |v|^2 <= along^2 (1 + tan^2) in working precision, with slack for rounding
+    vv_w = np.einsum("ij,ij->i", v, v)
+    rough = np.flatnonzero((along > 0) & (vv_w <= along * along * ((1.0 + tan_t**2) * (1 + 1e-4)) + 1e-6))
     if candidates is not None:
-        hit &= candidates
-    idx = np.flatnonzero(hit)
+        rough = rough[np.asarray(candidates)[rough]]
+    if rough.size == 0:
+        return -1
+    vv = pts[rough].astype(np.float64) - o
+    al = vv @ d
+    perp2 = np.einsum("ij,ij->i", vv, vv) - al * al
+    hit = (al > 0) & (perp2 <= (al * tan_t) ** 2)
+    idx = rough[hit]
     if idx.size == 0:
         return -1
-    return int(idx[np.argmin(along[idx])])
+    return int(idx[np.argmin(al[hit])])
 
 
 def pick_patch(

@@ -34,7 +34,7 @@ logger = logging.getLogger(__name__)
 
 UPLOAD_LIMIT_BYTES = 512 * 1024 * 1024
 PICK_TOLERANCE_PX = 8.0
-MAP_SUFFIXES = (".ply", ".pcd", ".las", ".laz", ".npz", ".e57")
+MAP_SUFFIXES = (".ply", ".pcd", ".las", ".laz", ".npz")
 
 
 def default_work_dir() -> Path:
@@ -47,14 +47,20 @@ def _static_text(name: str) -> str:
     return resources.files("app.static").joinpath(name).read_text(encoding="utf-8")
 
 
+SAMPLE_MAP = "town_small_seed1.ply"
+
+
 def bundled_sample_map() -> Path | None:
-    """The first ``*.ply`` shipped in ``mapquality.sample_maps``, or None."""
+    """The sample map ``mapquality serve`` opens with no MAP: ``town_small_seed1.ply`` shipped in
+    ``mapquality.sample_maps`` (else the first ``*.ply`` there), or None."""
     try:
         root = resources.files("mapquality.sample_maps")
         names = sorted(p.name for p in root.iterdir() if p.name.endswith(".ply"))
     except (ModuleNotFoundError, FileNotFoundError):
         return None
-    return Path(str(root.joinpath(names[0]))) if names else None
+    if not names:
+        return None
+    return Path(str(root.joinpath(SAMPLE_MAP if SAMPLE_MAP in names else names[0])))
 
 
 @dataclass
@@ -66,6 +72,7 @@ class ClientUI:
     selection: list[int] = field(default_factory=list)
     visited: set[int] = field(default_factory=set)
     cloud: Any = None
+    colors: np.ndarray | None = None  # (D, 3) uint8 what this tab's map currently shows
     sel_cloud: Any = None
     mode: str = "predicted"
     show: str = "all"
@@ -102,7 +109,8 @@ class InspectorServer:
         self.model: Any = None
         self.model_path: Path | None = None
         self.model_history: list[tuple[Any, Path | None]] = []
-        self.notices: list[str] = []
+        self.notices: list[str] = []  # about the server (model, read-only folder); shown on every page
+        self.map_notices: list[str] = []  # about the current map and its prediction
         self.last_retrain: RetrainResult | None = None
         self.ready = threading.Event()
         self.status_text = "Starting…"
@@ -117,7 +125,8 @@ class InspectorServer:
 
         self.server = viser.ViserServer(host=host, port=port, label="mapquality inspector")
         self.server.scene.set_up_direction("+z")
-        self.server.gui.configure_theme(control_layout="fixed", control_width="large", dark_mode=False,
+        self.server.gui.main_panel.dock_right()
+        self.server.gui.configure_theme(control_width="large", dark_mode=False,
                                         show_logo=False, brand_color=(40, 90, 230))
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
@@ -161,7 +170,9 @@ class InspectorServer:
             if model_path is not None:
                 raise
             self.model = None
-            self.notices.append(f"no default model ({exc}); label some patches and retrain")
+            logger.warning("no usable default model: %s", exc)
+            self.notices.append(
+                f"No model: {exc}. The map is shown unclassified; label patches of every class and retrain.")
         self.model_history = [(self.model, self.model_path)] if self.model is not None else []
 
     def _config(self) -> Any:
@@ -219,30 +230,44 @@ class InspectorServer:
                 self._set_status(f"{names.get(stage, stage)}…", base + span * float(frac))
 
             prepared = prepare(pmap, self._config(), progress=prog)
-            prediction = self.model.predict(prepared, progress=prog) if self.model is not None else None
+            prediction = None
+            model_notice = ""
+            if self.model is not None:
+                try:
+                    prediction = self.model.predict(prepared, progress=prog)
+                except MapQualityError as exc:  # e.g. a model made for other features: show the map anyway
+                    logger.warning("model v%s cannot classify %s: %s", self.model.version, path.name, exc)
+                    model_notice = (f"Model v{self.model.version} cannot classify this map ({exc}). "
+                                    "The map is shown unclassified; label patches of every class and retrain.")
             store = LabelStore.for_map(path, pmap.points_xyz, pmap.origin_xyz)
             session = MapSession(path, prepared, prediction, store)
-        except MapQualityError as exc:
-            self._set_status(f"Could not load {path.name}: {exc}", 0)
-            self._notify_all("Could not load map", str(exc), color="red")
+        except Exception as exc:  # any failure: tell the user, keep the current map and labels
+            logger.warning("could not load %s", path, exc_info=not isinstance(exc, MapQualityError))
+            msg = str(exc) if isinstance(exc, MapQualityError) else f"{type(exc).__name__}: {exc}"
+            kept = " The current map is unchanged." if self.session is not None else ""
+            self._set_status(f"Could not load {path.name}: {msg}.{kept}", 0)
+            self._notify_all("Could not load map", f"{path.name}: {msg}.{kept}", color="red")
             return
         finally:
             self.busy = ""
             self._set_buttons_disabled(False)
         with self._lock:
             self.session = session
-            self.notices = [*self.notices[-3:], *store.notices, *(prediction.notices if prediction is not None else [])]
+            self.map_notices = [*store.notices, *(prediction.notices if prediction is not None else []),
+                                *([model_notice] if model_notice else [])]
             uis = list(self._uis.values())
         for ui in uis:
             ui.selection.clear()
             ui.visited.clear()
             self._build_scene(ui, move_camera=True)
+        for ui in uis:
+            self._update_notices(ui)
         self.timings["load_s"] = time.perf_counter() - t0
         self.timings["first_coloured_s"] = time.perf_counter() - self._t_start
         self._set_status(
             f"**{path.name}**: {pmap.n_points:,} points, {session.n_patches:,} patches "
             f"(ready in {self.timings['load_s']:.1f} s)", 100)
-        for n in store.notices + (prediction.notices if prediction is not None else []):
+        for n in self.map_notices:
             self._notify_all("Note", n, color="yellow")
         self.ready.set()
 
@@ -256,6 +281,16 @@ class InspectorServer:
                 ui.handles["progress"].visible = 0 < self.progress < 100 or bool(self.busy)
             except Exception:  # a tab that is closing must not stop the others from updating
                 logger.debug("status update failed for client %s", ui.client.client_id, exc_info=True)
+
+    def _notices_markdown(self) -> str:
+        return "\n\n".join(f"⚠ {n}" for n in [*self.notices, *self.map_notices])
+
+    def _update_notices(self, ui: ClientUI) -> None:
+        try:
+            ui.handles["notices"].content = self._notices_markdown()
+            ui.handles["notices"].visible = bool(self.notices or self.map_notices)
+        except Exception:
+            logger.debug("notice update failed for client %s", ui.client.client_id, exc_info=True)
 
     def _notify_all(self, title: str, body: str, *, color: str = "blue") -> None:
         for ui in list(self._uis.values()):
@@ -292,6 +327,7 @@ class InspectorServer:
         h = ui.handles
         h["status"] = gui.add_markdown(self.status_text)
         h["progress"] = gui.add_progress_bar(self.progress, animated=True, visible=self.progress < 100)
+        h["notices"] = gui.add_markdown(self._notices_markdown(), visible=bool(self.notices or self.map_notices))
         h["legend"] = gui.add_markdown("")
         tabs = gui.add_tab_group()
         with tabs.add_tab("Label", viser.Icon.TAG):
@@ -352,8 +388,9 @@ class InspectorServer:
         return ui
 
     # ================================================================ scene
-    def _colors_for(self, ui: ClientUI, s: MapSession) -> np.ndarray:
-        arr = s.display_arrays()
+    def _colors_for(self, ui: ClientUI, s: MapSession, positions: np.ndarray | None = None) -> np.ndarray:
+        """(D, 3) uint8 colours of this tab's displayed points (or of ``positions`` only)."""
+        arr = s.display_arrays(positions)
         col = views.point_colors(ui.mode, **arr)
         if ui.show != "all":
             keep = {
@@ -365,17 +402,18 @@ class InspectorServer:
         return col
 
     def _point_size(self, s: MapSession, ui: ClientUI) -> float:
-        """About 1/250 of the map's extent times the slider value (metres)."""
-        ext = float(np.max(np.ptp(s.display_xyz, axis=0))) if s.display_xyz.size else 1.0
-        return max(ext / 250.0, 1e-3) * float(ui.handles["size"].value if "size" in ui.handles else 1.0)
+        """1.2 x the map's typical point spacing times the slider value (metres), so surfaces look
+        closed at any density."""
+        return max(1.2 * s.point_spacing_m, 1e-3) * float(ui.handles["size"].value if "size" in ui.handles else 1.0)
 
     def _build_scene(self, ui: ClientUI, *, move_camera: bool) -> None:
         s = self.session
         if s is None:
             return
+        ui.colors = self._colors_for(ui, s)
         with ui.client.atomic():
             ui.cloud = ui.client.scene.add_point_cloud(
-                "/map", s.display_xyz, self._colors_for(ui, s), point_size=self._point_size(s, ui),
+                "/map", s.display_xyz, ui.colors.copy(), point_size=self._point_size(s, ui),
                 precision="float32", point_shape="rounded", point_shading="flat")
             self._update_selection_cloud(ui)
         self._update_legend(ui)
@@ -388,16 +426,23 @@ class InspectorServer:
         s = self.session
         if s is None:
             return
-        lo, hi = s.display_xyz.min(axis=0).astype(np.float64), s.display_xyz.max(axis=0).astype(np.float64)
-        centre = (lo + hi) / 2
-        ext = float(np.max(hi - lo)) or 1.0
-        pos = centre + np.array([-0.8, -1.1, 0.9]) * ext
+        pos, centre, ext = home_view(s.display_xyz, self._fov(ui))
         with ui.client.atomic():
             ui.client.camera.far = 20 * ext
             ui.client.camera.look_at = centre
             ui.client.camera.position = pos
         self.server.initial_camera.position = tuple(pos)
         self.server.initial_camera.look_at = tuple(centre)
+
+    @staticmethod
+    def _fov(ui: ClientUI) -> float:
+        try:
+            f = float(ui.client.camera.fov)
+            aspect = float(ui.client.camera.aspect)
+        except (AssertionError, AttributeError, TypeError, ValueError):  # camera not reported yet
+            return np.deg2rad(50.0)
+        # the narrower of the vertical and horizontal fields of view
+        return min(f, 2 * np.arctan(np.tan(f / 2) * aspect)) if f > 0 and aspect > 0 else np.deg2rad(50.0)
 
     def _update_selection_cloud(self, ui: ClientUI) -> None:
         s = self.session
@@ -428,7 +473,29 @@ class InspectorServer:
         for ui in list(self._uis.values()):
             if ui.cloud is None:
                 continue
-            ui.cloud.colors = self._colors_for(ui, s)
+            ui.colors = self._colors_for(ui, s)
+            ui.cloud.colors = ui.colors.copy()  # viser compares with what it holds: never share
+            self._update_legend(ui)
+            self._update_panel(ui)
+
+    def _after_edit(self, point_idx: np.ndarray) -> None:
+        """One label edit of the points ``point_idx`` landed: recolour only what it changed.
+
+        Colour modes that do not show hand labels get no new colours at all; the others get their
+        cached colour array with the edited points recomputed.
+        """
+        s = self.session
+        if s is None:
+            return
+        s.note_edit(point_idx)
+        pos = s.display_positions_of(point_idx)
+        for ui in list(self._uis.values()):
+            if ui.cloud is None:
+                continue
+            shows_hand = ui.mode in ("predicted", "hand label") or ui.show in ("hand-labelled", "unlabelled")
+            if ui.colors is not None and shows_hand and pos.size:
+                ui.colors[pos] = self._colors_for(ui, s, pos)
+                ui.cloud.colors = ui.colors.copy()  # viser compares with what it holds: never share
             self._update_legend(ui)
             self._update_panel(ui)
 
@@ -513,8 +580,9 @@ class InspectorServer:
         if s is None or not patches:
             return 0.0
         with self._edit_lock:
-            s.store.set_labels(s.point_indices_of(np.asarray(patches, dtype=np.int64)), label, client=client)
-            self._recolour_all()
+            edit = s.store.set_labels(s.point_indices_of(np.asarray(patches, dtype=np.int64)), label, client=client)
+            if edit is not None:
+                self._after_edit(edit.indices)
         return time.perf_counter() - t0
 
     def _on_label(self, client: viser.ClientHandle, label: int) -> None:
@@ -543,7 +611,7 @@ class InspectorServer:
             if edit is None:
                 self._notify(self._ui(client), "Nothing to " + ("redo" if redo else "undo"), "", color="yellow")
                 return
-            self._recolour_all()
+            self._after_edit(edit.indices)
 
     def _on_next(self, client: viser.ClientHandle) -> None:
         ui = self._ui(client)
@@ -571,7 +639,8 @@ class InspectorServer:
         ui.show = str(ui.handles["show"].value)
         s = self.session
         if s is not None and ui.cloud is not None:
-            ui.cloud.colors = self._colors_for(ui, s)
+            ui.colors = self._colors_for(ui, s)
+            ui.cloud.colors = ui.colors.copy()  # viser compares with what it holds: never share
             self._update_legend(ui)
 
     def _on_size(self, client: viser.ClientHandle) -> None:
@@ -646,24 +715,43 @@ class InspectorServer:
 
     def _retrain_job(self, ui: ClientUI | None, extra_text: str) -> RetrainResult | None:
         s = self.session
+        path: Path | None = None
+
+        def apply(model: Any, prediction: Any) -> None:
+            """The final model exists: save it, swap it in and recolour before validation runs."""
+            nonlocal path
+            path = self._models_dir() / f"model_v{model.version}.json"
+            model.save(path)
+            with self._lock:
+                self.model, self.model_path = model, path
+                self.model_history.append((model, path))
+                s.prediction = prediction
+                self.last_retrain = None
+                self.notices = [n for n in self.notices if not n.startswith("No model")]
+                self.map_notices = list(prediction.notices)
+            self._recolour_all()
+            for u in list(self._uis.values()):
+                self._update_notices(u)
+            self._set_status(f"Retraining: model v{model.version} applied; validating on spatial blocks…", 30)
+
         try:
             if s is None:
                 raise MapQualityError("no map loaded")
-            self._set_status("Retraining: reading extra maps…", 3)
+            self._set_status("Retraining: reading extra maps…", 2)
             extra = self._extra_maps(extra_text)
             version = 1 + max([self.model.version if self.model is not None else 0,
                                *[_version_of(p) for p in self._models_dir().glob("model_v*.json")]])
+            names = {"fit": "fitting the new model", "predict": "predicting this map",
+                     "validate": "validating on spatial blocks"}
 
             def prog(stage: str, frac: float) -> None:
-                self._set_status(f"Retraining: {stage}…", 5 + 90 * float(frac))
+                self._set_status(f"Retraining: {names.get(stage, stage)}…", 3 + 96 * float(frac))
 
             old = s.prediction.patch_pred if s.prediction is not None else None
             result = retrain(s.prepared, s.store.labels, old, extra=extra, config=self._config(),
-                             n_folds=self.n_folds, progress=prog,
+                             n_folds=self.n_folds, progress=prog, on_fitted=apply,
                              provenance={"version": version, "trained_from": "inspector",
                                          "label_maps": [str(s.map_path), *[e for e in extra_text.split(",") if e.strip()]]})
-            path = self._models_dir() / f"model_v{version}.json"
-            result.model.save(path)
         except (MapQualityError, OSError) as exc:
             self._set_status(f"Retrain failed: {exc}", 0)
             if ui is not None:
@@ -673,16 +761,14 @@ class InspectorServer:
             self.busy = ""
             self._set_buttons_disabled(False)
         with self._lock:
-            self.model, self.model_path = result.model, path
-            self.model_history.append((result.model, path))
-            s.prediction = result.prediction
             self.last_retrain = result
         self.timings["last_retrain_s"] = result.seconds
-        self._recolour_all()
+        self.timings["last_retrain_fit_s"] = result.fit_seconds
         fig = confusion_figure(result.evaluation)
         for u in list(self._uis.values()):
             self._show_metrics(u, fig)
-        self._set_status(f"Retrained: model v{version} saved as {path.name} ({result.seconds:.1f} s)", 100)
+        self._set_status(f"Retrained: model v{version} saved as {path.name if path else '?'} "
+                         f"({result.seconds:.1f} s; applied after {result.fit_seconds:.1f} s)", 100)
         return result
 
     def _show_metrics(self, ui: ClientUI, fig: Any) -> None:
@@ -721,8 +807,8 @@ class InspectorServer:
             self._notify(ui, "Busy", f"wait for {self.busy} to finish", color="yellow")
             return
         if len(content) > self.upload_limit_bytes:
-            self._notify(ui, "Upload refused", f"{name} is {len(content) / 2**20:.0f} MB; the limit is "
-                         f"{self.upload_limit_bytes / 2**20:.0f} MB", color="red")
+            self._notify(ui, "Upload refused", f"{name} is {_size(len(content))}; the limit is "
+                         f"{_size(self.upload_limit_bytes)}. The current map is unchanged.", color="red")
             return
         if not name.lower().endswith(MAP_SUFFIXES):
             self._notify(ui, "Upload refused", f"expected a map file ({', '.join(MAP_SUFFIXES)}), found {name}", color="red")
@@ -799,11 +885,47 @@ def _pct(x: Any) -> str:
     return f"{100 * v:.0f} %" if np.isfinite(v) else "–"
 
 
+def _size(n: int) -> str:
+    """A byte count for people: 512 B, 3.4 kB, 12 MB."""
+    if n < 1000:
+        return f"{n} B"
+    if n < 10**6:
+        return f"{n / 1e3:.1f} kB"
+    return f"{n / 1e6:.0f} MB"
+
+
 def _version_of(path: Path) -> int:
     try:
         return int(path.stem.rsplit("_v", 1)[1])
     except (IndexError, ValueError):
         return 0
+
+
+def home_view(points_xyz: np.ndarray, fov_rad: float = np.deg2rad(50.0)) -> tuple[np.ndarray, np.ndarray, float]:
+    """The default camera: from the south-west, 50 degrees above the horizon, the whole map in view.
+
+    Bounds are the 0.5 / 99.5 percentiles of the points (stray points do not shrink the map); the
+    distance puts the bounding sphere of those bounds inside the field of view.
+
+    Args:
+        points_xyz: (N, 3) float metres.
+        fov_rad: the camera's narrower field of view, radians.
+
+    Returns:
+        (3,) camera position, (3,) look-at point, and the largest extent of the bounds (metres).
+    """
+    pts = np.asarray(points_xyz, dtype=np.float64).reshape(-1, 3)
+    if pts.shape[0] == 0:
+        return np.array([0.0, -10.0, 10.0]), np.zeros(3), 1.0
+    sample = pts[:: max(1, pts.shape[0] // 200_000)]
+    lo, hi = np.percentile(sample, 0.5, axis=0), np.percentile(sample, 99.5, axis=0)
+    centre = (lo + hi) / 2
+    ext = float(np.max(hi - lo)) or 1.0
+    radius = 0.5 * float(np.linalg.norm(hi - lo)) or 1.0
+    dist = 1.2 * radius / np.sin(fov_rad / 2)
+    az, el = np.deg2rad(-120.0), np.deg2rad(50.0)
+    direction = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    return centre + dist * direction, centre, ext
 
 
 def confusion_figure(evaluation: dict[str, Any]) -> Any:

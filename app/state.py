@@ -6,6 +6,7 @@ spatial-block validation. The server (app/server.py) only wires these to the bro
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -56,6 +57,38 @@ def spatial_block_folds(centroids_xy: np.ndarray, n_folds: int = 3, grid: int = 
     return ((ij[:, 0] + ij[:, 1]) % n_folds).astype(np.int64)
 
 
+def estimate_spacing(points_xyz: np.ndarray, sample: int = 20_000, seed: int = 0) -> float:
+    """Typical distance (metres) between neighbouring points of a surface-like cloud.
+
+    That is 1 / sqrt(areal density). Up to ``sample`` points: the median nearest-neighbour
+    distance (exact for regular sampling). More: a uniform subsample of ``sample`` points is close to
+    a 2-D Poisson process, whose median nearest-neighbour distance is sqrt(ln 2 / pi) / sqrt(density),
+    so its median is divided by sqrt(ln 2 / pi) and scaled by sqrt(sample / N). Cheap on millions of
+    points; used to size the displayed points.
+
+    Args:
+        points_xyz: (N, 3) float metres.
+
+    Returns:
+        Spacing in metres (> 0); 1.0 for fewer than 2 points.
+    """
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points_xyz, dtype=np.float64).reshape(-1, 3)
+    n = pts.shape[0]
+    if n < 2:
+        return 1.0
+    sub = n > sample
+    if sub:
+        pts = pts[np.random.default_rng(seed).choice(n, sample, replace=False)]
+    d, _ = cKDTree(pts).query(pts, k=2)
+    nn = d[:, 1][d[:, 1] > 0]
+    if nn.size == 0:
+        return 1.0
+    m = float(np.median(nn))
+    return m / np.sqrt(np.log(2.0) / np.pi) * np.sqrt(sample / n) if sub else m
+
+
 @dataclass
 class RetrainResult:
     """What a retrain produced.
@@ -68,7 +101,8 @@ class RetrainResult:
         n_changed: patches of this map whose predicted label differs from the previous model's.
         prediction: the new model's prediction on this map.
         notices: plain sentences (folds skipped, stage 2 not trained ...).
-        seconds: wall time.
+        seconds: wall time of the whole retrain (final fit, prediction, validation).
+        fit_seconds: wall time until the final model and its prediction existed (``on_fitted``).
     """
 
     model: Any
@@ -78,6 +112,20 @@ class RetrainResult:
     prediction: Any
     notices: list[str] = field(default_factory=list)
     seconds: float = 0.0
+    fit_seconds: float = 0.0
+
+
+def _single_threaded_blas() -> Any:
+    """A context limiting BLAS to one thread (threadpoolctl), or a no-op without threadpoolctl.
+
+    On a busy machine OpenBLAS's spinning worker threads make the small L-BFGS problems of the CRF
+    fit many times slower (measured: retrain of the paper map 13.5 s with 2 threads, 5.7 s with 1).
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def retrain(
@@ -90,12 +138,16 @@ def retrain(
     n_folds: int = 3,
     progress: Progress | None = None,
     provenance: dict[str, Any] | None = None,
+    on_fitted: Callable[[Any, Any], None] | None = None,
 ) -> RetrainResult:
     """Learn a model from hand labels; validate it on spatial blocks of this map.
 
-    For each fold, the labels of this map's patches in that fold are hidden, a model is fitted on
-    the rest (plus every extra map), and the hidden labelled patches are predicted. Then the final
-    model is fitted on everything.
+    The final model is fitted first on every label (this map plus every extra map) and this map is
+    predicted with it; ``on_fitted(model, prediction)`` is then called so the caller can show the
+    new colours at once. Then, for each fold, the labels of this map's patches in that fold are
+    hidden, a model is fitted on the rest (plus every extra map), and the hidden labelled patches
+    are predicted. Only the CRFs are refitted: ``prepared`` (segmentation, graph, stage-1
+    features) is reused as it is.
 
     Args:
         prepared: the :class:`mapquality.pipeline.PreparedMap` of this map.
@@ -104,8 +156,10 @@ def retrain(
         extra: more (PreparedMap, (N_k,) uint8 labels) to train on.
         config: :class:`mapquality.config.PipelineConfig` for the new model (default: the map's).
         n_folds: spatial-block folds.
-        progress: callback(stage, fraction) with stages ``"validate"``, ``"fit"``, ``"predict"``.
+        progress: callback(stage, fraction) with stages ``"fit"``, ``"predict"``, ``"validate"``;
+            fraction is of the whole retrain, in [0, 1].
         provenance: extra provenance fields for the model (e.g. ``version``).
+        on_fitted: called with (model, prediction) as soon as the final model exists.
 
     Raises:
         TrainingDataError: too few labels (from the model's ``fit``).
@@ -126,32 +180,41 @@ def retrain(
     notices: list[str] = []
     extra_maps = [e[0] for e in extra]
     extra_labels = [np.asarray(e[1], dtype=np.uint8) for e in extra]
-    for k in range(n_folds):
-        prog("validate", k / (n_folds + 1))
-        test = (folds == k) & (truth > 0)
-        if not test.any():
-            continue
-        point_in_test = np.zeros(labels.shape[0], dtype=bool)
+    steps = n_folds + 1
+    with _single_threaded_blas():
+        prog("fit", 0.0)
+        model = MapQualityModel(cfg).fit(
+            [prepared, *extra_maps], [labels, *extra_labels], provenance=provenance
+        )
+        notices.extend(getattr(model, "notices_", []))
+        prog("predict", 0.7 / steps)
+        pred = model.predict(prepared)
+        fit_seconds = time.perf_counter() - t0
+        if on_fitted is not None:
+            on_fitted(model, pred)
         ok = assign >= 0
-        point_in_test[ok] = test[assign[ok]]
-        train_labels = np.where(point_in_test, 0, labels).astype(np.uint8)
-        try:
-            m = MapQualityModel(cfg).fit([prepared, *extra_maps], [train_labels, *extra_labels])
-        except TrainingDataError as exc:
-            notices.append(f"validation fold {k + 1} skipped: {exc}")
-            continue
-        held_pred[test] = m.predict(prepared).patch_pred[test]
+        for k in range(n_folds):
+            prog("validate", (k + 1) / steps)
+            test = (folds == k) & (truth > 0)
+            if not test.any():
+                continue
+            point_in_test = np.zeros(labels.shape[0], dtype=bool)
+            point_in_test[ok] = test[assign[ok]]
+            train_labels = np.where(point_in_test, 0, labels).astype(np.uint8)
+            try:
+                m = MapQualityModel(cfg).fit([prepared, *extra_maps], [train_labels, *extra_labels])
+            except TrainingDataError as exc:
+                notices.append(f"validation fold {k + 1} skipped: {exc}")
+                continue
+            held_pred[test] = m.predict(prepared).patch_pred[test]
     validated = (truth > 0) & (held_pred > 0)
     evaluation = evaluate_patches(truth[validated], held_pred[validated])
-    prog("fit", n_folds / (n_folds + 1))
-    model = MapQualityModel(cfg).fit(
-        [prepared, *extra_maps], [labels, *extra_labels], provenance=provenance
+    n_changed = (
+        int((pred.patch_pred != old_patch_pred).sum())
+        if old_patch_pred is not None
+        else int(pred.patch_pred.size)
     )
-    notices.extend(getattr(model, "notices_", []))
-    prog("predict", 0.99)
-    pred = model.predict(prepared)
-    n_changed = int((pred.patch_pred != old_patch_pred).sum()) if old_patch_pred is not None else int(pred.patch_pred.size)
-    prog("predict", 1.0)
+    prog("validate", 1.0)
     return RetrainResult(
         model=model,
         evaluation=evaluation,
@@ -160,6 +223,7 @@ def retrain(
         prediction=pred,
         notices=notices,
         seconds=time.perf_counter() - t0,
+        fit_seconds=fit_seconds,
     )
 
 
@@ -194,7 +258,11 @@ class MapSession:
             self.display_idx = np.sort(np.random.default_rng(0).choice(n, display_budget, replace=False))
         else:
             self.display_idx = np.arange(n)
+        self.all_displayed = self.display_idx.size == n
         self.display_xyz = pmap.points_xyz[self.display_idx].astype(np.float32)
+        self.point_spacing_m = estimate_spacing(self.display_xyz)
+        self._hand_patch = np.zeros(prepared.n_patches, dtype=np.uint8)
+        self._hand_version = -1
         self.display_patch = prepared.patches.assignment[self.display_idx]
         # neighbours per patch from the stage-1 graph
         P = prepared.n_patches
@@ -214,8 +282,45 @@ class MapSession:
         return [int(x) for x in self._nb[self._nb_starts[p] : self._nb_starts[p + 1]]]
 
     def patch_hand_labels(self) -> np.ndarray:
-        """(P,) uint8 majority hand label of each patch (0 = none)."""
-        return self.prepared.point_labels_to_patch(self.store.labels)
+        """(P,) uint8 majority hand label of each patch (0 = none); cached per store version."""
+        if self._hand_version != self.store.version:
+            self._hand_patch = self.prepared.point_labels_to_patch(self.store.labels)
+            self._hand_version = self.store.version
+        return self._hand_patch.copy()
+
+    def note_edit(self, point_idx: np.ndarray) -> np.ndarray:
+        """Update the cached patch hand labels after one store edit of the points ``point_idx``.
+
+        Only the touched patches are recounted (same rule as
+        :meth:`mapquality.pipeline.PreparedMap.point_labels_to_patch`); if the cache missed more
+        than this edit, everything is recounted.
+
+        Returns:
+            (K,) int64 sorted ids of the touched patches.
+        """
+        from mapquality.evaluation import majority_labels
+
+        assign = self.prepared.patches.assignment
+        a = assign[np.asarray(point_idx, dtype=np.int64)]
+        touched = np.unique(a[a >= 0])
+        if self._hand_version != self.store.version - 1:
+            self.patch_hand_labels()
+            return touched
+        pts = self.point_indices_of(touched)
+        labels = self.store.labels
+        self._hand_patch[touched] = majority_labels(
+            np.searchsorted(touched, assign[pts]), labels[pts], touched.size)
+        self._hand_version = self.store.version
+        return touched
+
+    def display_positions_of(self, point_idx: np.ndarray) -> np.ndarray:
+        """(K,) int64 positions in the displayed arrays of those of the points ``point_idx`` shown."""
+        idx = np.asarray(point_idx, dtype=np.int64).reshape(-1)
+        if self.all_displayed:
+            return idx
+        pos = np.searchsorted(self.display_idx, idx)
+        pos = np.minimum(pos, self.display_idx.size - 1)
+        return pos[self.display_idx[pos] == idx]
 
     def point_indices_of(self, patches: np.ndarray) -> np.ndarray:
         """(K,) int64 all point indices (full map) of the given patches."""
@@ -230,16 +335,29 @@ class MapSession:
         sel[p[(p >= 0) & (p < self.n_patches)]] = True
         return sel[np.where(self.display_patch >= 0, self.display_patch, self.n_patches)]
 
-    def display_arrays(self) -> dict[str, Any]:
-        """Per displayed point: pred, hand, patch, confidence, time (inputs of views.point_colors)."""
-        idx = self.display_idx
+    def display_arrays(self, positions: np.ndarray | None = None) -> dict[str, Any]:
+        """Per displayed point: pred, hand, patch, confidence, time (inputs of views.point_colors).
+
+        Args:
+            positions: (K,) int positions into the displayed points, or None for all of them.
+        """
         pmap = self.prepared.pmap
         pred = self.prediction
+        if positions is None:
+            if self.all_displayed:  # no gathers: views of the full-map arrays
+                idx: Any = slice(None)
+                patch = self.display_patch
+            else:
+                idx, patch = self.display_idx, self.display_patch
+        else:
+            pos = np.asarray(positions, dtype=np.int64)
+            idx, patch = self.display_idx[pos], self.display_patch[pos]
+        k = patch.shape[0]
         return {
-            "pred": pred.point_pred[idx] if pred is not None else np.zeros(idx.size, dtype=np.uint8),
+            "pred": pred.point_pred[idx] if pred is not None else np.zeros(k, dtype=np.uint8),
             "hand": self.store.labels[idx],
-            "patch": self.display_patch,
-            "confidence": pred.point_confidence[idx] if pred is not None else np.zeros(idx.size, np.float32),
+            "patch": patch,
+            "confidence": pred.point_confidence[idx] if pred is not None else np.zeros(k, np.float32),
             "times_s": None if pmap.times_s is None else pmap.times_s[idx],
         }
 

@@ -30,7 +30,6 @@ import io
 import json
 import logging
 import os
-import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -40,6 +39,7 @@ from typing import Any, Literal
 import numpy as np
 
 from mapquality.errors import LabelStoreError
+from mapquality.io.atomic import atomic_write
 
 logger = logging.getLogger(__name__)
 
@@ -99,19 +99,8 @@ class Edit:
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` via a temp file in the same folder, fsync and os.replace."""
-    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with atomic_write(path) as fh:
+        fh.write(data)
 
 
 class LabelStore:
@@ -141,6 +130,7 @@ class LabelStore:
         self._log: list[dict[str, Any]] = []
         self._undo: list[Edit] = []
         self._redo: list[Edit] = []
+        self._version = 0
         self._load()
 
     # ------------------------------------------------------------------ construction
@@ -212,6 +202,14 @@ class LabelStore:
             return [dict(e) for e in self._log]
 
     @property
+    def version(self) -> int:
+        """How many edits (labels, undos, redos) this store has applied since it was opened.
+
+        Lets a viewer cache values derived from the labels and know when they are stale.
+        """
+        return self._version
+
+    @property
     def can_undo(self) -> bool:
         return bool(self._undo)
 
@@ -273,6 +271,7 @@ class LabelStore:
             self._edit_seq[idx] = old_seq
             self._log.pop()
             raise
+        self._version += 1
         return Edit(seq, idx, old, new.copy(), old_seq, client, now, kind)
 
     def set_labels(self, indices: np.ndarray, label: int, *, client: str = "") -> Edit | None:

@@ -22,7 +22,6 @@ import json
 import logging
 import os
 import platform
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -48,6 +47,7 @@ from mapquality.features import (
     estimate_t_min,
 )
 from mapquality.graph import PatchGraph, build_graph
+from mapquality.io.atomic import atomic_write
 from mapquality.layers import LayerStats, second_layer_stats
 from mapquality.patches import PatchSet
 from mapquality.pointmap import PointMap
@@ -617,17 +617,10 @@ def _user() -> str:
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` (UTF-8) atomically: temp file in the same folder, fsync, rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as fh:
+        fh.write(text.encode("utf-8"))
 
 
 # ----------------------------------------------------------------------------- whole-map helpers

@@ -118,3 +118,46 @@ def test_bad_model_path_raises(tmp_path: Path) -> None:
 
     with pytest.raises(ModelFormatError, match="not found"):
         run_server(tiny_map(tmp_path / "t.ply"), tmp_path / "nope.json", port=free_port(), block=False)
+
+
+@pytest.mark.slow
+def test_unreadable_default_model_still_starts(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("mapquality.pipeline", reason="needs the library pipeline (mapquality.pipeline)")
+    import mapquality.pipeline
+    from app.server import run_server
+
+    bad = tmp_path / "default_model.json"
+    bad.write_text("{not json", encoding="utf-8")
+    monkeypatch.setattr(mapquality.pipeline, "default_model_path", lambda: bad)
+    srv = run_server(tiny_map(tmp_path / "t.ply"), None, port=free_port(), block=False, work_dir=tmp_path / "w")
+    try:
+        assert srv.wait_ready(120), srv.status_text
+        assert srv.model is None and srv.session is not None and srv.session.prediction is None
+        assert any("No model" in n and "not valid JSON" in n for n in srv.notices), srv.notices
+        assert "unclassified" in srv._notices_markdown()
+    finally:
+        srv.stop()
+
+
+def test_home_view_frames_the_map() -> None:
+    from app.server import home_view
+
+    pts = np.array([[0.0, 0, 0], [100, 0, 0], [0, 50, 0], [100, 50, 10]])
+    pos, centre, ext = home_view(pts, np.deg2rad(60.0))
+    np.testing.assert_allclose(centre, [50, 25, 5], atol=0.6)
+    assert ext == pytest.approx(100, abs=1.2)
+    d = pos - centre
+    # from the south-west, 50 degrees up, far enough that the bounding sphere fits a 60 degree view
+    assert d[0] < 0 and d[1] < 0
+    assert np.degrees(np.arcsin(d[2] / np.linalg.norm(d))) == pytest.approx(50.0)
+    assert np.linalg.norm(d) >= 0.5 * np.linalg.norm([100, 50, 10]) / np.sin(np.deg2rad(30)) * 0.98
+
+
+def test_estimate_spacing_grid() -> None:
+    from app.state import estimate_spacing
+
+    g = np.stack(np.meshgrid(np.arange(300) * 0.05, np.arange(300) * 0.05), -1).reshape(-1, 2)
+    pts = np.c_[g, np.zeros(len(g))]  # 90,000 points on a 5 cm grid
+    assert estimate_spacing(pts, sample=90_000) == pytest.approx(0.05)
+    assert estimate_spacing(pts) == pytest.approx(0.05, rel=0.1)  # subsampled (Poisson) estimate
+    assert estimate_spacing(pts[:1]) == 1.0

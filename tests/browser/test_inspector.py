@@ -160,6 +160,9 @@ def test_two_pages_see_each_others_labels(browser: Any, srv: Any) -> None:
 def test_garbage_upload_keeps_server(browser: Any, srv: Any, tmp_path: Path) -> None:
     page, ui = open_page(browser, srv)
     before = srv.session
+    labels_before = before.store.labels
+    sidecar = before.map_path.with_name(before.map_path.name + ".labels.npz")
+    sidecar_before = sidecar.read_bytes() if sidecar.exists() else b""
     junk = tmp_path / "junk.ply"
     junk.write_bytes(b"this is not a point cloud\x00\x01\x02" * 10)
     page.get_by_text("Files").first.click()
@@ -167,6 +170,21 @@ def test_garbage_upload_keeps_server(browser: Any, srv: Any, tmp_path: Path) -> 
     page.get_by_text("Could not open upload").first.wait_for(timeout=20_000)
     page.screenshot(path=str(SHOTS / "bad_upload.png"))
     assert srv.session is before
+    # over the size limit: refused before it is read
+    limit = srv.upload_limit_bytes
+    srv.upload_limit_bytes = 100
+    big = tmp_path / "big.ply"
+    big.write_bytes(b"ply\n" + b"\x00" * 400)
+    try:
+        page.locator("input[type=file]").first.set_input_files(str(big))
+        page.get_by_text("Upload refused").first.wait_for(timeout=20_000)
+        page.get_by_text("the limit is").first.wait_for(timeout=5_000)
+    finally:
+        srv.upload_limit_bytes = limit
+    assert srv.session is before
+    np.testing.assert_array_equal(srv.session.store.labels, labels_before)
+    assert (sidecar.read_bytes() if sidecar.exists() else b"") == sidecar_before
+    assert not list((srv.work_dir / "uploads").glob("*junk*")) and not list((srv.work_dir / "uploads").glob("big*"))
     page.close()
     page2, _ = open_page(browser, srv)  # the server still serves
     page2.close()
