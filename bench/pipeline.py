@@ -50,26 +50,35 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--presets", nargs="+", default=["small", "paper", "large"])
     ap.add_argument("--skip-open3d", action="store_true")
+    ap.add_argument("--write", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.write:
+        preset, train_ply, test_ply = args.write
+        write_ply(train_ply, synth_map(preset, 21))
+        test = synth_map(preset, 22)
+        write_ply(test_ply, test)
+        (Path(test_ply).parent / "n_points").write_text(str(test.n_points))
+        return
     mq = str(BIN / "mapquality")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmpd = Path(tmp)
         for preset in args.presets:
             train_ply, test_ply = tmpd / f"{preset}_train.ply", tmpd / f"{preset}_test.ply"
-            write_ply(train_ply, synth_map(preset, 21))
-            test = synth_map(preset, 22)
-            write_ply(test_ply, test)
+            # maps are made in a child process: Linux children inherit the parent's peak RSS,
+            # so this parent must stay small for the children's figures to be their own
+            subprocess.run([sys.executable, __file__, "--write", preset, str(train_ply), str(test_ply)], check=True)
+            n_test = int((tmpd / "n_points").read_text())
             model = tmpd / f"{preset}_model.json"
             t, m, _ = run([mq, "train", str(train_ply), "-o", str(model)])
-            rows.append([preset, test.n_points, "mapquality train", t, m])
+            rows.append([preset, n_test, "mapquality train", t, m])
             t, m, out = run([mq, "classify", str(test_ply), "--model", str(model), "-o", str(tmpd / "out.ply")])
-            rows.append([preset, test.n_points, "mapquality classify", t, m])
+            rows.append([preset, n_test, "mapquality classify", t, m])
             t, m, _ = run([mq, "info", str(test_ply)])
-            rows.append([preset, test.n_points, "mapquality info", t, m])
+            rows.append([preset, n_test, "mapquality info", t, m])
             if not args.skip_open3d:
                 t, m, out = run([sys.executable, "-c", OPEN3D, str(test_ply)])
-                rows.append([preset, test.n_points, f"open3d detect_planar_patches ({out} planes)", t, m])
+                rows.append([preset, n_test, f"open3d detect_planar_patches ({out} planes)", t, m])
     print(table(rows, ["preset", "points", "process", "wall_s", "peak_MB"]))
     print(f"(synthetic maps cached in {CACHE})")
 
