@@ -22,6 +22,10 @@ point ``q`` that is not in ``p`` and lies in ``p``'s footprint is a **second-lay
   by more than ``max_angle_deg`` (the ground at a wall's foot, a perpendicular wall at a corner)
   is structure, not a copy. Points in no patch count (sparse copies often form none).
 
+Candidates are gathered from a 0.5 m voxel index by probing the slab ``|d| <= max_offset_m`` over
+the patch's occupied cells every 0.25 m (voxels that only clip the slab's rim may be missed: a
+lower bound on the evidence, at a fraction of the cost of a KD-tree sphere around each patch).
+
 Per patch this gives ``doubled_share``, the share of the patch's occupied cells holding at least
 ``min_points`` second-layer points; ``doubled_offset_m``, the median |normal offset| of those
 points; and ``doubled_gap_s``, a low quantile (``gap_quantile``) of the |time difference| between a
@@ -36,11 +40,46 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from mapquality.patches import PatchSet
 
 logger = logging.getLogger(__name__)
+
+
+VOXEL_M = 0.5  # voxel of the candidate index; the slab is probed every VOXEL_M / 2
+
+
+class _VoxelIndex:
+    """Points bucketed by a cubic voxel, for gathering the points of the voxels a set of probe
+    positions falls in (a slab's worth of points instead of a KD-tree sphere around a patch)."""
+
+    def __init__(self, pts: np.ndarray, size: float) -> None:
+        self.size = size
+        self.lo = pts.min(axis=0) - size
+        ijk = np.floor((pts - self.lo) / size).astype(np.int64)
+        self.span = ijk.max(axis=0) + 3
+        key = self._key(ijk)
+        self.order = np.argsort(key, kind="stable")
+        sk = key[self.order]
+        self.keys, self.starts, counts = np.unique(sk, return_index=True, return_counts=True)
+        self.ends = self.starts + counts
+
+    def _key(self, ijk: np.ndarray) -> np.ndarray:
+        return (ijk[:, 0] * self.span[1] + ijk[:, 1]) * self.span[2] + ijk[:, 2]
+
+    def points_near(self, probes: np.ndarray) -> np.ndarray:
+        """Indices of the points in the voxels that contain any of ``probes`` (each once)."""
+        ijk = np.floor((probes - self.lo) / self.size).astype(np.int64)
+        ok = np.all((ijk >= 0) & (ijk < self.span), axis=1)
+        key = np.unique(self._key(ijk[ok]))
+        pos = np.minimum(np.searchsorted(self.keys, key), self.keys.size - 1)
+        pos = pos[self.keys[pos] == key]
+        if pos.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        st, en = self.starts[pos], self.ends[pos]
+        lens = en - st
+        idx = np.repeat(st - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens) + np.arange(lens.sum())
+        return self.order[idx]
 
 
 @dataclass(frozen=True)
@@ -73,7 +112,6 @@ def second_layer_stats(
     min_points: int = 3,
     layer_m: float | None = None,
     gap_quantile: float = 0.1,
-    tree: cKDTree | None = None,
 ) -> LayerStats:
     """Second-layer evidence of every patch.
 
@@ -91,7 +129,6 @@ def second_layer_stats(
         gap_quantile: which quantile of the copies' time gaps is reported (a low one: a failed
             scan match has *some* copy built seconds apart, a missed loop closure has none).
         layer_m: width of the signed-offset bins that make a layer (metres); None = max(4 sigma, 4 cm).
-        tree: a KD-tree over ``points_xyz`` if one exists already.
 
     Returns:
         The :class:`LayerStats`.
@@ -104,13 +141,12 @@ def second_layer_stats(
     gap = np.full(P, np.nan)
     if P == 0:
         return LayerStats(share, share_near, offset, gap)
-    kd = tree if tree is not None else cKDTree(pts)
+    grid = _VoxelIndex(pts, VOXEL_M)
     floor = max(3.0 * float(sigma_m), 0.01)
     if layer_m is None:
         layer_m = max(4.0 * float(sigma_m), 0.04)
     cos_max = float(np.cos(np.radians(max_angle_deg)))
-    half_diag = 0.5 * np.linalg.norm(patches.bbox_max - patches.bbox_min, axis=1)
-    near = kd.query_ball_point(patches.centroids, r=half_diag + max_offset_m, workers=-1)
+    steps = np.arange(-max_offset_m, max_offset_m + 1e-9, VOXEL_M / 2.0)
     assign = patches.assignment
     normals = patches.normals
     for p in range(P):
@@ -123,7 +159,12 @@ def second_layer_stats(
         span = own_cells.max(axis=0) - base + 1
         own_key = (own_cells[:, 0] - base[0]) * span[1] + (own_cells[:, 1] - base[1])
         cells, own_inv = np.unique(own_key, return_inverse=True)
-        cand = np.asarray(near[p], dtype=np.int64)
+        # probe the slab |d| <= max_offset over the occupied cells, every half voxel
+        cu = (cells // span[1] + base[0] + 0.5) * cell_m
+        cv = (cells % span[1] + base[1] + 0.5) * cell_m
+        col = patches.centroids[p] + cu[:, None] * frame[0] + cv[:, None] * frame[1]
+        probes = (col[:, None, :] + steps[None, :, None] * n).reshape(-1, 3)
+        cand = grid.points_near(probes)
         if cand.size == 0:
             continue
         ca = assign[cand]
