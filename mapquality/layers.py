@@ -196,7 +196,7 @@ def second_layer_stats(
         layer_bin = np.floor(uvd[inside][hit][:, 2] / layer_m).astype(np.int64)
         lb = layer_bin - layer_bin.min()
         ck = hit_cells * (int(lb.max()) + 1) + lb
-        uk, inv, cnt = np.unique(ck, return_inverse=True, return_counts=True)
+        _, inv, cnt = np.unique(ck, return_inverse=True, return_counts=True)
         in_layer = cnt[inv] >= min_points
         hit_cells_layer = hit_cells[in_layer]
         doubled = np.bincount(hit_cells_layer, minlength=cells.size) > 0
