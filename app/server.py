@@ -19,7 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import viser
@@ -31,6 +31,8 @@ from mapquality.labels import LABEL_COLORS, LABEL_SHORT_NAMES
 from mapquality.labelstore import LabelStore, load_labels, sidecar_path
 
 logger = logging.getLogger(__name__)
+
+NotificationColor = Literal["blue", "red", "green", "yellow", "gray", "orange"]
 
 UPLOAD_LIMIT_BYTES = 512 * 1024 * 1024
 PICK_TOLERANCE_PX = 8.0
@@ -146,7 +148,7 @@ class InspectorServer:
         """Block until the first map is loaded and coloured (or ``timeout`` seconds pass)."""
         return self.ready.wait(timeout)
 
-    def _worker(self, fn: Callable[..., None], *args: Any, name: str) -> threading.Thread:
+    def _worker(self, fn: Callable[..., object], *args: Any, name: str) -> threading.Thread:
         def run() -> None:
             try:
                 fn(*args)
@@ -292,14 +294,14 @@ class InspectorServer:
         except Exception:
             logger.debug("notice update failed for client %s", ui.client.client_id, exc_info=True)
 
-    def _notify_all(self, title: str, body: str, *, color: str = "blue") -> None:
+    def _notify_all(self, title: str, body: str, *, color: NotificationColor = "blue") -> None:
         for ui in list(self._uis.values()):
             self._notify(ui, title, body, color=color)
 
     @staticmethod
-    def _notify(ui: ClientUI, title: str, body: str, *, color: str = "blue") -> None:
+    def _notify(ui: ClientUI, title: str, body: str, *, color: NotificationColor = "blue") -> None:
         try:
-            ui.client.add_notification(title, body, color=color, auto_close_seconds=8.0)  # type: ignore[arg-type]
+            ui.client.add_notification(title, body, color=color, auto_close_seconds=8.0)
         except Exception:
             logger.debug("notification failed", exc_info=True)
 
@@ -335,7 +337,7 @@ class InspectorServer:
             colors = {1: (40, 90, 230), 2: (220, 40, 40), 3: (30, 170, 60), 0: (150, 150, 150)}
             for code, label in ((1, "Plausible"), (2, "Local error"), (3, "Loop closure"), (0, "Unlabel")):
                 b = gui.add_button(label, color=colors[code], hint=f"label the selection '{LABEL_SHORT_NAMES[code]}'")
-                b.on_click(lambda e, c=code: self._on_label(e.client, c))
+                b.on_click(self._label_callback(code))
                 h[f"label{code}"] = b
             h["undo"] = gui.add_button("Undo", icon=viser.Icon.ARROW_BACK_UP)
             h["undo"].on_click(lambda e: self._on_undo(e.client, redo=False))
@@ -585,6 +587,15 @@ class InspectorServer:
                 self._after_edit(edit.indices)
         return time.perf_counter() - t0
 
+    def _label_callback(self, label: int) -> Callable[[viser.GuiEvent], None]:
+        """The click handler of one label button."""
+
+        def on_click(event: viser.GuiEvent) -> None:
+            if event.client is not None:
+                self._on_label(event.client, label)
+
+        return on_click
+
     def _on_label(self, client: viser.ClientHandle, label: int) -> None:
         ui = self._ui(client)
         if not ui.selection:
@@ -719,6 +730,8 @@ class InspectorServer:
 
         def apply(model: Any, prediction: Any) -> None:
             """The final model exists: save it, swap it in and recolour before validation runs."""
+            if s is None:
+                return
             nonlocal path
             path = self._models_dir() / f"model_v{model.version}.json"
             model.save(path)

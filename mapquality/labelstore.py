@@ -68,7 +68,7 @@ def map_key(points_xyz: np.ndarray, origin_xyz: np.ndarray | None = None) -> str
     h = hashlib.sha256()
     h.update(np.int64(pts.shape[0]).tobytes())
     h.update(np.ascontiguousarray(org).tobytes())
-    h.update(memoryview(pts).cast("B"))
+    h.update(pts.tobytes())
     return "sha256:" + h.hexdigest()
 
 

@@ -113,12 +113,15 @@ class PreparedMap:
         """(P,) uint8 majority label of each patch's labelled points (0 = none labelled)."""
         return majority_labels(self.patches.assignment, point_labels, self.patches.n_patches)
 
-    def stage2_inputs(self, subset: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    def stage2_inputs(
+        self, subset: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[list[str], list[str]]]:
         """Stage-2 graph and features over the patches ``subset`` (ids, ascending).
 
         Returns:
             node (S, F2) raw temporal node features, edges (E2, 2) int64 positions into ``subset``,
-            edge features (E2, G2) in [0, 1] (1 = looks like a missed loop closure), names.
+            edge features (E2, G2) in [0, 1] (1 = looks like a missed loop closure), and the
+            (node, edge) feature names.
         """
         if self.t_min_s is None:
             raise MissingTimeError("stage 2 needs per-point time; the map has none")
@@ -427,7 +430,9 @@ class MapQualityModel:
         # Stage 2, on the truly suspicious patches of each map with time: loop (+1) vs local (-1).
         prog("stage2", 0.0)
         stage2: _Stage | None = None
-        samples2, y2, names2 = [], [], ([], [])
+        samples2: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        y2: list[np.ndarray] = []
+        names2: tuple[list[str], list[str]] = ([], [])
         for pm, t in zip(prepared, truths):
             if pm.t_min_s is None:
                 continue

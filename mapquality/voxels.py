@@ -6,6 +6,8 @@ neighbour offsets of a cell.
 
 from __future__ import annotations
 
+from typing import Literal, overload
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -247,6 +249,10 @@ def lookup(
     return out
 
 
+@overload
+def eigh3(cov: np.ndarray, vectors: Literal[True] = ...) -> tuple[np.ndarray, np.ndarray]: ...
+@overload
+def eigh3(cov: np.ndarray, vectors: Literal[False]) -> tuple[np.ndarray, None]: ...
 def eigh3(cov: np.ndarray, vectors: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     """Eigen-decomposition of many symmetric 3x3 matrices in closed form (vectorised).
 
