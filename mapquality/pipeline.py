@@ -136,19 +136,7 @@ class PreparedMap:
             gap = self.layers.doubled_gap_s[sub]
             node2 = np.column_stack([node2, np.nan_to_num(gap, nan=0.0), np.isfinite(gap).astype(float)])
             names2 = ([*names2[0], "doubled_gap_s", "has_copy"], list(names2[1]))
-        return node2, _edges_to_positions(g2.edges, sub), edge2, names2
-
-
-def _edges_to_positions(edges: np.ndarray, subset: np.ndarray) -> np.ndarray:
-    """Map edges given over patch ids to positions in ``subset`` (no-op if already positions)."""
-    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
-    if e.size == 0:
-        return e
-    pos = np.searchsorted(subset, e)
-    pos = np.clip(pos, 0, max(len(subset) - 1, 0))
-    if np.all(subset[pos] == e):
-        return pos
-    return e
+        return node2, np.asarray(g2.edges, dtype=np.int64).reshape(-1, 2), edge2, names2
 
 
 def prepare(
@@ -197,6 +185,8 @@ def prepare(
         timings["layers"] = time.perf_counter() - t0
         node = np.column_stack([node, *_layer_node_columns(layers, graph)])
         node_names = [*node_names, *LAYER_NODE_NAMES]
+        node = np.column_stack([node, *_time_node_columns(patches, layers)])
+        node_names = [*node_names, *TIME_NODE_NAMES]
     return PreparedMap(
         pmap=pmap,
         patches=patches,
@@ -214,6 +204,27 @@ def prepare(
 
 
 LAYER_NODE_NAMES = ("doubled_share", "doubled_share_near", "nbr_max_doubled_share")
+
+
+#: Stage-1 columns from time (flavour "ours"; all 0 for a map without time). They let stage 1 use
+#: the temporal cue too, as the paper's conclusion proposes: a copy built minutes apart is the
+#: signature of a missed loop closure, one built seconds apart of a failed scan match. They are
+#: the last columns of the node features; a model keeps a spatial-only stage 1 for maps without
+#: time (``MapQualityModel.stage1_spatial_``).
+TIME_NODE_NAMES = ("log_doubled_gap_s", "has_copy", "log_time_std_s", "log_time_span_s")
+
+
+def _time_node_columns(patches: PatchSet, layers: LayerStats) -> list[np.ndarray]:
+    P = patches.n_patches
+    if patches.time_var is None or patches.time_min is None or patches.time_max is None:
+        return [np.zeros(P) for _ in TIME_NODE_NAMES]
+    gap = layers.doubled_gap_s
+    return [
+        np.log1p(np.nan_to_num(gap, nan=0.0)),
+        np.isfinite(gap).astype(np.float64),
+        np.log1p(np.sqrt(patches.time_var)),
+        np.log1p(patches.time_max - patches.time_min),
+    ]
 
 
 def _layer_node_columns(layers: LayerStats, graph: PatchGraph) -> list[np.ndarray]:
@@ -325,6 +336,19 @@ class MapQualityModel:
             return node, edges, edge_features
         return node, edges[:0], edge_features[:0]
 
+    def _fit_stage1(
+        self, prepared: list[PreparedMap], y1: list[np.ndarray], n_cols: int, info: dict[str, Any], key: str
+    ) -> _Stage:
+        """Stage 1 on the first ``n_cols`` node-feature columns."""
+        rows = np.concatenate([pm.node_features[y != 0, :n_cols] for pm, y in zip(prepared, y1)])
+        transform = FeatureTransform().fit(rows)
+        samples = [
+            self._sample(transform.transform(pm.node_features[:, :n_cols]), pm.graph.edges, pm.edge_features)
+            for pm in prepared
+        ]
+        crf, info[key] = self._fit_stage(samples, y1)
+        return _Stage(transform, crf, prepared[0].node_feature_names[:n_cols], prepared[0].edge_feature_names)
+
     def _fit_stage(
         self, samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]], labels: list[np.ndarray]
     ) -> tuple[BinaryCRF, dict[str, Any]]:
@@ -419,12 +443,14 @@ class MapQualityModel:
                 "stage 1 needs patches of both kinds: plausible (1) and suspicious (2 or 3); found "
                 f"{int((y1_all == 1).sum())} plausible and {int((y1_all == -1).sum())} suspicious labelled patches"
             )
-        lab_rows = np.concatenate([pm.node_features[y != 0] for pm, y in zip(prepared, y1)])
-        transform1 = FeatureTransform().fit(lab_rows)
-        samples1 = [self._sample(transform1.transform(pm.node_features), pm.graph.edges, pm.edge_features) for pm in prepared]
-        crf1, info1 = self._fit_stage(samples1, y1)
-        stage1 = _Stage(transform1, crf1, prepared[0].node_feature_names, prepared[0].edge_feature_names)
-        stage_info: dict[str, Any] = {"stage1": info1}
+        n_all = prepared[0].node_features.shape[1]
+        n_spatial = n_all - (len(TIME_NODE_NAMES) if self.config.flavour == "ours" else 0)
+        timed = self.config.flavour == "ours" and all(pm.pmap.times_s is not None for pm in prepared)
+        stage_info: dict[str, Any] = {}
+        stage1 = self._fit_stage1(prepared, y1, n_all if timed else n_spatial, stage_info, "stage1")
+        stage1_spatial = (
+            self._fit_stage1(prepared, y1, n_spatial, stage_info, "stage1_spatial") if timed else None
+        )
         prog("stage1", 1.0)
 
         # Stage 2, on the truly suspicious patches of each map with time: loop (+1) vs local (-1).
@@ -459,6 +485,7 @@ class MapQualityModel:
         prog("stage2", 1.0)
 
         self.stage1_ = stage1
+        self.stage1_spatial_ = stage1_spatial
         self.stage2_ = stage2
         counts = np.bincount(np.concatenate(truths), minlength=4)
         self.version_ = int((provenance or {}).get("version", 1))
@@ -491,10 +518,13 @@ class MapQualityModel:
 
         prog("stage1", 0.0)
         t0 = time.perf_counter()
-        phi1 = self.stage1_.transform.transform(pm.node_features)
+        st1 = self.stage1_
+        if pm.pmap.times_s is None and self.stage1_spatial_ is not None:
+            st1 = self.stage1_spatial_  # the map has no time: the spatial-only stage 1
+        phi1 = st1.transform.transform(pm.node_features[:, : st1.transform.mean_.shape[0]])
         sample1 = self._sample(phi1, pm.graph.edges, pm.edge_features)
-        y1 = self.stage1_.crf.predict(sample1) if P else np.zeros(0, dtype=np.int64)
-        p_plaus = self.stage1_.crf.predict_proba(sample1) if P else np.zeros(0)
+        y1 = st1.crf.predict(sample1) if P else np.zeros(0, dtype=np.int64)
+        p_plaus = st1.crf.predict_proba(sample1) if P else np.zeros(0)
         timings["stage1"] = time.perf_counter() - t0
         prog("stage1", 1.0)
 
@@ -568,6 +598,7 @@ class MapQualityModel:
             "version": self.version_,
             "config": self.config.to_dict(),
             "stage1": self.stage1_.to_dict(),
+            "stage1_spatial": None if self.stage1_spatial_ is None else self.stage1_spatial_.to_dict(),
             "stage2": None if self.stage2_ is None else self.stage2_.to_dict(),
             "provenance": self.provenance_,
         }
@@ -584,6 +615,8 @@ class MapQualityModel:
         try:
             model = cls(PipelineConfig.from_dict(data["config"]))
             model.stage1_ = _Stage.from_dict(data["stage1"])
+            sp = data.get("stage1_spatial")
+            model.stage1_spatial_ = None if sp is None else _Stage.from_dict(sp)
             model.stage2_ = None if data.get("stage2") is None else _Stage.from_dict(data["stage2"])
             model.version_ = int(data.get("version", 1))
             model.provenance_ = dict(data.get("provenance", {}))
