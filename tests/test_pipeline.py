@@ -73,6 +73,10 @@ def test_map_without_time_runs_stage1_with_a_notice(model, maps):
     out, pred, pm = classify_map(no_time, model)
     assert pm.t_min_s is None
     assert any("time" in n for n in pred.notices)
+    # trained on maps with time, the model keeps a spatial-only stage 1 for maps without it
+    assert model.stage1_spatial_ is not None
+    assert pred.stage1_features.shape[1] == len(model.stage1_spatial_.node_names)
+    assert len(model.stage1_.node_names) == pm.node_features.shape[1]
     assert set(np.unique(pred.patch_pred)) <= {1, 2}
     assert out.fields["pred"].dtype == np.uint8 and out.fields["patch"].dtype == np.int32
 
