@@ -176,8 +176,19 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from app.server import run_server
+    # The library never imports the UI: the inspector registers itself under the entry-point
+    # group "mapquality.apps" (pyproject.toml), and is looked up by name here.
+    from importlib.metadata import entry_points
 
+    from mapquality.errors import MapQualityError
+
+    found = [ep for ep in entry_points(group="mapquality.apps") if ep.name == "inspector"]
+    if not found:
+        raise MapQualityError(
+            "the inspector is not installed: expected an entry point 'inspector' in group "
+            "'mapquality.apps' (install the mapquality package with its app/ folder)"
+        )
+    run_server = found[0].load()
     run_server(args.map, args.model, host=args.host, port=args.port)
     return 0
 
