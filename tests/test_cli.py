@@ -104,3 +104,13 @@ def test_synth_then_train_then_evaluate(tmp_path):
     assert res.returncode == 0, res.stderr
     ev = json.loads(res.stdout)
     assert 0.0 <= ev["accuracy"] <= 1.0
+
+
+def test_serve_finds_the_inspector_through_its_entry_point():
+    from importlib.metadata import entry_points
+
+    from app.server import run_server
+
+    found = [ep for ep in entry_points(group="mapquality.apps") if ep.name == "inspector"]
+    assert len(found) == 1 and found[0].load() is run_server
+    assert run("serve", "--help").returncode == 0
