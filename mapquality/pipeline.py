@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from mapquality.config import PipelineConfig
 from mapquality.crf import BinaryCRF
@@ -180,7 +181,11 @@ def prepare(
     if cfg.flavour == "ours":
         t0 = time.perf_counter()
         layers = second_layer_stats(
-            patches, pmap.points_xyz, pmap.times_s, sigma_m=float(patches.sigma_m or 0.02)
+            patches,
+            pmap.points_xyz,
+            pmap.times_s,
+            sigma_m=float(patches.sigma_m or 0.02),
+            cell_m=layer_cell_m(pmap.points_xyz),
         )
         timings["layers"] = time.perf_counter() - t0
         node = np.column_stack([node, *_layer_node_columns(layers, graph)])
@@ -201,6 +206,21 @@ def prepare(
         timings_s=timings,
         layers=layers,
     )
+
+
+def layer_cell_m(points_xyz: np.ndarray, *, sample: int = 20_000, seed: int = 0) -> float:
+    """Occupancy cell for the second-layer evidence: 2.5 x the median point spacing, >= 0.25 m.
+
+    A copy must show as >= 3 points in one cell, so the cell follows the map's density (a sparse
+    map needs larger cells); the spacing is the median nearest-neighbour distance of a fixed
+    random subsample (deterministic)."""
+    pts = np.asarray(points_xyz, dtype=np.float64)
+    if pts.shape[0] < 2:
+        return 0.25
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(pts.shape[0], size=min(sample, pts.shape[0]), replace=False)
+    d, _ = cKDTree(pts).query(pts[idx], k=2)
+    return float(max(0.25, 2.5 * np.median(d[:, 1])))
 
 
 LAYER_NODE_NAMES = ("doubled_share", "doubled_share_near", "nbr_max_doubled_share")

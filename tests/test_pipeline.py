@@ -33,16 +33,16 @@ def model(prepared):
 @pytest.mark.slow
 def test_trained_model_generalises_to_an_unseen_seed(model, prepared):
     # Floors sit a little under what the method measures on this split (3-class balanced accuracy
-    # 0.63, stage-1 balanced 0.73, accuracy 0.77): a regression fails, chance (0.33 / 0.5) fails.
+    # 0.65, stage-1 balanced 0.80, accuracy 0.88): a regression fails, chance (0.33 / 0.5) fails.
     pm = prepared[2]
     pred = model.predict(pm)
     truth = pm.point_labels_to_patch(pm.pmap.labels)
     s = scores(truth, pred.patch_pred)
     s1 = scores(np.where(truth == 1, 1, 2) * (truth > 0), np.where(pred.patch_pred == 1, 1, 2))
     assert set(np.unique(truth)) >= {1, 2, 3}
-    assert s["balanced_accuracy"] >= 0.55, s
-    assert s1["balanced_accuracy"] >= 0.65, s1
-    assert s["accuracy"] >= 0.65, s
+    assert s["balanced_accuracy"] >= 0.58, s
+    assert s1["balanced_accuracy"] >= 0.72, s1
+    assert s["accuracy"] >= 0.78, s
     # points follow their patch's label; points in no patch get 0
     assign = pm.patches.assignment
     assert np.array_equal(pred.point_pred[assign >= 0], pred.patch_pred[assign[assign >= 0]])
