@@ -715,10 +715,12 @@ class FeatureTransform:
         *,
         log: bool | Literal["auto"] = "auto",
         log_ratio: float = 100.0,
+        clip: float | None = 4.0,
         names: Sequence[str] | None = None,
     ) -> None:
         self.log = log
         self.log_ratio = log_ratio
+        self.clip = clip
         self.names = list(names) if names is not None else None
 
     def _check_X(self, X: np.ndarray, fitted: bool) -> np.ndarray:
@@ -782,7 +784,12 @@ class FeatureTransform:
         A = self._check_X(X, True)
         with np.errstate(invalid="ignore"):
             Z = (self._apply_log(A) - self.mean_) / self.scale_
-        return np.where(np.isfinite(Z), Z, 0.0)
+        Z = np.where(np.isfinite(Z), Z, 0.0)
+        if self.clip is not None:
+            # a map unlike the training maps (another sensor, a cleaner scanner) must not push a
+            # patch arbitrarily far through a linear weight: clip at +-clip training std devs
+            Z = np.clip(Z, -self.clip, self.clip)
+        return Z
 
     def fit_transform(self, X: np.ndarray) -> np.ndarray:
         return self.fit(X).transform(X)
@@ -796,6 +803,7 @@ class FeatureTransform:
             "version": 1,
             "log": self.log,
             "log_ratio": float(self.log_ratio),
+            "clip": None if self.clip is None else float(self.clip),
             "names": None if self.names is None else list(self.names),
             "log_columns": [bool(v) for v in self.log_columns_],
             "offsets": [float(v) for v in self.offsets_],
@@ -813,7 +821,13 @@ class FeatureTransform:
         try:
             if d.get("kind") != "FeatureTransform" or d.get("version") != 1:
                 raise ValueError(f"kind/version {d.get('kind')!r}/{d.get('version')!r}")
-            t = cls(log=d["log"], log_ratio=float(d["log_ratio"]), names=d.get("names"))
+            clip = d.get("clip")
+            t = cls(
+                log=d["log"],
+                log_ratio=float(d["log_ratio"]),
+                clip=None if clip is None else float(clip),
+                names=d.get("names"),
+            )
             t.log_columns_ = np.asarray(d["log_columns"], dtype=bool)
             t.offsets_ = np.asarray(d["offsets"], dtype=np.float64)
             t.mean_ = np.asarray(d["mean"], dtype=np.float64)

@@ -10,7 +10,7 @@ points, so it sees all three.
 For a patch ``p`` with unit normal ``n``, in-plane axes ``(u, v)`` and noise ``sigma``, every map
 point ``q`` that is not in ``p`` and lies in ``p``'s footprint is a **second-layer point** when
 
-* its offset along the normal is beyond the noise and within reach: ``3 sigma < |n . (q - x)| <=
+* its offset along the normal is beyond the noise and within reach: ``max(3 sigma, 3 cm) < |n . (q - x)| <=
   max_offset_m`` (x: the patch centroid; the patch's own points lie within ~sigma of it);
 * it falls into a cell of ``p``'s own 2D occupancy grid (cell ``cell_m``): the patch really covers
   that spot, so a door recessed into a hole of a facade, or a kerb next to the road, is not on top
@@ -45,6 +45,11 @@ from mapquality.patches import PatchSet
 
 logger = logging.getLogger(__name__)
 
+
+#: Smallest normal offset that counts as a copy (metres): 3 sigma, but never below the few
+#: centimetres of a LiDAR's real range error, which an under-estimated sigma (a single clean scan,
+#: a ground ring at grazing incidence) would otherwise turn into "second layers".
+MIN_OFFSET_M = 0.03
 
 VOXEL_M = 0.5  # voxel of the candidate index; the slab is probed every VOXEL_M / 2
 
@@ -119,7 +124,7 @@ def second_layer_stats(
         patches: the plane patches.
         points_xyz: (N, 3) float64 metres, the map (local frame).
         times_s: (N,) float64 seconds, or None.
-        sigma_m: range-noise sigma (metres); the offset floor is 3 sigma (at least 1 cm).
+        sigma_m: range-noise sigma (metres); the offset floor is 3 sigma (at least MIN_OFFSET_M).
         max_offset_m: largest normal offset counted as a copy (metres); a missed loop closure
             can leave copies a couple of metres apart.
         near_offset_m: the reach of ``doubled_share_near`` (metres), for copies close by.
@@ -142,7 +147,7 @@ def second_layer_stats(
     if P == 0:
         return LayerStats(share, share_near, offset, gap)
     grid = _VoxelIndex(pts, VOXEL_M)
-    floor = max(3.0 * float(sigma_m), 0.01)
+    floor = max(3.0 * float(sigma_m), MIN_OFFSET_M)
     if layer_m is None:
         layer_m = max(4.0 * float(sigma_m), 0.04)
     cos_max = float(np.cos(np.radians(max_angle_deg)))

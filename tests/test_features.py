@@ -287,7 +287,7 @@ def test_feature_transform_round_trip_exact() -> None:
         axis=1,
     )
     X_[0, 3] = 0.0
-    tr = FeatureTransform(names=["wide", "normal", "const", "unit"]).fit(X_)
+    tr = FeatureTransform(names=["wide", "normal", "const", "unit"], clip=None).fit(X_)
     assert tr.log_columns_.tolist() == [True, False, False, True]  # unit has a zero -> huge ratio
     Z_ = tr.transform(X_)
     np.testing.assert_allclose(Z_[:, [0, 1, 3]].mean(axis=0), 0, atol=1e-12)
@@ -383,3 +383,13 @@ def test_empty_and_single_patch_inputs() -> None:
     node, edge, (nn, en) = compute_stage1_features(single, pts[:300], g1, sigma_m=SIGMA)
     assert node.shape == (1, len(nn)) and edge.shape == (0, len(en)) and np.all(np.isfinite(node))
     assert en[-1] == "joint_single_view" and nn[-1] == "degree" and node[0, -1] == 0.0
+
+
+def test_feature_transform_clips_out_of_distribution_values() -> None:
+    X_ = np.column_stack([np.arange(100, dtype=float), np.linspace(-1, 1, 100)])
+    tr = FeatureTransform(log=False).fit(X_)  # default clip at 4 training std devs
+    Z_ = tr.transform(np.array([[1e6, 0.0], [-1e6, 0.0]]))
+    assert Z_[0, 0] == 4.0 and Z_[1, 0] == -4.0
+    back = FeatureTransform.from_dict(json.loads(json.dumps(tr.to_dict())))
+    assert back.clip == 4.0
+    np.testing.assert_array_equal(back.transform(X_), tr.transform(X_))
