@@ -33,7 +33,7 @@ def model(prepared):
 @pytest.mark.slow
 def test_trained_model_generalises_to_an_unseen_seed(model, prepared):
     # Floors sit a little under what the method measures on this split (3-class balanced accuracy
-    # 0.65, stage-1 balanced 0.80, accuracy 0.88): a regression fails, chance (0.33 / 0.5) fails.
+    # 0.61, stage-1 balanced 0.78, accuracy 0.92): a regression fails, chance (0.33 / 0.5) fails.
     pm = prepared[2]
     pred = model.predict(pm)
     truth = pm.point_labels_to_patch(pm.pmap.labels)
