@@ -26,6 +26,11 @@ def _add_map_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trajectory-times", type=Path, default=None, help="times file for a KITTI trajectory")
 
 
+def _add_model_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", type=Path, default=None, help="model JSON (default: the bundled model)")
+    p.add_argument("--sigma", type=float, default=None, help="range-noise sigma in metres (default: estimated)")
+
+
 def _read(path: Path, args: argparse.Namespace) -> Any:
     from mapquality.io import read_map, read_trajectory
 
@@ -139,9 +144,9 @@ def cmd_classify(args: argparse.Namespace) -> int:
     out, pred, pm = classify_map(pmap, model)
     write_map(args.out, out)
     if args.report is not None:
-        from mapquality.pipeline import _atomic_write_text
+        from mapquality.pipeline import write_text_atomic
 
-        _atomic_write_text(args.report, json.dumps(report(pm, pred, model), indent=1))
+        write_text_atomic(args.report, json.dumps(report(pm, pred, model), indent=1))
     c = pred.counts()["patches"]
     print(
         f"wrote {args.out}: {pm.n_patches} patches: {c[1]} plausible, {c[2]} local error, {c[3]} loop closure"
@@ -232,18 +237,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("classify", help="add patch, pred and confidence fields")
     p.add_argument("map", type=Path)
-    p.add_argument("--model", type=Path, default=None, help="model JSON (default: the bundled model)")
     p.add_argument("-o", "--out", type=Path, required=True)
     p.add_argument("--report", type=Path, default=None, help="also write a JSON report")
-    p.add_argument("--sigma", type=float, default=None, help="range-noise sigma in metres (default: estimated)")
+    _add_model_options(p)
     _add_map_options(p)
     p.set_defaults(func=cmd_classify)
 
     p = sub.add_parser("evaluate", help="score a model on a map with ground-truth `label`")
     p.add_argument("map", type=Path)
-    p.add_argument("--model", type=Path, default=None, help="model JSON (default: the bundled model)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--sigma", type=float, default=None, help="range-noise sigma in metres (default: estimated)")
+    _add_model_options(p)
     _add_map_options(p)
     p.set_defaults(func=cmd_evaluate)
 

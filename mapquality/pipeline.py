@@ -175,7 +175,7 @@ def prepare(
         else:
             t_min, t_src = float(estimate_t_min(pmap.times_s)), "estimated"
     prog("features", 1.0)
-    node_names, edge_names = names if isinstance(names, tuple) else (list(names), [])
+    node_names, edge_names = list(names[0]), list(names[1])
     node = np.asarray(node, dtype=np.float64)
     layers: LayerStats | None = None
     if cfg.flavour == "ours":
@@ -485,10 +485,9 @@ class MapQualityModel:
             sub = np.flatnonzero(t >= 2)
             if sub.size == 0:
                 continue
-            node2, edges2, edge2, names = pm.stage2_inputs(sub)
+            node2, edges2, edge2, names2 = pm.stage2_inputs(sub)
             samples2.append((node2, edges2, edge2))
             y2.append(np.where(t[sub] == 3, 1, -1).astype(np.int64))
-            names2 = names if isinstance(names, tuple) else (list(names), [])
         self.notices_: list[str] = []
         if y2 and _balanced_ok(np.concatenate(y2)):
             transform2 = FeatureTransform().fit(np.concatenate([s[0] for s in samples2]))
@@ -649,7 +648,7 @@ class MapQualityModel:
 
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the model as JSON, atomically (temp file + rename)."""
-        _atomic_write_text(Path(path), json.dumps(self.to_json(), indent=1))
+        write_text_atomic(Path(path), json.dumps(self.to_json(), indent=1))
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> MapQualityModel:
@@ -674,7 +673,7 @@ def _user() -> str:
         return "unknown"
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
+def write_text_atomic(path: Path, text: str) -> None:
     """Write ``text`` (UTF-8) atomically: temp file in the same folder, fsync, rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_write(path) as fh:

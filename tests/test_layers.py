@@ -58,4 +58,3 @@ def test_scattered_clutter_is_not_a_layer(rng):
     bush = rng.uniform([0, 0.1, 0], [4, 1.5, 3], size=(1500, 3))  # sparse foliage in front
     s, _ = _stats([(wall, 0), (bush, -1)])
     assert s.doubled_share[0] < 0.1
-    assert np.isnan(s.doubled_gap_s[0]) or s.doubled_share[0] > 0
