@@ -34,6 +34,11 @@ class CrfConfig:
         pairwise: ``"agreement"`` rewards agreeing pairs, (+,+) by compatibility and (-,-) by
             incompatibility (DESIGN's form); ``"ising"`` is the paper's ``lambda x_ij y_i y_j``.
             The paper flavour always uses ``"ising"``.
+        stage1_steps: quantile steps per stage-1 node feature (see
+            :class:`~mapquality.features.FeatureTransform`): stage 1 becomes an additive model of
+            monotone steps. Default 6 (on synthetic ``paper`` maps, 0 -> 6 raised unseen-map
+            accuracy by ~3.5 points; stage 2, with fewer patches, does better without). Not
+            used by the paper flavour.
     """
 
     l2: float = 1.0
@@ -42,6 +47,7 @@ class CrfConfig:
     max_iter: int = 500
     use_edges: bool = True
     pairwise: Literal["agreement", "ising"] = "agreement"
+    stage1_steps: int = 6
 
     def __post_init__(self) -> None:
         if self.pairwise not in ("agreement", "ising"):
@@ -52,6 +58,8 @@ class CrfConfig:
             raise ValueError(f"CrfConfig.class_weight must be None or 'balanced', got {self.class_weight!r}")
         if self.max_iter < 1:
             raise ValueError(f"CrfConfig.max_iter must be >= 1, got {self.max_iter}")
+        if not (isinstance(self.stage1_steps, int) and 0 <= self.stage1_steps <= 64):
+            raise ValueError(f"CrfConfig.stage1_steps must be an integer in 0..64, got {self.stage1_steps!r}")
 
 
 @dataclass(frozen=True)

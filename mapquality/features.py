@@ -704,9 +704,17 @@ class FeatureTransform:
     1e-12 of its magnitude) gets ``scale = 1`` and so maps to 0. Non-finite inputs map to 0 (the
     training mean).
 
+    With ``steps = k > 1`` the output also gets, after the ``F`` standardised columns, indicator
+    columns ``[z_f >= q]`` at the training quantiles ``1/k, ..., (k-1)/k`` of every column (distinct
+    values only): a linear model on them is an *additive* model of monotone steps, so a feature
+    can matter only above a threshold (a doubled share past one half) or saturate, which one
+    linear weight per feature cannot express.
+
     Args:
         log: "auto", True (log every non-negative column) or False (standardise only).
         log_ratio: the "auto" rule's range ratio.
+        clip: clip standardised values at +-clip (None = no clip).
+        steps: quantile steps per column (0 or 1 = none).
         names: optional column names (kept for display and in :meth:`to_dict`).
     """
 
@@ -716,11 +724,13 @@ class FeatureTransform:
         log: bool | Literal["auto"] = "auto",
         log_ratio: float = 100.0,
         clip: float | None = 4.0,
+        steps: int = 0,
         names: Sequence[str] | None = None,
     ) -> None:
         self.log = log
         self.log_ratio = log_ratio
         self.clip = clip
+        self.steps = int(steps)
         self.names = list(names) if names is not None else None
 
     def _check_X(self, X: np.ndarray, fitted: bool) -> np.ndarray:
@@ -768,7 +778,17 @@ class FeatureTransform:
                 scale[f] = sd if sd > 1e-12 * max(1.0, abs(mean[f])) else 1.0
         self.mean_ = mean
         self.scale_ = scale
+        self.thresholds_: list[np.ndarray] = []
+        if self.steps > 1:
+            Zs = self._standardise(A)
+            qs = np.arange(1, self.steps) / self.steps
+            self.thresholds_ = [np.unique(np.quantile(Zs[:, f], qs)) for f in range(F)]
         return self
+
+    @property
+    def n_outputs(self) -> int:
+        """Columns :meth:`transform` returns."""
+        return int(self.mean_.shape[0] + sum(t.size for t in self.thresholds_))
 
     def _apply_log(self, A: np.ndarray) -> np.ndarray:
         Z = A.copy()
@@ -781,7 +801,13 @@ class FeatureTransform:
         """(n, F) standardised features (float64)."""
         if not hasattr(self, "mean_"):
             raise NotFittedError("FeatureTransform is not fitted: call fit() first")
-        A = self._check_X(X, True)
+        Z = self._standardise(self._check_X(X, True))
+        if not self.thresholds_:
+            return Z
+        steps = [(Z[:, f : f + 1] >= t[None, :]).astype(np.float64) for f, t in enumerate(self.thresholds_) if t.size]
+        return np.column_stack([Z, *steps])
+
+    def _standardise(self, A: np.ndarray) -> np.ndarray:
         with np.errstate(invalid="ignore"):
             Z = (self._apply_log(A) - self.mean_) / self.scale_
         Z = np.where(np.isfinite(Z), Z, 0.0)
@@ -809,6 +835,8 @@ class FeatureTransform:
             "offsets": [float(v) for v in self.offsets_],
             "mean": [float(v) for v in self.mean_],
             "scale": [float(v) for v in self.scale_],
+            "steps": self.steps,
+            "thresholds": [[float(v) for v in t] for t in self.thresholds_],
         }
 
     @classmethod
@@ -826,6 +854,7 @@ class FeatureTransform:
                 log=d["log"],
                 log_ratio=float(d["log_ratio"]),
                 clip=None if clip is None else float(clip),
+                steps=int(d.get("steps", 0)),
                 names=d.get("names"),
             )
             t.log_columns_ = np.asarray(d["log_columns"], dtype=bool)
@@ -835,6 +864,9 @@ class FeatureTransform:
             F = t.mean_.shape[0]
             if not (t.log_columns_.shape == t.offsets_.shape == t.scale_.shape == (F,)):
                 raise ValueError("column arrays of different lengths")
+            t.thresholds_ = [np.asarray(v, dtype=np.float64).reshape(-1) for v in d.get("thresholds", [])]
+            if t.thresholds_ and len(t.thresholds_) != F:
+                raise ValueError(f"{len(t.thresholds_)} threshold lists for {F} columns")
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise ModelFormatError(
                 f"feature transform is invalid: expected a saved FeatureTransform ({exc})"

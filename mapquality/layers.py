@@ -10,28 +10,43 @@ points, so it sees all three.
 For a patch ``p`` with unit normal ``n``, in-plane axes ``(u, v)`` and noise ``sigma``, every map
 point ``q`` that is not in ``p`` and lies in ``p``'s footprint is a **second-layer point** when
 
-* its offset along the normal is beyond the noise and within reach: ``max(3 sigma, 3 cm) < |n . (q - x)| <=
-  max_offset_m`` (x: the patch centroid; the patch's own points lie within ~sigma of it);
+* its offset along the normal is beyond the noise and within reach:
+  ``max(3 sigma, 3 cm) < |n . (q - x) - level| <= max_offset_m``, where ``level`` is the median
+  offset of ``p``'s own points in the same cell (so a tile that is not perfectly flat, or a merged
+  thick patch whose copies lie inside it, is judged cell by cell);
 * it falls into a cell of ``p``'s own 2D occupancy grid (cell ``cell_m``): the patch really covers
   that spot, so a door recessed into a hole of a facade, or a kerb next to the road, is not on top
   of the facade or road (occupancy, unlike a convex hull, keeps holes);
-* it belongs to a *layer*: at least ``min_points`` such points in the same cell at about the same
-  signed offset (bins of ``layer_m``) — a copy of a surface is itself a surface, while foliage,
-  cars and people in front of a wall scatter over many offsets;
 * it is not on a surface at an angle to ``p``: a point in a patch whose normal differs from ``n``
   by more than ``max_angle_deg`` (the ground at a wall's foot, a perpendicular wall at a corner)
-  is structure, not a copy. Points in no patch count (sparse copies often form none).
+  is structure, not a copy. Points in no patch count (sparse copies often form none);
+* with time: it was not built within ``same_pose_s`` of one of ``p``'s own points in that cell.
+  Data built at one instant share one pose and cannot disagree; what is seen at once behind or in
+  front of a surface (a window behind a facade, the reveal of a recess) is structure, and a copy
+  needs a second pose, hence another time.
+
+A cell is **doubled** when its second-layer points form a *layer*: at least ``min_points`` of them
+at about the same signed offset (bins of ``layer_m``) — a copy of a surface is itself a surface,
+while foliage, cars and people in front of a wall scatter over many offsets.
 
 Candidates are gathered from a 0.5 m voxel index by probing the slab ``|d| <= max_offset_m`` over
-the patch's occupied cells every 0.25 m (voxels that only clip the slab's rim may be missed: a
-lower bound on the evidence, at a fraction of the cost of a KD-tree sphere around each patch).
+each occupied cell every ``PROBE_STEP_M`` (voxels that only clip the slab's rim may be missed: a
+lower bound on the evidence, at a fraction of the cost of a KD-tree sphere around each patch). All
+patches are processed at once, in chunks of whole patches (no per-patch Python loop).
 
-Per patch this gives ``doubled_share``, the share of the patch's occupied cells holding at least
-``min_points`` second-layer points; ``doubled_offset_m``, the median |normal offset| of those
-points; and ``doubled_gap_s``, a low quantile (``gap_quantile``) of the |time difference| between a
-second-layer point and the mean time of the patch's own points in the same cell (NaN without time or without second-layer
-points). The last one is the temporal cue of stage 2 in its most direct form: a copy built seconds
-apart points to a failed scan match, one built minutes apart to a missed loop closure.
+Per patch this gives ``doubled_share``, the share of the patch's *points* in doubled cells (a
+patch's truth is the majority of its points, so points, not cells, are counted);
+``doubled_share_near`` the same for copies within ``near_offset_m``; ``loose_share`` the share of
+its points in cells with any second-layer point (a sparse copy: a few scans of a failed match);
+``doubled_offset_m``, the median |offset| of the layered points; and ``doubled_gap_s`` /
+``doubled_gap_median_s``, a low quantile (``gap_quantile``) and the median of the |time difference|
+between a layered point and the mean time of the patch's own layer in its cell (NaN without time
+or without a layer). The gap is the temporal cue of stage 2 in its most direct form: a copy built
+seconds apart points to a failed scan match, one built minutes apart to a missed loop closure.
+
+The offsets are judged against ``sigma``; :func:`same_instant_sigma` estimates the sensor's own
+noise from points built at one instant, which the segmentation's spatial sigma (inflated by the
+very pose errors looked for) is not.
 """
 
 from __future__ import annotations
@@ -51,12 +66,13 @@ logger = logging.getLogger(__name__)
 #: a ground ring at grazing incidence) would otherwise turn into "second layers".
 MIN_OFFSET_M = 0.03
 
-VOXEL_M = 0.5  # voxel of the candidate index; the slab is probed every VOXEL_M / 2
+VOXEL_M = 0.5  # voxel of the candidate index
+PROBE_STEP_M = 0.5  # the slab over a cell is probed every PROBE_STEP_M along the normal
 
 
 class _VoxelIndex:
-    """Points bucketed by a cubic voxel, for gathering the points of the voxels a set of probe
-    positions falls in (a slab's worth of points instead of a KD-tree sphere around a patch)."""
+    """Points bucketed by a cubic voxel (``keys`` sorted; voxel k's points are
+    ``order[starts[k]:ends[k]]``), for gathering the points of the voxels probes fall in."""
 
     def __init__(self, pts: np.ndarray, size: float) -> None:
         self.size = size
@@ -66,25 +82,12 @@ class _VoxelIndex:
         key = self._key(ijk)
         self.order = np.argsort(key, kind="stable")
         sk = key[self.order]
-        self.keys, self.starts, counts = np.unique(sk, return_index=True, return_counts=True)
-        self.ends = self.starts + counts
+        self.starts = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]])
+        self.keys = sk[self.starts]
+        self.ends = np.r_[self.starts[1:], sk.size]
 
     def _key(self, ijk: np.ndarray) -> np.ndarray:
         return (ijk[:, 0] * self.span[1] + ijk[:, 1]) * self.span[2] + ijk[:, 2]
-
-    def points_near(self, probes: np.ndarray) -> np.ndarray:
-        """Indices of the points in the voxels that contain any of ``probes`` (each once)."""
-        ijk = np.floor((probes - self.lo) / self.size).astype(np.int64)
-        ok = np.all((ijk >= 0) & (ijk < self.span), axis=1)
-        key = np.unique(self._key(ijk[ok]))
-        pos = np.minimum(np.searchsorted(self.keys, key), self.keys.size - 1)
-        pos = pos[self.keys[pos] == key]
-        if pos.size == 0:
-            return np.zeros(0, dtype=np.int64)
-        st, en = self.starts[pos], self.ends[pos]
-        lens = en - st
-        idx = np.repeat(st - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens) + np.arange(lens.sum())
-        return self.order[idx]
 
 
 @dataclass(frozen=True)
@@ -92,16 +95,76 @@ class LayerStats:
     """Per-patch second-layer evidence (see the module docstring).
 
     Attributes:
-        doubled_share: (P,) float64 in [0, 1], at ``max_offset_m``.
-        doubled_share_near: (P,) float64 in [0, 1], counting only copies within ``near_offset_m``.
+        doubled_share: (P,) float64 in [0, 1], the share of the patch's points in cells with a
+            second *layer* (copies up to ``max_offset_m``).
+        doubled_share_near: (P,) float64 in [0, 1], the same counting only copies within
+            ``near_offset_m``.
+        loose_share: (P,) float64 in [0, 1], the share of the patch's points in cells with at
+            least one second-layer point (a sparse copy: a few scans of a failed match).
         doubled_offset_m: (P,) float64 metres, 0 where there is no second layer.
         doubled_gap_s: (P,) float64 seconds, NaN where there is no time or no second layer.
+        doubled_gap_median_s: (P,) float64 seconds, the median of the same time gaps.
+        noise_sigma_m: the noise sigma the offsets were judged by (metres).
     """
 
     doubled_share: np.ndarray
     doubled_share_near: np.ndarray
+    loose_share: np.ndarray
     doubled_offset_m: np.ndarray
     doubled_gap_s: np.ndarray
+    doubled_gap_median_s: np.ndarray
+    noise_sigma_m: float
+
+
+def same_instant_sigma(
+    patches: PatchSet,
+    points_xyz: np.ndarray,
+    times_s: np.ndarray | None,
+    *,
+    cell_m: float = 0.5,
+    time_bin_s: float = 0.5,
+    min_points: int = 4,
+    min_groups: int = 50,
+) -> float | None:
+    """The sensor's noise along the surface normal, from points built at the same instant.
+
+    The spread of a patch's points about its plane mixes the sensor noise with every pose error
+    of the data it was built from -- the very errors this tool looks for -- so a sigma fitted to
+    the map grows with its errors (0.018-0.035 m on synthetic maps of one scanner with 0.02 m
+    noise). Points of the same patch, in the same ``cell_m`` square of it and the same
+    ``time_bin_s`` slot of time, share one pose; their spread about their own mean is noise
+    alone. Per such group of ``n >= min_points`` points the sample std is divided by the median of
+    ``sqrt(chi2_{n-1} / (n - 1))``, and the median over groups is returned.
+
+    Returns:
+        sigma in metres, or None without time or with fewer than ``min_groups`` groups.
+    """
+    if times_s is None or patches.n_patches == 0:
+        return None
+    a = patches.assignment
+    ok = np.flatnonzero(a >= 0)
+    pa = a[ok]
+    x = np.asarray(points_xyz, dtype=np.float64)[ok] - patches.centroids[pa]
+    r = np.einsum("ij,ij->i", x, patches.normals[pa])
+    u = np.floor(np.einsum("ij,ij->i", x, patches.basis_uv[pa, 0]) / cell_m).astype(np.int64)
+    v = np.floor(np.einsum("ij,ij->i", x, patches.basis_uv[pa, 1]) / cell_m).astype(np.int64)
+    tb = np.floor((times_s[ok] - times_s[ok].min()) / time_bin_s).astype(np.int64)
+    u -= u.min()
+    v -= v.min()
+    key = ((pa.astype(np.int64) * (int(u.max()) + 1) + u) * (int(v.max()) + 1) + v) * (int(tb.max()) + 1) + tb
+    _, g = np.unique(key, return_inverse=True)
+    g = g.reshape(-1)
+    cnt = np.bincount(g)
+    good = cnt >= min_points
+    if int(good.sum()) < min_groups:
+        return None
+    mean = np.bincount(g, weights=r) / cnt
+    ss = np.bincount(g, weights=(r - mean[g]) ** 2)
+    k = cnt[good] - 1
+    sd = np.sqrt(ss[good] / k)
+    # median of sqrt(chi2_k / k) (Wilson-Hilferty): (1 - 2 / (9k))^(3/2)
+    med_ratio = (1.0 - 2.0 / (9.0 * k)) ** 1.5
+    return float(np.median(sd / med_ratio))
 
 
 def second_layer_stats(
@@ -117,6 +180,7 @@ def second_layer_stats(
     min_points: int = 3,
     layer_m: float | None = None,
     gap_quantile: float = 0.1,
+    same_pose_s: float = 0.3,
 ) -> LayerStats:
     """Second-layer evidence of every patch.
 
@@ -124,98 +188,228 @@ def second_layer_stats(
         patches: the plane patches.
         points_xyz: (N, 3) float64 metres, the map (local frame).
         times_s: (N,) float64 seconds, or None.
-        sigma_m: range-noise sigma (metres); the offset floor is 3 sigma (at least MIN_OFFSET_M).
+        sigma_m: noise sigma along the normal (metres); the offset floor is 3 sigma (at least
+            MIN_OFFSET_M). Prefer :func:`same_instant_sigma` where the map has time.
         max_offset_m: largest normal offset counted as a copy (metres); a missed loop closure
             can leave copies a couple of metres apart.
         near_offset_m: the reach of ``doubled_share_near`` (metres), for copies close by.
         cell_m: occupancy cell of a patch (metres).
         max_angle_deg: points in patches at a larger angle are not copies.
         min_points: second-layer points a cell needs, at about the same offset, to count as doubled.
+        layer_m: width of the signed-offset bins that make a layer (metres); None = max(4 sigma, 4 cm).
         gap_quantile: which quantile of the copies' time gaps is reported (a low one: a failed
             scan match has *some* copy built seconds apart, a missed loop closure has none).
-        layer_m: width of the signed-offset bins that make a layer (metres); None = max(4 sigma, 4 cm).
+        same_pose_s: a point built within this many seconds of one of the patch's own points in
+            the same cell shares that point's pose (a few scans of a spinning LiDAR), so it cannot
+            be a copy of it: it is structure seen at once (a window behind a facade, the reveal of
+            a recess). Ignored without time.
 
     Returns:
         The :class:`LayerStats`.
     """
     pts = np.asarray(points_xyz, dtype=np.float64)
     P = patches.n_patches
-    share = np.zeros(P)
-    share_near = np.zeros(P)
-    offset = np.zeros(P)
-    gap = np.full(P, np.nan)
-    if P == 0:
-        return LayerStats(share, share_near, offset, gap)
-    grid = _VoxelIndex(pts, VOXEL_M)
-    floor = max(3.0 * float(sigma_m), MIN_OFFSET_M)
-    if layer_m is None:
-        layer_m = max(4.0 * float(sigma_m), 0.04)
+    sigma = float(sigma_m)
+    zeros = np.zeros(P)
+    if P == 0 or patches.order.size == 0:
+        return LayerStats(zeros, zeros.copy(), zeros.copy(), zeros.copy(), np.full(P, np.nan),
+                          np.full(P, np.nan), sigma)
+    floor = max(3.0 * sigma, MIN_OFFSET_M)
+    lay = max(4.0 * sigma, 0.04) if layer_m is None else float(layer_m)
     cos_max = float(np.cos(np.radians(max_angle_deg)))
-    steps = np.arange(-max_offset_m, max_offset_m + 1e-9, VOXEL_M / 2.0)
+    steps = np.arange(-max_offset_m, max_offset_m + 1e-9, PROBE_STEP_M)
+    t_all = None if times_s is None else np.asarray(times_s, dtype=np.float64)
+    use_time = t_all is not None and same_pose_s > 0
     assign = patches.assignment
-    normals = patches.normals
-    for p in range(P):
-        n = normals[p]
-        frame = np.stack([patches.basis_uv[p, 0], patches.basis_uv[p, 1], n])
-        own = patches.indices(p)
-        own_uvd = (pts[own] - patches.centroids[p]) @ frame.T
-        own_cells = np.floor(own_uvd[:, :2] / cell_m).astype(np.int64)
-        base = own_cells.min(axis=0)
-        span = own_cells.max(axis=0) - base + 1
-        own_key = (own_cells[:, 0] - base[0]) * span[1] + (own_cells[:, 1] - base[1])
-        cells, own_inv = np.unique(own_key, return_inverse=True)
-        # probe the slab |d| <= max_offset over the occupied cells, every half voxel
-        cu = (cells // span[1] + base[0] + 0.5) * cell_m
-        cv = (cells % span[1] + base[1] + 0.5) * cell_m
-        col = patches.centroids[p] + cu[:, None] * frame[0] + cv[:, None] * frame[1]
-        probes = (col[:, None, :] + steps[None, :, None] * n).reshape(-1, 3)
-        cand = grid.points_near(probes)
-        if cand.size == 0:
-            continue
+    U, V, Nrm = patches.basis_uv[:, 0], patches.basis_uv[:, 1], patches.normals
+    cen = patches.centroids
+
+    # ---- each patch's own occupancy cells (global ids; a patch's cells are contiguous)
+    counts = np.diff(patches.starts)
+    pid = np.repeat(np.arange(P), counts)
+    own = patches.order
+    x = pts[own] - cen[pid]
+    od = np.einsum("ij,ij->i", x, Nrm[pid])
+    cu = np.floor(np.einsum("ij,ij->i", x, U[pid]) / cell_m).astype(np.int64)
+    cv = np.floor(np.einsum("ij,ij->i", x, V[pid]) / cell_m).astype(np.int64)
+    nonempty = counts > 0
+    base_u = np.zeros(P, dtype=np.int64)
+    base_v = np.zeros(P, dtype=np.int64)
+    top_u = np.zeros(P, dtype=np.int64)
+    top_v = np.zeros(P, dtype=np.int64)
+    st = patches.starts[:-1][nonempty]
+    base_u[nonempty] = np.minimum.reduceat(cu, st)
+    base_v[nonempty] = np.minimum.reduceat(cv, st)
+    top_u[nonempty] = np.maximum.reduceat(cu, st)
+    top_v[nonempty] = np.maximum.reduceat(cv, st)
+    span_u = top_u - base_u + 1
+    span_v = top_v - base_v + 1
+    cell_off = np.concatenate([[0], np.cumsum(span_u * span_v)[:-1]])
+    gkey = cell_off[pid] + (cu - base_u[pid]) * span_v[pid] + (cv - base_v[pid])
+    cells, own_inv = np.unique(gkey, return_inverse=True)
+    own_inv = own_inv.reshape(-1)
+    C = cells.size
+    cell_patch = np.searchsorted(cell_off, cells, side="right") - 1
+    ccount = np.bincount(own_inv, minlength=C)
+    # the patch's own surface in each cell: its densest layer (the window of two offset bins
+    # holding most of its points there). A tile need not be perfectly flat, and a merged thick
+    # patch has both copies inside it: its other copy is then second-layer evidence too.
+    level = _densest_level(own_inv, od, C, lay)
+    own_d = od - level[own_inv]
+    primary = np.abs(own_d) <= floor
+    rel = cells - cell_off[cell_patch]
+    cpu = (rel // span_v[cell_patch] + base_u[cell_patch] + 0.5) * cell_m
+    cpv = (rel % span_v[cell_patch] + base_v[cell_patch] + 0.5) * cell_m
+    centre = cen[cell_patch] + cpu[:, None] * U[cell_patch] + cpv[:, None] * V[cell_patch]
+    own_t = np.zeros(C)
+    if t_all is not None:
+        # the time of the cell's own layer
+        own_t = np.bincount(own_inv[primary], weights=t_all[own[primary]], minlength=C) / np.maximum(
+            np.bincount(own_inv[primary], minlength=C), 1)
+        t0 = float(t_all.min())
+        t_span = float(t_all.max() - t0) + 10.0 * same_pose_s + 1.0
+        own_tk = np.sort(own_inv[primary] * t_span + (t_all[own[primary]] - t0))
+
+    # ---- candidates: the points of the voxels the slab over each cell touches, per patch
+    grid = _VoxelIndex(pts, VOXEL_M)
+    n_vox = int(np.prod(grid.span))
+    loose = np.zeros(C, dtype=bool)
+    layered = np.zeros(C, dtype=bool)
+    layered_near = np.zeros(C, dtype=bool)
+    hits_patch, hits_off, hits_gap = [], [], []
+    cells_per_chunk = max(1, _PROBES_PER_CHUNK // steps.size)
+    c0 = 0
+    while c0 < C:
+        c1 = min(C, c0 + cells_per_chunk)
+        # whole patches per chunk
+        c1 = C if c1 == C else int(np.searchsorted(cell_patch, cell_patch[c1 - 1], side="right"))
+        cp = cell_patch[c0:c1]
+        probes = (centre[c0:c1, None, :] + steps[None, :, None] * Nrm[cp][:, None, :]).reshape(-1, 3)
+        ppatch = np.repeat(cp, steps.size)
+        ijk = np.floor((probes - grid.lo) / grid.size).astype(np.int64)
+        # probes off the grid land in its empty margin (points lie in 1..span-3 on each axis)
+        np.clip(ijk, 0, grid.span - 1, out=ijk)
+        pk = _unique(ppatch * n_vox + grid._key(ijk))
+        vkey = pk % n_vox
+        pos = np.minimum(np.searchsorted(grid.keys, vkey), grid.keys.size - 1)
+        found = grid.keys[pos] == vkey
+        pos, pair_p = pos[found], pk[found] // n_vox
+        lens = grid.ends[pos] - grid.starts[pos]
+        idx = np.repeat(grid.starts[pos] - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens) + np.arange(lens.sum())
+        cand = grid.order[idx]
+        pp = np.repeat(pair_p, lens)
+        # not the patch's own points, nor points of a patch at an angle to it
         ca = assign[cand]
-        keep = ca != p
         other = ca >= 0
-        keep &= ~other | (np.abs(normals[np.where(other, ca, 0)] @ n) >= cos_max)
-        cand = cand[keep]
-        if cand.size == 0:
-            continue
-        uvd = (pts[cand] - patches.centroids[p]) @ frame.T
-        off = np.abs(uvd[:, 2])
+        keep = (ca != pp) & (~other | (np.abs(np.einsum("ij,ij->i", Nrm[np.where(other, ca, 0)], Nrm[pp])) >= cos_max))
+        cand, pp = cand[keep], pp[keep]
+        x = pts[cand] - cen[pp]
+        qu = np.floor(np.einsum("ij,ij->i", x, U[pp]) / cell_m).astype(np.int64) - base_u[pp]
+        qv = np.floor(np.einsum("ij,ij->i", x, V[pp]) / cell_m).astype(np.int64) - base_v[pp]
+        inside = (qu >= 0) & (qv >= 0) & (qu < span_u[pp]) & (qv < span_v[pp])
+        cand, pp, x, qu, qv = cand[inside], pp[inside], x[inside], qu[inside], qv[inside]
+        key = cell_off[pp] + qu * span_v[pp] + qv
+        ci = np.minimum(np.searchsorted(cells, key), C - 1)
+        hit = cells[ci] == key
+        cand, pp, x, ci = cand[hit], pp[hit], x[hit], ci[hit]
+        d = np.einsum("ij,ij->i", x, Nrm[pp]) - level[ci]
+        off = np.abs(d)
         sel = (off > floor) & (off <= max_offset_m)
-        if not sel.any():
+        cand, pp, ci, d, off = cand[sel], pp[sel], ci[sel], d[sel], off[sel]
+        # the patch's own points off its densest layer (a copy merged into the patch)
+        o0, o1 = patches.starts[cp[0]], patches.starts[cp[-1] + 1]
+        sec = np.flatnonzero(~primary[o0:o1] & (np.abs(own_d[o0:o1]) <= max_offset_m)) + o0
+        cand = np.concatenate([cand, own[sec]])
+        pp = np.concatenate([pp, pid[sec]])
+        ci = np.concatenate([ci, own_inv[sec]])
+        d = np.concatenate([d, own_d[sec]])
+        off = np.abs(d)
+        if use_time and ci.size:
+            assert t_all is not None
+            # built within same_pose_s of a point of the cell's own layer: same pose, no copy
+            qk = ci * t_span + (t_all[cand] - t0)
+            j = np.searchsorted(own_tk, qk)
+            dt = np.minimum(np.abs(qk - own_tk[np.maximum(j - 1, 0)]),
+                            np.abs(own_tk[np.minimum(j, own_tk.size - 1)] - qk))
+            later = dt >= same_pose_s
+            cand, pp, ci, d, off = cand[later], pp[later], ci[later], d[later], off[later]
+        c0 = c1
+        if ci.size == 0:
             continue
-        cand, uvd, off = cand[sel], uvd[sel], off[sel]
-        cc = np.floor(uvd[:, :2] / cell_m).astype(np.int64) - base
-        inside = (cc[:, 0] >= 0) & (cc[:, 1] >= 0) & (cc[:, 0] < span[0]) & (cc[:, 1] < span[1])
-        if not inside.any():
-            continue
-        key = cc[inside, 0] * span[1] + cc[inside, 1]
-        pos = np.searchsorted(cells, key)
-        pos = np.minimum(pos, cells.size - 1)
-        hit = cells[pos] == key
-        if not hit.any():
-            continue
-        hit_cells = pos[hit]
-        # a copy is a *layer*: >= min_points in one cell at about the same signed offset
-        # (bins of layer_m); clutter (foliage, cars, people) scatters over many offsets.
-        layer_bin = np.floor(uvd[inside][hit][:, 2] / layer_m).astype(np.int64)
-        lb = layer_bin - layer_bin.min()
-        ck = hit_cells * (int(lb.max()) + 1) + lb
-        _, inv, cnt = np.unique(ck, return_inverse=True, return_counts=True)
-        in_layer = cnt[inv] >= min_points
-        hit_cells_layer = hit_cells[in_layer]
-        doubled = np.bincount(hit_cells_layer, minlength=cells.size) > 0
-        share[p] = doubled.mean()
-        near_hit = off[inside][hit][in_layer] <= near_offset_m
-        share_near[p] = (np.bincount(hit_cells_layer[near_hit], minlength=cells.size) > 0).mean()
-        in_doubled = in_layer
-        if not in_doubled.any():
-            continue
-        offset[p] = float(np.median(off[inside][hit][in_doubled]))
-        if times_s is not None:
-            own_t = np.bincount(own_inv, weights=times_s[own], minlength=cells.size) / np.maximum(
-                np.bincount(own_inv, minlength=cells.size), 1
-            )
-            t_q = times_s[cand[inside][hit][in_doubled]]
-            gap[p] = float(np.quantile(np.abs(t_q - own_t[hit_cells[in_doubled]]), gap_quantile))
-    return LayerStats(share, share_near, offset, gap)
+        loose[ci] = True
+        # a copy is a *layer*: >= min_points in one cell at about the same signed offset (bins
+        # of layer_m); clutter (foliage, cars, people) scatters over many offsets
+        lb = np.floor(d / lay).astype(np.int64)
+        lb -= lb.min()
+        _, inv, lcnt = np.unique(ci * (int(lb.max()) + 1) + lb, return_inverse=True, return_counts=True)
+        in_layer = lcnt[inv.reshape(-1)] >= min_points
+        layered[ci[in_layer]] = True
+        layered_near[ci[in_layer & (off <= near_offset_m)]] = True
+        hits_patch.append(pp[in_layer])
+        hits_off.append(off[in_layer])
+        if t_all is not None:
+            hits_gap.append(np.abs(t_all[cand[in_layer]] - own_t[ci[in_layer]]))
+
+    n_pts = np.maximum(counts, 1).astype(np.float64)
+
+    def share(flag: np.ndarray) -> np.ndarray:
+        return np.bincount(cell_patch, weights=ccount * flag, minlength=P) / n_pts
+
+    hp = np.concatenate(hits_patch) if hits_patch else np.zeros(0, dtype=np.int64)
+    offset = np.nan_to_num(_grouped_quantile(hp, np.concatenate(hits_off) if hits_off else np.zeros(0), P, 0.5))
+    gap = np.full(P, np.nan)
+    gap_med = np.full(P, np.nan)
+    if t_all is not None:
+        g = np.concatenate(hits_gap) if hits_gap else np.zeros(0)
+        gap = _grouped_quantile(hp, g, P, gap_quantile)
+        gap_med = _grouped_quantile(hp, g, P, 0.5)
+    return LayerStats(share(layered), share(layered_near), share(loose), offset, gap, gap_med, sigma)
+
+
+_PROBES_PER_CHUNK = 1_000_000
+
+
+def _unique(a: np.ndarray) -> np.ndarray:
+    """Sorted distinct values of a 1-D array (``np.unique(a)``, which in numpy 2.4 hashes and is
+    tens of times slower than a sort on ~1e6 distinct int64 keys)."""
+    s = np.sort(a)
+    return s[np.r_[True, s[1:] != s[:-1]]] if s.size else s
+
+
+def _densest_level(cell: np.ndarray, d: np.ndarray, C: int, width: float) -> np.ndarray:
+    """(C,) per cell, the mean of ``d`` over the window of two adjacent bins (``width`` wide)
+    that holds the most of the cell's values (ties: the lower window)."""
+    b = np.floor(d / width).astype(np.int64)
+    b -= b.min()
+    B = int(b.max()) + 2
+    keys, cnt = np.unique(cell * B + b, return_counts=True)
+    nxt = np.minimum(np.searchsorted(keys, keys + 1), keys.size - 1)
+    win = cnt + np.where(keys[nxt] == keys + 1, cnt[nxt], 0)
+    kc = keys // B
+    o = np.lexsort((keys, -win, kc))  # per cell: the largest window first, lowest bin on ties
+    firsts = o[np.r_[True, kc[o][1:] != kc[o][:-1]]]
+    best = np.zeros(C, dtype=np.int64)
+    best[kc[firsts]] = keys[firsts] % B
+    in_win = (b == best[cell]) | (b == best[cell] + 1)
+    s = np.bincount(cell[in_win], weights=d[in_win], minlength=C)
+    n = np.bincount(cell[in_win], minlength=C)
+    return s / np.maximum(n, 1)
+
+
+def _grouped_quantile(group: np.ndarray, values: np.ndarray, n_groups: int, q: float) -> np.ndarray:
+    """Per group, the ``q`` quantile of its values (linear interpolation, as ``np.quantile``);
+    NaN for groups without values."""
+    out = np.full(n_groups, np.nan)
+    if values.size == 0:
+        return out
+    o = np.lexsort((values, group))
+    g, v = group[o], values[o]
+    cnt = np.bincount(g, minlength=n_groups)
+    first = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+    has = cnt > 0
+    pos = q * (cnt[has] - 1)
+    lo = np.floor(pos).astype(np.int64)
+    hi = np.minimum(lo + 1, cnt[has] - 1)
+    a, b = v[first[has] + lo], v[first[has] + hi]
+    out[has] = a + (pos - lo) * (b - a)
+    return out

@@ -25,7 +25,7 @@ import platform
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +49,7 @@ from mapquality.features import (
 )
 from mapquality.graph import PatchGraph, build_graph
 from mapquality.io.atomic import atomic_write
-from mapquality.layers import LayerStats, second_layer_stats
+from mapquality.layers import LayerStats, same_instant_sigma, second_layer_stats
 from mapquality.patches import PatchSet
 from mapquality.pointmap import PointMap
 from mapquality.segmentation import segment, segment_assignment
@@ -105,10 +105,22 @@ class PreparedMap:
     config: PipelineConfig
     timings_s: dict[str, float] = field(default_factory=dict)
     layers: LayerStats | None = None
+    _untimed: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False, compare=False)
 
     @property
     def n_patches(self) -> int:
         return self.patches.n_patches
+
+    def untimed_features(self) -> tuple[np.ndarray, np.ndarray]:
+        """(node, edge) stage-1 features as :func:`prepare` gives them for this map *without* its
+        point times (computed once, then cached). A model's spatial-only stage 1, the one maps
+        without time get, is trained on these, so that it sees what such a map will show it."""
+        if self.pmap.times_s is None:
+            return self.node_features, self.edge_features
+        if self._untimed is None:
+            node, edge, *_ = _stage1_features(self.patches, self.pmap.points_xyz, None, self.graph, self.config)
+            self._untimed = (node, edge)
+        return self._untimed
 
     def point_labels_to_patch(self, point_labels: np.ndarray) -> np.ndarray:
         """(P,) uint8 majority label of each patch's labelled points (0 = none labelled)."""
@@ -134,9 +146,13 @@ class PreparedMap:
         node2 = np.asarray(node2, dtype=np.float64).reshape(sub.size, -1)
         if self.layers is not None:
             # the time gap between a patch and the copy in front of / behind it (NaN = no copy)
-            gap = self.layers.doubled_gap_s[sub]
-            node2 = np.column_stack([node2, np.nan_to_num(gap, nan=0.0), np.isfinite(gap).astype(float)])
-            names2 = ([*names2[0], "doubled_gap_s", "has_copy"], list(names2[1]))
+            L = self.layers
+            gap, gap_med = L.doubled_gap_s[sub], L.doubled_gap_median_s[sub]
+            node2 = np.column_stack([
+                node2, np.log1p(np.nan_to_num(gap, nan=0.0)), np.isfinite(gap).astype(float),
+                np.log1p(np.nan_to_num(gap_med, nan=0.0)), L.doubled_share[sub],
+            ])
+            names2 = ([*names2[0], *STAGE2_LAYER_NAMES], list(names2[1]))
         return node2, np.asarray(g2.edges, dtype=np.int64).reshape(-1, 2), edge2, names2
 
 
@@ -162,11 +178,10 @@ def prepare(
     timings["graph"] = time.perf_counter() - t0
     prog("features", 0.0)
     t0 = time.perf_counter()
-    node, edge, names = compute_stage1_features(
-        patches, pmap.points_xyz, graph, sigma_m=patches.sigma_m, flavour=cfg.flavour
+    node, edge, node_names, edge_names, layers, sub_timings = _stage1_features(
+        patches, pmap.points_xyz, pmap.times_s, graph, cfg
     )
-    timings["features"] = time.perf_counter() - t0
-
+    timings.update(sub_timings)
     t_min: float | None = None
     t_src = ""
     if pmap.times_s is not None:
@@ -175,37 +190,59 @@ def prepare(
         else:
             t_min, t_src = float(estimate_t_min(pmap.times_s)), "estimated"
     prog("features", 1.0)
-    node_names, edge_names = list(names[0]), list(names[1])
-    node = np.asarray(node, dtype=np.float64)
-    layers: LayerStats | None = None
-    if cfg.flavour == "ours":
-        t0 = time.perf_counter()
-        layers = second_layer_stats(
-            patches,
-            pmap.points_xyz,
-            pmap.times_s,
-            sigma_m=float(patches.sigma_m or 0.02),
-            cell_m=layer_cell_m(pmap.points_xyz),
-        )
-        timings["layers"] = time.perf_counter() - t0
-        node = np.column_stack([node, *_layer_node_columns(layers, graph)])
-        node_names = [*node_names, *LAYER_NODE_NAMES]
-        node = np.column_stack([node, *_time_node_columns(patches, layers)])
-        node_names = [*node_names, *TIME_NODE_NAMES]
     return PreparedMap(
         pmap=pmap,
         patches=patches,
         graph=graph,
         node_features=node,
-        edge_features=np.asarray(edge, dtype=np.float64).reshape(len(graph.edges), -1),
-        node_feature_names=list(node_names),
-        edge_feature_names=list(edge_names),
+        edge_features=edge,
+        node_feature_names=node_names,
+        edge_feature_names=edge_names,
         t_min_s=t_min,
         t_min_source=t_src,
         config=cfg,
         timings_s=timings,
         layers=layers,
     )
+
+
+def _stage1_features(
+    patches: PatchSet,
+    points_xyz: np.ndarray,
+    times_s: np.ndarray | None,
+    graph: PatchGraph,
+    cfg: PipelineConfig,
+) -> tuple[np.ndarray, np.ndarray, list[str], list[str], LayerStats | None, dict[str, float]]:
+    """Stage-1 node and edge features of a segmented map (flavour ``cfg.flavour``).
+
+    Flavour "ours" judges offsets against the sensor noise of data built at one instant
+    (:func:`mapquality.layers.same_instant_sigma`; the segmentation's sigma also holds the map's
+    pose errors), falling back to the segmentation's sigma without time.
+
+    Returns node (P, F), edge (E, G), their names, the second-layer evidence (None for flavour
+    "paper") and the seconds per step.
+    """
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    noise = same_instant_sigma(patches, points_xyz, times_s) if cfg.flavour == "ours" else None
+    sigma = float(noise) if noise is not None else patches.sigma_m
+    node, edge, names = compute_stage1_features(patches, points_xyz, graph, sigma_m=sigma, flavour=cfg.flavour)
+    timings["features"] = time.perf_counter() - t0
+    node_names, edge_names = list(names[0]), list(names[1])
+    node = np.asarray(node, dtype=np.float64)
+    layers: LayerStats | None = None
+    if cfg.flavour == "ours":
+        t0 = time.perf_counter()
+        layers = second_layer_stats(
+            patches, points_xyz, times_s, sigma_m=float(sigma or 0.02), cell_m=layer_cell_m(points_xyz)
+        )
+        timings["layers"] = time.perf_counter() - t0
+        node = np.column_stack([node, *_layer_node_columns(layers, graph)])
+        node_names = [*node_names, *LAYER_NODE_NAMES]
+        node = np.column_stack([node, *_time_node_columns(patches if times_s is not None else None, layers)])
+        node_names = [*node_names, *TIME_NODE_NAMES]
+    edge_arr = np.asarray(edge, dtype=np.float64).reshape(len(graph.edges), -1)
+    return node, edge_arr, node_names, edge_names, layers, timings
 
 
 def layer_cell_m(points_xyz: np.ndarray, *, sample: int = 20_000, seed: int = 0) -> float:
@@ -223,7 +260,11 @@ def layer_cell_m(points_xyz: np.ndarray, *, sample: int = 20_000, seed: int = 0)
     return float(max(0.25, 2.5 * np.median(d[:, 1])))
 
 
-LAYER_NODE_NAMES = ("doubled_share", "doubled_share_near", "nbr_max_doubled_share")
+LAYER_NODE_NAMES = ("doubled_share", "doubled_share_near", "loose_share", "nbr_max_doubled_share")
+
+#: Stage-2 columns from the second-layer evidence: the time gap to the copy (low quantile and
+#: median, log seconds), whether there is a copy, and how much of the patch is doubled.
+STAGE2_LAYER_NAMES = ("log_doubled_gap_s", "has_copy", "log_doubled_gap_median_s", "doubled_share")
 
 
 #: Stage-1 columns from time (flavour "ours"; all 0 for a map without time). They let stage 1 use
@@ -231,17 +272,19 @@ LAYER_NODE_NAMES = ("doubled_share", "doubled_share_near", "nbr_max_doubled_shar
 #: signature of a missed loop closure, one built seconds apart of a failed scan match. They are
 #: the last columns of the node features; a model keeps a spatial-only stage 1 for maps without
 #: time (``MapQualityModel.stage1_spatial_``).
-TIME_NODE_NAMES = ("log_doubled_gap_s", "has_copy", "log_time_std_s", "log_time_span_s")
+TIME_NODE_NAMES = ("log_doubled_gap_s", "has_copy", "log_doubled_gap_median_s", "log_time_std_s", "log_time_span_s")
 
 
-def _time_node_columns(patches: PatchSet, layers: LayerStats) -> list[np.ndarray]:
-    P = patches.n_patches
-    if patches.time_var is None or patches.time_min is None or patches.time_max is None:
+def _time_node_columns(patches: PatchSet | None, layers: LayerStats) -> list[np.ndarray]:
+    """The TIME_NODE_NAMES columns; all 0 when ``patches`` is None (the map has no time)."""
+    P = layers.doubled_share.shape[0]
+    if patches is None or patches.time_var is None or patches.time_min is None or patches.time_max is None:
         return [np.zeros(P) for _ in TIME_NODE_NAMES]
     gap = layers.doubled_gap_s
     return [
         np.log1p(np.nan_to_num(gap, nan=0.0)),
         np.isfinite(gap).astype(np.float64),
+        np.log1p(np.nan_to_num(layers.doubled_gap_median_s, nan=0.0)),
         np.log1p(np.sqrt(patches.time_var)),
         np.log1p(patches.time_max - patches.time_min),
     ]
@@ -255,7 +298,7 @@ def _layer_node_columns(layers: LayerStats, graph: PatchGraph) -> list[np.ndarra
     if len(e):
         np.maximum.at(nbr_max, e[:, 0], share[e[:, 1]])
         np.maximum.at(nbr_max, e[:, 1], share[e[:, 0]])
-    return [share, layers.doubled_share_near, nbr_max]
+    return [share, layers.doubled_share_near, layers.loose_share, nbr_max]
 
 
 # ----------------------------------------------------------------------------- prediction
@@ -320,6 +363,17 @@ class _Stage:
         )
 
 
+def _check_names(stage: str, model_names: Sequence[str], map_names: Sequence[str]) -> None:
+    """The model's features must be the map's (the first ones, in order)."""
+    if list(model_names) != list(map_names[: len(model_names)]):
+        missing = [n for n in model_names if n not in map_names]
+        raise ModelFormatError(
+            f"the model's {stage} features do not match this version's ({len(model_names)} in the model, "
+            f"{len(map_names)} computed{'; unknown: ' + ', '.join(missing[:3]) if missing else ''}): "
+            "expected a model trained with this version of mapquality, retrain it"
+        )
+
+
 def _balanced_ok(y: np.ndarray) -> bool:
     return bool((y == 1).any() and (y == -1).any())
 
@@ -357,14 +411,18 @@ class MapQualityModel:
         return node, edges[:0], edge_features[:0]
 
     def _fit_stage1(
-        self, prepared: list[PreparedMap], y1: list[np.ndarray], n_cols: int, info: dict[str, Any], key: str
+        self, prepared: list[PreparedMap], y1: list[np.ndarray], n_cols: int, info: dict[str, Any], key: str,
+        *, untimed: bool = False,
     ) -> _Stage:
-        """Stage 1 on the first ``n_cols`` node-feature columns."""
-        rows = np.concatenate([pm.node_features[y != 0, :n_cols] for pm, y in zip(prepared, y1)])
-        transform = FeatureTransform().fit(rows)
+        """Stage 1 on the first ``n_cols`` node-feature columns (of the maps' features without
+        time when ``untimed``)."""
+        feats = [pm.untimed_features() if untimed else (pm.node_features, pm.edge_features) for pm in prepared]
+        rows = np.concatenate([f[0][y != 0, :n_cols] for f, y in zip(feats, y1)])
+        steps = 0 if self.config.flavour == "paper" else self.config.crf.stage1_steps
+        transform = FeatureTransform(steps=steps).fit(rows)
         samples = [
-            self._sample(transform.transform(pm.node_features[:, :n_cols]), pm.graph.edges, pm.edge_features)
-            for pm in prepared
+            self._sample(transform.transform(f[0][:, :n_cols]), pm.graph.edges, f[1])
+            for f, pm in zip(feats, prepared)
         ]
         crf, info[key] = self._fit_stage(samples, y1)
         return _Stage(transform, crf, prepared[0].node_feature_names[:n_cols], prepared[0].edge_feature_names)
@@ -469,7 +527,7 @@ class MapQualityModel:
         stage_info: dict[str, Any] = {}
         stage1 = self._fit_stage1(prepared, y1, n_all if timed else n_spatial, stage_info, "stage1")
         stage1_spatial = (
-            self._fit_stage1(prepared, y1, n_spatial, stage_info, "stage1_spatial") if timed else None
+            self._fit_stage1(prepared, y1, n_spatial, stage_info, "stage1_spatial", untimed=True) if timed else None
         )
         prog("stage1", 1.0)
 
@@ -509,7 +567,7 @@ class MapQualityModel:
         counts = np.bincount(np.concatenate(truths), minlength=4)
         self.version_ = int((provenance or {}).get("version", 1))
         self.provenance_ = {
-            "trained_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "trained_at": datetime.now(UTC).isoformat(timespec="seconds"),
             "maps": [pm.pmap.source for pm in prepared],
             "n_patches": int(sum(pm.n_patches for pm in prepared)),
             "labelled_patches": {str(c): int(counts[c]) for c in (1, 2, 3)},
@@ -540,6 +598,7 @@ class MapQualityModel:
         st1 = self.stage1_
         if pm.pmap.times_s is None and self.stage1_spatial_ is not None:
             st1 = self.stage1_spatial_  # the map has no time: the spatial-only stage 1
+        _check_names("stage 1", st1.node_names, pm.node_feature_names)
         phi1 = st1.transform.transform(pm.node_features[:, : st1.transform.mean_.shape[0]])
         sample1 = self._sample(phi1, pm.graph.edges, pm.edge_features)
         y1 = st1.crf.predict(sample1) if P else np.zeros(0, dtype=np.int64)
@@ -562,7 +621,8 @@ class MapQualityModel:
             elif self.stage2_ is None:
                 notices.append("the model has no stage 2: suspicious patches are shown as local errors (2)")
             else:
-                node2, edges2, edge2, _ = pm.stage2_inputs(sub)
+                node2, edges2, edge2, names2 = pm.stage2_inputs(sub)
+                _check_names("stage 2", self.stage2_.node_names, names2[0])
                 phi2 = self.stage2_.transform.transform(node2)
                 sample2 = self._sample(phi2, edges2, edge2)
                 y2 = self.stage2_.crf.predict(sample2)

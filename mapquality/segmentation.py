@@ -37,14 +37,17 @@ of a voxel, the PCA axes, two-means iterations, refit passes and coarse levels):
    cell of the coarsest grid; otherwise it stays ``-1``. Two parallel layers farther apart than
    that stay two patches (each point goes to the nearer plane).
 
-**Tiles: yes, large planes are split** into tiles of at most ``tile_size_m`` (default 6 m) along
-each in-plane axis (balanced: a 13 m facade becomes three 4.3 m tiles). Reason: the patches are the
+**Tiles: yes, large planes are split** into tiles of at most ``tile_size_m`` (default 3 m) along
+each in-plane axis (balanced: a 7 m facade becomes three 2.3 m tiles). Reason: the patches are the
 CRF's nodes, and a defect is local — a 0.2 m doubling over 3 m of a 60 m facade must change the
 features of a few nodes, not be averaged away in one giant node whose mse, hull volume and time
-variance then describe the whole street. Tiles also give the graph a sensible density (the paper
-has ~1,400 patches on a 1.3M-point urban map) and keep per-patch work bounded. The cost is that a
-large true surface is covered by several patches (it lowers the best-patch IoU of that surface);
-``tile_size_m=None`` disables tiling.
+variance then describe the whole street; a patch is labelled by the majority of its points, so a
+patch that straddles the edge of a doubled region is half wrong whatever it is called. On the
+synthetic ``paper`` maps 3 m tiles (~4,800 patches) raised the classifier's accuracy on unseen maps
+by ~2.5 points over 6 m tiles (~3,300 patches); the paper has ~1,400 patches on its 1.3M-point
+map. Tiles also keep per-patch work bounded. The cost is that a large true surface is covered by
+several patches (it lowers the best-patch IoU of that surface); ``tile_size_m=None`` disables
+tiling.
 
 **Noise scale.** Every distance threshold is a multiple of the range-noise ``sigma`` (a fixed 5 cm
 fails at sigma = 3 cm). ``sigma`` comes from the config, or is estimated from the data by
@@ -132,7 +135,7 @@ class SegmentationConfig:
         attach_min_m: ... but never less than this distance (m). Default 0.0.
         min_patch_points: regions with fewer points become -1. Default 50.
         tile_size_m: largest in-plane extent of a patch along each of its axes (m), or None for no
-            tiling. Default 6.0 (see the module docstring for the reason). Never below four voxels.
+            tiling. Default 3.0 (see the module docstring for the reason). Never below four voxels.
         coarse_levels: after the pass at the chosen voxel, the points still in no patch are
             segmented again on a grid of twice the voxel, this many times. Default 1: sparse
             stretches of a mobile-mapping map (far ground, high facades) hold too few points per
@@ -161,7 +164,7 @@ class SegmentationConfig:
     attach_sigmas: float = 4.0
     attach_min_m: float = 0.0
     min_patch_points: int = 50
-    tile_size_m: float | None = 6.0
+    tile_size_m: float | None = 3.0
     coarse_levels: int = 1
     final_attach_sigmas: float = 3.0
     split_all_axes: bool = False

@@ -393,3 +393,18 @@ def test_feature_transform_clips_out_of_distribution_values() -> None:
     back = FeatureTransform.from_dict(json.loads(json.dumps(tr.to_dict())))
     assert back.clip == 4.0
     np.testing.assert_array_equal(back.transform(X_), tr.transform(X_))
+
+
+def test_transform_steps_are_indicators_at_training_quantiles():
+    from mapquality.features import FeatureTransform
+
+    X = np.column_stack([np.arange(100.0), np.r_[np.zeros(50), np.ones(50)]])
+    t = FeatureTransform(log=False, clip=None, steps=4).fit(X)
+    Z = t.transform(X)
+    # column 0: 3 distinct quartile thresholds; column 1: its quartiles are 0, 0.5 (between), 1
+    assert t.n_outputs == Z.shape[1] == 2 + 3 + len(t.thresholds_[1])
+    assert np.array_equal(Z[:, 2:5].sum(axis=0), [75, 50, 25])  # rows at or above each quartile
+    back = FeatureTransform.from_dict(json.loads(json.dumps(t.to_dict())))
+    assert np.array_equal(back.transform(X), Z)
+    plain = FeatureTransform(log=False, clip=None).fit(X)
+    assert plain.n_outputs == 2 and plain.transform(X).shape == (100, 2)

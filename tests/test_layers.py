@@ -58,3 +58,57 @@ def test_scattered_clutter_is_not_a_layer(rng):
     bush = rng.uniform([0, 0.1, 0], [4, 1.5, 3], size=(1500, 3))  # sparse foliage in front
     s, _ = _stats([(wall, 0), (bush, -1)])
     assert s.doubled_share[0] < 0.1
+
+
+def test_structure_seen_at_the_same_instant_is_not_a_copy(rng):
+    """A surface 0.3 m behind a wall, built in the same sweep, is structure (one pose, no
+    disagreement); the same geometry built 5 s later is a copy."""
+    wall = sample_plane(rng, [0, 0, 0], X, Z, 4, 3, spacing=0.05, sigma=0.003)
+    behind = sample_plane(rng, [0, 0.3, 0], X, Z, 4, 3, spacing=0.05, sigma=0.003)
+    same, _ = _stats([(wall, 0), (behind, 1)], times=[10.0, 10.1])
+    assert same.doubled_share.max() == 0.0 and same.loose_share.max() == 0.0
+    later, _ = _stats([(wall, 0), (behind, 1)], times=[10.0, 15.0])
+    assert later.doubled_share.min() > 0.95
+    assert np.allclose(later.doubled_gap_s, 5.0) and np.allclose(later.doubled_gap_median_s, 5.0)
+
+
+def test_shares_count_points_not_cells(rng):
+    """A copy over the dense half of a wall whose other half is sparse: the share is the share of
+    the wall's points that have a copy, not of its cells."""
+    dense = sample_plane(rng, [0, 0, 0], X, Z, 2, 3, spacing=0.025, sigma=0.002)   # 4x the points
+    sparse = sample_plane(rng, [2.0, 0, 0], X, Z, 2, 3, spacing=0.05, sigma=0.002)
+    copy = sample_plane(rng, [0, 0.4, 0], X, Z, 2, 3, spacing=0.05, sigma=0.002)
+    wall = np.concatenate([dense, sparse])
+    s, _ = _stats([(wall, 0), (copy, 1)], times=[10.0, 100.0])
+    assert abs(s.doubled_share[0] - len(dense) / len(wall)) < 0.03   # ~0.8, where cells give ~0.5
+
+
+def test_same_instant_sigma_ignores_pose_errors(rng):
+    """Two passes over a wall, 5 cm apart (a pose error) and merged into one patch: the spatial
+    spread is ~2.5 cm, the noise of each pass (1 cm) is what the same-instant estimate returns."""
+    from mapquality.layers import same_instant_sigma
+
+    a = sample_plane(rng, [0, 0, 0], X, Z, 4, 3, spacing=0.05, sigma=0.01)
+    b = sample_plane(rng, [0, 0.05, 0], X, Z, 4, 3, spacing=0.05, sigma=0.01)
+    pts = np.concatenate([a, b])
+    t = np.concatenate([np.linspace(0, 0.4, len(a)), 100 + np.linspace(0, 0.4, len(b))])
+    patches = build_patches(pts, np.zeros(len(pts), dtype=np.int64), t)
+    assert np.sqrt(patches.mse[0]) > 0.02
+    s = same_instant_sigma(patches, pts, t)
+    assert s is not None and abs(s - 0.01) < 0.0015
+    assert same_instant_sigma(patches, pts, None) is None
+
+
+def test_copy_merged_into_the_patch_is_seen(rng):
+    """Two passes 8 cm apart, merged by region growing into one thick patch: the copy inside the
+    patch is second-layer evidence; a single pass with the same points is not."""
+    a = sample_plane(rng, [0, 0, 0], X, Z, 4, 3, spacing=0.05, sigma=0.005)
+    b = sample_plane(rng, [0, 0.08, 0], X, Z, 4, 3, spacing=0.05, sigma=0.005)
+    pts = np.concatenate([a, b])
+    t = np.concatenate([np.full(len(a), 10.0), np.full(len(b), 200.0)])
+    patches = build_patches(pts, np.zeros(len(pts), dtype=np.int64), t)
+    s = second_layer_stats(patches, pts, t, sigma_m=0.005)
+    assert s.doubled_share[0] > 0.9 and abs(s.doubled_offset_m[0] - 0.08) < 0.01
+    assert np.allclose(s.doubled_gap_s, 190.0)
+    one = build_patches(a, np.zeros(len(a), dtype=np.int64), t[: len(a)])
+    assert second_layer_stats(one, a, t[: len(a)], sigma_m=0.005).doubled_share[0] == 0.0

@@ -75,7 +75,9 @@ def test_map_without_time_runs_stage1_with_a_notice(model, maps):
     assert any("time" in n for n in pred.notices)
     # trained on maps with time, the model keeps a spatial-only stage 1 for maps without it
     assert model.stage1_spatial_ is not None
-    assert pred.stage1_features.shape[1] == len(model.stage1_spatial_.node_names)
+    sp = model.stage1_spatial_
+    assert sp.transform.mean_.shape[0] == len(sp.node_names)
+    assert pred.stage1_features.shape[1] == sp.transform.n_outputs
     assert len(model.stage1_.node_names) == pm.node_features.shape[1]
     assert set(np.unique(pred.patch_pred)) <= {1, 2}
     assert out.fields["pred"].dtype == np.uint8 and out.fields["patch"].dtype == np.int32

@@ -79,11 +79,14 @@ def _same_partition(a: np.ndarray, b: np.ndarray) -> bool:
 
 # ----------------------------------------------------------------------------- exact scenes
 
+#: the hand-built scenes test region growing itself; tiling (default 3 m) is tested on its own
+UNTILED = SegmentationConfig(tile_size_m=None)
+
 
 @pytest.mark.parametrize("sigma", [0.0, 0.01, 0.03])
 def test_box_room_gives_six_patches(sigma: float) -> None:
     pts, surface = box_room(sigma)
-    ps = segment(pts)
+    ps = segment(pts, config=UNTILED)
     assert ps.n_patches == 6
     assert sorted(_majority_matches(ps.assignment, surface).values()) == [0, 1, 2, 3, 4, 5]
     sc = segmentation_scores(ps.assignment, surface)
@@ -93,7 +96,7 @@ def test_box_room_gives_six_patches(sigma: float) -> None:
 
 def test_parallel_walls_in_one_voxel_stay_two_patches_with_config_sigma() -> None:
     pts, surface = parallel_walls(0.01)
-    cfg = SegmentationConfig(sigma_m=0.01, adapt_voxel=False)
+    cfg = SegmentationConfig(sigma_m=0.01, adapt_voxel=False, tile_size_m=None)
     ps = segment(pts, config=cfg)
     # both walls share voxels (x = 0 and x = 0.2 fall in one 0.5 m cell), so the split path ran
     assert ps.info["n_split_cells"] > 0
@@ -109,7 +112,7 @@ def test_parallel_walls_in_one_voxel_stay_two_patches_with_config_sigma() -> Non
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_parallel_walls_stay_two_patches_at_sigma_3cm_estimated(seed: int) -> None:
     pts, surface = parallel_walls(0.03, seed=seed)
-    ps = segment(pts)
+    ps = segment(pts, config=UNTILED)
     assert ps.sigma_source == "estimated"
     assert 0.025 <= ps.sigma_m <= 0.035
     assert ps.n_patches == 2
@@ -120,7 +123,7 @@ def test_parallel_walls_stay_two_patches_at_sigma_3cm_estimated(seed: int) -> No
 @pytest.mark.parametrize("sigma", [0.0, 0.01, 0.03])
 def test_l_corner_gives_two_patches(sigma: float) -> None:
     pts, surface = l_corner(sigma)
-    ps = segment(pts)
+    ps = segment(pts, config=UNTILED)
     assert ps.n_patches == 2
     assert sorted(_majority_matches(ps.assignment, surface).values()) == [0, 1]
 
@@ -129,10 +132,10 @@ def test_thresholds_follow_sigma() -> None:
     # at sigma 3 cm with sigma estimated, both walls are found; with thresholds made for a
     # 5 mm sensor (sigma_m=0.005: 1 cm thickness, 1.5 cm attach) the same noisy walls are not
     pts, surface = parallel_walls(0.03)
-    good = segment(pts)
+    good = segment(pts, config=UNTILED)
     assert good.n_patches == 2
     assert segmentation_scores(good.assignment, surface)["coverage"] >= 0.95
-    tight = segment(pts, config=SegmentationConfig(sigma_m=0.005))
+    tight = segment(pts, config=SegmentationConfig(sigma_m=0.005, tile_size_m=None))
     assert segmentation_scores(tight.assignment, surface)["coverage"] < 0.5
 
 
@@ -149,7 +152,7 @@ def test_clutter_is_left_out_and_small_regions_dropped() -> None:
     pts, _ = box_room(0.01)
     rng = np.random.default_rng(3)
     blob = rng.normal([2.5, 2.0, 1.5], 0.3, (3000, 3))
-    ps = segment(np.concatenate([pts, blob]))
+    ps = segment(np.concatenate([pts, blob]), config=UNTILED)
     assert ps.n_patches == 6
     assert (ps.assignment[len(pts) :] < 0).mean() > 0.9
     assert ps.n_points.min() >= SegmentationConfig().min_patch_points
@@ -186,14 +189,14 @@ def test_nearly_invariant_to_a_rotation(turn: str) -> None:
     # a rotation moves the points against the axis-aligned voxel grid: the same patches, with at
     # most a few border points changing hands
     pts, surface = box_room(0.01, seed=6)
-    a = segment_assignment(pts)[0]
+    a = segment_assignment(pts, config=UNTILED)[0]
     if turn == "quarter":
         R = _rot_z(90.0)
     else:
         R = _rot_z(33.0) @ np.array(
             [[1, 0, 0], [0, np.cos(0.4), -np.sin(0.4)], [0, np.sin(0.4), np.cos(0.4)]]
         )
-    b = segment_assignment(pts @ R.T + 7.0)[0]
+    b = segment_assignment(pts @ R.T + 7.0, config=UNTILED)[0]
     assert len(np.unique(a[a >= 0])) == len(np.unique(b[b >= 0])) == 6
     ma, mb = _majority_matches(a, surface), _majority_matches(b, surface)
     agree = np.mean(
@@ -331,7 +334,7 @@ def test_too_few_points_gives_no_patches() -> None:
 def test_times_reach_the_patch_set() -> None:
     pts, _ = l_corner(0.01)
     t = np.linspace(0.0, 10.0, len(pts))
-    ps = segment(pts, t)
+    ps = segment(pts, t, UNTILED)
     assert ps.time_mean is not None and ps.time_mean.shape == (2,)
     for p in range(2):
         assert ps.time_mean[p] == pytest.approx(t[ps.indices(p)].mean())
