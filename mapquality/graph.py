@@ -290,9 +290,13 @@ def _gather(
     both = index.both if index.both is not None else np.r_[index.order[0], index.order[1]]
     idx = both[_ranges(best_s + best_ax * V, best_c)]
     pr = np.repeat(pair_ids, best_c)
-    q = coords[idx]
-    r = reach[pr][:, None]
-    m = np.all((q >= lo_other[pr] - r) & (q <= hi_other[pr] + r), axis=1)
+    # the slab already lies within the box along the axis it was cut on; test the other two
+    # (axis by axis, 1-D arrays: far less memory traffic than one (n, 3) comparison)
+    r = reach[pr]
+    m = np.ones(idx.shape[0], dtype=bool)
+    for ax in range(3):
+        c = coords[idx, ax]
+        m &= (c >= lo_other[pr, ax] - r) & (c <= hi_other[pr, ax] + r)
     return idx[m], pr[m]
 
 
@@ -303,7 +307,7 @@ def _nearest_within_pairs(
     if q.shape[0] == 0 or t.shape[0] == 0:
         return np.full(q.shape[0], np.inf), np.full(q.shape[0], -1, dtype=np.int64)
     tree = cKDTree(_shifted(t, t_pair, spacing), balanced_tree=False, compact_nodes=False)
-    d, j = tree.query(_shifted(q, q_pair, spacing), k=1, distance_upper_bound=ub)
+    d, j = tree.query(_shifted(q, q_pair, spacing), k=1, distance_upper_bound=ub, workers=-1)
     j = np.where(np.isfinite(d), j, -1).astype(np.int64)
     return d, j
 

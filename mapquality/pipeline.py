@@ -256,7 +256,8 @@ def layer_cell_m(points_xyz: np.ndarray, *, sample: int = 20_000, seed: int = 0)
         return 0.25
     rng = np.random.default_rng(seed)
     idx = rng.choice(pts.shape[0], size=min(sample, pts.shape[0]), replace=False)
-    d, _ = cKDTree(pts).query(pts[idx], k=2)
+    # an unbalanced tree builds several times faster and answers the same exact queries
+    d, _ = cKDTree(pts, balanced_tree=False, compact_nodes=False).query(pts[idx], k=2)
     return float(max(0.25, 2.5 * np.median(d[:, 1])))
 
 
