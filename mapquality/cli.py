@@ -95,10 +95,10 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 def cmd_segment(args: argparse.Namespace) -> int:
     from mapquality.io import write_map
-    from mapquality.pipeline import segment_map
+    from mapquality.segmentation import segment_map  # not pipeline's: no scipy on this path
 
     pmap = _read(args.map, args)
-    out, res = segment_map(pmap, _config(args))
+    out, res = segment_map(pmap, _config(args).segmentation)
     write_map(args.out, out)
     print(
         f"wrote {args.out}: {res.n_patches} patches covering {res.points_in_patches} of {pmap.n_points} "

@@ -35,7 +35,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from mapquality.errors import FeatureInputError
 from mapquality.patches import PatchSet
@@ -302,6 +301,9 @@ def _nearest_within_pairs(
     """For each query point, distance to (and index of) the nearest target point of the same pair."""
     if q.shape[0] == 0 or t.shape[0] == 0:
         return np.full(q.shape[0], np.inf), np.full(q.shape[0], -1, dtype=np.int64)
+    # imported here, not at module level: `mapquality segment` must not load scipy.spatial
+    from scipy.spatial import cKDTree
+
     tree = cKDTree(_shifted(t, t_pair, spacing), balanced_tree=False, compact_nodes=False)
     d, j = tree.query(_shifted(q, q_pair, spacing), k=1, distance_upper_bound=ub)
     j = np.where(np.isfinite(d), j, -1).astype(np.int64)

@@ -21,7 +21,6 @@ import logging
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import ConvexHull, QhullError
 
 logger = logging.getLogger(__name__)
 
@@ -103,6 +102,8 @@ def _orient(normals: np.ndarray) -> np.ndarray:
 
 def _hull_measure(pts: np.ndarray) -> tuple[float, np.ndarray | None]:
     """Volume (3D) or area (2D) of the convex hull and its vertex indices; 0 when degenerate."""
+    from scipy.spatial import ConvexHull, QhullError  # imported on first use (Qhull loads slowly)
+
     dim = pts.shape[1]
     if pts.shape[0] <= dim:
         return 0.0, None

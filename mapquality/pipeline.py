@@ -52,7 +52,8 @@ from mapquality.io.atomic import atomic_write
 from mapquality.layers import LayerStats, second_layer_stats
 from mapquality.patches import PatchSet
 from mapquality.pointmap import PointMap
-from mapquality.segmentation import segment, segment_assignment
+from mapquality.segmentation import SegmentResult, segment
+from mapquality.segmentation import segment_map as _segment_map
 
 logger = logging.getLogger(__name__)
 
@@ -681,30 +682,14 @@ def write_text_atomic(path: Path, text: str) -> None:
 
 
 # ----------------------------------------------------------------------------- whole-map helpers
-@dataclass(frozen=True)
-class SegmentResult:
-    """What ``mapquality segment`` reports: patch count, coverage and the noise sigma used."""
-
-    n_patches: int
-    points_in_patches: int
-    sigma_m: float
-    sigma_source: str
-
-
 def segment_map(pmap: PointMap, config: PipelineConfig | None = None) -> tuple[PointMap, SegmentResult]:
     """The map with a ``patch`` field (int32, -1 = in no patch), same point order.
 
     Only the assignment is computed (no per-patch hulls), with the same patch ids that
-    :func:`prepare` gets: ids are made contiguous in ascending order, as ``build_patches`` does.
+    :func:`prepare` gets (see :func:`mapquality.segmentation.segment_map`).
     """
     cfg = config or PipelineConfig()
-    assign, sigma, source, _ = segment_assignment(pmap.points_xyz, cfg.segmentation)
-    inside = assign >= 0
-    uniq, dense = np.unique(assign[inside], return_inverse=True)
-    patch = np.full(pmap.n_points, -1, dtype=np.int32)
-    patch[inside] = dense
-    res = SegmentResult(int(uniq.shape[0]), int(inside.sum()), float(sigma), source)
-    return pmap.with_fields(patch=patch), res
+    return _segment_map(pmap, cfg.segmentation)
 
 
 def classify_map(

@@ -59,10 +59,9 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from mapquality.errors import EmptyMapError, MapFormatError, SegmentationError
 from mapquality.patches import PatchSet, build_patches
@@ -71,6 +70,7 @@ from mapquality.voxels import (
     OFFSETS_27,
     VoxelGrid,
     coarsen,
+    connected_components,
     eigh3,
     group_moments,
     lookup,
@@ -78,13 +78,18 @@ from mapquality.voxels import (
     voxelize,
 )
 
+if TYPE_CHECKING:
+    from mapquality.pointmap import PointMap
+
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "SegmentResult",
     "SegmentationConfig",
     "estimate_sigma",
     "segment",
     "segment_assignment",
+    "segment_map",
     "segmentation_scores",
     "sigma_cell_size",
 ]
@@ -646,11 +651,110 @@ def _tile(
     return inv.astype(np.int64), int(uniq.shape[0])
 
 
+def _unique_sorted(a: np.ndarray) -> np.ndarray:
+    """Sorted distinct values of an integer array, by a sort (``np.unique``'s hash table is an
+    order of magnitude slower on ~10^6 distinct int64 keys in numpy 2.4)."""
+    s = np.sort(a)
+    if s.size == 0:
+        return s
+    keep = np.empty(s.shape[0], dtype=bool)
+    keep[0] = True
+    np.not_equal(s[1:], s[:-1], out=keep[1:])
+    return s[keep]
+
+
+def _plane_distance(
+    q: np.ndarray, n_r: np.ndarray, off_r: np.ndarray, rr: np.ndarray
+) -> np.ndarray:
+    """``|n_r[rr] . q - off_r[rr]|`` per row of q (M, 3), column by column."""
+    d = q[:, 0] * n_r[rr, 0]
+    d += q[:, 1] * n_r[rr, 1]
+    d += q[:, 2] * n_r[rr, 2]
+    d -= off_r[rr]
+    return np.abs(d, out=d)
+
+
+def _nearest_plane(
+    q: np.ndarray,
+    q_cell: np.ndarray,
+    grid: VoxelGrid,
+    src_cell: np.ndarray,
+    src_reg: np.ndarray,
+    planes: tuple[np.ndarray, np.ndarray],
+    att: float,
+) -> np.ndarray:
+    """For each query point, the nearest region plane within ``att`` among the regions offered
+    by its own and its 26 neighbour cells.
+
+    Args:
+        q: (M, 3) query points; q_cell: (M,) their cell index in ``grid``.
+        src_cell, src_reg: (S,) pairs "cell offers region" (duplicates allowed).
+        planes: unit normals (R, 3) and offsets (R,) of the region planes ``n . x = offset``.
+        att: largest point-to-plane distance (m).
+
+    Returns:
+        (M,) int64 region, -1 where no offered plane is within ``att``; ties go to the smaller
+        region id.
+    """
+    n_r, off_r = planes
+    M = q.shape[0]
+    out = np.full(M, -1, dtype=np.int64)
+    R = int(n_r.shape[0])
+    if M == 0 or src_cell.size == 0 or R == 0:
+        return out
+    pair = _unique_sorted(src_cell.astype(np.int64) * R + src_reg)
+    sc, sr = pair // R, pair % R
+    first = np.empty(sc.shape[0], dtype=bool)
+    first[0] = True
+    np.not_equal(sc[1:], sc[:-1], out=first[1:])
+    s_start = np.flatnonzero(first)
+    s_cnt = np.diff(np.append(s_start, sc.shape[0]))
+    s_key = grid.keys[sc[s_start]]  # ascending: cells are numbered in key order
+    qc = _unique_sorted(q_cell)
+    qk = grid.keys[qc]
+    cl, rl = [], []
+    last = s_key.shape[0] - 1
+    for off in OFFSETS_27:
+        t = qk + grid.offset_keys(off)
+        pos = np.minimum(np.searchsorted(s_key, t), last)
+        hit = np.flatnonzero(s_key[pos] == t)
+        k = s_cnt[pos[hit]]
+        blk = np.repeat(s_start[pos[hit]] - (np.cumsum(k) - k), k) + np.arange(int(k.sum()))
+        cl.append(np.repeat(hit, k))
+        rl.append(sr[blk])
+    cand = _unique_sorted(np.concatenate(cl) * R + np.concatenate(rl))
+    if cand.size == 0:
+        return out
+    cand_q, cand_r = cand // R, cand % R
+    cnt = np.bincount(cand_q, minlength=qc.shape[0])
+    start = np.zeros(qc.shape[0], dtype=np.int64)
+    np.cumsum(cnt[:-1], out=start[1:])
+    qloc = np.searchsorted(qc, q_cell)
+    kpt = cnt[qloc]
+    use = np.flatnonzero(kpt > 0)
+    kpt = kpt[use]
+    total = int(kpt.sum())
+    blk = np.zeros(use.shape[0], dtype=np.int64)
+    np.cumsum(kpt[:-1], out=blk[1:])
+    pt = np.repeat(np.arange(use.shape[0], dtype=np.int64), kpt)
+    rr = cand_r[np.arange(total, dtype=np.int64) - np.repeat(blk - start[qloc[use]], kpt)]
+    d = _plane_distance(np.repeat(q[use], kpt, axis=0), n_r, off_r, rr)
+    best = np.minimum.reduceat(d, blk)
+    win = np.flatnonzero((d == np.repeat(best, kpt)) & (d <= att))
+    pw = pt[win]
+    firsts = np.empty(pw.shape[0], dtype=bool)
+    if pw.size:
+        firsts[0] = True
+        np.not_equal(pw[1:], pw[:-1], out=firsts[1:])
+    out[use[pw[firsts]]] = rr[win[firsts]]
+    return out
+
+
 def _attach_rest(
-    pts: np.ndarray, assignment: np.ndarray, R: int, cell_m: float, att: float
+    pts: np.ndarray, assignment: np.ndarray, R: int, grid: VoxelGrid, att: float
 ) -> np.ndarray:
     """Give each unassigned point to the nearest patch plane within ``att`` (metres), among the
-    patches that have points in the point's own or its 26 neighbour cells of side ``cell_m``.
+    patches that have points in the point's own or its 26 neighbour cells of ``grid``.
 
     Patch planes are refitted from all their points (count, centroid, PCA normal). Returns the
     new (N,) assignment (patch ids unchanged; points with no such plane stay -1).
@@ -663,54 +767,12 @@ def _attach_rest(
     _, vec = eigh3(cov_r)
     n_r = vec[:, :, 0]
     off_r = np.einsum("ri,ri->r", n_r, c_r)
-    grid = voxelize(pts, cell_m)
-    cell = grid.cell_of_point
-    # (cell, patch) pairs of the assigned points, sorted by cell
-    ck = np.unique(cell[inside] * R + assignment[inside])
-    cand_c, cand_r = ck // R, ck % R
-    cand_key = grid.keys[cand_c]  # ascending (cells are numbered in key order)
-    # candidate patches per leftover *cell*: union over its 27 neighbour cells
-    rest_cells = np.unique(cell[rest])
-    cl, rl = [], []
-    uniq_key, first = np.unique(cand_key, return_index=True)
-    n_per = np.diff(np.append(first, cand_key.shape[0]))
-    for off in OFFSETS_27:
-        q = grid.keys[rest_cells] + grid.offset_keys(off)
-        pos = np.searchsorted(uniq_key, q)
-        pos_c = np.minimum(pos, uniq_key.shape[0] - 1)
-        hit = np.flatnonzero(uniq_key[pos_c] == q)
-        k = n_per[pos_c[hit]]
-        blk = np.repeat(first[pos_c[hit]], k) + (
-            np.arange(int(k.sum())) - np.repeat(np.cumsum(k) - k, k)
-        )
-        cl.append(np.repeat(rest_cells[hit], k))
-        rl.append(cand_r[blk])
-    if not cl or sum(x.size for x in cl) == 0:
-        return assignment
-    pair = np.unique(np.concatenate(cl) * R + np.concatenate(rl))
-    pc, pr = pair // R, pair % R
-    C = grid.n_cells
-    cnt = np.bincount(pc, minlength=C)
-    start = np.zeros(C, dtype=np.int64)
-    np.cumsum(cnt[:-1], out=start[1:])
-    kpt = cnt[cell[rest]]
-    has = kpt > 0
-    rest, kpt = rest[has], kpt[has]
-    total = int(kpt.sum())
-    if total == 0:
-        return assignment
-    M = rest.shape[0]
-    blk = np.zeros(M, dtype=np.int64)
-    np.cumsum(kpt[:-1], out=blk[1:])
-    pt = np.repeat(np.arange(M, dtype=np.int64), kpt)
-    ci = np.arange(total, dtype=np.int64) - blk[pt] + start[cell[rest[pt]]]
-    rr = pr[ci]
-    d = np.abs(np.einsum("ni,ni->n", pts[rest[pt]], n_r[rr]) - off_r[rr])
-    best = np.minimum.reduceat(d, blk)
-    win = np.flatnonzero((d == best[pt]) & (d <= att))
-    wp, fi = np.unique(pt[win], return_index=True)
+    got = _nearest_plane(
+        pts[rest], grid.cell_of_point[rest], grid, grid.cell_of_point[inside], assignment[inside],
+        (n_r, off_r), att,
+    )
     out = assignment.copy()
-    out[rest[wp]] = rr[win[fi]]
+    out[rest] = got
     return out
 
 
@@ -751,6 +813,7 @@ def segment_assignment(
     info.update(voxel_size_m=grid.size, n_cells=C)
     lap("voxel")
     counts, cen, cov, (evals, evecs) = _cell_pca(grid, pts)
+    lap("pca")
 
     if cfg.sigma_m is not None:
         sigma, source = float(cfg.sigma_m), "config"
@@ -763,7 +826,7 @@ def segment_assignment(
         sigma = est
     sigma = max(sigma, cfg.sigma_floor_m)
     info["sigma_m"] = sigma
-    lap("pca_sigma")
+    lap("sigma")
 
     assignment, R = _grow(pts, grid, (counts, cen, cov, evals, evecs), sigma, cfg, info, lap)
     info["n_patches_level0"] = R
@@ -776,6 +839,7 @@ def segment_assignment(
         sub = pts[rest]
         g2 = voxelize(sub, size)
         pca2 = _cell_pca(g2, sub)
+        lap("coarse_grid")
         a2, R2 = _grow(sub, g2, (pca2[0], pca2[1], pca2[2], *pca2[3]), sigma, cfg, info, lap)
         got = a2 >= 0
         assignment[rest[got]] = a2[got] + R
@@ -783,8 +847,10 @@ def segment_assignment(
         info[f"n_patches_level{level}"] = R2
     if cfg.final_attach_sigmas > 0 and R > 0:
         n_before = int((assignment >= 0).sum())
+        factor = round(size / grid.size)
+        g_final = grid if factor == 1 else coarsen(grid, factor)
         assignment = _attach_rest(
-            pts, assignment, R, size, max(cfg.final_attach_sigmas * sigma, cfg.attach_min_m)
+            pts, assignment, R, g_final, max(cfg.final_attach_sigmas * sigma, cfg.attach_min_m)
         )
         info["n_final_attached"] = int((assignment >= 0).sum()) - n_before
         lap("final_attach")
@@ -855,6 +921,7 @@ def _grow(
         & (np.abs(np.einsum("ei,ei->e", dcen, pc_n[ej])) <= off_t)
     )
     ei, ej = ei[ok], ej[ok]
+    lap("edges")
 
     # --- connected components, tiling and refit passes against drift
     tile = None if cfg.tile_size_m is None else max(cfg.tile_size_m, 4.0 * grid.size)
@@ -863,9 +930,7 @@ def _grow(
     cos_2t = math.cos(math.radians(min(2.0 * cfg.normal_angle_deg, 89.0)))
     for it in range(cfg.refit_passes + 1):
         keep = level[ei] == level[ej]
-        adj = coo_matrix((np.ones(int(keep.sum())), (ei[keep], ej[keep])), shape=(P, P))
-        R, label = connected_components(adj, directed=False)
-        label = label.astype(np.int64)
+        R, label = connected_components(P, ei[keep], ej[keep])
         if tile is not None:
             _, c_r, n_r = _region_planes(label, R, pc_cnt, pc_cen, pc_cov)
             label, R = _tile(label, R, n_r, c_r, pc_cen, tile)
@@ -904,46 +969,27 @@ def _grow(
         r_pt = own[cell_sorted, col]
         has = np.flatnonzero(r_pt >= 0)
         rr = r_pt[has]
-        d = np.abs(np.einsum("ni,ni->n", pts_sorted[has], n_r[rr]) - off_r[rr])
+        d = _plane_distance(pts_sorted[has], n_r, off_r, rr)
         better = (d <= att) & (d < best_d[has])
         assign_sorted[has[better]] = rr[better]
         best_d[has[better]] = d[better]
 
+    lap("attach_own")
     # --- phase 2: the rest (non-planar cells, outliers) tries the live regions of the 26
     # neighbour cells too, and joins the nearest plane within `att`
     rest = np.flatnonzero(assign_sorted < 0)
-    rest_cells = np.unique(cell_sorted[rest])
-    cl, rl = [], []
-    for off in OFFSETS_27:
-        for qi, kj in lookup(pc_key, grid.keys[rest_cells] + grid.offset_keys(off), 2):
-            r = label[kj]
-            a = alive[r]
-            cl.append(rest_cells[qi[a]])
-            rl.append(r[a])
-    ck = np.unique(np.concatenate(cl) * R + np.concatenate(rl))
-    cand_r = ck % R
-    cand_c = ck // R
-    cand_count = np.bincount(cand_c, minlength=C)
-    cand_start = np.zeros(C, dtype=np.int64)
-    np.cumsum(cand_count[:-1], out=cand_start[1:])
-    kpt = cand_count[cell_sorted[rest]]
-    total = int(kpt.sum())
-    if total:
-        M = rest.shape[0]
-        blk = np.zeros(M, dtype=np.int64)
-        np.cumsum(kpt[:-1], out=blk[1:])
-        pt = np.repeat(np.arange(M, dtype=np.int64), kpt)
-        ci = np.arange(total, dtype=np.int64) - blk[pt] + cand_start[cell_sorted[rest[pt]]]
-        rr = cand_r[ci]
-        q = np.repeat(pts_sorted[rest], kpt, axis=0)
-        d = np.abs(np.einsum("ni,ni->n", q, n_r[rr]) - off_r[rr])
-        d[d > att] = np.inf
-        nonempty = kpt > 0
-        best = np.full(M, np.inf)
-        best[nonempty] = np.minimum.reduceat(d, blk[nonempty])
-        win = np.flatnonzero((d == best[pt]) & np.isfinite(d))
-        wp, first_i = np.unique(pt[win], return_index=True)
-        assign_sorted[rest[wp]] = rr[win[first_i]]
+    if rest.size:
+        src = np.flatnonzero(alive[label])
+        got = _nearest_plane(
+            pts_sorted[rest],
+            cell_sorted[rest],
+            grid,
+            pc_cell[src],
+            label[src],
+            (n_r, off_r),
+            att,
+        )
+        assign_sorted[rest] = np.where(got >= 0, got, assign_sorted[rest])
     lap("attach")
     assignment = np.empty(N, dtype=np.int64)
     assignment[grid.order] = assign_sorted
@@ -985,6 +1031,36 @@ def segment(
     ps = build_patches(pts, assignment, times_s, sigma_m=sigma, sigma_source=source)
     ps.info.update(info)
     return ps
+
+
+@dataclass(frozen=True)
+class SegmentResult:
+    """What ``mapquality segment`` reports: patch count, coverage and the noise sigma used."""
+
+    n_patches: int
+    points_in_patches: int
+    sigma_m: float
+    sigma_source: str
+
+
+def segment_map(
+    pmap: PointMap, config: SegmentationConfig | None = None
+) -> tuple[PointMap, SegmentResult]:
+    """The map with a ``patch`` field (int32, -1 = in no patch), same point order.
+
+    Only the assignment is computed (no per-patch statistics), with the patch ids that
+    :func:`segment` gets: ids made contiguous in ascending order, as ``build_patches`` does.
+    The ``mapquality segment`` command is this function; it needs no scipy.
+    """
+    assign, sigma, source, _ = segment_assignment(pmap.points_xyz, config)
+    inside = assign >= 0
+    used = np.zeros(int(assign.max()) + 1 if inside.any() else 0, dtype=bool)
+    used[assign[inside]] = True
+    dense = np.cumsum(used) - 1  # ids in ascending order, as np.unique(..., return_inverse) would
+    patch = np.full(pmap.n_points, -1, dtype=np.int32)
+    patch[inside] = dense[assign[inside]]
+    res = SegmentResult(int(used.sum()), int(inside.sum()), float(sigma), source)
+    return pmap.with_fields(patch=patch), res
 
 
 # ----------------------------------------------------------------------------- scores

@@ -249,6 +249,42 @@ def lookup(
     return out
 
 
+def connected_components(n: int, ei: np.ndarray, ej: np.ndarray) -> tuple[int, np.ndarray]:
+    """Connected components of an undirected graph on nodes ``0..n-1`` with edges ``(ei, ej)``.
+
+    Vectorised min-label hooking with pointer jumping: each round hooks every tree root to the
+    smallest root it shares an edge with, then compresses paths; every round at least halves the
+    number of trees of each component, so there are O(log n) rounds. Components are numbered by
+    their smallest node (as ``scipy.sparse.csgraph.connected_components`` numbers them), without
+    importing scipy.sparse (a quarter of a second on the ``mapquality segment`` path).
+
+    Args:
+        n: number of nodes.
+        ei, ej: (E,) int64 edge end points in ``[0, n)``.
+
+    Returns:
+        ``(n_components, label)`` with label (n,) int64 in ``[0, n_components)``.
+    """
+    parent = np.arange(n, dtype=np.int64)
+    ei = np.asarray(ei, dtype=np.int64)
+    ej = np.asarray(ej, dtype=np.int64)
+    while ei.size:
+        pi, pj = parent[ei], parent[ej]
+        differ = pi != pj
+        if not differ.any():
+            break
+        pi, pj = pi[differ], pj[differ]
+        ei, ej = ei[differ], ej[differ]  # edges inside one tree never matter again
+        np.minimum.at(parent, np.maximum(pi, pj), np.minimum(pi, pj))
+        while True:  # pointer jumping until every node points at its root
+            pp = parent[parent]
+            if np.array_equal(pp, parent):
+                break
+            parent = pp
+    roots, label = np.unique(parent, return_inverse=True)
+    return int(roots.shape[0]), label.astype(np.int64).reshape(-1)
+
+
 @overload
 def eigh3(cov: np.ndarray, vectors: Literal[True] = ...) -> tuple[np.ndarray, np.ndarray]: ...
 @overload

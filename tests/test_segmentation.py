@@ -463,6 +463,7 @@ def test_attach_rest_joins_nearest_plane_in_neighbour_cells_only() -> None:
     # patch 0: the wall x = 0; patch 1: the floor z = 0 (x >= 0.2). Leftover points join the
     # nearest plane of a patch with points in their own or a neighbouring 0.5 m cell, within att
     from mapquality.segmentation import _attach_rest
+    from mapquality.voxels import voxelize
 
     rng = np.random.default_rng(0)
     wall = sample_plane(rng, np.zeros(3), Y, Z, 2.0, 2.0, spacing=0.1)
@@ -480,6 +481,6 @@ def test_attach_rest_joins_nearest_plane_in_neighbour_cells_only() -> None:
     assignment = np.concatenate(
         [np.zeros(len(wall), int), np.ones(len(floor), int), np.full(len(rest), -1)]
     )
-    out = _attach_rest(pts, assignment, 2, 0.5, 0.03)
+    out = _attach_rest(pts, assignment, 2, voxelize(pts, 0.5), 0.03)
     assert out[-5:].tolist() == [0, 1, 0, -1, -1]
     assert np.array_equal(out[:-5], assignment[:-5])

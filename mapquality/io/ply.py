@@ -290,7 +290,8 @@ def ply_columns_for(pmap: PointMap) -> list[tuple[str, np.ndarray]]:
         MapFormatError: a field name that is not a single PLY token, a name used twice, or a field of
             a non-numeric dtype.
     """
-    world = pmap.world_xyz()
+    # world = local + origin; no (N, 3) copy for the common unshifted map
+    world = pmap.world_xyz() if np.any(pmap.origin_xyz) else pmap.points_xyz
     cols: list[tuple[str, np.ndarray]] = [("x", world[:, 0]), ("y", world[:, 1]), ("z", world[:, 2])]
     if pmap.times_s is not None:
         cols.append(("time", np.asarray(pmap.times_s, dtype=np.float64)))
@@ -350,7 +351,7 @@ def write_ply(path: str | os.PathLike[str], pmap: PointMap, *, binary: bool = Tr
     with atomic_write(path) as fh:
         fh.write(head)
         if binary:
-            fh.write(rec.tobytes())
+            fh.write(rec.view(np.uint8).data)  # the records' own buffer, no copy
         else:
             fmts = []
             for n, _ in cols:
