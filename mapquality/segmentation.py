@@ -70,10 +70,11 @@ from mapquality.voxels import (
     OFFSETS_27,
     VoxelGrid,
     coarsen,
+    col_max,
+    col_min,
     connected_components,
     eigh3,
     group_moments,
-    lookup,
     sorted_group_moments,
     voxelize,
 )
@@ -82,6 +83,12 @@ if TYPE_CHECKING:
     from mapquality.pointmap import PointMap
 
 logger = logging.getLogger(__name__)
+
+#: Columns of :meth:`VoxelGrid.neighbours` holding the 13 positive offsets (each unordered pair of
+#: neighbour cells once).
+_POSITIVE_13 = np.array(
+    [OFFSETS_27.tolist().index(o) for o in OFFSETS_13.tolist()], dtype=np.int64
+)
 
 __all__ = [
     "SegmentResult",
@@ -310,12 +317,23 @@ class _Axes:
         return eigh3(self.cov[idx])[1]
 
 
-def _cell_pca(
-    grid: VoxelGrid, pts: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, _Axes]]:
-    cen, cov = sorted_group_moments(pts[grid.order], grid.starts)
+@dataclass
+class _CellPCA:
+    """A grid's points in cell order and the PCA of every cell."""
+
+    pts_sorted: np.ndarray  # (N, 3) points in grid.order
+    counts: np.ndarray  # (C,)
+    cen: np.ndarray  # (C, 3)
+    cov: np.ndarray  # (C, 3, 3)
+    evals: np.ndarray  # (C, 3) ascending, >= 0
+    evecs: _Axes
+
+
+def _cell_pca(grid: VoxelGrid, pts: np.ndarray) -> _CellPCA:
+    pts_sorted = pts[grid.order]
+    cen, cov = sorted_group_moments(pts_sorted, grid.starts)
     evals = eigh3(cov, vectors=False)[0]
-    return grid.counts, cen, cov, (np.maximum(evals, 0.0), _Axes(cov))
+    return _CellPCA(pts_sorted, grid.counts, cen, cov, np.maximum(evals, 0.0), _Axes(cov))
 
 
 #: Points a plane cell of the sigma grid should hold (the cell side adapts to the point spacing).
@@ -335,19 +353,26 @@ def _spatial_subsample(local: np.ndarray, max_points: int) -> np.ndarray:
     N = local.shape[0]
     if N <= max_points:
         return np.arange(N, dtype=np.int64)
-    q = np.floor(local * 1000.0).astype(np.int64)
-    h = (q[:, 0] * 73856093) ^ (q[:, 1] * 19349663) ^ (q[:, 2] * 83492791)
-    h = (h * 2654435761) & 0xFFFFFFFF  # mix (Knuth) and keep 32 bits
+    t = local * 1000.0
+    np.floor(t, out=t)
+    q = t.astype(np.int64)
+    del t
+    h = q[:, 0] * 73856093
+    h ^= q[:, 1] * 19349663
+    h ^= q[:, 2] * 83492791
+    h *= 2654435761  # mix (Knuth) and keep 32 bits
+    h &= 0xFFFFFFFF
     return np.flatnonzero(h < int(max_points / N * 2**32))
 
 
 def _median_cell_count(local: np.ndarray, size: float) -> float:
     """Median over points of the number of points in their cubic cell of side ``size``."""
     ijk = np.floor(local / size).astype(np.int64)
-    span = ijk.max(axis=0) + 1
-    key = (ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2]
-    _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
-    return float(np.median(cnt[inv]))
+    span = col_max(ijk) + 1
+    key = np.sort((ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2])
+    first = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    cnt = np.diff(np.append(first, key.shape[0]))
+    return float(np.median(np.repeat(cnt, cnt)))  # each point counts its cell's size
 
 
 def sigma_cell_size(local: np.ndarray, target_points: int = SIGMA_CELL_POINTS) -> float:
@@ -370,14 +395,14 @@ def _estimate_sigma_local(
     local: np.ndarray, voxel_size_m: float | None, min_cell_points: int, max_points: int
 ) -> tuple[float | None, float]:
     sub = local[_spatial_subsample(local, max_points)]
-    sub = sub - sub.min(axis=0)
+    sub -= col_min(sub)
     size = voxel_size_m if voxel_size_m is not None else sigma_cell_size(sub)
     for _ in range(3):
         grid = voxelize(sub, size)
-        counts, cen, _, (evals, evecs) = _cell_pca(grid, sub)
-        cell_sorted = np.repeat(np.arange(grid.n_cells, dtype=np.int64), grid.counts)
+        pca = _cell_pca(grid, sub)
         s = _sigma_from_grid(
-            sub[grid.order], cell_sorted, counts, cen, evals, evecs, min_cell_points
+            pca.pts_sorted, grid.cell_sorted(), pca.counts, pca.cen, pca.evals, pca.evecs,
+            min_cell_points,
         )
         # the flatness test truncates cells whose noise is large against their in-plane spread
         # (variance size^2 / 12): cells at least SIGMA_CELL_SIGMAS * sigma wide keep that
@@ -431,7 +456,7 @@ def estimate_sigma(
         raise ValueError(f"voxel_size_m must be > 0, found {voxel_size_m!r}")
     if max_points < 1000:
         raise ValueError(f"max_points must be >= 1000, found {max_points!r}")
-    local = pts - pts.min(axis=0)
+    local = pts - col_min(pts)
     s, size = _estimate_sigma_local(local, voxel_size_m, min_cell_points, max_points)
     if s is None:
         raise SegmentationError(
@@ -473,7 +498,7 @@ def _choose_grid(pts: np.ndarray, cfg: SegmentationConfig) -> tuple[VoxelGrid, V
             cnt = w
         else:
             key = (ijk - 1) // factor  # as coarsen() groups them
-            span = key.max(axis=0) + 1
+            span = col_max(key) + 1
             lin = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
             _, inv = np.unique(lin, return_inverse=True)
             cnt = np.bincount(inv, weights=w)[inv]
@@ -508,7 +533,10 @@ def _two_means_halves(
     """
     K = cen_k.shape[0]
     x = pts_sorted[sel]
-    r = np.einsum("si,si->s", x - cen_k[g], axis_k[g])
+    xc = cen_k[g]
+    np.subtract(x, xc, out=xc)
+    r = np.einsum("si,si->s", xc, axis_k[g])
+    del xc
     thr = np.zeros(K)
     for _ in range(3):
         grp = g * 2 + (r > thr[g])
@@ -700,36 +728,46 @@ def _nearest_plane(
     M = q.shape[0]
     out = np.full(M, -1, dtype=np.int64)
     R = int(n_r.shape[0])
+    C = grid.n_cells
     if M == 0 or src_cell.size == 0 or R == 0:
         return out
+    # the distinct (cell, region) offers, grouped by cell: cell c's are pair[s_start[c]:][:s_cnt[c]]
+    # (index -1, an empty neighbour, reads the extra zero count at the end)
     pair = _unique_sorted(src_cell.astype(np.int64) * R + src_reg)
     sc, sr = pair // R, pair % R
-    first = np.empty(sc.shape[0], dtype=bool)
-    first[0] = True
-    np.not_equal(sc[1:], sc[:-1], out=first[1:])
-    s_start = np.flatnonzero(first)
-    s_cnt = np.diff(np.append(s_start, sc.shape[0]))
-    s_key = grid.keys[sc[s_start]]  # ascending: cells are numbered in key order
+    s_cnt = np.zeros(C + 1, dtype=np.int64)
+    s_cnt[:C] = np.bincount(sc, minlength=C)
+    s_start = np.zeros(C + 1, dtype=np.int64)
+    np.cumsum(s_cnt[:-1], out=s_start[1:])
+    # candidate regions of each query cell: the union of the offers of its 27 neighbour cells
     qc = _unique_sorted(q_cell)
-    qk = grid.keys[qc]
-    cl, rl = [], []
-    last = s_key.shape[0] - 1
-    for off in OFFSETS_27:
-        t = qk + grid.offset_keys(off)
-        pos = np.minimum(np.searchsorted(s_key, t), last)
-        hit = np.flatnonzero(s_key[pos] == t)
-        k = s_cnt[pos[hit]]
-        blk = np.repeat(s_start[pos[hit]] - (np.cumsum(k) - k), k) + np.arange(int(k.sum()))
-        cl.append(np.repeat(hit, k))
-        rl.append(sr[blk])
-    cand = _unique_sorted(np.concatenate(cl) * R + np.concatenate(rl))
-    if cand.size == 0:
-        return out
+    Q = qc.shape[0]
+    nb = grid.neighbours()[:, qc].ravel()  # offset-major: slot = offset * Q + query cell
+    k = s_cnt[nb]
+    slot = np.flatnonzero(k)
+    k = k[slot]
+    ends = np.cumsum(k)
+    rep = np.repeat(np.arange(slot.shape[0], dtype=np.int64), k)
+    idx = np.arange(int(ends[-1]) if ends.size else 0, dtype=np.int64)
+    idx += np.repeat(s_start[nb[slot]] - (ends - k), k)
+    cand = _unique_sorted((slot[rep] % Q) * R + sr[idx])
     cand_q, cand_r = cand // R, cand % R
-    cnt = np.bincount(cand_q, minlength=qc.shape[0])
-    start = np.zeros(qc.shape[0], dtype=np.int64)
+    # drop candidates whose plane misses the query cell's box by more than `att` (exact: no point
+    # of the cell can then be within `att`; 1e-6 m covers rounding)
+    n_c = n_r[cand_r]
+    centre = grid.origin + (grid.ijk[qc[cand_q]] + 0.5) * grid.size
+    half = 0.5 * grid.size * np.abs(n_c).sum(axis=1)
+    reach = np.abs(np.einsum("ci,ci->c", centre, n_c) - off_r[cand_r]) - half
+    near = reach <= att + 1e-6
+    cand_q, cand_r = cand_q[near], cand_r[near]
+    if cand_q.size == 0:
+        return out
+    cnt = np.bincount(cand_q, minlength=Q)
+    start = np.zeros(Q, dtype=np.int64)
     np.cumsum(cnt[:-1], out=start[1:])
-    qloc = np.searchsorted(qc, q_cell)
+    loc = np.full(C, -1, dtype=np.int64)
+    loc[qc] = np.arange(Q, dtype=np.int64)
+    qloc = loc[q_cell]
     kpt = cnt[qloc]
     use = np.flatnonzero(kpt > 0)
     kpt = kpt[use]
@@ -798,7 +836,7 @@ def segment_assignment(
     """
     cfg = config if config is not None else SegmentationConfig()
     pts0 = _check_points(points_xyz)
-    pts = pts0 - pts0.min(axis=0)  # exact enough and translation-invariant
+    pts = pts0 - col_min(pts0)  # exact enough and translation-invariant
     tic = time.perf_counter()
 
     def lap(name: str) -> None:
@@ -812,7 +850,7 @@ def segment_assignment(
     C = grid.n_cells
     info.update(voxel_size_m=grid.size, n_cells=C)
     lap("voxel")
-    counts, cen, cov, (evals, evecs) = _cell_pca(grid, pts)
+    pca = _cell_pca(grid, pts)
     lap("pca")
 
     if cfg.sigma_m is not None:
@@ -828,7 +866,8 @@ def segment_assignment(
     info["sigma_m"] = sigma
     lap("sigma")
 
-    assignment, R = _grow(pts, grid, (counts, cen, cov, evals, evecs), sigma, cfg, info, lap)
+    assignment, R = _grow(grid, pca, sigma, cfg, info, lap)
+    del pca  # the sorted copy of the points and the cell moments are not needed any more
     info["n_patches_level0"] = R
     size = grid.size
     for level in range(1, cfg.coarse_levels + 1):
@@ -840,7 +879,7 @@ def segment_assignment(
         g2 = voxelize(sub, size)
         pca2 = _cell_pca(g2, sub)
         lap("coarse_grid")
-        a2, R2 = _grow(sub, g2, (pca2[0], pca2[1], pca2[2], *pca2[3]), sigma, cfg, info, lap)
+        a2, R2 = _grow(g2, pca2, sigma, cfg, info, lap)
         got = a2 >= 0
         assignment[rest[got]] = a2[got] + R
         R += R2
@@ -859,9 +898,8 @@ def segment_assignment(
 
 
 def _grow(
-    pts: np.ndarray,
     grid: VoxelGrid,
-    pca: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, _Axes],
+    pca: _CellPCA,
     sigma: float,
     cfg: SegmentationConfig,
     info: dict[str, float | int | str],
@@ -872,11 +910,12 @@ def _grow(
     Returns (N,) int64 patch ids 0..R-1 (-1 = none; only patches of at least
     ``min_patch_points`` points are kept, renumbered densely) and R.
     """
-    counts, cen, cov, evals, evecs = pca
-    N = pts.shape[0]
+    pts_sorted, counts, cen, cov, evals, evecs = (
+        pca.pts_sorted, pca.counts, pca.cen, pca.cov, pca.evals, pca.evecs
+    )
+    N = pts_sorted.shape[0]
     C = grid.n_cells
-    cell_sorted = np.repeat(np.arange(C, dtype=np.int64), grid.counts)
-    pts_sorted = pts[grid.order]
+    cell_sorted = grid.cell_sorted()
 
     planar = _is_planar(evals, counts, sigma, cfg)
     # split candidates: non-planar cells, and planar ones thicker than split_sigmas (two layers a
@@ -902,16 +941,22 @@ def _grow(
         return np.full(N, -1, dtype=np.int64), 0
     _, pc_vec = eigh3(pc_cov)
     pc_n = _orient(pc_vec[:, :, 0])
-    pc_key = grid.keys[pc_cell]
 
     # --- merge edges between neighbouring plane cells
     cos_t = math.cos(math.radians(cfg.normal_angle_deg))
     off_t = cfg.offset_sigmas * sigma
+    # plane cells of cell c: pc_first[c] and, for a split cell, pc_first[c] + 1 (pc_cell is
+    # sorted); index -1 (an empty neighbour) reads the extra zero count at the end
+    pc_n_in = np.zeros(C + 1, dtype=np.int64)
+    pc_n_in[:C] = np.bincount(pc_cell, minlength=C)
+    pc_first = np.zeros(C + 1, dtype=np.int64)
+    np.cumsum(pc_n_in[:-1], out=pc_first[1:])
+    nb13 = grid.neighbours()[_POSITIVE_13][:, pc_cell]  # (13, P)
     ei_l, ej_l = [], []
-    for off in OFFSETS_13:
-        for qi, kj in lookup(pc_key, pc_key + grid.offset_keys(off), 2):
-            ei_l.append(qi)
-            ej_l.append(kj)
+    for dup in (0, 1):
+        oc, qi = np.nonzero(pc_n_in[nb13] > dup)
+        ei_l.append(qi)
+        ej_l.append(pc_first[nb13[oc, qi]] + dup)
     ei = np.concatenate(ei_l)
     ej = np.concatenate(ej_l)
     dcen = pc_cen[ej] - pc_cen[ei]

@@ -1,14 +1,16 @@
 """Voxel grid bookkeeping: integer cell keys, per-cell moments and neighbour look-ups.
 
-Everything here is vectorised over cells or points; the only Python loops run over the 27 (or 13)
-neighbour offsets of a cell.
+Everything here is vectorised over cells or points; the only Python loops run over the 27
+neighbour offsets of a cell (building a grid's neighbour table once), the columns of an array,
+and the O(log n) rounds of :func:`connected_components`. Large (N, 3) temporaries are avoided or
+updated in place where it does not change a result: on a map of a million points each one costs
+page faults as well as the arithmetic.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import Literal, overload
-
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -33,7 +35,13 @@ OFFSETS_13: np.ndarray = np.array(
 )
 
 
-@dataclass
+#: A grid's key -> cell table is dense (one int32 per key of the bounding box) when the box has at
+#: most max(DENSE_MIN_KEYS, DENSE_KEYS_PER_CELL * C) keys; otherwise look-ups binary-search the keys.
+DENSE_MIN_KEYS = 1 << 22
+DENSE_KEYS_PER_CELL = 16
+
+
+@dataclass(eq=False)
 class VoxelGrid:
     """Points binned into cubic cells of side ``size`` (metres).
 
@@ -44,10 +52,11 @@ class VoxelGrid:
             so that every neighbour offset of an occupied cell has a valid key.
         keys: (C,) int64 sorted linear keys of the C occupied cells.
         ijk: (C, 3) int64 integer coordinates of the occupied cells (margin included).
-        cell_of_point: (N,) int64 index into ``keys`` of each point's cell.
         order: (N,) int64 point indices grouped by cell.
         starts: (C + 1,) int64; cell c's points are ``order[starts[c]:starts[c + 1]]``.
         counts: (C,) int64 points per cell.
+        cell_of_point: (N,) int64 index into ``keys`` of each point's cell (computed on first
+            use: a scatter over all points that most grids never need).
     """
 
     size: float
@@ -55,19 +64,73 @@ class VoxelGrid:
     dims: np.ndarray
     keys: np.ndarray
     ijk: np.ndarray
-    cell_of_point: np.ndarray
     order: np.ndarray
     starts: np.ndarray
     counts: np.ndarray
+    _cell_of_point: np.ndarray | None = field(default=None, repr=False)
+    _table: np.ndarray | None = field(default=None, repr=False)
+    _neighbours: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def n_cells(self) -> int:
         return int(self.keys.shape[0])
 
+    @property
+    def cell_of_point(self) -> np.ndarray:
+        if self._cell_of_point is None:
+            cop = np.empty(self.order.shape[0], dtype=np.int64)
+            cop[self.order] = self.cell_sorted()
+            self._cell_of_point = cop
+        return self._cell_of_point
+
+    def cell_sorted(self) -> np.ndarray:
+        """(N,) int64 cell index of each point in ``order`` (ascending)."""
+        return np.repeat(np.arange(self.n_cells, dtype=np.int64), self.counts)
+
     def offset_keys(self, offset: np.ndarray) -> np.int64:
         """Linear key delta of an integer (3,) offset."""
         dy, dz = int(self.dims[1]), int(self.dims[2])
         return np.int64((int(offset[0]) * dy + int(offset[1])) * dz + int(offset[2]))
+
+    def find(self, query: np.ndarray) -> np.ndarray:
+        """Cell index (int32) of each query key, -1 where that cell is empty.
+
+        Queries must lie in ``[0, prod(dims))`` (an occupied cell's key plus a neighbour offset
+        always does, thanks to the margin). A dense key -> cell table when the grid's box has
+        few enough keys (:data:`DENSE_MIN_KEYS`, :data:`DENSE_KEYS_PER_CELL`), else a binary
+        search of ``keys``.
+        """
+        C = self.n_cells
+        n_keys = int(self.dims[0]) * int(self.dims[1]) * int(self.dims[2])
+        if self._table is None and n_keys <= max(DENSE_MIN_KEYS, DENSE_KEYS_PER_CELL * C):
+            table = np.full(n_keys, -1, dtype=np.int32)
+            table[self.keys] = np.arange(C, dtype=np.int32)
+            self._table = table
+        if self._table is not None:
+            return self._table[query]
+        pos = np.minimum(np.searchsorted(self.keys, query), C - 1)
+        return np.where(self.keys[pos] == query, pos, -1).astype(np.int32)
+
+    def neighbours(self) -> np.ndarray:
+        """(27, C) int32: row j holds, for each cell, the index of the cell at offset
+        ``OFFSETS_27[j]`` (row 0: the cell itself), -1 where that cell is empty. Computed once
+        per grid."""
+        if self._neighbours is None:
+            nb = np.empty((27, self.n_cells), dtype=np.int32)
+            for j, off in enumerate(OFFSETS_27):
+                nb[j] = self.find(self.keys + self.offset_keys(off))
+            self._neighbours = nb
+        return self._neighbours
+
+
+def col_min(a: np.ndarray) -> np.ndarray:
+    """Column minima of an (N, k) array (``a.min(axis=0)``, several times faster for C order)."""
+    return np.array([a[:, j].min() for j in range(a.shape[1])], dtype=a.dtype)
+
+
+def col_max(a: np.ndarray) -> np.ndarray:
+    """Column maxima of an (N, k) array (``a.max(axis=0)``, several times faster for C order)."""
+    return np.array([a[:, j].max() for j in range(a.shape[1])], dtype=a.dtype)
 
 
 def voxelize(points_xyz: np.ndarray, size: float) -> VoxelGrid:
@@ -84,10 +147,14 @@ def voxelize(points_xyz: np.ndarray, size: float) -> VoxelGrid:
         SegmentationError: the grid would need more cells than an int64 key can number.
     """
     pts = points_xyz
-    lo = pts.min(axis=0)
+    lo = col_min(pts)
     origin = lo - size  # one margin cell below
-    ijk = np.floor((pts - origin) / size).astype(np.int64)
-    dims = ijk.max(axis=0) + 2  # one margin cell above
+    t = pts - origin  # in place from here: each (N, 3) temporary costs page faults
+    t /= size
+    np.floor(t, out=t)
+    ijk = t.astype(np.int64)
+    del t
+    dims = col_max(ijk) + 2  # one margin cell above
     if float(dims[0]) * float(dims[1]) * float(dims[2]) >= 2.0**62:
         raise SegmentationError(
             f"map extent {np.ptp(pts, axis=0).max():.4g} m is too large for a {size} m voxel grid "
@@ -106,9 +173,6 @@ def voxelize(points_xyz: np.ndarray, size: float) -> VoxelGrid:
     starts[:C] = starts_only
     starts[C] = ks.shape[0]
     counts = np.diff(starts)
-    cell_sorted = np.repeat(np.arange(C, dtype=np.int64), counts)
-    cell_of_point = np.empty_like(cell_sorted)
-    cell_of_point[order] = cell_sorted
     cijk = np.stack(
         [keys // (dims[1] * dims[2]), (keys // dims[2]) % dims[1], keys % dims[2]], axis=1
     )
@@ -118,7 +182,6 @@ def voxelize(points_xyz: np.ndarray, size: float) -> VoxelGrid:
         dims=dims.astype(np.int64),
         keys=keys,
         ijk=cijk,
-        cell_of_point=cell_of_point,
         order=order.astype(np.int64),
         starts=starts,
         counts=counts.astype(np.int64),
@@ -159,10 +222,12 @@ def coarsen(grid: VoxelGrid, factor: int) -> VoxelGrid:
         dims=dims.astype(np.int64),
         keys=keys,
         ijk=np.stack([keys // (dims[1] * dims[2]), (keys // dims[2]) % dims[1], keys % dims[2]], 1),
-        cell_of_point=coarse_of_fine[grid.cell_of_point],
         order=order,
         starts=starts,
         counts=counts,
+        _cell_of_point=(
+            None if grid._cell_of_point is None else coarse_of_fine[grid._cell_of_point]
+        ),
     )
 
 
@@ -181,7 +246,8 @@ def sorted_group_moments(
     counts = np.diff(starts)
     cnt = counts.astype(np.float64)[:, None]
     cen = np.add.reduceat(xyz_sorted, starts[:-1], axis=0) / cnt
-    c = xyz_sorted - np.repeat(cen, counts, axis=0)
+    c = np.repeat(cen, counts, axis=0)
+    np.subtract(xyz_sorted, c, out=c)
     prod = np.empty((c.shape[0], 6))
     iu = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
     for col, (i, j) in enumerate(iu):
@@ -213,7 +279,8 @@ def group_moments(
     cen = np.empty((n_groups, 3))
     for d in range(3):
         cen[:, d] = np.bincount(group, weights=xyz[:, d], minlength=n_groups) / cnt
-    c = xyz - cen[group]
+    c = cen[group]
+    np.subtract(xyz, c, out=c)
     cov = np.empty((n_groups, 3, 3))
     for i in range(3):
         for j in range(i, 3):
@@ -221,32 +288,6 @@ def group_moments(
             cov[:, i, j] = v
             cov[:, j, i] = v
     return counts.astype(np.int64), cen, cov
-
-
-def lookup(
-    sorted_keys: np.ndarray, query: np.ndarray, max_dup: int
-) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Find entries of ``sorted_keys`` equal to each query key (at most ``max_dup`` per key).
-
-    Args:
-        sorted_keys: (K,) int64 ascending, each value repeated at most ``max_dup`` times.
-        query: (Q,) int64.
-        max_dup: the largest repetition count.
-
-    Returns:
-        ``max_dup`` pairs ``(query_index, key_index)`` of matching positions.
-    """
-    pos = np.searchsorted(sorted_keys, query, side="left")
-    out = []
-    K = sorted_keys.shape[0]
-    for r in range(max_dup):
-        p = pos + r
-        ok = p < K
-        qi = np.flatnonzero(ok)
-        hit = sorted_keys[p[qi]] == query[qi]
-        qi = qi[hit]
-        out.append((qi, p[qi]))
-    return out
 
 
 def connected_components(n: int, ei: np.ndarray, ej: np.ndarray) -> tuple[int, np.ndarray]:
@@ -281,8 +322,10 @@ def connected_components(n: int, ei: np.ndarray, ej: np.ndarray) -> tuple[int, n
             if np.array_equal(pp, parent):
                 break
             parent = pp
-    roots, label = np.unique(parent, return_inverse=True)
-    return int(roots.shape[0]), label.astype(np.int64).reshape(-1)
+    # every root is its component's smallest node: number the roots in ascending order
+    is_root = parent == np.arange(n, dtype=np.int64)
+    rank = np.cumsum(is_root) - 1
+    return int(is_root.sum()), rank[parent]
 
 
 @overload
@@ -333,10 +376,21 @@ def eigh3(cov: np.ndarray, vectors: bool = True) -> tuple[np.ndarray, np.ndarray
     if not vectors:
         return evals, None
 
+    def cross_into(out: np.ndarray, x: np.ndarray, y: np.ndarray) -> None:
+        # np.cross(x, y) for (K, 3) rows, written into out (K, 3), without its overhead
+        x0, x1, x2 = x[:, 0], x[:, 1], x[:, 2]
+        y0, y1, y2 = y[:, 0], y[:, 1], y[:, 2]
+        np.subtract(x1 * y2, x2 * y1, out=out[:, 0])
+        np.subtract(x2 * y0, x0 * y2, out=out[:, 1])
+        np.subtract(x0 * y1, x1 * y0, out=out[:, 2])
+
     def null_vec(lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         m = a - lam[:, None, None] * np.eye(3)
         r0, r1, r2 = m[:, 0], m[:, 1], m[:, 2]
-        cands = np.stack([np.cross(r0, r1), np.cross(r0, r2), np.cross(r1, r2)], axis=1)
+        cands = np.empty((K, 3, 3))
+        cross_into(cands[:, 0], r0, r1)
+        cross_into(cands[:, 1], r0, r2)
+        cross_into(cands[:, 2], r1, r2)
         nrm = np.einsum("kci,kci->kc", cands, cands)
         best = np.argmax(nrm, axis=1)
         v = cands[np.arange(K), best]
@@ -352,8 +406,10 @@ def eigh3(cov: np.ndarray, vectors: bool = True) -> tuple[np.ndarray, np.ndarray
     n2 = np.linalg.norm(v2, axis=1)
     ok = ok0 & ok2 & (n2 > 0.5)
     v2 = v2 / np.where(n2 > 0, n2, 1.0)[:, None]
-    v1 = np.cross(v2, v0)
-    vecs = np.stack([v0, v1, v2], axis=2)
+    vecs = np.empty((K, 3, 3))
+    vecs[:, :, 0] = v0
+    vecs[:, :, 2] = v2
+    cross_into(vecs[:, :, 1], v2, v0)
     bad = np.flatnonzero(~ok)
     if bad.size:
         ev_b, vec_b = np.linalg.eigh(a[bad])
