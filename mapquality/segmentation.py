@@ -62,10 +62,9 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from mapquality.errors import EmptyMapError, MapFormatError, SegmentationError
 from mapquality.patches import PatchSet, build_patches
@@ -74,20 +73,33 @@ from mapquality.voxels import (
     OFFSETS_27,
     VoxelGrid,
     coarsen,
+    col_max,
+    col_min,
+    connected_components,
     eigh3,
     group_moments,
-    lookup,
     sorted_group_moments,
     voxelize,
 )
 
+if TYPE_CHECKING:
+    from mapquality.pointmap import PointMap
+
 logger = logging.getLogger(__name__)
 
+#: Columns of :meth:`VoxelGrid.neighbours` holding the 13 positive offsets (each unordered pair of
+#: neighbour cells once).
+_POSITIVE_13 = np.array(
+    [OFFSETS_27.tolist().index(o) for o in OFFSETS_13.tolist()], dtype=np.int64
+)
+
 __all__ = [
+    "SegmentResult",
     "SegmentationConfig",
     "estimate_sigma",
     "segment",
     "segment_assignment",
+    "segment_map",
     "segmentation_scores",
     "sigma_cell_size",
 ]
@@ -308,12 +320,23 @@ class _Axes:
         return eigh3(self.cov[idx])[1]
 
 
-def _cell_pca(
-    grid: VoxelGrid, pts: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, _Axes]]:
-    cen, cov = sorted_group_moments(pts[grid.order], grid.starts)
+@dataclass
+class _CellPCA:
+    """A grid's points in cell order and the PCA of every cell."""
+
+    pts_sorted: np.ndarray  # (N, 3) points in grid.order
+    counts: np.ndarray  # (C,)
+    cen: np.ndarray  # (C, 3)
+    cov: np.ndarray  # (C, 3, 3)
+    evals: np.ndarray  # (C, 3) ascending, >= 0
+    evecs: _Axes
+
+
+def _cell_pca(grid: VoxelGrid, pts: np.ndarray) -> _CellPCA:
+    pts_sorted = pts[grid.order]
+    cen, cov = sorted_group_moments(pts_sorted, grid.starts)
     evals = eigh3(cov, vectors=False)[0]
-    return grid.counts, cen, cov, (np.maximum(evals, 0.0), _Axes(cov))
+    return _CellPCA(pts_sorted, grid.counts, cen, cov, np.maximum(evals, 0.0), _Axes(cov))
 
 
 #: Points a plane cell of the sigma grid should hold (the cell side adapts to the point spacing).
@@ -333,19 +356,26 @@ def _spatial_subsample(local: np.ndarray, max_points: int) -> np.ndarray:
     N = local.shape[0]
     if N <= max_points:
         return np.arange(N, dtype=np.int64)
-    q = np.floor(local * 1000.0).astype(np.int64)
-    h = (q[:, 0] * 73856093) ^ (q[:, 1] * 19349663) ^ (q[:, 2] * 83492791)
-    h = (h * 2654435761) & 0xFFFFFFFF  # mix (Knuth) and keep 32 bits
+    t = local * 1000.0
+    np.floor(t, out=t)
+    q = t.astype(np.int64)
+    del t
+    h = q[:, 0] * 73856093
+    h ^= q[:, 1] * 19349663
+    h ^= q[:, 2] * 83492791
+    h *= 2654435761  # mix (Knuth) and keep 32 bits
+    h &= 0xFFFFFFFF
     return np.flatnonzero(h < int(max_points / N * 2**32))
 
 
 def _median_cell_count(local: np.ndarray, size: float) -> float:
     """Median over points of the number of points in their cubic cell of side ``size``."""
     ijk = np.floor(local / size).astype(np.int64)
-    span = ijk.max(axis=0) + 1
-    key = (ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2]
-    _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
-    return float(np.median(cnt[inv]))
+    span = col_max(ijk) + 1
+    key = np.sort((ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2])
+    first = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    cnt = np.diff(np.append(first, key.shape[0]))
+    return float(np.median(np.repeat(cnt, cnt)))  # each point counts its cell's size
 
 
 def sigma_cell_size(local: np.ndarray, target_points: int = SIGMA_CELL_POINTS) -> float:
@@ -368,14 +398,14 @@ def _estimate_sigma_local(
     local: np.ndarray, voxel_size_m: float | None, min_cell_points: int, max_points: int
 ) -> tuple[float | None, float]:
     sub = local[_spatial_subsample(local, max_points)]
-    sub = sub - sub.min(axis=0)
+    sub -= col_min(sub)
     size = voxel_size_m if voxel_size_m is not None else sigma_cell_size(sub)
     for _ in range(3):
         grid = voxelize(sub, size)
-        counts, cen, _, (evals, evecs) = _cell_pca(grid, sub)
-        cell_sorted = np.repeat(np.arange(grid.n_cells, dtype=np.int64), grid.counts)
+        pca = _cell_pca(grid, sub)
         s = _sigma_from_grid(
-            sub[grid.order], cell_sorted, counts, cen, evals, evecs, min_cell_points
+            pca.pts_sorted, grid.cell_sorted(), pca.counts, pca.cen, pca.evals, pca.evecs,
+            min_cell_points,
         )
         # the flatness test truncates cells whose noise is large against their in-plane spread
         # (variance size^2 / 12): cells at least SIGMA_CELL_SIGMAS * sigma wide keep that
@@ -429,7 +459,7 @@ def estimate_sigma(
         raise ValueError(f"voxel_size_m must be > 0, found {voxel_size_m!r}")
     if max_points < 1000:
         raise ValueError(f"max_points must be >= 1000, found {max_points!r}")
-    local = pts - pts.min(axis=0)
+    local = pts - col_min(pts)
     s, size = _estimate_sigma_local(local, voxel_size_m, min_cell_points, max_points)
     if s is None:
         raise SegmentationError(
@@ -471,7 +501,7 @@ def _choose_grid(pts: np.ndarray, cfg: SegmentationConfig) -> tuple[VoxelGrid, V
             cnt = w
         else:
             key = (ijk - 1) // factor  # as coarsen() groups them
-            span = key.max(axis=0) + 1
+            span = col_max(key) + 1
             lin = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
             _, inv = np.unique(lin, return_inverse=True)
             cnt = np.bincount(inv, weights=w)[inv]
@@ -506,7 +536,10 @@ def _two_means_halves(
     """
     K = cen_k.shape[0]
     x = pts_sorted[sel]
-    r = np.einsum("si,si->s", x - cen_k[g], axis_k[g])
+    xc = cen_k[g]
+    np.subtract(x, xc, out=xc)
+    r = np.einsum("si,si->s", xc, axis_k[g])
+    del xc
     thr = np.zeros(K)
     for _ in range(3):
         grp = g * 2 + (r > thr[g])
@@ -649,11 +682,120 @@ def _tile(
     return inv.astype(np.int64), int(uniq.shape[0])
 
 
+def _unique_sorted(a: np.ndarray) -> np.ndarray:
+    """Sorted distinct values of an integer array, by a sort (``np.unique``'s hash table is an
+    order of magnitude slower on ~10^6 distinct int64 keys in numpy 2.4)."""
+    s = np.sort(a)
+    if s.size == 0:
+        return s
+    keep = np.empty(s.shape[0], dtype=bool)
+    keep[0] = True
+    np.not_equal(s[1:], s[:-1], out=keep[1:])
+    return s[keep]
+
+
+def _plane_distance(
+    q: np.ndarray, n_r: np.ndarray, off_r: np.ndarray, rr: np.ndarray
+) -> np.ndarray:
+    """``|n_r[rr] . q - off_r[rr]|`` per row of q (M, 3), column by column."""
+    d = q[:, 0] * n_r[rr, 0]
+    d += q[:, 1] * n_r[rr, 1]
+    d += q[:, 2] * n_r[rr, 2]
+    d -= off_r[rr]
+    return np.abs(d, out=d)
+
+
+def _nearest_plane(
+    q: np.ndarray,
+    q_cell: np.ndarray,
+    grid: VoxelGrid,
+    src_cell: np.ndarray,
+    src_reg: np.ndarray,
+    planes: tuple[np.ndarray, np.ndarray],
+    att: float,
+) -> np.ndarray:
+    """For each query point, the nearest region plane within ``att`` among the regions offered
+    by its own and its 26 neighbour cells.
+
+    Args:
+        q: (M, 3) query points; q_cell: (M,) their cell index in ``grid``.
+        src_cell, src_reg: (S,) pairs "cell offers region" (duplicates allowed).
+        planes: unit normals (R, 3) and offsets (R,) of the region planes ``n . x = offset``.
+        att: largest point-to-plane distance (m).
+
+    Returns:
+        (M,) int64 region, -1 where no offered plane is within ``att``; ties go to the smaller
+        region id.
+    """
+    n_r, off_r = planes
+    M = q.shape[0]
+    out = np.full(M, -1, dtype=np.int64)
+    R = int(n_r.shape[0])
+    C = grid.n_cells
+    if M == 0 or src_cell.size == 0 or R == 0:
+        return out
+    # the distinct (cell, region) offers, grouped by cell: cell c's are pair[s_start[c]:][:s_cnt[c]]
+    # (index -1, an empty neighbour, reads the extra zero count at the end)
+    pair = _unique_sorted(src_cell.astype(np.int64) * R + src_reg)
+    sc, sr = pair // R, pair % R
+    s_cnt = np.zeros(C + 1, dtype=np.int64)
+    s_cnt[:C] = np.bincount(sc, minlength=C)
+    s_start = np.zeros(C + 1, dtype=np.int64)
+    np.cumsum(s_cnt[:-1], out=s_start[1:])
+    # candidate regions of each query cell: the union of the offers of its 27 neighbour cells
+    qc = _unique_sorted(q_cell)
+    Q = qc.shape[0]
+    nb = grid.neighbours()[:, qc].ravel()  # offset-major: slot = offset * Q + query cell
+    k = s_cnt[nb]
+    slot = np.flatnonzero(k)
+    k = k[slot]
+    ends = np.cumsum(k)
+    rep = np.repeat(np.arange(slot.shape[0], dtype=np.int64), k)
+    idx = np.arange(int(ends[-1]) if ends.size else 0, dtype=np.int64)
+    idx += np.repeat(s_start[nb[slot]] - (ends - k), k)
+    cand = _unique_sorted((slot[rep] % Q) * R + sr[idx])
+    cand_q, cand_r = cand // R, cand % R
+    # drop candidates whose plane misses the query cell's box by more than `att` (exact: no point
+    # of the cell can then be within `att`; 1e-6 m covers rounding)
+    n_c = n_r[cand_r]
+    centre = grid.origin + (grid.ijk[qc[cand_q]] + 0.5) * grid.size
+    half = 0.5 * grid.size * np.abs(n_c).sum(axis=1)
+    reach = np.abs(np.einsum("ci,ci->c", centre, n_c) - off_r[cand_r]) - half
+    near = reach <= att + 1e-6
+    cand_q, cand_r = cand_q[near], cand_r[near]
+    if cand_q.size == 0:
+        return out
+    cnt = np.bincount(cand_q, minlength=Q)
+    start = np.zeros(Q, dtype=np.int64)
+    np.cumsum(cnt[:-1], out=start[1:])
+    loc = np.full(C, -1, dtype=np.int64)
+    loc[qc] = np.arange(Q, dtype=np.int64)
+    qloc = loc[q_cell]
+    kpt = cnt[qloc]
+    use = np.flatnonzero(kpt > 0)
+    kpt = kpt[use]
+    total = int(kpt.sum())
+    blk = np.zeros(use.shape[0], dtype=np.int64)
+    np.cumsum(kpt[:-1], out=blk[1:])
+    pt = np.repeat(np.arange(use.shape[0], dtype=np.int64), kpt)
+    rr = cand_r[np.arange(total, dtype=np.int64) - np.repeat(blk - start[qloc[use]], kpt)]
+    d = _plane_distance(np.repeat(q[use], kpt, axis=0), n_r, off_r, rr)
+    best = np.minimum.reduceat(d, blk)
+    win = np.flatnonzero((d == np.repeat(best, kpt)) & (d <= att))
+    pw = pt[win]
+    firsts = np.empty(pw.shape[0], dtype=bool)
+    if pw.size:
+        firsts[0] = True
+        np.not_equal(pw[1:], pw[:-1], out=firsts[1:])
+    out[use[pw[firsts]]] = rr[win[firsts]]
+    return out
+
+
 def _attach_rest(
-    pts: np.ndarray, assignment: np.ndarray, R: int, cell_m: float, att: float
+    pts: np.ndarray, assignment: np.ndarray, R: int, grid: VoxelGrid, att: float
 ) -> np.ndarray:
     """Give each unassigned point to the nearest patch plane within ``att`` (metres), among the
-    patches that have points in the point's own or its 26 neighbour cells of side ``cell_m``.
+    patches that have points in the point's own or its 26 neighbour cells of ``grid``.
 
     Patch planes are refitted from all their points (count, centroid, PCA normal). Returns the
     new (N,) assignment (patch ids unchanged; points with no such plane stay -1).
@@ -666,54 +808,12 @@ def _attach_rest(
     _, vec = eigh3(cov_r)
     n_r = vec[:, :, 0]
     off_r = np.einsum("ri,ri->r", n_r, c_r)
-    grid = voxelize(pts, cell_m)
-    cell = grid.cell_of_point
-    # (cell, patch) pairs of the assigned points, sorted by cell
-    ck = np.unique(cell[inside] * R + assignment[inside])
-    cand_c, cand_r = ck // R, ck % R
-    cand_key = grid.keys[cand_c]  # ascending (cells are numbered in key order)
-    # candidate patches per leftover *cell*: union over its 27 neighbour cells
-    rest_cells = np.unique(cell[rest])
-    cl, rl = [], []
-    uniq_key, first = np.unique(cand_key, return_index=True)
-    n_per = np.diff(np.append(first, cand_key.shape[0]))
-    for off in OFFSETS_27:
-        q = grid.keys[rest_cells] + grid.offset_keys(off)
-        pos = np.searchsorted(uniq_key, q)
-        pos_c = np.minimum(pos, uniq_key.shape[0] - 1)
-        hit = np.flatnonzero(uniq_key[pos_c] == q)
-        k = n_per[pos_c[hit]]
-        blk = np.repeat(first[pos_c[hit]], k) + (
-            np.arange(int(k.sum())) - np.repeat(np.cumsum(k) - k, k)
-        )
-        cl.append(np.repeat(rest_cells[hit], k))
-        rl.append(cand_r[blk])
-    if not cl or sum(x.size for x in cl) == 0:
-        return assignment
-    pair = np.unique(np.concatenate(cl) * R + np.concatenate(rl))
-    pc, pr = pair // R, pair % R
-    C = grid.n_cells
-    cnt = np.bincount(pc, minlength=C)
-    start = np.zeros(C, dtype=np.int64)
-    np.cumsum(cnt[:-1], out=start[1:])
-    kpt = cnt[cell[rest]]
-    has = kpt > 0
-    rest, kpt = rest[has], kpt[has]
-    total = int(kpt.sum())
-    if total == 0:
-        return assignment
-    M = rest.shape[0]
-    blk = np.zeros(M, dtype=np.int64)
-    np.cumsum(kpt[:-1], out=blk[1:])
-    pt = np.repeat(np.arange(M, dtype=np.int64), kpt)
-    ci = np.arange(total, dtype=np.int64) - blk[pt] + start[cell[rest[pt]]]
-    rr = pr[ci]
-    d = np.abs(np.einsum("ni,ni->n", pts[rest[pt]], n_r[rr]) - off_r[rr])
-    best = np.minimum.reduceat(d, blk)
-    win = np.flatnonzero((d == best[pt]) & (d <= att))
-    wp, fi = np.unique(pt[win], return_index=True)
+    got = _nearest_plane(
+        pts[rest], grid.cell_of_point[rest], grid, grid.cell_of_point[inside], assignment[inside],
+        (n_r, off_r), att,
+    )
     out = assignment.copy()
-    out[rest[wp]] = rr[win[fi]]
+    out[rest] = got
     return out
 
 
@@ -739,7 +839,7 @@ def segment_assignment(
     """
     cfg = config if config is not None else SegmentationConfig()
     pts0 = _check_points(points_xyz)
-    pts = pts0 - pts0.min(axis=0)  # exact enough and translation-invariant
+    pts = pts0 - col_min(pts0)  # exact enough and translation-invariant
     tic = time.perf_counter()
 
     def lap(name: str) -> None:
@@ -753,7 +853,8 @@ def segment_assignment(
     C = grid.n_cells
     info.update(voxel_size_m=grid.size, n_cells=C)
     lap("voxel")
-    counts, cen, cov, (evals, evecs) = _cell_pca(grid, pts)
+    pca = _cell_pca(grid, pts)
+    lap("pca")
 
     if cfg.sigma_m is not None:
         sigma, source = float(cfg.sigma_m), "config"
@@ -766,9 +867,10 @@ def segment_assignment(
         sigma = est
     sigma = max(sigma, cfg.sigma_floor_m)
     info["sigma_m"] = sigma
-    lap("pca_sigma")
+    lap("sigma")
 
-    assignment, R = _grow(pts, grid, (counts, cen, cov, evals, evecs), sigma, cfg, info, lap)
+    assignment, R = _grow(grid, pca, sigma, cfg, info, lap)
+    del pca  # the sorted copy of the points and the cell moments are not needed any more
     info["n_patches_level0"] = R
     size = grid.size
     for level in range(1, cfg.coarse_levels + 1):
@@ -779,15 +881,18 @@ def segment_assignment(
         sub = pts[rest]
         g2 = voxelize(sub, size)
         pca2 = _cell_pca(g2, sub)
-        a2, R2 = _grow(sub, g2, (pca2[0], pca2[1], pca2[2], *pca2[3]), sigma, cfg, info, lap)
+        lap("coarse_grid")
+        a2, R2 = _grow(g2, pca2, sigma, cfg, info, lap)
         got = a2 >= 0
         assignment[rest[got]] = a2[got] + R
         R += R2
         info[f"n_patches_level{level}"] = R2
     if cfg.final_attach_sigmas > 0 and R > 0:
         n_before = int((assignment >= 0).sum())
+        factor = round(size / grid.size)
+        g_final = grid if factor == 1 else coarsen(grid, factor)
         assignment = _attach_rest(
-            pts, assignment, R, size, max(cfg.final_attach_sigmas * sigma, cfg.attach_min_m)
+            pts, assignment, R, g_final, max(cfg.final_attach_sigmas * sigma, cfg.attach_min_m)
         )
         info["n_final_attached"] = int((assignment >= 0).sum()) - n_before
         lap("final_attach")
@@ -796,9 +901,8 @@ def segment_assignment(
 
 
 def _grow(
-    pts: np.ndarray,
     grid: VoxelGrid,
-    pca: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, _Axes],
+    pca: _CellPCA,
     sigma: float,
     cfg: SegmentationConfig,
     info: dict[str, float | int | str],
@@ -809,11 +913,12 @@ def _grow(
     Returns (N,) int64 patch ids 0..R-1 (-1 = none; only patches of at least
     ``min_patch_points`` points are kept, renumbered densely) and R.
     """
-    counts, cen, cov, evals, evecs = pca
-    N = pts.shape[0]
+    pts_sorted, counts, cen, cov, evals, evecs = (
+        pca.pts_sorted, pca.counts, pca.cen, pca.cov, pca.evals, pca.evecs
+    )
+    N = pts_sorted.shape[0]
     C = grid.n_cells
-    cell_sorted = np.repeat(np.arange(C, dtype=np.int64), grid.counts)
-    pts_sorted = pts[grid.order]
+    cell_sorted = grid.cell_sorted()
 
     planar = _is_planar(evals, counts, sigma, cfg)
     # split candidates: non-planar cells, and planar ones thicker than split_sigmas (two layers a
@@ -839,16 +944,22 @@ def _grow(
         return np.full(N, -1, dtype=np.int64), 0
     _, pc_vec = eigh3(pc_cov)
     pc_n = _orient(pc_vec[:, :, 0])
-    pc_key = grid.keys[pc_cell]
 
     # --- merge edges between neighbouring plane cells
     cos_t = math.cos(math.radians(cfg.normal_angle_deg))
     off_t = cfg.offset_sigmas * sigma
+    # plane cells of cell c: pc_first[c] and, for a split cell, pc_first[c] + 1 (pc_cell is
+    # sorted); index -1 (an empty neighbour) reads the extra zero count at the end
+    pc_n_in = np.zeros(C + 1, dtype=np.int64)
+    pc_n_in[:C] = np.bincount(pc_cell, minlength=C)
+    pc_first = np.zeros(C + 1, dtype=np.int64)
+    np.cumsum(pc_n_in[:-1], out=pc_first[1:])
+    nb13 = grid.neighbours()[_POSITIVE_13][:, pc_cell]  # (13, P)
     ei_l, ej_l = [], []
-    for off in OFFSETS_13:
-        for qi, kj in lookup(pc_key, pc_key + grid.offset_keys(off), 2):
-            ei_l.append(qi)
-            ej_l.append(kj)
+    for dup in (0, 1):
+        oc, qi = np.nonzero(pc_n_in[nb13] > dup)
+        ei_l.append(qi)
+        ej_l.append(pc_first[nb13[oc, qi]] + dup)
     ei = np.concatenate(ei_l)
     ej = np.concatenate(ej_l)
     dcen = pc_cen[ej] - pc_cen[ei]
@@ -858,6 +969,7 @@ def _grow(
         & (np.abs(np.einsum("ei,ei->e", dcen, pc_n[ej])) <= off_t)
     )
     ei, ej = ei[ok], ej[ok]
+    lap("edges")
 
     # --- connected components, tiling and refit passes against drift
     tile = None if cfg.tile_size_m is None else max(cfg.tile_size_m, 4.0 * grid.size)
@@ -866,9 +978,7 @@ def _grow(
     cos_2t = math.cos(math.radians(min(2.0 * cfg.normal_angle_deg, 89.0)))
     for it in range(cfg.refit_passes + 1):
         keep = level[ei] == level[ej]
-        adj = coo_matrix((np.ones(int(keep.sum())), (ei[keep], ej[keep])), shape=(P, P))
-        R, label = connected_components(adj, directed=False)
-        label = label.astype(np.int64)
+        R, label = connected_components(P, ei[keep], ej[keep])
         if tile is not None:
             _, c_r, n_r = _region_planes(label, R, pc_cnt, pc_cen, pc_cov)
             label, R = _tile(label, R, n_r, c_r, pc_cen, tile)
@@ -907,46 +1017,27 @@ def _grow(
         r_pt = own[cell_sorted, col]
         has = np.flatnonzero(r_pt >= 0)
         rr = r_pt[has]
-        d = np.abs(np.einsum("ni,ni->n", pts_sorted[has], n_r[rr]) - off_r[rr])
+        d = _plane_distance(pts_sorted[has], n_r, off_r, rr)
         better = (d <= att) & (d < best_d[has])
         assign_sorted[has[better]] = rr[better]
         best_d[has[better]] = d[better]
 
+    lap("attach_own")
     # --- phase 2: the rest (non-planar cells, outliers) tries the live regions of the 26
     # neighbour cells too, and joins the nearest plane within `att`
     rest = np.flatnonzero(assign_sorted < 0)
-    rest_cells = np.unique(cell_sorted[rest])
-    cl, rl = [], []
-    for off in OFFSETS_27:
-        for qi, kj in lookup(pc_key, grid.keys[rest_cells] + grid.offset_keys(off), 2):
-            r = label[kj]
-            a = alive[r]
-            cl.append(rest_cells[qi[a]])
-            rl.append(r[a])
-    ck = np.unique(np.concatenate(cl) * R + np.concatenate(rl))
-    cand_r = ck % R
-    cand_c = ck // R
-    cand_count = np.bincount(cand_c, minlength=C)
-    cand_start = np.zeros(C, dtype=np.int64)
-    np.cumsum(cand_count[:-1], out=cand_start[1:])
-    kpt = cand_count[cell_sorted[rest]]
-    total = int(kpt.sum())
-    if total:
-        M = rest.shape[0]
-        blk = np.zeros(M, dtype=np.int64)
-        np.cumsum(kpt[:-1], out=blk[1:])
-        pt = np.repeat(np.arange(M, dtype=np.int64), kpt)
-        ci = np.arange(total, dtype=np.int64) - blk[pt] + cand_start[cell_sorted[rest[pt]]]
-        rr = cand_r[ci]
-        q = np.repeat(pts_sorted[rest], kpt, axis=0)
-        d = np.abs(np.einsum("ni,ni->n", q, n_r[rr]) - off_r[rr])
-        d[d > att] = np.inf
-        nonempty = kpt > 0
-        best = np.full(M, np.inf)
-        best[nonempty] = np.minimum.reduceat(d, blk[nonempty])
-        win = np.flatnonzero((d == best[pt]) & np.isfinite(d))
-        wp, first_i = np.unique(pt[win], return_index=True)
-        assign_sorted[rest[wp]] = rr[win[first_i]]
+    if rest.size:
+        src = np.flatnonzero(alive[label])
+        got = _nearest_plane(
+            pts_sorted[rest],
+            cell_sorted[rest],
+            grid,
+            pc_cell[src],
+            label[src],
+            (n_r, off_r),
+            att,
+        )
+        assign_sorted[rest] = np.where(got >= 0, got, assign_sorted[rest])
     lap("attach")
     assignment = np.empty(N, dtype=np.int64)
     assignment[grid.order] = assign_sorted
@@ -988,6 +1079,36 @@ def segment(
     ps = build_patches(pts, assignment, times_s, sigma_m=sigma, sigma_source=source)
     ps.info.update(info)
     return ps
+
+
+@dataclass(frozen=True)
+class SegmentResult:
+    """What ``mapquality segment`` reports: patch count, coverage and the noise sigma used."""
+
+    n_patches: int
+    points_in_patches: int
+    sigma_m: float
+    sigma_source: str
+
+
+def segment_map(
+    pmap: PointMap, config: SegmentationConfig | None = None
+) -> tuple[PointMap, SegmentResult]:
+    """The map with a ``patch`` field (int32, -1 = in no patch), same point order.
+
+    Only the assignment is computed (no per-patch statistics), with the patch ids that
+    :func:`segment` gets: ids made contiguous in ascending order, as ``build_patches`` does.
+    The ``mapquality segment`` command is this function; it needs no scipy.
+    """
+    assign, sigma, source, _ = segment_assignment(pmap.points_xyz, config)
+    inside = assign >= 0
+    used = np.zeros(int(assign.max()) + 1 if inside.any() else 0, dtype=bool)
+    used[assign[inside]] = True
+    dense = np.cumsum(used) - 1  # ids in ascending order, as np.unique(..., return_inverse) would
+    patch = np.full(pmap.n_points, -1, dtype=np.int32)
+    patch[inside] = dense[assign[inside]]
+    res = SegmentResult(int(used.sum()), int(inside.sum()), float(sigma), source)
+    return pmap.with_fields(patch=patch), res
 
 
 # ----------------------------------------------------------------------------- scores
