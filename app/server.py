@@ -65,6 +65,13 @@ def bundled_sample_map() -> Path | None:
     return Path(str(root.joinpath(SAMPLE_MAP if SAMPLE_MAP in names else names[0])))
 
 
+def _warm_untimed(prepared: Any) -> None:
+    try:
+        prepared.untimed_features()
+    except Exception:  # a retrain computes (and reports) it again
+        logger.debug("could not precompute the untimed features", exc_info=True)
+
+
 @dataclass
 class ClientUI:
     """One browser tab's GUI handles and view state."""
@@ -272,6 +279,9 @@ class InspectorServer:
         for n in self.map_notices:
             self._notify_all("Note", n, color="yellow")
         self.ready.set()
+        # a retrain needs this map's features as a map without time would show them (for the
+        # model's spatial-only stage 1); compute them now, while the user looks at the map
+        threading.Thread(target=_warm_untimed, args=(prepared,), daemon=True, name="warm-untimed").start()
 
     # ================================================================ status & broadcast
     def _set_status(self, text: str, percent: float) -> None:

@@ -202,7 +202,10 @@ def retrain(
             point_in_test[ok] = test[assign[ok]]
             train_labels = np.where(point_in_test, 0, labels).astype(np.uint8)
             try:
-                m = MapQualityModel(cfg).fit([prepared, *extra_maps], [train_labels, *extra_labels])
+                # only used on this map (which has its times, or not): no spatial-only stage
+                m = MapQualityModel(cfg).fit(
+                    [prepared, *extra_maps], [train_labels, *extra_labels], spatial_stage=False
+                )
             except TrainingDataError as exc:
                 notices.append(f"validation fold {k + 1} skipped: {exc}")
                 continue

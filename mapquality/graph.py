@@ -53,14 +53,14 @@ class GraphConfig:
             and misaligned corners (errors of a few decimetres) without joining separate
             structures of a street scene.
         subsample_m: voxel side (metres) of the per-patch subsample on which ``rho`` is measured;
-            small relative to ``radius_m`` (0.15 m: about 1.5 s of CPU for the 1.1 M patch points
-            of a synthetic ``paper`` map; rho within a few decimetres). 0 = exact distances on
-            all points.
+            small relative to ``radius_m`` (0.2 m: about 1.6 s for the 1.1 M patch points and
+            4,800 patches of a synthetic ``paper`` map, 2.4 s at 0.15 m; rho within a few
+            decimetres). 0 = exact distances on all points.
     """
 
     k: int = 4
     radius_m: float = 1.0
-    subsample_m: float = 0.15
+    subsample_m: float = 0.2
 
     def __post_init__(self) -> None:
         if isinstance(self.k, bool) or not isinstance(self.k, (int, np.integer)) or self.k < 1:

@@ -80,7 +80,7 @@ class _VoxelIndex:
         ijk = np.floor((pts - self.lo) / size).astype(np.int64)
         self.span = ijk.max(axis=0) + 3
         key = self._key(ijk)
-        self.order = np.argsort(key, kind="stable")
+        self.order = np.argsort(key)  # the order within a voxel does not matter
         sk = key[self.order]
         self.starts = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]])
         self.keys = sk[self.starts]

@@ -477,6 +477,7 @@ class MapQualityModel:
         *,
         progress: Progress | None = None,
         provenance: dict[str, Any] | None = None,
+        spatial_stage: bool = True,
     ) -> MapQualityModel:
         """Learn both stages by maximum pseudo-likelihood.
 
@@ -486,6 +487,9 @@ class MapQualityModel:
                 ``label`` field. A patch's label is the majority of its labelled points.
             progress: callback(stage, fraction).
             provenance: extra fields for the model's provenance record.
+            spatial_stage: also learn the spatial-only stage 1 for maps without time (when the
+                training maps have time). False skips it (a model only used on timed maps, such
+                as the inspector's validation folds).
 
         Raises:
             TrainingDataError: no labels, or stage 1 lacks one of its two classes.
@@ -529,7 +533,8 @@ class MapQualityModel:
         stage_info: dict[str, Any] = {}
         stage1 = self._fit_stage1(prepared, y1, n_all if timed else n_spatial, stage_info, "stage1")
         stage1_spatial = (
-            self._fit_stage1(prepared, y1, n_spatial, stage_info, "stage1_spatial", untimed=True) if timed else None
+            self._fit_stage1(prepared, y1, n_spatial, stage_info, "stage1_spatial", untimed=True)
+            if timed and spatial_stage else None
         )
         prog("stage1", 1.0)
 
