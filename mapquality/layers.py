@@ -273,6 +273,9 @@ def second_layer_stats(
     # ---- candidates: the points of the voxels the slab over each cell touches, per patch
     grid = _VoxelIndex(pts, VOXEL_M)
     n_vox = int(np.prod(grid.span))
+    centre_v = ((centre - grid.lo) / grid.size).astype(np.float32)
+    steps_v = (steps / grid.size).astype(np.float32)
+    Nrm32 = Nrm.astype(np.float32)
     loose = np.zeros(C, dtype=bool)
     layered = np.zeros(C, dtype=bool)
     layered_near = np.zeros(C, dtype=bool)
@@ -284,12 +287,13 @@ def second_layer_stats(
         # whole patches per chunk
         c1 = C if c1 == C else int(np.searchsorted(cell_patch, cell_patch[c1 - 1], side="right"))
         cp = cell_patch[c0:c1]
-        probes = (centre[c0:c1, None, :] + steps[None, :, None] * Nrm[cp][:, None, :]).reshape(-1, 3)
-        ppatch = np.repeat(cp, steps.size)
-        ijk = np.floor((probes - grid.lo) / grid.size).astype(np.int64)
+        # probe positions in voxel units (float32 is ample for a voxel index and halves the
+        # memory traffic of these, the largest temporaries)
+        g = (centre_v[c0:c1, None, :] + steps_v[None, :, None] * Nrm32[cp][:, None, :]).reshape(-1, 3)
+        ijk = np.floor(g).astype(np.int64)
         # probes off the grid land in its empty margin (points lie in 1..span-3 on each axis)
         np.clip(ijk, 0, grid.span - 1, out=ijk)
-        pk = _unique(ppatch * n_vox + grid._key(ijk))
+        pk = _unique(np.repeat(cp, steps.size) * n_vox + grid._key(ijk))
         vkey = pk % n_vox
         pos = np.minimum(np.searchsorted(grid.keys, vkey), grid.keys.size - 1)
         found = grid.keys[pos] == vkey
