@@ -100,16 +100,12 @@ def _orient(normals: np.ndarray) -> np.ndarray:
     return n
 
 
-def _hull_measure(pts: np.ndarray) -> tuple[float, np.ndarray | None]:
-    """Volume (3D) or area (2D) of the convex hull and its vertex indices; 0 when degenerate."""
+def _qhull(pts: np.ndarray) -> tuple[float, np.ndarray | None]:
+    """Volume (3D) or area (2D) of the convex hull and its vertices; (0, None) if degenerate.
+    The caller has checked that there are more points than dimensions and a non-zero extent
+    along every axis."""
     from scipy.spatial import ConvexHull, QhullError  # imported on first use (Qhull loads slowly)
 
-    dim = pts.shape[1]
-    if pts.shape[0] <= dim:
-        return 0.0, None
-    spread = pts.max(axis=0) - pts.min(axis=0)
-    if np.any(spread <= 1e-12):
-        return 0.0, None
     try:
         hull = ConvexHull(pts)
     except QhullError:  # exactly degenerate (coplanar in 3D, collinear in 2D)
@@ -193,16 +189,29 @@ def build_patches(
     # Hulls, per patch (Qhull). Pre-filtering to extreme candidates (Akl-Toussaint, exact) was
     # measured on 1.3M points / 1,333 patches and did not pay: 3D slabs keep ~15-30% of their
     # points and the per-patch overhead of the filter exceeds Qhull's own time.
+    # The degenerate-case tests (too few points, zero extent) are vectorised up front.
     hull_volume = np.zeros(P)
     xy_area = np.zeros(P)
     plane_area = np.zeros(P)
     polygons: list[np.ndarray] = []
+    uv_all = np.einsum("mk,mjk->mj", c, basis_uv[pid]) if P else np.zeros((0, 2))
+    ext3 = bbox_max - bbox_min
+    ext_uv = np.zeros((P, 2))
+    if P:
+        ext_uv = np.maximum.reduceat(uv_all, seg, axis=0) - np.minimum.reduceat(uv_all, seg, axis=0)
+    ok3 = (counts > 3) & np.all(ext3 > 1e-12, axis=1)
+    ok_xy = (counts > 2) & np.all(ext3[:, :2] > 1e-12, axis=1)
+    ok_uv = (counts > 2) & np.all(ext_uv > 1e-12, axis=1)
     for p in range(P):
-        cp = c[starts[p] : starts[p + 1]]
-        hull_volume[p], _ = _hull_measure(cp)
-        xy_area[p], _ = _hull_measure(cp[:, :2])
-        uv = cp @ basis_uv[p].T
-        plane_area[p], verts = _hull_measure(uv)
+        lo, hi = starts[p], starts[p + 1]
+        if ok3[p]:
+            hull_volume[p] = _qhull(c[lo:hi])[0]
+        if ok_xy[p]:
+            xy_area[p] = _qhull(c[lo:hi, :2])[0]
+        uv = uv_all[lo:hi]
+        verts = None
+        if ok_uv[p]:
+            plane_area[p], verts = _qhull(uv)
         polygons.append(uv[verts] if verts is not None else uv[:0])
 
     tm = tv = tmin = tmax = None
