@@ -1,7 +1,8 @@
 """Plane-patch segmentation by grid-based region growing (Weingarten et al. 2003).
 
 Steps, all vectorised over cells or points (the only Python loops run over the 27 neighbour offsets
-of a voxel, the PCA axes, two-means iterations, refit passes and coarse levels):
+of a voxel, the PCA axes, two-means iterations, refit passes, connected-component rounds and coarse
+levels):
 
 1. **Voxelise** the map into cubic cells of ``voxel_size_m`` (grown automatically for sparse maps,
    see :class:`SegmentationConfig`).
@@ -15,7 +16,7 @@ of a voxel, the PCA axes, two-means iterations, refit passes and coarse levels):
    cells and, after merging, two patches.
 4. **Merge** face/edge/vertex-neighbouring plane cells whose planes agree (normal angle at most
    ``normal_angle_deg`` and each centroid within ``offset_sigmas * sigma`` of the other's plane)
-   by connected components (:mod:`scipy.sparse.csgraph`).
+   by connected components (:func:`mapquality.voxels.connected_components`).
 5. **Tile and refit (against chaining drift).** Each component is cut into tiles of bounded
    in-plane extent (below), each tile's plane is refitted from its cells' moments, and cells whose
    own plane disagrees with their tile's plane (angle, or centroid farther than
@@ -23,19 +24,28 @@ of a voxel, the PCA axes, two-means iterations, refit passes and coarse levels):
    ``refit_passes`` times. A slowly curving surface therefore cannot chain into one "plane".
 6. **Attach points.** Every point (of planar cells, split cells, non-planar cells and cell borders
    alike) is re-assigned: to the nearest plane among the regions of its own cell's plane cells if
-   one is within ``attach_sigmas * sigma`` (at least ``attach_min_m``); otherwise to the nearest
-   such plane among the regions of its 26 neighbour cells; otherwise it stays unassigned (``-1``).
-   Own-cell first keeps tile borders on cell borders (instead of dithering between coplanar
-   tiles); nearest-plane resolves the two layers of a split cell point by point. Regions with
-   fewer than ``min_patch_points`` points are dropped (``-1``).
-7. **Coarse level.** The points still in no patch are segmented again (steps 2-6, same sigma) on a
-   grid of twice the voxel (``coarse_levels`` times), so that sparse stretches of a map (far
-   ground, high facades) still form patches; these become additional patches.
+   one is within the region's attach distance; otherwise to the nearest such plane among the
+   regions of its 26 neighbour cells; otherwise it stays unassigned (``-1``). A region's attach
+   distance is ``attach_sigmas * sigma`` (at least ``attach_min_m``), or ``attach_rms`` times the
+   region's own RMS distance to its plane when that is larger (a region's measured thickness:
+   see "Noise scale" below), at most :data:`THICKNESS_CAP` times the former. Own-cell first
+   keeps tile borders on cell borders (instead of dithering between coplanar tiles);
+   nearest-plane resolves the two layers of a split cell point by point. Regions with fewer than
+   ``min_patch_points`` points are dropped (``-1``).
+7. **Coarse levels.** The points still in no patch are segmented again (steps 2-6, same sigma)
+   ``coarse_levels`` times, on grids whose cells grow by ``coarse_growth`` each time (default:
+   1.2, 1.44, 1.73 and 2.07 times the voxel); each level's patches are added. Sparse stretches
+   of a map (far ground, high facades) hold too few points per cell at the fine voxel but form
+   planes at a coarser one; and since grids of incommensurate sizes are not nested, a plane
+   piece that straddles cell borders at one size (a pillar, a window back, a kerb) can fall
+   inside a cell at another.
 8. **Final attach.** Every point still in no patch (clutter near a wall, points of regions too
    small to be patches, points of cells no plane fitted) joins the nearest patch plane within
-   ``final_attach_sigmas * sigma`` among the patches with points in its own or a neighbouring
-   cell of the coarsest grid; otherwise it stays ``-1``. Two parallel layers farther apart than
-   that stay two patches (each point goes to the nearer plane).
+   ``final_attach_sigmas * sigma`` (or ``attach_rms`` times the patch's RMS, as in step 6) among
+   the patches with points in its own or a neighbouring cell of the grid of ``floor(coarsest
+   level / voxel)`` voxels; otherwise it stays ``-1``. The patch planes are those of step 5
+   (from the plane cells' moments). Two parallel layers farther apart than that stay two
+   patches (each point goes to the nearer plane).
 
 **Tiles: yes, large planes are split** into tiles of at most ``tile_size_m`` (default 6 m) along
 each in-plane axis (balanced: a 13 m facade becomes three 4.3 m tiles). Reason: the patches are the
@@ -50,6 +60,11 @@ large true surface is covered by several patches (it lowers the best-patch IoU o
 fails at sigma = 3 cm). ``sigma`` comes from the config, or is estimated from the data by
 :func:`estimate_sigma` (cells sized to the point spacing, a low quantile refined by pooling the
 clean cells: robust to doubled surfaces); the result records which (``PatchSet.sigma_source``).
+It decides what is planar, what is a doubled cell and what merges. Attaching points uses a
+second scale, each region's own measured thickness (``attach_rms``): a surface built on two
+passes a few cm apart, or with pose jitter, is thicker than the sensor noise, and a point within
+that thickness of such a patch belongs to it (the patch's mse then flags the error) rather than
+to no patch.
 """
 
 from __future__ import annotations
@@ -75,6 +90,7 @@ from mapquality.voxels import (
     connected_components,
     eigh3,
     group_moments,
+    smallest_eigvec,
     sorted_group_moments,
     voxelize,
 )
@@ -142,15 +158,28 @@ class SegmentationConfig:
             thresholds. Default 0.002.
         attach_sigmas: a point joins a region whose plane is within this many sigma. Default 4.0.
         attach_min_m: ... but never less than this distance (m). Default 0.0.
+        attach_rms: ... or within this many RMS point-to-plane distances of the region (its
+            measured thickness), when that is larger, up to :data:`THICKNESS_CAP` times the
+            sigma distance. Default 3.0; 0 uses sigma alone. Sigma is the sensor noise, but a
+            surface seen on two passes a few cm apart, or with pose jitter, is thicker than
+            that: such a patch then keeps its scattered points (its mse still flags it)
+            instead of shedding them. The same holds for the final attach (step 8), with the
+            patch's RMS over all its points.
         min_patch_points: regions with fewer points become -1. Default 50.
         tile_size_m: largest in-plane extent of a patch along each of its axes (m), or None for no
             tiling. Default 6.0 (see the module docstring for the reason). Never below four voxels.
         coarse_levels: after the pass at the chosen voxel, the points still in no patch are
-            segmented again on a grid of twice the voxel, this many times. Default 1: sparse
-            stretches of a mobile-mapping map (far ground, high facades) hold too few points per
-            cell at the fine voxel but form planes at the coarse one.
-        final_attach_sigmas: step 8's distance, in sigma; 0 disables the step. Default 3.0
-            (on the synthetic paper map it lifts spc from 0.70 to 0.75).
+            segmented again, this many times, on grids whose cell grows by ``coarse_growth``
+            each time. Default 5. Sparse stretches of a mobile-mapping map (far ground, high
+            facades) hold too few points per cell at the fine voxel but form planes at a coarser
+            one; and grids of incommensurate sizes are not nested, so a plane piece that
+            straddles cell borders at one size (a pillar, a window back, a kerb) can fall within
+            a cell at another.
+        coarse_growth: the cell side ratio between successive levels. Default 1.2 (levels at
+            1.2, 1.44, 1.73, 2.07 and 2.49 voxels). On the synthetic paper maps, five levels at
+            1.2 gave spc +0.06 over one level at 2.0 for ~0.2 s more.
+        final_attach_sigmas: step 8's distance, in sigma (and ``attach_rms``); 0 disables the
+            step. Default 3.0 (on the synthetic paper map it lifts spc from 0.70 to 0.75).
         split_all_axes: if True, non-planar cells are also tried for two layers along their two
             larger PCA axes (layers wider apart than the cell is wide). Default False: on the
             synthetic paper map it changed spc by 0.001 and cost 0.35 s of ~2.5 s.
@@ -172,9 +201,11 @@ class SegmentationConfig:
     sigma_floor_m: float = 0.002
     attach_sigmas: float = 4.0
     attach_min_m: float = 0.0
+    attach_rms: float = 3.0
     min_patch_points: int = 50
     tile_size_m: float | None = 6.0
-    coarse_levels: int = 1
+    coarse_levels: int = 5
+    coarse_growth: float = 1.2
     final_attach_sigmas: float = 3.0
     split_all_axes: bool = False
 
@@ -205,6 +236,10 @@ class SegmentationConfig:
             )
         if not (math.isfinite(self.attach_min_m) and self.attach_min_m >= 0):
             raise ValueError(f"attach_min_m must be >= 0, found {self.attach_min_m!r}")
+        if not (math.isfinite(self.attach_rms) and self.attach_rms >= 0):
+            raise ValueError(f"attach_rms must be >= 0, found {self.attach_rms!r}")
+        if not (math.isfinite(self.coarse_growth) and self.coarse_growth > 1):
+            raise ValueError(f"coarse_growth must be > 1, found {self.coarse_growth!r}")
         for name in (
             "target_cell_points",
             "min_patch_points",
@@ -263,7 +298,7 @@ def _sigma_from_grid(
     cand = np.flatnonzero(ok & ~flat & (counts >= 2 * min_points))
     if cand.size:
         sel, g = _select(cell_sorted, cand, counts.shape[0])
-        cnt, _, _, ev = _two_means_halves(pts_sorted, g, sel, cen[cand], evecs[cand][:, :, 0])
+        cnt, _, _, ev = _two_means_halves(pts_sorted, g, sel, cen[cand], evecs.axis(cand, 0))
         hflat = (cnt >= min_points) & (ev[:, 0] <= 0.25 * ev[:, 1]) & (ev[:, 1] >= 0.04 * ev[:, 2])
         both = np.repeat(hflat[0::2] & hflat[1::2], 2)
         n_l.append(cnt[both])
@@ -307,14 +342,21 @@ class _Axes:
     """PCA axes of cells, computed on demand for the few cells that need them.
 
     ``axes[idx]`` is ``(K, 3, 3)``: eigenvectors (columns, ascending eigenvalues) of
-    ``cov[idx]``. Eigenvalues of all cells come from ``eigvalsh``, about twice as fast as ``eigh``.
+    ``cov[idx]``; ``axes.normal(idx)`` is the first column alone (about twice as fast).
     """
 
-    def __init__(self, cov: np.ndarray) -> None:
+    def __init__(self, cov: np.ndarray, evals: np.ndarray) -> None:
         self.cov = cov
+        self.evals = evals
 
     def __getitem__(self, idx: np.ndarray) -> np.ndarray:
         return eigh3(self.cov[idx])[1]
+
+    def axis(self, idx: np.ndarray, k: int) -> np.ndarray:
+        """(K, 3) eigenvector ``k`` (0 = smallest eigenvalue) of the cells ``idx``."""
+        if k == 0:
+            return smallest_eigvec(self.cov[idx], self.evals[idx])
+        return eigh3(self.cov[idx])[1][:, :, k]
 
 
 @dataclass
@@ -333,7 +375,7 @@ def _cell_pca(grid: VoxelGrid, pts: np.ndarray) -> _CellPCA:
     pts_sorted = pts[grid.order]
     cen, cov = sorted_group_moments(pts_sorted, grid.starts)
     evals = eigh3(cov, vectors=False)[0]
-    return _CellPCA(pts_sorted, grid.counts, cen, cov, np.maximum(evals, 0.0), _Axes(cov))
+    return _CellPCA(pts_sorted, grid.counts, cen, cov, evals, _Axes(cov, evals))
 
 
 #: Points a plane cell of the sigma grid should hold (the cell side adapts to the point spacing).
@@ -571,7 +613,7 @@ def _split_layers(
     sigma: float,
     cfg: SegmentationConfig,
     n_cells: int,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Split candidate cells into two parallel layers where that makes them planar.
 
     A split is accepted when both halves are planar, parallel (``normal_angle_deg``) and farther
@@ -580,25 +622,25 @@ def _split_layers(
     accepted one wins; only the candidates with ``all_axes`` (non-planar cells, whose layers may
     be wider apart than the cell is wide) try the two larger axes -- a planar-but-thick cell's
     layers can only lie along its smallest axis. Returned for the halves: cell index (H,), counts
-    (H,), centroids (H, 3), covariances (H, 3, 3).
+    (H,), centroids (H, 3), covariances (H, 3, 3), unit normals (H, 3).
     """
     K = cand.size
     if K == 0:
         e = np.zeros(0, dtype=np.int64)
-        return e, e, np.zeros((0, 3)), np.zeros((0, 3, 3))
+        return e, e, np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3))
     cos_t = math.cos(math.radians(cfg.normal_angle_deg))
-    cells, cnts, cens, covs = [], [], [], []
+    cells, cnts, cens, covs, nrms = [], [], [], [], []
     todo = cand
     for axis in range(3):  # smallest axis first; later axes only for cells not yet split
         if todo.size == 0:
             break
         sel, g = _select(cell_sorted, todo, n_cells)
         cnt, hc, hcov, ev = _two_means_halves(
-            pts_sorted, g, sel, cen[todo], evecs[todo][:, :, axis]
+            pts_sorted, g, sel, cen[todo], evecs.axis(todo, axis)
         )
         planar = _is_planar(ev, cnt, sigma, cfg)
-        _, vec = eigh3(hcov)
-        n0, n1 = vec[0::2, :, 0], vec[1::2, :, 0]
+        hn = smallest_eigvec(hcov, ev)
+        n0, n1 = hn[0::2], hn[1::2]
         parallel = np.abs(np.einsum("ki,ki->k", n0, n1)) >= cos_t
         gap = np.abs(np.einsum("ki,ki->k", hc[1::2] - hc[0::2], n0))
         # a doubled surface: both halves planar, parallel, and apart by more than their noise
@@ -609,12 +651,19 @@ def _split_layers(
             cnts.append(cnt[half::2][idx])
             cens.append(hc[half::2][idx])
             covs.append(hcov[half::2][idx])
+            nrms.append(hn[half::2][idx])
         todo = todo[~ok & all_axes]
         all_axes = all_axes[~ok & all_axes]
     if not cells:
         e = np.zeros(0, dtype=np.int64)
-        return e, e, np.zeros((0, 3)), np.zeros((0, 3, 3))
-    return np.concatenate(cells), np.concatenate(cnts), np.concatenate(cens), np.concatenate(covs)
+        return e, e, np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3))
+    return (
+        np.concatenate(cells),
+        np.concatenate(cnts),
+        np.concatenate(cens),
+        np.concatenate(covs),
+        np.concatenate(nrms),
+    )
 
 
 def _orient(n: np.ndarray) -> np.ndarray:
@@ -626,8 +675,9 @@ def _orient(n: np.ndarray) -> np.ndarray:
 
 def _region_planes(
     label: np.ndarray, R: int, cnt: np.ndarray, cen: np.ndarray, cov: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Combine plane-cell moments into region count, centroid and unit normal (parallel axes)."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Combine plane-cell moments into region count, centroid, unit normal (parallel axes) and
+    mean squared point-to-plane distance (the smallest eigenvalue)."""
     w = cnt.astype(np.float64)
     n_r = np.bincount(label, weights=w, minlength=R)
     nn = np.maximum(n_r, 1.0)
@@ -643,8 +693,8 @@ def _region_planes(
             v = np.bincount(label, weights=w * m[:, i, j], minlength=R) / nn
             cov_r[:, i, j] = v
             cov_r[:, j, i] = v
-    _, vec = eigh3(cov_r)
-    return n_r, c_r, _orient(vec[:, :, 0])
+    ev = eigh3(cov_r, vectors=False)[0]
+    return n_r, c_r, _orient(smallest_eigvec(cov_r, ev)), ev[:, 0]
 
 
 def _tile(
@@ -709,7 +759,7 @@ def _nearest_plane(
     src_cell: np.ndarray,
     src_reg: np.ndarray,
     planes: tuple[np.ndarray, np.ndarray],
-    att: float,
+    att: np.ndarray,
 ) -> np.ndarray:
     """For each query point, the nearest region plane within ``att`` among the regions offered
     by its own and its 26 neighbour cells.
@@ -718,7 +768,7 @@ def _nearest_plane(
         q: (M, 3) query points; q_cell: (M,) their cell index in ``grid``.
         src_cell, src_reg: (S,) pairs "cell offers region" (duplicates allowed).
         planes: unit normals (R, 3) and offsets (R,) of the region planes ``n . x = offset``.
-        att: largest point-to-plane distance (m).
+        att: (R,) largest point-to-plane distance per region (m).
 
     Returns:
         (M,) int64 region, -1 where no offered plane is within ``att``; ties go to the smaller
@@ -739,18 +789,35 @@ def _nearest_plane(
     s_cnt[:C] = np.bincount(sc, minlength=C)
     s_start = np.zeros(C + 1, dtype=np.int64)
     np.cumsum(s_cnt[:-1], out=s_start[1:])
-    # candidate regions of each query cell: the union of the offers of its 27 neighbour cells
+    # candidate regions of each query cell: the union of the offers of its 27 neighbour cells.
+    # Gathered from the query cells' neighbours, or pushed from the offering cells to theirs
+    # (the same pairs: the neighbour relation is symmetric), whichever side has fewer cells.
     qc = _unique_sorted(q_cell)
     Q = qc.shape[0]
-    nb = grid.neighbours()[:, qc].ravel()  # offset-major: slot = offset * Q + query cell
-    k = s_cnt[nb]
-    slot = np.flatnonzero(k)
-    k = k[slot]
-    ends = np.cumsum(k)
-    rep = np.repeat(np.arange(slot.shape[0], dtype=np.int64), k)
-    idx = np.arange(int(ends[-1]) if ends.size else 0, dtype=np.int64)
-    idx += np.repeat(s_start[nb[slot]] - (ends - k), k)
-    cand = _unique_sorted((slot[rep] % Q) * R + sr[idx])
+    loc = np.full(C + 1, -1, dtype=np.int64)  # query cell -> its index in qc (-1: none)
+    loc[qc] = np.arange(Q, dtype=np.int64)
+    src_cells = sc[np.r_[True, sc[1:] != sc[:-1]]]
+    if src_cells.shape[0] < Q:
+        nb = grid.neighbours()[:, src_cells].ravel()  # offset-major: slot = offset * S + cell
+        to_q = loc[nb]
+        slot = np.flatnonzero(to_q >= 0)
+        cell = src_cells[slot % src_cells.shape[0]]
+        k = s_cnt[cell]
+        ends = np.cumsum(k)
+        rep = np.repeat(np.arange(slot.shape[0], dtype=np.int64), k)
+        idx = np.arange(int(ends[-1]) if ends.size else 0, dtype=np.int64)
+        idx += np.repeat(s_start[cell] - (ends - k), k)
+        cand = _unique_sorted(to_q[slot][rep] * R + sr[idx])
+    else:
+        nb = grid.neighbours()[:, qc].ravel()  # offset-major: slot = offset * Q + query cell
+        k = s_cnt[nb]
+        slot = np.flatnonzero(k)
+        k = k[slot]
+        ends = np.cumsum(k)
+        rep = np.repeat(np.arange(slot.shape[0], dtype=np.int64), k)
+        idx = np.arange(int(ends[-1]) if ends.size else 0, dtype=np.int64)
+        idx += np.repeat(s_start[nb[slot]] - (ends - k), k)
+        cand = _unique_sorted((slot[rep] % Q) * R + sr[idx])
     cand_q, cand_r = cand // R, cand % R
     # drop candidates whose plane misses the query cell's box by more than `att` (exact: no point
     # of the cell can then be within `att`; 1e-6 m covers rounding)
@@ -758,15 +825,13 @@ def _nearest_plane(
     centre = grid.origin + (grid.ijk[qc[cand_q]] + 0.5) * grid.size
     half = 0.5 * grid.size * np.abs(n_c).sum(axis=1)
     reach = np.abs(np.einsum("ci,ci->c", centre, n_c) - off_r[cand_r]) - half
-    near = reach <= att + 1e-6
+    near = reach <= att[cand_r] + 1e-6
     cand_q, cand_r = cand_q[near], cand_r[near]
     if cand_q.size == 0:
         return out
     cnt = np.bincount(cand_q, minlength=Q)
     start = np.zeros(Q, dtype=np.int64)
     np.cumsum(cnt[:-1], out=start[1:])
-    loc = np.full(C, -1, dtype=np.int64)
-    loc[qc] = np.arange(Q, dtype=np.int64)
     qloc = loc[q_cell]
     kpt = cnt[qloc]
     use = np.flatnonzero(kpt > 0)
@@ -776,9 +841,16 @@ def _nearest_plane(
     np.cumsum(kpt[:-1], out=blk[1:])
     pt = np.repeat(np.arange(use.shape[0], dtype=np.int64), kpt)
     rr = cand_r[np.arange(total, dtype=np.int64) - np.repeat(blk - start[qloc[use]], kpt)]
-    d = _plane_distance(np.repeat(q[use], kpt, axis=0), n_r, off_r, rr)
+    # |n . q - offset| per (point, candidate), column by column (1-D repeats and gathers)
+    qu = q[use]
+    nT = np.ascontiguousarray(n_r.T)
+    d = np.repeat(qu[:, 0], kpt) * nT[0][rr]
+    d += np.repeat(qu[:, 1], kpt) * nT[1][rr]
+    d += np.repeat(qu[:, 2], kpt) * nT[2][rr]
+    d -= off_r[rr]
+    np.abs(d, out=d)
     best = np.minimum.reduceat(d, blk)
-    win = np.flatnonzero((d == np.repeat(best, kpt)) & (d <= att))
+    win = np.flatnonzero((d == np.repeat(best, kpt)) & (d <= att[rr]))
     pw = pt[win]
     firsts = np.empty(pw.shape[0], dtype=bool)
     if pw.size:
@@ -788,11 +860,30 @@ def _nearest_plane(
     return out
 
 
+#: A region's thickness-based attach distance is at most this many times its sigma-based one.
+THICKNESS_CAP = 3.0
+
+
+def _attach_distance(att: float, ms: np.ndarray, attach_rms: float) -> np.ndarray:
+    """(R,) attach distance per region: ``att``, or ``attach_rms`` times the region's RMS
+    point-to-plane distance ``sqrt(ms)`` when larger, at most ``THICKNESS_CAP * att``."""
+    if attach_rms <= 0:
+        return np.full(ms.shape[0], att)
+    return np.clip(attach_rms * np.sqrt(np.maximum(ms, 0.0)), att, THICKNESS_CAP * att)
+
+
 def _attach_rest(
-    pts: np.ndarray, assignment: np.ndarray, R: int, grid: VoxelGrid, att: float
+    pts: np.ndarray,
+    assignment: np.ndarray,
+    R: int,
+    grid: VoxelGrid,
+    att: float,
+    attach_rms: float = 0.0,
+    planes: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
-    """Give each unassigned point to the nearest patch plane within ``att`` (metres), among the
-    patches that have points in the point's own or its 26 neighbour cells of ``grid``.
+    """Give each unassigned point to the nearest patch plane within ``att`` (metres; or
+    ``attach_rms`` times the patch's RMS point-to-plane distance, see :func:`_attach_distance`),
+    among the patches that have points in the point's own or its 26 neighbour cells of ``grid``.
 
     Patch planes are refitted from all their points (count, centroid, PCA normal). Returns the
     new (N,) assignment (patch ids unchanged; points with no such plane stay -1).
@@ -801,13 +892,17 @@ def _attach_rest(
     if rest.size == 0:
         return assignment
     inside = np.flatnonzero(assignment >= 0)
-    _, c_r, cov_r = group_moments(pts[inside], assignment[inside], R)
-    _, vec = eigh3(cov_r)
-    n_r = vec[:, :, 0]
-    off_r = np.einsum("ri,ri->r", n_r, c_r)
+    if planes is None:
+        _, c_r, cov_r = group_moments(pts[inside], assignment[inside], R)
+        ev = eigh3(cov_r, vectors=False)[0]
+        n_r = smallest_eigvec(cov_r, ev)
+        off_r = np.einsum("ri,ri->r", n_r, c_r)
+        ms = ev[:, 0]
+    else:
+        n_r, off_r, ms = planes
     got = _nearest_plane(
         pts[rest], grid.cell_of_point[rest], grid, grid.cell_of_point[inside], assignment[inside],
-        (n_r, off_r), att,
+        (n_r, off_r), _attach_distance(att, ms, attach_rms),
     )
     out = assignment.copy()
     out[rest] = got
@@ -866,7 +961,8 @@ def segment_assignment(
     info["sigma_m"] = sigma
     lap("sigma")
 
-    assignment, R = _grow(grid, pca, sigma, cfg, info, lap)
+    assignment, R, planes = _grow(grid, pca, sigma, cfg, info, lap)
+    plane_l = [planes]
     del pca  # the sorted copy of the points and the cell moments are not needed any more
     info["n_patches_level0"] = R
     size = grid.size
@@ -874,27 +970,43 @@ def segment_assignment(
         rest = np.flatnonzero(assignment < 0)
         if rest.shape[0] < max(cfg.min_patch_points, cfg.min_cell_points):
             break
-        size *= 2.0
+        size = grid.size * cfg.coarse_growth**level
         sub = pts[rest]
         g2 = voxelize(sub, size)
         pca2 = _cell_pca(g2, sub)
         lap("coarse_grid")
-        a2, R2 = _grow(g2, pca2, sigma, cfg, info, lap)
+        a2, R2, planes = _grow(g2, pca2, sigma, cfg, info, lap)
+        plane_l.append(planes)
         got = a2 >= 0
         assignment[rest[got]] = a2[got] + R
         R += R2
         info[f"n_patches_level{level}"] = R2
     if cfg.final_attach_sigmas > 0 and R > 0:
         n_before = int((assignment >= 0).sum())
-        factor = round(size / grid.size)
+        factor = max(1, math.floor(size / grid.size + 1e-9))
         g_final = grid if factor == 1 else coarsen(grid, factor)
+        pl_all = (
+            np.concatenate([p_[0] for p_ in plane_l]),
+            np.concatenate([p_[1] for p_ in plane_l]),
+            np.concatenate([p_[2] for p_ in plane_l]),
+        )
         assignment = _attach_rest(
-            pts, assignment, R, g_final, max(cfg.final_attach_sigmas * sigma, cfg.attach_min_m)
+            pts,
+            assignment,
+            R,
+            g_final,
+            max(cfg.final_attach_sigmas * sigma, cfg.attach_min_m),
+            cfg.attach_rms,
+            pl_all,
         )
         info["n_final_attached"] = int((assignment >= 0).sum()) - n_before
         lap("final_attach")
     info["n_patches"] = R
     return assignment, sigma, source, info
+
+
+def _no_planes() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return np.zeros((0, 3)), np.zeros(0), np.zeros(0)
 
 
 def _grow(
@@ -904,7 +1016,7 @@ def _grow(
     cfg: SegmentationConfig,
     info: dict[str, float | int | str],
     lap: Callable[[str], None],
-) -> tuple[np.ndarray, int]:
+) -> tuple[np.ndarray, int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Steps 2-6 on one grid: plane cells, merging, tiling, refits and point attachment.
 
     Returns (N,) int64 patch ids 0..R-1 (-1 = none; only patches of at least
@@ -922,7 +1034,7 @@ def _grow(
     # little more than offset_sigmas apart still pass the thickness test)
     thick = _thickness(evals, counts) > cfg.split_sigmas * sigma
     cand = np.flatnonzero((~planar | thick) & (counts >= 2 * cfg.min_cell_points))
-    s_cell, s_cnt, s_cen, s_cov = _split_layers(
+    s_cell, s_cnt, s_cen, s_cov, s_n = _split_layers(
         pts_sorted, cell_sorted, cand, ~planar[cand] & cfg.split_all_axes, cen, evecs, sigma, cfg, C
     )
     planar[s_cell] = False  # a split cell is represented by its halves
@@ -931,16 +1043,16 @@ def _grow(
     pc_cnt = np.concatenate([counts[pl], s_cnt])
     pc_cen = np.concatenate([cen[pl], s_cen])
     pc_cov = np.concatenate([cov[pl], s_cov])
+    pc_n = np.concatenate([smallest_eigvec(cov[pl], evals[pl]), s_n])
     o = np.argsort(pc_cell, kind="stable")
-    pc_cell, pc_cnt, pc_cen, pc_cov = pc_cell[o], pc_cnt[o], pc_cen[o], pc_cov[o]
+    pc_cell, pc_cnt, pc_cen, pc_cov, pc_n = pc_cell[o], pc_cnt[o], pc_cen[o], pc_cov[o], pc_n[o]
     P = pc_cell.shape[0]
     lap("split")
     info["n_plane_cells"] = int(info.get("n_plane_cells", 0)) + P
     info["n_split_cells"] = int(info.get("n_split_cells", 0)) + int(s_cell.shape[0])
     if P == 0:
-        return np.full(N, -1, dtype=np.int64), 0
-    _, pc_vec = eigh3(pc_cov)
-    pc_n = _orient(pc_vec[:, :, 0])
+        return np.full(N, -1, dtype=np.int64), 0, _no_planes()
+    pc_n = _orient(pc_n)
 
     # --- merge edges between neighbouring plane cells
     cos_t = math.cos(math.radians(cfg.normal_angle_deg))
@@ -977,9 +1089,9 @@ def _grow(
         keep = level[ei] == level[ej]
         R, label = connected_components(P, ei[keep], ej[keep])
         if tile is not None:
-            _, c_r, n_r = _region_planes(label, R, pc_cnt, pc_cen, pc_cov)
+            _, c_r, n_r, _ = _region_planes(label, R, pc_cnt, pc_cen, pc_cov)
             label, R = _tile(label, R, n_r, c_r, pc_cen, tile)
-        w_r, c_r, n_r = _region_planes(label, R, pc_cnt, pc_cen, pc_cov)
+        w_r, c_r, n_r, ms_r = _region_planes(label, R, pc_cnt, pc_cen, pc_cov)
         if it == cfg.refit_passes:
             break
         # the centroid is the robust part of a small cell's fit; its normal only needs to be
@@ -996,7 +1108,7 @@ def _grow(
     # hopeless regions attract no points
     alive = (w_r >= max(cfg.min_patch_points, 1) * 0.5) & (n_cells_r >= cfg.min_region_cells)
 
-    att = max(cfg.attach_sigmas * sigma, cfg.attach_min_m)
+    att = _attach_distance(max(cfg.attach_sigmas * sigma, cfg.attach_min_m), ms_r, cfg.attach_rms)
     off_r = np.einsum("ri,ri->r", n_r, c_r)
 
     # --- phase 1: a point whose own cell holds a plane cell of a live region within `att` of
@@ -1015,7 +1127,7 @@ def _grow(
         has = np.flatnonzero(r_pt >= 0)
         rr = r_pt[has]
         d = _plane_distance(pts_sorted[has], n_r, off_r, rr)
-        better = (d <= att) & (d < best_d[has])
+        better = (d <= att[rr]) & (d < best_d[has])
         assign_sorted[has[better]] = rr[better]
         best_d[has[better]] = d[better]
 
@@ -1042,7 +1154,8 @@ def _grow(
     keep = sizes >= max(cfg.min_patch_points, 1)
     dense = np.full(R + 1, -1, dtype=np.int64)
     dense[:R][keep] = np.arange(int(keep.sum()))
-    return dense[assignment], int(keep.sum())  # index -1 hits dense[R] = -1
+    planes = (n_r[keep], off_r[keep], ms_r[keep])
+    return dense[assignment], int(keep.sum()), planes  # index -1 hits dense[R] = -1
 
 
 def segment(

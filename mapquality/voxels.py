@@ -161,7 +161,10 @@ def voxelize(points_xyz: np.ndarray, size: float) -> VoxelGrid:
             f"(expected at most ~1.6e6 cells per axis): use a larger voxel_size_m"
         )
     key = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
-    order = np.argsort(key)
+    if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0**31:
+        order = np.argsort(key.astype(np.int32))  # half the work of sorting int64 keys
+    else:
+        order = np.argsort(key)
     ks = key[order]
     first = np.empty(ks.shape[0], dtype=bool)
     first[0] = True
@@ -236,6 +239,9 @@ def sorted_group_moments(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Centroid and covariance of contiguous groups (group g = rows ``starts[g]:starts[g+1]``).
 
+    Two passes (centroids, then centred products), on a transposed copy so that every
+    reduction runs over contiguous memory (~1.6x faster than reducing an (N, 6) array row-wise).
+
     Args:
         xyz_sorted: (M, 3) float64 points grouped contiguously.
         starts: (G + 1,) int64 group boundaries; every group non-empty.
@@ -244,20 +250,25 @@ def sorted_group_moments(
         centroids (G, 3) and population covariances (G, 3, 3), float64.
     """
     counts = np.diff(starts)
-    cnt = counts.astype(np.float64)[:, None]
-    cen = np.add.reduceat(xyz_sorted, starts[:-1], axis=0) / cnt
-    c = np.repeat(cen, counts, axis=0)
-    np.subtract(xyz_sorted, c, out=c)
-    prod = np.empty((c.shape[0], 6))
+    cnt = counts.astype(np.float64)
+    xyz = np.ascontiguousarray(xyz_sorted.T)  # (3, M)
+    cen = np.add.reduceat(xyz, starts[:-1], axis=1)
+    cen /= cnt
+    c = np.repeat(cen, counts, axis=1)
+    np.subtract(xyz, c, out=c)
+    del xyz
     iu = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+    prod = np.empty((6, c.shape[1]))
     for col, (i, j) in enumerate(iu):
-        np.multiply(c[:, i], c[:, j], out=prod[:, col])
-    m = np.add.reduceat(prod, starts[:-1], axis=0) / cnt
-    cov = np.empty((cen.shape[0], 3, 3))
+        np.multiply(c[i], c[j], out=prod[col])
+    del c
+    m = np.add.reduceat(prod, starts[:-1], axis=1)
+    m /= cnt
+    cov = np.empty((cen.shape[1], 3, 3))
     for col, (i, j) in enumerate(iu):
-        cov[:, i, j] = m[:, col]
-        cov[:, j, i] = m[:, col]
-    return cen, cov
+        cov[:, i, j] = m[col]
+        cov[:, j, i] = m[col]
+    return np.ascontiguousarray(cen.T), cov
 
 
 def group_moments(
@@ -276,18 +287,20 @@ def group_moments(
     """
     counts = np.bincount(group, minlength=n_groups)
     cnt = np.maximum(counts, 1).astype(np.float64)
-    cen = np.empty((n_groups, 3))
+    c = np.ascontiguousarray(xyz.T)  # (3, M): bincount wants contiguous weights
+    cen = np.empty((3, n_groups))
     for d in range(3):
-        cen[:, d] = np.bincount(group, weights=xyz[:, d], minlength=n_groups) / cnt
-    c = cen[group]
-    np.subtract(xyz, c, out=c)
+        cen[d] = np.bincount(group, weights=c[d], minlength=n_groups) / cnt
+        c[d] -= cen[d][group]
     cov = np.empty((n_groups, 3, 3))
+    w = np.empty(c.shape[1])
     for i in range(3):
         for j in range(i, 3):
-            v = np.bincount(group, weights=c[:, i] * c[:, j], minlength=n_groups) / cnt
+            np.multiply(c[i], c[j], out=w)
+            v = np.bincount(group, weights=w, minlength=n_groups) / cnt
             cov[:, i, j] = v
             cov[:, j, i] = v
-    return counts.astype(np.int64), cen, cov
+    return counts.astype(np.int64), np.ascontiguousarray(cen.T), cov
 
 
 def connected_components(n: int, ei: np.ndarray, ej: np.ndarray) -> tuple[int, np.ndarray]:
@@ -328,33 +341,8 @@ def connected_components(n: int, ei: np.ndarray, ej: np.ndarray) -> tuple[int, n
     return int(is_root.sum()), rank[parent]
 
 
-@overload
-def eigh3(cov: np.ndarray, vectors: Literal[True] = ...) -> tuple[np.ndarray, np.ndarray]: ...
-@overload
-def eigh3(cov: np.ndarray, vectors: Literal[False]) -> tuple[np.ndarray, None]: ...
-def eigh3(cov: np.ndarray, vectors: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
-    """Eigen-decomposition of many symmetric 3x3 matrices in closed form (vectorised).
-
-    ``numpy.linalg.eigh`` calls LAPACK once per matrix; for ~10^5 cells this closed form is
-    several times faster. Eigenvalues by the trigonometric solution of the characteristic cubic
-    (Smith 1961), clipped to >= 0 (covariances); the eigenvector of the smallest eigenvalue as
-    the largest cross product of two rows of ``cov - lambda_0 I`` (exact up to rounding when
-    ``lambda_0`` is separated from ``lambda_1``, i.e. for the planar cells where it matters), that
-    of the largest likewise, and the middle one as their cross product. Where a cross product
-    vanishes (repeated eigenvalues, e.g. isotropic or single-point cells), the result falls back
-    to ``numpy.linalg.eigh`` for those matrices only.
-
-    Args:
-        cov: (K, 3, 3) float64 symmetric matrices.
-        vectors: also return eigenvectors.
-
-    Returns:
-        eigenvalues (K, 3) ascending, and (K, 3, 3) eigenvectors as columns (or None).
-    """
-    a = cov
-    K = a.shape[0]
-    if K == 0:
-        return np.zeros((0, 3)), (np.zeros((0, 3, 3)) if vectors else None)
+def _eigvals3(a: np.ndarray) -> np.ndarray:
+    """(K, 3) ascending eigenvalues (clipped to >= 0) of symmetric 3x3 matrices, closed form."""
     a00, a11, a22 = a[:, 0, 0], a[:, 1, 1], a[:, 2, 2]
     a01, a02, a12 = a[:, 0, 1], a[:, 0, 2], a[:, 1, 2]
     q = (a00 + a11 + a22) / 3.0
@@ -369,47 +357,99 @@ def eigh3(cov: np.ndarray, vectors: bool = True) -> tuple[np.ndarray, np.ndarray
     det = c00 * (c11 * c22 - c12 * c12) - c01 * (c01 * c22 - c12 * c02) + c02 * (c01 * c12 - c11 * c02)
     r = np.clip(det / 2.0, -1.0, 1.0)
     phi = np.arccos(r) / 3.0
-    l2 = q + 2.0 * p * np.cos(phi)
-    l0 = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
-    l1 = 3.0 * q - l0 - l2
-    evals = np.maximum(np.stack([l0, l1, l2], axis=1), 0.0)
+    evals = np.empty((a.shape[0], 3))
+    evals[:, 2] = q + 2.0 * p * np.cos(phi)
+    evals[:, 0] = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    evals[:, 1] = 3.0 * q - evals[:, 0] - evals[:, 2]
+    return np.maximum(evals, 0.0, out=evals)
+
+
+def _null_vector(a: np.ndarray, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit vector of the null space of ``a - lam I`` (K, 3), as the largest of the cross
+    products of its rows, and whether that product was clearly non-zero (K,)."""
+    m00, m11, m22 = a[:, 0, 0] - lam, a[:, 1, 1] - lam, a[:, 2, 2] - lam
+    m01, m02, m12 = a[:, 0, 1], a[:, 0, 2], a[:, 1, 2]
+    # rows r0 = (m00, m01, m02), r1 = (m01, m11, m12), r2 = (m02, m12, m22)
+    c = np.empty((3, 3, a.shape[0]))  # candidate, component, matrix
+    c[0, 0] = m01 * m12 - m02 * m11  # r0 x r1
+    c[0, 1] = m02 * m01 - m00 * m12
+    c[0, 2] = m00 * m11 - m01 * m01
+    c[1, 0] = m01 * m22 - m02 * m12  # r0 x r2
+    c[1, 1] = m02 * m02 - m00 * m22
+    c[1, 2] = m00 * m12 - m01 * m02
+    c[2, 0] = m11 * m22 - m12 * m12  # r1 x r2
+    c[2, 1] = m12 * m02 - m01 * m22
+    c[2, 2] = m01 * m12 - m11 * m02
+    nrm = c[:, 0] * c[:, 0] + c[:, 1] * c[:, 1] + c[:, 2] * c[:, 2]  # (3, K)
+    best = np.argmax(nrm, axis=0)
+    cols = np.arange(a.shape[0])
+    v = c[best, :, cols]  # (K, 3)
+    nb = np.sqrt(nrm[best, cols])
+    scale = m00 * m00 + m11 * m11 + m22 * m22 + 2.0 * (m01 * m01 + m02 * m02 + m12 * m12)
+    ok = nb > 1e-10 * np.maximum(scale, 1e-300)
+    v /= np.where(ok, nb, 1.0)[:, None]
+    return v, ok
+
+
+def smallest_eigvec(cov: np.ndarray, evals: np.ndarray | None = None) -> np.ndarray:
+    """(K, 3) unit eigenvectors of the smallest eigenvalue (plane normals) of symmetric 3x3
+    matrices, as in :func:`eigh3` but without the other two vectors. ``evals`` (K, 3) ascending
+    may be passed when already known. Falls back to ``numpy.linalg.eigh`` where the smallest
+    eigenvalue is repeated."""
+    K = cov.shape[0]
+    if K == 0:
+        return np.zeros((0, 3))
+    ev = _eigvals3(cov) if evals is None else evals
+    v0, ok = _null_vector(cov, ev[:, 0])
+    bad = np.flatnonzero(~ok)
+    if bad.size:
+        v0[bad] = np.linalg.eigh(cov[bad])[1][:, :, 0]
+    return v0
+
+
+@overload
+def eigh3(cov: np.ndarray, vectors: Literal[True] = ...) -> tuple[np.ndarray, np.ndarray]: ...
+@overload
+def eigh3(cov: np.ndarray, vectors: Literal[False]) -> tuple[np.ndarray, None]: ...
+def eigh3(cov: np.ndarray, vectors: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """Eigen-decomposition of many symmetric 3x3 matrices in closed form (vectorised).
+
+    ``numpy.linalg.eigh`` calls LAPACK once per matrix; for ~10^5 cells this closed form is
+    several times faster. Eigenvalues by the trigonometric solution of the characteristic cubic
+    (Smith 1961), clipped to >= 0 (covariances); the eigenvector of the smallest eigenvalue as
+    the largest cross product of two rows of ``cov - lambda_0 I`` (exact up to rounding when
+    ``lambda_0`` is separated from ``lambda_1``, i.e. for the planar cells where it matters), that
+    of the largest likewise, and the middle one as their cross product. Where a cross product
+    vanishes (repeated eigenvalues, e.g. isotropic or single-point cells), the result falls back
+    to ``numpy.linalg.eigh`` for those matrices only. :func:`smallest_eigvec` gives the first
+    vector alone.
+
+    Args:
+        cov: (K, 3, 3) float64 symmetric matrices.
+        vectors: also return eigenvectors.
+
+    Returns:
+        eigenvalues (K, 3) ascending, and (K, 3, 3) eigenvectors as columns (or None).
+    """
+    a = cov
+    K = a.shape[0]
+    if K == 0:
+        return np.zeros((0, 3)), (np.zeros((0, 3, 3)) if vectors else None)
+    evals = _eigvals3(a)
     if not vectors:
         return evals, None
-
-    def cross_into(out: np.ndarray, x: np.ndarray, y: np.ndarray) -> None:
-        # np.cross(x, y) for (K, 3) rows, written into out (K, 3), without its overhead
-        x0, x1, x2 = x[:, 0], x[:, 1], x[:, 2]
-        y0, y1, y2 = y[:, 0], y[:, 1], y[:, 2]
-        np.subtract(x1 * y2, x2 * y1, out=out[:, 0])
-        np.subtract(x2 * y0, x0 * y2, out=out[:, 1])
-        np.subtract(x0 * y1, x1 * y0, out=out[:, 2])
-
-    def null_vec(lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        m = a - lam[:, None, None] * np.eye(3)
-        r0, r1, r2 = m[:, 0], m[:, 1], m[:, 2]
-        cands = np.empty((K, 3, 3))
-        cross_into(cands[:, 0], r0, r1)
-        cross_into(cands[:, 1], r0, r2)
-        cross_into(cands[:, 2], r1, r2)
-        nrm = np.einsum("kci,kci->kc", cands, cands)
-        best = np.argmax(nrm, axis=1)
-        v = cands[np.arange(K), best]
-        nb = np.sqrt(nrm[np.arange(K), best])
-        scale = np.einsum("kij,kij->k", m, m)  # squared Frobenius norm of m
-        ok = nb > 1e-10 * np.maximum(scale, 1e-300)
-        v = v / np.where(ok, nb, 1.0)[:, None]
-        return v, ok
-
-    v0, ok0 = null_vec(evals[:, 0])
-    v2, ok2 = null_vec(evals[:, 2])
-    v2 = v2 - np.einsum("ki,ki->k", v2, v0)[:, None] * v0  # re-orthogonalise
-    n2 = np.linalg.norm(v2, axis=1)
+    v0, ok0 = _null_vector(a, evals[:, 0])
+    v2, ok2 = _null_vector(a, evals[:, 2])
+    v2 -= np.einsum("ki,ki->k", v2, v0)[:, None] * v0  # re-orthogonalise
+    n2 = np.sqrt(np.einsum("ki,ki->k", v2, v2))
     ok = ok0 & ok2 & (n2 > 0.5)
-    v2 = v2 / np.where(n2 > 0, n2, 1.0)[:, None]
+    v2 /= np.where(n2 > 0, n2, 1.0)[:, None]
     vecs = np.empty((K, 3, 3))
     vecs[:, :, 0] = v0
     vecs[:, :, 2] = v2
-    cross_into(vecs[:, :, 1], v2, v0)
+    vecs[:, 0, 1] = v2[:, 1] * v0[:, 2] - v2[:, 2] * v0[:, 1]  # v1 = v2 x v0
+    vecs[:, 1, 1] = v2[:, 2] * v0[:, 0] - v2[:, 0] * v0[:, 2]
+    vecs[:, 2, 1] = v2[:, 0] * v0[:, 1] - v2[:, 1] * v0[:, 0]
     bad = np.flatnonzero(~ok)
     if bad.size:
         ev_b, vec_b = np.linalg.eigh(a[bad])
