@@ -34,11 +34,11 @@ levels):
    ``min_patch_points`` points are dropped (``-1``).
 7. **Coarse levels.** The points still in no patch are segmented again (steps 2-6, same sigma)
    ``coarse_levels`` times, on grids whose cells grow by ``coarse_growth`` each time (default:
-   1.2, 1.44, 1.73 and 2.07 times the voxel); each level's patches are added. Sparse stretches
-   of a map (far ground, high facades) hold too few points per cell at the fine voxel but form
-   planes at a coarser one; and since grids of incommensurate sizes are not nested, a plane
-   piece that straddles cell borders at one size (a pillar, a window back, a kerb) can fall
-   inside a cell at another.
+   1.2, 1.44, 1.73, 2.07 and 2.49 times the voxel); each level's patches are added. Sparse
+   stretches of a map (far ground, high facades) hold too few points per cell at the fine voxel
+   but form planes at a coarser one; and since grids of incommensurate sizes are not nested, a
+   plane piece that straddles cell borders at one size (a pillar, a window back, a kerb) can
+   fall inside a cell at another.
 8. **Final attach.** Every point still in no patch (clutter near a wall, points of regions too
    small to be patches, points of cells no plane fitted) joins the nearest patch plane within
    ``final_attach_sigmas * sigma`` (or ``attach_rms`` times the patch's RMS, as in step 6) among
@@ -179,10 +179,11 @@ class SegmentationConfig:
             1.2, 1.44, 1.73, 2.07 and 2.49 voxels). On the synthetic paper maps, five levels at
             1.2 gave spc +0.06 over one level at 2.0 for ~0.2 s more.
         final_attach_sigmas: step 8's distance, in sigma (and ``attach_rms``); 0 disables the
-            step. Default 3.0 (on the synthetic paper map it lifts spc from 0.70 to 0.75).
+            step. Default 3.0 (on the synthetic paper map it lifts spc from 0.78 to 0.82).
         split_all_axes: if True, non-planar cells are also tried for two layers along their two
             larger PCA axes (layers wider apart than the cell is wide). Default False: on the
-            synthetic paper map it changed spc by 0.001 and cost 0.35 s of ~2.5 s.
+            synthetic paper map it changed spc by 0.001 (and costs an eigen-decomposition of
+            every non-planar cell).
     """
 
     voxel_size_m: float = 0.5

@@ -3,6 +3,7 @@ scores, and every real map in ../shared/data."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -484,3 +485,42 @@ def test_attach_rest_joins_nearest_plane_in_neighbour_cells_only() -> None:
     out = _attach_rest(pts, assignment, 2, voxelize(pts, 0.5), 0.03)
     assert out[-5:].tolist() == [0, 1, 0, -1, -1]
     assert np.array_equal(out[:-5], assignment[:-5])
+
+
+def test_attach_distance_from_region_thickness() -> None:
+    from mapquality.segmentation import THICKNESS_CAP, _attach_distance
+
+    ms = np.array([0.0, 1e-4, 1e-2])  # RMS 0, 1 cm, 10 cm
+    assert np.allclose(_attach_distance(0.02, ms, 3.0), [0.02, 0.03, THICKNESS_CAP * 0.02])
+    assert np.allclose(_attach_distance(0.02, ms, 0.0), [0.02, 0.02, 0.02])
+
+
+def test_thick_surface_keeps_its_points_with_attach_rms() -> None:
+    # a wall 1.8 sigma thick (pose jitter, a pass mapped twice a few mm apart): not split; with
+    # attach_rms its points within 3 RMS join it, with sigma alone those beyond 4 sigma = 2.2 RMS
+    # (~3%) are shed (and may even form thin parallel patches of their own at a coarse level)
+    pts, _ = _scene([((0, 0, 0), Y, Z, 4.0, 3.0)], 0.018, seed=2)
+    share = {}
+    for rms in (0.0, 3.0):
+        cfg = SegmentationConfig(sigma_m=0.01, adapt_voxel=False, attach_rms=rms)
+        ps = segment(pts, config=cfg)
+        share[rms] = ps.n_points.max() / len(pts)
+        if rms > 0:
+            assert ps.n_patches == 1
+    assert share[0.0] < 0.985
+    assert share[3.0] > 0.99
+
+
+def test_coarse_levels_recover_a_sparse_plane() -> None:
+    # 0.3 m spacing: a 0.5 m cell holds ~3 points (no plane, fewer than min_cell_points), a 1 m
+    # cell ~11: the floor is found only by a coarse level
+    pts, surface = _scene([((0, 0, 0), X, Y, 12.0, 9.0)], 0.005, seed=1, spacing=0.3)
+    base = SegmentationConfig(adapt_voxel=False, sigma_m=0.005, tile_size_m=None)
+    none = segment(pts, config=replace(base, coarse_levels=0))
+    assert none.n_patches == 0
+    one = segment(pts, config=replace(base, coarse_levels=1, coarse_growth=2.0))
+    assert one.n_patches == 1 and one.info["voxel_size_m"] == 0.5
+    assert segmentation_scores(one.assignment, surface)["coverage"] > 0.95
+    default = segment(pts, config=base)  # levels at 1.2 .. 2.49 voxels
+    assert default.n_patches == 1
+    assert segmentation_scores(default.assignment, surface)["coverage"] > 0.95
