@@ -505,7 +505,7 @@ def test_thick_surface_keeps_its_points_with_attach_rms() -> None:
     pts, _ = _scene([((0, 0, 0), Y, Z, 4.0, 3.0)], 0.018, seed=2)
     share = {}
     for rms in (0.0, 3.0):
-        cfg = SegmentationConfig(sigma_m=0.01, adapt_voxel=False, attach_rms=rms)
+        cfg = SegmentationConfig(sigma_m=0.01, adapt_voxel=False, attach_rms=rms, tile_size_m=None)
         ps = segment(pts, config=cfg)
         share[rms] = ps.n_points.max() / len(pts)
         if rms > 0:
