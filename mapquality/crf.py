@@ -80,9 +80,12 @@ ClassWeight = None | Literal["balanced"] | Mapping[int, float]
 _FORMAT = "mapquality.BinaryCRF"
 _FORMAT_VERSION = 1
 _BP_MAX_ITER = 200
-# L-BFGS-B stops on the projected gradient (``tol``); the relative-decrease test is set to
-# ~10 machine epsilons so that it only fires when no further progress is possible.
-_FTOL = 10 * float(np.finfo(np.float64).eps)
+# L-BFGS-B stops on the projected gradient (``tol``) or when an iteration lowers the (normalised,
+# O(1)) objective by less than 1e-8 relative. Measured on a synthetic paper map with stage 1's
+# ~180 step columns: 1e-8 instead of ~10 machine epsilons stops after ~300 instead of 500 (the
+# cap) iterations, fits in a third of the time, and changes 0.3% of the unseen map's labels
+# (accuracy equal to 4 decimals).
+_FTOL = 1e-8
 _BP_TOL = 1e-7
 _BP_DAMPING = 0.3
 
