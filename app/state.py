@@ -6,7 +6,6 @@ spatial-block validation. The server (app/server.py) only wires these to the bro
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import threading
 import time
@@ -116,16 +115,11 @@ class RetrainResult:
 
 
 def _single_threaded_blas() -> Any:
-    """A context limiting BLAS to one thread (threadpoolctl), or a no-op without threadpoolctl.
+    """See :func:`mapquality.crf.single_threaded_blas` (measured: retrain of the paper map 13.5 s
+    with 2 threads, 5.7 s with 1)."""
+    from mapquality.crf import single_threaded_blas
 
-    On a busy machine OpenBLAS's spinning worker threads make the small L-BFGS problems of the CRF
-    fit many times slower (measured: retrain of the paper map 13.5 s with 2 threads, 5.7 s with 1).
-    """
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:
-        return contextlib.nullcontext()
-    return threadpool_limits(limits=1, user_api="blas")
+    return single_threaded_blas()
 
 
 def retrain(

@@ -41,6 +41,7 @@ joint, so a node's MAP label can disagree with its marginal's majority in rare f
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 from collections.abc import Mapping, Sequence
@@ -86,6 +87,20 @@ _BP_MAX_ITER = 200
 # cap) iterations, fits in a third of the time, and changes 0.3% of the unseen map's labels
 # (accuracy equal to 4 decimals).
 _FTOL = 1e-8
+
+
+def single_threaded_blas() -> Any:
+    """A context limiting BLAS to one thread (threadpoolctl), or a no-op without threadpoolctl.
+
+    The CRF fit's matrix-vector products are too small for BLAS threads to pay, and on a busy
+    machine OpenBLAS's spinning worker threads make them many times slower (measured here:
+    `mapquality train` on a paper map 28 s with 2 threads, 18.6 s with 1, another job running).
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
 _BP_TOL = 1e-7
 _BP_DAMPING = 0.3
 
@@ -500,15 +515,16 @@ class BinaryCRF:
         n_f1 = design.n_features + 1
         n_theta = design.X.shape[1]
         bounds = [(None, None)] * n_f1 + [(0.0, None)] * (n_theta - n_f1)
-        res = scipy.optimize.minimize(
-            pseudo_likelihood_objective,
-            np.zeros(n_theta),
-            args=(design, float(self.l2)),
-            jac=True,
-            method="L-BFGS-B",
-            bounds=bounds,
-            options={"maxiter": self.max_iter, "ftol": _FTOL, "gtol": self.tol},
-        )
+        with single_threaded_blas():
+            res = scipy.optimize.minimize(
+                pseudo_likelihood_objective,
+                np.zeros(n_theta),
+                args=(design, float(self.l2)),
+                jac=True,
+                method="L-BFGS-B",
+                bounds=bounds,
+                options={"maxiter": self.max_iter, "ftol": _FTOL, "gtol": self.tol},
+            )
         if not res.success:
             logger.warning("BinaryCRF.fit did not converge: %s", res.message)
         theta = np.asarray(res.x, dtype=np.float64)
