@@ -90,6 +90,7 @@ from mapquality.voxels import (
     connected_components,
     eigh3,
     group_moments,
+    group_moments_cols,
     smallest_eigvec,
     sorted_group_moments,
     voxelize,
@@ -276,7 +277,7 @@ def _check_points(points_xyz: np.ndarray) -> np.ndarray:
 
 
 def _sigma_from_grid(
-    pts_sorted: np.ndarray,
+    xyz_sorted: np.ndarray,
     cell_sorted: np.ndarray,
     counts: np.ndarray,
     cen: np.ndarray,
@@ -299,7 +300,7 @@ def _sigma_from_grid(
     cand = np.flatnonzero(ok & ~flat & (counts >= 2 * min_points))
     if cand.size:
         sel, g = _select(cell_sorted, cand, counts.shape[0])
-        cnt, _, _, ev = _two_means_halves(pts_sorted, g, sel, cen[cand], evecs.axis(cand, 0))
+        cnt, _, _, ev = _two_means_halves(xyz_sorted, g, sel, cen[cand], evecs.axis(cand, 0))
         hflat = (cnt >= min_points) & (ev[:, 0] <= 0.25 * ev[:, 1]) & (ev[:, 1] >= 0.04 * ev[:, 2])
         both = np.repeat(hflat[0::2] & hflat[1::2], 2)
         n_l.append(cnt[both])
@@ -364,7 +365,7 @@ class _Axes:
 class _CellPCA:
     """A grid's points in cell order and the PCA of every cell."""
 
-    pts_sorted: np.ndarray  # (N, 3) points in grid.order
+    xyz: np.ndarray  # (3, N) points in grid.order, rows x, y, z
     counts: np.ndarray  # (C,)
     cen: np.ndarray  # (C, 3)
     cov: np.ndarray  # (C, 3, 3)
@@ -373,10 +374,10 @@ class _CellPCA:
 
 
 def _cell_pca(grid: VoxelGrid, pts: np.ndarray) -> _CellPCA:
-    pts_sorted = pts[grid.order]
-    cen, cov = sorted_group_moments(pts_sorted, grid.starts)
+    xyz = pts.T[:, grid.order]  # row gathers when pts is the transpose of a (3, N) array
+    cen, cov = sorted_group_moments(xyz.T, grid.starts)
     evals = eigh3(cov, vectors=False)[0]
-    return _CellPCA(pts_sorted, grid.counts, cen, cov, evals, _Axes(cov, evals))
+    return _CellPCA(xyz, grid.counts, cen, cov, evals, _Axes(cov, evals))
 
 
 #: Points a plane cell of the sigma grid should hold (the cell side adapts to the point spacing).
@@ -444,7 +445,7 @@ def _estimate_sigma_local(
         grid = voxelize(sub, size)
         pca = _cell_pca(grid, sub)
         s = _sigma_from_grid(
-            pca.pts_sorted, grid.cell_sorted(), pca.counts, pca.cen, pca.evals, pca.evecs,
+            pca.xyz, grid.cell_sorted(), pca.counts, pca.cen, pca.evals, pca.evecs,
             min_cell_points,
         )
         # the flatness test truncates cells whose noise is large against their in-plane spread
@@ -555,7 +556,7 @@ def _choose_grid(pts: np.ndarray, cfg: SegmentationConfig) -> tuple[VoxelGrid, V
 
 
 def _two_means_halves(
-    pts_sorted: np.ndarray,
+    xyz_sorted: np.ndarray,
     g: np.ndarray,
     sel: np.ndarray,
     cen_k: np.ndarray,
@@ -564,9 +565,9 @@ def _two_means_halves(
     """Split each of K cells in two by a 1D two-means along one axis per cell.
 
     Args:
-        pts_sorted: (N, 3) points sorted by cell.
+        xyz_sorted: (3, N) points sorted by cell (rows x, y, z).
         g: (S,) candidate index in [0, K) of each selected point.
-        sel: (S,) index into ``pts_sorted`` of the selected points.
+        sel: (S,) index into the columns of ``xyz_sorted`` of the selected points.
         cen_k: (K, 3) cell centroids.
         axis_k: (K, 3) unit split axis per cell.
 
@@ -575,11 +576,10 @@ def _two_means_halves(
         centroids (2K, 3), covariances (2K, 3, 3), eigenvalues (2K, 3) ascending.
     """
     K = cen_k.shape[0]
-    x = pts_sorted[sel]
-    xc = cen_k[g]
-    np.subtract(x, xc, out=xc)
-    r = np.einsum("si,si->s", xc, axis_k[g])
-    del xc
+    x = xyz_sorted[:, sel]
+    r = np.zeros(sel.shape[0])
+    for a in range(3):
+        r += (x[a] - cen_k[g, a]) * axis_k[g, a]
     thr = np.zeros(K)
     for _ in range(3):
         grp = g * 2 + (r > thr[g])
@@ -588,7 +588,7 @@ def _two_means_halves(
         both = (c2[0::2] > 0) & (c2[1::2] > 0)
         thr = np.where(both, 0.5 * (m[0::2] + m[1::2]), thr)
     grp = g * 2 + (r > thr[g])
-    cnt, hc, hcov = group_moments(x, grp, 2 * K)
+    cnt, hc, hcov = group_moments_cols(x, grp, 2 * K)
     ev = eigh3(hcov, vectors=False)[0]
     return cnt, hc, hcov, ev
 
@@ -605,7 +605,7 @@ def _select(
 
 
 def _split_layers(
-    pts_sorted: np.ndarray,
+    xyz_sorted: np.ndarray,
     cell_sorted: np.ndarray,
     cand: np.ndarray,
     all_axes: np.ndarray,
@@ -637,7 +637,7 @@ def _split_layers(
             break
         sel, g = _select(cell_sorted, todo, n_cells)
         cnt, hc, hcov, ev = _two_means_halves(
-            pts_sorted, g, sel, cen[todo], evecs.axis(todo, axis)
+            xyz_sorted, g, sel, cen[todo], evecs.axis(todo, axis)
         )
         planar = _is_planar(ev, cnt, sigma, cfg)
         hn = smallest_eigvec(hcov, ev)
@@ -743,12 +743,12 @@ def _unique_sorted(a: np.ndarray) -> np.ndarray:
 
 
 def _plane_distance(
-    q: np.ndarray, n_r: np.ndarray, off_r: np.ndarray, rr: np.ndarray
+    xyz: np.ndarray, idx: np.ndarray, n_r: np.ndarray, off_r: np.ndarray, rr: np.ndarray
 ) -> np.ndarray:
-    """``|n_r[rr] . q - off_r[rr]|`` per row of q (M, 3), column by column."""
-    d = q[:, 0] * n_r[rr, 0]
-    d += q[:, 1] * n_r[rr, 1]
-    d += q[:, 2] * n_r[rr, 2]
+    """``|n_r[rr] . p - off_r[rr]|`` for the points ``p = xyz[:, idx]`` of a (3, N) array."""
+    d = xyz[0][idx] * n_r[rr, 0]
+    d += xyz[1][idx] * n_r[rr, 1]
+    d += xyz[2][idx] * n_r[rr, 2]
     d -= off_r[rr]
     return np.abs(d, out=d)
 
@@ -766,7 +766,7 @@ def _nearest_plane(
     by its own and its 26 neighbour cells.
 
     Args:
-        q: (M, 3) query points; q_cell: (M,) their cell index in ``grid``.
+        q: (3, M) query points (rows x, y, z); q_cell: (M,) their cell index in ``grid``.
         src_cell, src_reg: (S,) pairs "cell offers region" (duplicates allowed).
         planes: unit normals (R, 3) and offsets (R,) of the region planes ``n . x = offset``.
         att: (R,) largest point-to-plane distance per region (m).
@@ -776,7 +776,7 @@ def _nearest_plane(
         region id.
     """
     n_r, off_r = planes
-    M = q.shape[0]
+    M = q.shape[1]
     out = np.full(M, -1, dtype=np.int64)
     R = int(n_r.shape[0])
     C = grid.n_cells
@@ -843,11 +843,10 @@ def _nearest_plane(
     pt = np.repeat(np.arange(use.shape[0], dtype=np.int64), kpt)
     rr = cand_r[np.arange(total, dtype=np.int64) - np.repeat(blk - start[qloc[use]], kpt)]
     # |n . q - offset| per (point, candidate), column by column (1-D repeats and gathers)
-    qu = q[use]
     nT = np.ascontiguousarray(n_r.T)
-    d = np.repeat(qu[:, 0], kpt) * nT[0][rr]
-    d += np.repeat(qu[:, 1], kpt) * nT[1][rr]
-    d += np.repeat(qu[:, 2], kpt) * nT[2][rr]
+    d = np.repeat(q[0][use], kpt) * nT[0][rr]
+    d += np.repeat(q[1][use], kpt) * nT[1][rr]
+    d += np.repeat(q[2][use], kpt) * nT[2][rr]
     d -= off_r[rr]
     np.abs(d, out=d)
     best = np.minimum.reduceat(d, blk)
@@ -902,7 +901,7 @@ def _attach_rest(
     else:
         n_r, off_r, ms = planes
     got = _nearest_plane(
-        pts[rest], grid.cell_of_point[rest], grid, grid.cell_of_point[inside], assignment[inside],
+        pts.T[:, rest], grid.cell_of_point[rest], grid, grid.cell_of_point[inside], assignment[inside],
         (n_r, off_r), _attach_distance(att, ms, attach_rms),
     )
     out = assignment.copy()
@@ -932,7 +931,11 @@ def segment_assignment(
     """
     cfg = config if config is not None else SegmentationConfig()
     pts0 = _check_points(points_xyz)
-    pts = pts0 - col_min(pts0)  # exact enough and translation-invariant
+    # exact enough and translation-invariant; stored as (3, N) rows (pts is its transpose view):
+    # every per-point pass then reads contiguous memory
+    xyz = np.ascontiguousarray(pts0.T)
+    xyz -= col_min(pts0)[:, None]
+    pts = xyz.T
     tic = time.perf_counter()
 
     def lap(name: str) -> None:
@@ -972,7 +975,7 @@ def segment_assignment(
         if rest.shape[0] < max(cfg.min_patch_points, cfg.min_cell_points):
             break
         size = grid.size * cfg.coarse_growth**level
-        sub = pts[rest]
+        sub = xyz[:, rest].T
         g2 = voxelize(sub, size)
         pca2 = _cell_pca(g2, sub)
         lap("coarse_grid")
@@ -1023,10 +1026,10 @@ def _grow(
     Returns (N,) int64 patch ids 0..R-1 (-1 = none; only patches of at least
     ``min_patch_points`` points are kept, renumbered densely) and R.
     """
-    pts_sorted, counts, cen, cov, evals, evecs = (
-        pca.pts_sorted, pca.counts, pca.cen, pca.cov, pca.evals, pca.evecs
+    xyz, counts, cen, cov, evals, evecs = (
+        pca.xyz, pca.counts, pca.cen, pca.cov, pca.evals, pca.evecs
     )
-    N = pts_sorted.shape[0]
+    N = xyz.shape[1]
     C = grid.n_cells
     cell_sorted = grid.cell_sorted()
 
@@ -1036,7 +1039,7 @@ def _grow(
     thick = _thickness(evals, counts) > cfg.split_sigmas * sigma
     cand = np.flatnonzero((~planar | thick) & (counts >= 2 * cfg.min_cell_points))
     s_cell, s_cnt, s_cen, s_cov, s_n = _split_layers(
-        pts_sorted, cell_sorted, cand, ~planar[cand] & cfg.split_all_axes, cen, evecs, sigma, cfg, C
+        xyz, cell_sorted, cand, ~planar[cand] & cfg.split_all_axes, cen, evecs, sigma, cfg, C
     )
     planar[s_cell] = False  # a split cell is represented by its halves
     pl = np.flatnonzero(planar)
@@ -1127,7 +1130,7 @@ def _grow(
         r_pt = own[cell_sorted, col]
         has = np.flatnonzero(r_pt >= 0)
         rr = r_pt[has]
-        d = _plane_distance(pts_sorted[has], n_r, off_r, rr)
+        d = _plane_distance(xyz, has, n_r, off_r, rr)
         better = (d <= att[rr]) & (d < best_d[has])
         assign_sorted[has[better]] = rr[better]
         best_d[has[better]] = d[better]
@@ -1139,7 +1142,7 @@ def _grow(
     if rest.size:
         src = np.flatnonzero(alive[label])
         got = _nearest_plane(
-            pts_sorted[rest],
+            xyz[:, rest],
             cell_sorted[rest],
             grid,
             pc_cell[src],

@@ -149,18 +149,26 @@ def voxelize(points_xyz: np.ndarray, size: float) -> VoxelGrid:
     pts = points_xyz
     lo = col_min(pts)
     origin = lo - size  # one margin cell below
-    t = pts - origin  # in place from here: each (N, 3) temporary costs page faults
-    t /= size
-    np.floor(t, out=t)
-    ijk = t.astype(np.int64)
+    # integer cell coordinates column by column (an (N, 3) array's columns are views; the
+    # temporaries stay (N,), which a C-ordered (N, 3) chain would triple)
+    idx = []
+    for a in range(3):
+        t = pts[:, a] - origin[a]
+        t /= size
+        np.floor(t, out=t)
+        idx.append(t.astype(np.int64))
     del t
-    dims = col_max(ijk) + 2  # one margin cell above
+    dims = np.array([int(i.max()) + 2 for i in idx], dtype=np.int64)  # one margin cell above
     if float(dims[0]) * float(dims[1]) * float(dims[2]) >= 2.0**62:
         raise SegmentationError(
             f"map extent {np.ptp(pts, axis=0).max():.4g} m is too large for a {size} m voxel grid "
             f"(expected at most ~1.6e6 cells per axis): use a larger voxel_size_m"
         )
-    key = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    key = idx[0] * dims[1]
+    key += idx[1]
+    key *= dims[2]
+    key += idx[2]
+    del idx
     if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0**31:
         order = np.argsort(key.astype(np.int32))  # half the work of sorting int64 keys
     else:
@@ -251,12 +259,11 @@ def sorted_group_moments(
     """
     counts = np.diff(starts)
     cnt = counts.astype(np.float64)
-    xyz = np.ascontiguousarray(xyz_sorted.T)  # (3, M)
+    xyz = np.ascontiguousarray(xyz_sorted.T)  # (3, M); no copy for a transposed (3, M) array
     cen = np.add.reduceat(xyz, starts[:-1], axis=1)
     cen /= cnt
     c = np.repeat(cen, counts, axis=1)
     np.subtract(xyz, c, out=c)
-    del xyz
     iu = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
     prod = np.empty((6, c.shape[1]))
     for col, (i, j) in enumerate(iu):
@@ -285,9 +292,17 @@ def group_moments(
         counts (G,) int64, centroids (G, 3) float64, covariances (G, 3, 3) float64 (population,
         i.e. divided by the count; zero for empty groups).
     """
+    return group_moments_cols(np.ascontiguousarray(xyz.T), group, n_groups)
+
+
+def group_moments_cols(
+    xyz_t: np.ndarray, group: np.ndarray, n_groups: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`group_moments` of points given as a (3, M) array (rows x, y, z); the rows are
+    centred in place."""
     counts = np.bincount(group, minlength=n_groups)
     cnt = np.maximum(counts, 1).astype(np.float64)
-    c = np.ascontiguousarray(xyz.T)  # (3, M): bincount wants contiguous weights
+    c = xyz_t  # bincount wants contiguous weights: rows
     cen = np.empty((3, n_groups))
     for d in range(3):
         cen[d] = np.bincount(group, weights=c[d], minlength=n_groups) / cnt
