@@ -397,13 +397,13 @@ def _spatial_subsample(local: np.ndarray, max_points: int) -> np.ndarray:
     N = local.shape[0]
     if N <= max_points:
         return np.arange(N, dtype=np.int64)
-    t = local * 1000.0
-    np.floor(t, out=t)
-    q = t.astype(np.int64)
-    del t
-    h = q[:, 0] * 73856093
-    h ^= q[:, 1] * 19349663
-    h ^= q[:, 2] * 83492791
+    h = np.zeros(N, dtype=np.int64)
+    for a, prime in enumerate((73856093, 19349663, 83492791)):  # column by column: (N,) temps
+        t = local[:, a] * 1000.0
+        np.floor(t, out=t)
+        q = t.astype(np.int64)
+        q *= prime
+        h ^= q
     h *= 2654435761  # mix (Knuth) and keep 32 bits
     h &= 0xFFFFFFFF
     return np.flatnonzero(h < int(max_points / N * 2**32))
@@ -809,6 +809,7 @@ def _nearest_plane(
         idx = np.arange(int(ends[-1]) if ends.size else 0, dtype=np.int64)
         idx += np.repeat(s_start[cell] - (ends - k), k)
         cand = _unique_sorted(to_q[slot][rep] * R + sr[idx])
+        del to_q, cell
     else:
         nb = grid.neighbours()[:, qc].ravel()  # offset-major: slot = offset * Q + query cell
         k = s_cnt[nb]
@@ -819,7 +820,9 @@ def _nearest_plane(
         idx = np.arange(int(ends[-1]) if ends.size else 0, dtype=np.int64)
         idx += np.repeat(s_start[nb[slot]] - (ends - k), k)
         cand = _unique_sorted((slot[rep] % Q) * R + sr[idx])
+    del nb, slot, k, ends, rep, idx, pair, sc, sr
     cand_q, cand_r = cand // R, cand % R
+    del cand
     # drop candidates whose plane misses the query cell's box by more than `att` (exact: no point
     # of the cell can then be within `att`; 1e-6 m covers rounding)
     n_c = n_r[cand_r]
@@ -840,8 +843,10 @@ def _nearest_plane(
     total = int(kpt.sum())
     blk = np.zeros(use.shape[0], dtype=np.int64)
     np.cumsum(kpt[:-1], out=blk[1:])
-    pt = np.repeat(np.arange(use.shape[0], dtype=np.int64), kpt)
-    rr = cand_r[np.arange(total, dtype=np.int64) - np.repeat(blk - start[qloc[use]], kpt)]
+    ci = np.repeat(start[qloc[use]] - blk, kpt)
+    ci += np.arange(total, dtype=np.int64)
+    rr = cand_r[ci]
+    del ci, qloc
     # |n . q - offset| per (point, candidate), column by column (1-D repeats and gathers)
     nT = np.ascontiguousarray(n_r.T)
     d = np.repeat(q[0][use], kpt) * nT[0][rr]
@@ -851,7 +856,8 @@ def _nearest_plane(
     np.abs(d, out=d)
     best = np.minimum.reduceat(d, blk)
     win = np.flatnonzero((d == np.repeat(best, kpt)) & (d <= att[rr]))
-    pw = pt[win]
+    del d
+    pw = np.searchsorted(blk, win, side="right") - 1  # the query point of each winner
     firsts = np.empty(pw.shape[0], dtype=bool)
     if pw.size:
         firsts[0] = True
@@ -1134,7 +1140,7 @@ def _grow(
         better = (d <= att[rr]) & (d < best_d[has])
         assign_sorted[has[better]] = rr[better]
         best_d[has[better]] = d[better]
-
+    del best_d, r_pt, has, rr, d, better  # ~5 arrays of N: not needed in phase 2
     lap("attach_own")
     # --- phase 2: the rest (non-planar cells, outliers) tries the live regions of the 26
     # neighbour cells too, and joins the nearest plane within `att`

@@ -264,17 +264,14 @@ def sorted_group_moments(
     cen /= cnt
     c = np.repeat(cen, counts, axis=1)
     np.subtract(xyz, c, out=c)
-    iu = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
-    prod = np.empty((6, c.shape[1]))
-    for col, (i, j) in enumerate(iu):
-        np.multiply(c[i], c[j], out=prod[col])
-    del c
-    m = np.add.reduceat(prod, starts[:-1], axis=1)
-    m /= cnt
     cov = np.empty((cen.shape[1], 3, 3))
-    for col, (i, j) in enumerate(iu):
-        cov[:, i, j] = m[col]
-        cov[:, j, i] = m[col]
+    prod = np.empty(c.shape[1])  # one product row at a time: a (6, M) array would be the peak
+    for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)):
+        np.multiply(c[i], c[j], out=prod)
+        m = np.add.reduceat(prod, starts[:-1])
+        m /= cnt
+        cov[:, i, j] = m
+        cov[:, j, i] = m
     return np.ascontiguousarray(cen.T), cov
 
 

@@ -153,7 +153,7 @@ def assemble_map(
         logger.info("%s: time field '%s' in %s (%s)", source, tname, unit, reason)
 
     # ---- non-finite points
-    finite = np.isfinite(world).all(axis=1)
+    finite = np.isfinite(world[:, 0]) & np.isfinite(world[:, 1]) & np.isfinite(world[:, 2])
     if times_s is not None:
         finite &= np.isfinite(times_s)
     n_bad = int(n - np.count_nonzero(finite))
@@ -172,7 +172,7 @@ def assemble_map(
 
     # ---- origin
     if shift_origin is None:
-        shift = bool(np.abs(world).max() > SHIFT_THRESHOLD_M)
+        shift = bool(max(-world.min(), world.max()) > SHIFT_THRESHOLD_M)  # max |x|, no copy
     else:
         shift = bool(shift_origin)
     origin = choose_origin(world) if shift else np.zeros(3)

@@ -119,7 +119,9 @@ def detect_time_unit(name: str, values: np.ndarray) -> tuple[TimeUnit, str]:
         return by_name, f"field name '{name}'"
     v = np.asarray(values)
     if v.dtype.kind == "f":
-        v = v[np.isfinite(v)]
+        fin = np.isfinite(v)
+        if not fin.all():  # copy only when there is something to drop
+            v = v[fin]
     if v.size == 0:
         return "s", "no finite values (seconds assumed)"
     lo = float(v.min())
