@@ -374,7 +374,7 @@ class _CellPCA:
 
 
 def _cell_pca(grid: VoxelGrid, pts: np.ndarray) -> _CellPCA:
-    xyz = pts.T[:, grid.order]  # row gathers when pts is the transpose of a (3, N) array
+    xyz = np.take(pts.T, grid.order, axis=1)  # (3, N); np.take is ~2x faster than [:, idx]
     cen, cov = sorted_group_moments(xyz.T, grid.starts)
     evals = eigh3(cov, vectors=False)[0]
     return _CellPCA(xyz, grid.counts, cen, cov, evals, _Axes(cov, evals))
@@ -576,7 +576,7 @@ def _two_means_halves(
         centroids (2K, 3), covariances (2K, 3, 3), eigenvalues (2K, 3) ascending.
     """
     K = cen_k.shape[0]
-    x = xyz_sorted[:, sel]
+    x = np.take(xyz_sorted, sel, axis=1)
     r = np.zeros(sel.shape[0])
     for a in range(3):
         r += (x[a] - cen_k[g, a]) * axis_k[g, a]
@@ -799,7 +799,8 @@ def _nearest_plane(
     loc[qc] = np.arange(Q, dtype=np.int64)
     src_cells = sc[np.r_[True, sc[1:] != sc[:-1]]]
     if src_cells.shape[0] < Q:
-        nb = grid.neighbours()[:, src_cells].ravel()  # offset-major: slot = offset * S + cell
+        # offset-major: slot = offset * S + cell
+        nb = np.take(grid.neighbours(), src_cells, axis=1).ravel()
         to_q = loc[nb]
         slot = np.flatnonzero(to_q >= 0)
         cell = src_cells[slot % src_cells.shape[0]]
@@ -811,7 +812,8 @@ def _nearest_plane(
         cand = _unique_sorted(to_q[slot][rep] * R + sr[idx])
         del to_q, cell
     else:
-        nb = grid.neighbours()[:, qc].ravel()  # offset-major: slot = offset * Q + query cell
+        # offset-major: slot = offset * Q + query cell
+        nb = np.take(grid.neighbours(), qc, axis=1).ravel()
         k = s_cnt[nb]
         slot = np.flatnonzero(k)
         k = k[slot]
@@ -907,7 +909,11 @@ def _attach_rest(
     else:
         n_r, off_r, ms = planes
     got = _nearest_plane(
-        pts.T[:, rest], grid.cell_of_point[rest], grid, grid.cell_of_point[inside], assignment[inside],
+        np.take(pts.T, rest, axis=1),
+        grid.cell_of_point[rest],
+        grid,
+        grid.cell_of_point[inside],
+        assignment[inside],
         (n_r, off_r), _attach_distance(att, ms, attach_rms),
     )
     out = assignment.copy()
@@ -981,7 +987,7 @@ def segment_assignment(
         if rest.shape[0] < max(cfg.min_patch_points, cfg.min_cell_points):
             break
         size = grid.size * cfg.coarse_growth**level
-        sub = xyz[:, rest].T
+        sub = np.take(xyz, rest, axis=1).T
         g2 = voxelize(sub, size)
         pca2 = _cell_pca(g2, sub)
         lap("coarse_grid")
@@ -1073,7 +1079,7 @@ def _grow(
     pc_n_in[:C] = np.bincount(pc_cell, minlength=C)
     pc_first = np.zeros(C + 1, dtype=np.int64)
     np.cumsum(pc_n_in[:-1], out=pc_first[1:])
-    nb13 = grid.neighbours()[_POSITIVE_13][:, pc_cell]  # (13, P)
+    nb13 = np.take(grid.neighbours()[_POSITIVE_13], pc_cell, axis=1)  # (13, P)
     ei_l, ej_l = [], []
     for dup in (0, 1):
         oc, qi = np.nonzero(pc_n_in[nb13] > dup)
@@ -1148,7 +1154,7 @@ def _grow(
     if rest.size:
         src = np.flatnonzero(alive[label])
         got = _nearest_plane(
-            xyz[:, rest],
+            np.take(xyz, rest, axis=1),
             cell_sorted[rest],
             grid,
             pc_cell[src],

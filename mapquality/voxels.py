@@ -147,38 +147,39 @@ def voxelize(points_xyz: np.ndarray, size: float) -> VoxelGrid:
         SegmentationError: the grid would need more cells than an int64 key can number.
     """
     pts = points_xyz
+    N = pts.shape[0]
     lo = col_min(pts)
     origin = lo - size  # one margin cell below
-    # integer cell coordinates column by column (an (N, 3) array's columns are views; the
-    # temporaries stay (N,), which a C-ordered (N, 3) chain would triple)
-    idx = []
-    for a in range(3):
-        t = pts[:, a] - origin[a]
-        t /= size
-        np.floor(t, out=t)
-        idx.append(t.astype(np.int64))
-    del t
-    dims = np.array([int(i.max()) + 2 for i in idx], dtype=np.int64)  # one margin cell above
-    if float(dims[0]) * float(dims[1]) * float(dims[2]) >= 2.0**62:
+    # the cell index floor((x - origin) / size) grows with x, so its maximum is that of the
+    # largest coordinate: the grid's extent is known before the per-point pass
+    hi = np.floor((col_max(pts) - origin) / size).astype(np.int64)
+    dims = hi + 2  # one margin cell above
+    n_keys = float(dims[0]) * float(dims[1]) * float(dims[2])
+    if n_keys >= 2.0**62:
         raise SegmentationError(
             f"map extent {np.ptp(pts, axis=0).max():.4g} m is too large for a {size} m voxel grid "
             f"(expected at most ~1.6e6 cells per axis): use a larger voxel_size_m"
         )
-    key = idx[0] * dims[1]
-    key += idx[1]
-    key *= dims[2]
-    key += idx[2]
-    del idx
-    if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0**31:
-        order = np.argsort(key.astype(np.int32))  # half the work of sorting int64 keys
-    else:
-        order = np.argsort(key)
+    # integer keys column by column, in int32 when they fit (half the memory and sort work), with
+    # one float buffer: a chain of (N, 3) temporaries would cost ~3x the memory traffic
+    kt = np.dtype(np.int32) if n_keys < 2.0**31 else np.dtype(np.int64)
+    t = np.empty(N)
+    key = np.zeros(N, dtype=kt)
+    for a in range(3):
+        np.subtract(pts[:, a], origin[a], out=t)
+        t /= size
+        np.floor(t, out=t)
+        if a:
+            np.multiply(key, int(dims[a]), out=key)
+        np.add(key, t.astype(kt), out=key)
+    del t
+    order = np.argsort(key)
     ks = key[order]
     first = np.empty(ks.shape[0], dtype=bool)
     first[0] = True
     np.not_equal(ks[1:], ks[:-1], out=first[1:])
     starts_only = np.flatnonzero(first)
-    keys = ks[starts_only]
+    keys = ks[starts_only].astype(np.int64)
     C = keys.shape[0]
     starts = np.empty(C + 1, dtype=np.int64)
     starts[:C] = starts_only
