@@ -242,7 +242,7 @@ def _stage1_features(
         node_names = [*node_names, *LAYER_NODE_NAMES]
         node = np.column_stack([node, *_time_node_columns(patches if times_s is not None else None, layers)])
         node_names = [*node_names, *TIME_NODE_NAMES]
-    edge_arr = np.asarray(edge, dtype=np.float64).reshape(len(graph.edges), -1)
+    edge_arr = np.asarray(edge, dtype=np.float64).reshape(len(graph.edges), len(edge_names))
     return node, edge_arr, node_names, edge_names, layers, timings
 
 

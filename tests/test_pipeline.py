@@ -121,3 +121,25 @@ def test_config_round_trip_and_validation():
         PipelineConfig.from_dict({"crf": {"nonsense": 1}})
     with pytest.raises(ValueError):
         PipelineConfig(flavour="other")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("kind", ["no patch", "one patch"])
+def test_maps_with_no_patch_graph_classify(model, kind):
+    """Vegetation gives no patch at all, one small wall a patch without neighbours: both classify
+    (everything plausible or unassigned), with and without time, instead of failing on an empty
+    edge array."""
+    from mapquality.pointmap import PointMap
+
+    rng = np.random.default_rng(5)
+    if kind == "no patch":
+        pts = rng.uniform(0, 3, size=(3000, 3))
+    else:
+        u, v = rng.uniform(0, 2, size=(2, 3000))
+        pts = np.column_stack([u, np.full(3000, 1.0) + rng.normal(0, 0.005, 3000), v])
+    for times in (np.linspace(0, 1, len(pts)), None):
+        m = PointMap(points_xyz=pts, times_s=times, source=kind)
+        out, pred, pm = classify_map(m, model)
+        assert pm.n_patches == (0 if kind == "no patch" else 1)
+        assert len(pm.graph.edges) == 0
+        assert pm.edge_features.shape == (0, len(pm.edge_feature_names))
+        assert set(np.unique(out.fields["pred"])) <= {0, 1}
