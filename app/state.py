@@ -114,14 +114,6 @@ class RetrainResult:
     fit_seconds: float = 0.0
 
 
-def _single_threaded_blas() -> Any:
-    """See :func:`mapquality.crf.single_threaded_blas` (measured: retrain of the paper map 13.5 s
-    with 2 threads, 5.7 s with 1)."""
-    from mapquality.crf import single_threaded_blas
-
-    return single_threaded_blas()
-
-
 def retrain(
     prepared: Any,
     point_labels: np.ndarray,
@@ -158,6 +150,7 @@ def retrain(
     Raises:
         TrainingDataError: too few labels (from the model's ``fit``).
     """
+    from mapquality.crf import single_threaded_blas
     from mapquality.evaluation import evaluate_patches
     from mapquality.pipeline import MapQualityModel
 
@@ -175,7 +168,7 @@ def retrain(
     extra_maps = [e[0] for e in extra]
     extra_labels = [np.asarray(e[1], dtype=np.uint8) for e in extra]
     steps = n_folds + 1
-    with _single_threaded_blas():
+    with single_threaded_blas():
         prog("fit", 0.0)
         model = MapQualityModel(cfg).fit(
             [prepared, *extra_maps], [labels, *extra_labels], provenance=provenance

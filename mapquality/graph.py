@@ -289,8 +289,8 @@ def _gather(
     both = index.both if index.both is not None else np.r_[index.order[0], index.order[1]]
     idx = both[_ranges(best_s + best_ax * V, best_c)]
     pr = np.repeat(pair_ids, best_c)
-    # the slab already lies within the box along the axis it was cut on; test the other two
-    # (axis by axis, 1-D arrays: far less memory traffic than one (n, 3) comparison)
+    # test the box axis by axis on 1-D arrays (far less memory traffic than one (n, 3)
+    # comparison; the axis the slab was cut on passes trivially)
     r = reach[pr]
     m = np.ones(idx.shape[0], dtype=bool)
     for ax in range(3):

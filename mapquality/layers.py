@@ -57,6 +57,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mapquality.patches import PatchSet
+from mapquality.voxels import unique_sorted
 
 logger = logging.getLogger(__name__)
 
@@ -104,7 +105,7 @@ class LayerStats:
         doubled_offset_m: (P,) float64 metres, 0 where there is no second layer.
         doubled_gap_s: (P,) float64 seconds, NaN where there is no time or no second layer.
         doubled_gap_median_s: (P,) float64 seconds, the median of the same time gaps.
-        noise_sigma_m: the noise sigma the offsets were judged by (metres).
+        cell_m: the occupancy cell it was computed with (metres).
     """
 
     doubled_share: np.ndarray
@@ -113,7 +114,7 @@ class LayerStats:
     doubled_offset_m: np.ndarray
     doubled_gap_s: np.ndarray
     doubled_gap_median_s: np.ndarray
-    noise_sigma_m: float
+    cell_m: float
 
 
 def same_instant_sigma(
@@ -213,7 +214,7 @@ def second_layer_stats(
     zeros = np.zeros(P)
     if P == 0 or patches.order.size == 0:
         return LayerStats(zeros, zeros.copy(), zeros.copy(), zeros.copy(), np.full(P, np.nan),
-                          np.full(P, np.nan), sigma)
+                          np.full(P, np.nan), float(cell_m))
     floor = max(3.0 * sigma, MIN_OFFSET_M)
     lay = max(4.0 * sigma, 0.04) if layer_m is None else float(layer_m)
     cos_max = float(np.cos(np.radians(max_angle_deg)))
@@ -293,7 +294,7 @@ def second_layer_stats(
         ijk = np.floor(g).astype(np.int64)
         # probes off the grid land in its empty margin (points lie in 1..span-3 on each axis)
         np.clip(ijk, 0, grid.span - 1, out=ijk)
-        pk = _unique(np.repeat(cp, steps.size) * n_vox + grid._key(ijk))
+        pk = unique_sorted(np.repeat(cp, steps.size) * n_vox + grid._key(ijk))
         vkey = pk % n_vox
         pos = np.minimum(np.searchsorted(grid.keys, vkey), grid.keys.size - 1)
         found = grid.keys[pos] == vkey
@@ -367,17 +368,10 @@ def second_layer_stats(
         g = np.concatenate(hits_gap) if hits_gap else np.zeros(0)
         gap = _grouped_quantile(hp, g, P, gap_quantile)
         gap_med = _grouped_quantile(hp, g, P, 0.5)
-    return LayerStats(share(layered), share(layered_near), share(loose), offset, gap, gap_med, sigma)
+    return LayerStats(share(layered), share(layered_near), share(loose), offset, gap, gap_med, float(cell_m))
 
 
 _PROBES_PER_CHUNK = 1_000_000
-
-
-def _unique(a: np.ndarray) -> np.ndarray:
-    """Sorted distinct values of a 1-D array (``np.unique(a)``, which in numpy 2.4 hashes and is
-    tens of times slower than a sort on ~1e6 distinct int64 keys)."""
-    s = np.sort(a)
-    return s[np.r_[True, s[1:] != s[:-1]]] if s.size else s
 
 
 def _densest_level(cell: np.ndarray, d: np.ndarray, C: int, width: float) -> np.ndarray:

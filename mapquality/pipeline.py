@@ -119,7 +119,10 @@ class PreparedMap:
         if self.pmap.times_s is None:
             return self.node_features, self.edge_features
         if self._untimed is None:
-            node, edge, *_ = _stage1_features(self.patches, self.pmap.points_xyz, None, self.graph, self.config)
+            cell = None if self.layers is None else self.layers.cell_m
+            node, edge, *_ = _stage1_features(
+                self.patches, self.pmap.points_xyz, None, self.graph, self.config, cell_m=cell
+            )
             self._untimed = (node, edge)
         return self._untimed
 
@@ -213,8 +216,11 @@ def _stage1_features(
     times_s: np.ndarray | None,
     graph: PatchGraph,
     cfg: PipelineConfig,
+    *,
+    cell_m: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, list[str], list[str], LayerStats | None, dict[str, float]]:
-    """Stage-1 node and edge features of a segmented map (flavour ``cfg.flavour``).
+    """Stage-1 node and edge features of a segmented map (flavour ``cfg.flavour``); ``cell_m``
+    is the second-layer occupancy cell (None = :func:`layer_cell_m` of the points).
 
     Flavour "ours" judges offsets against the sensor noise of data built at one instant
     (:func:`mapquality.layers.same_instant_sigma`; the segmentation's sigma also holds the map's
@@ -235,7 +241,8 @@ def _stage1_features(
     if cfg.flavour == "ours":
         t0 = time.perf_counter()
         layers = second_layer_stats(
-            patches, points_xyz, times_s, sigma_m=float(sigma or 0.02), cell_m=layer_cell_m(points_xyz)
+            patches, points_xyz, times_s, sigma_m=float(sigma or 0.02),
+            cell_m=layer_cell_m(points_xyz) if cell_m is None else cell_m,
         )
         timings["layers"] = time.perf_counter() - t0
         node = np.column_stack([node, *_layer_node_columns(layers, graph)])

@@ -96,6 +96,7 @@ from mapquality.voxels import (
     group_moments_cols,
     smallest_eigvec,
     sorted_group_moments,
+    unique_sorted,
     voxelize,
 )
 
@@ -733,18 +734,6 @@ def _tile(
     return inv.astype(np.int64), int(uniq.shape[0])
 
 
-def _unique_sorted(a: np.ndarray) -> np.ndarray:
-    """Sorted distinct values of an integer array, by a sort (``np.unique``'s hash table is an
-    order of magnitude slower on ~10^6 distinct int64 keys in numpy 2.4)."""
-    s = np.sort(a)
-    if s.size == 0:
-        return s
-    keep = np.empty(s.shape[0], dtype=bool)
-    keep[0] = True
-    np.not_equal(s[1:], s[:-1], out=keep[1:])
-    return s[keep]
-
-
 def _plane_distance(
     xyz: np.ndarray, idx: np.ndarray, n_r: np.ndarray, off_r: np.ndarray, rr: np.ndarray
 ) -> np.ndarray:
@@ -787,7 +776,7 @@ def _nearest_plane(
         return out
     # the distinct (cell, region) offers, grouped by cell: cell c's are pair[s_start[c]:][:s_cnt[c]]
     # (index -1, an empty neighbour, reads the extra zero count at the end)
-    pair = _unique_sorted(src_cell.astype(np.int64) * R + src_reg)
+    pair = unique_sorted(src_cell.astype(np.int64) * R + src_reg)
     sc, sr = pair // R, pair % R
     s_cnt = np.zeros(C + 1, dtype=np.int64)
     s_cnt[:C] = np.bincount(sc, minlength=C)
@@ -796,7 +785,7 @@ def _nearest_plane(
     # candidate regions of each query cell: the union of the offers of its 27 neighbour cells.
     # Gathered from the query cells' neighbours, or pushed from the offering cells to theirs
     # (the same pairs: the neighbour relation is symmetric), whichever side has fewer cells.
-    qc = _unique_sorted(q_cell)
+    qc = unique_sorted(q_cell)
     Q = qc.shape[0]
     loc = np.full(C + 1, -1, dtype=np.int64)  # query cell -> its index in qc (-1: none)
     loc[qc] = np.arange(Q, dtype=np.int64)
@@ -812,7 +801,7 @@ def _nearest_plane(
         rep = np.repeat(np.arange(slot.shape[0], dtype=np.int64), k)
         idx = np.arange(int(ends[-1]) if ends.size else 0, dtype=np.int64)
         idx += np.repeat(s_start[cell] - (ends - k), k)
-        cand = _unique_sorted(to_q[slot][rep] * R + sr[idx])
+        cand = unique_sorted(to_q[slot][rep] * R + sr[idx])
         del to_q, cell
     else:
         # offset-major: slot = offset * Q + query cell
@@ -824,7 +813,7 @@ def _nearest_plane(
         rep = np.repeat(np.arange(slot.shape[0], dtype=np.int64), k)
         idx = np.arange(int(ends[-1]) if ends.size else 0, dtype=np.int64)
         idx += np.repeat(s_start[nb[slot]] - (ends - k), k)
-        cand = _unique_sorted((slot[rep] % Q) * R + sr[idx])
+        cand = unique_sorted((slot[rep] % Q) * R + sr[idx])
     del nb, slot, k, ends, rep, idx, pair, sc, sr
     cand_q, cand_r = cand // R, cand % R
     del cand

@@ -133,6 +133,18 @@ def col_max(a: np.ndarray) -> np.ndarray:
     return np.array([a[:, j].max() for j in range(a.shape[1])], dtype=a.dtype)
 
 
+def unique_sorted(a: np.ndarray) -> np.ndarray:
+    """Sorted distinct values of an integer array, by a sort (``np.unique``'s hash table is an
+    order of magnitude slower on ~10^6 distinct int64 keys in numpy 2.4)."""
+    s = np.sort(a)
+    if s.size == 0:
+        return s
+    keep = np.empty(s.shape[0], dtype=bool)
+    keep[0] = True
+    np.not_equal(s[1:], s[:-1], out=keep[1:])
+    return s[keep]
+
+
 def voxelize(points_xyz: np.ndarray, size: float) -> VoxelGrid:
     """Bin points into cubic cells.
 
