@@ -71,11 +71,14 @@ VOXEL_M = 0.5  # voxel of the candidate index
 PROBE_STEP_M = 0.5  # the slab over a cell is probed every PROBE_STEP_M along the normal
 
 
-class _VoxelIndex:
+class VoxelIndex:
     """Points bucketed by a cubic voxel (``keys`` sorted; voxel k's points are
-    ``order[starts[k]:ends[k]]``), for gathering the points of the voxels probes fall in."""
+    ``order[starts[k]:ends[k]]``), for gathering the points of the voxels probes fall in.
 
-    def __init__(self, pts: np.ndarray, size: float) -> None:
+    It depends on the points alone, so :func:`mapquality.pipeline.prepare` builds it while the
+    map is being segmented and hands it to :func:`second_layer_stats`."""
+
+    def __init__(self, pts: np.ndarray, size: float = VOXEL_M) -> None:
         self.size = size
         self.lo = pts.min(axis=0) - size
         ijk = np.floor((pts - self.lo) / size).astype(np.int64)
@@ -182,6 +185,7 @@ def second_layer_stats(
     layer_m: float | None = None,
     gap_quantile: float = 0.1,
     same_pose_s: float = 0.3,
+    index: VoxelIndex | None = None,
 ) -> LayerStats:
     """Second-layer evidence of every patch.
 
@@ -204,6 +208,7 @@ def second_layer_stats(
             the same cell shares that point's pose (a few scans of a spinning LiDAR), so it cannot
             be a copy of it: it is structure seen at once (a window behind a facade, the reveal of
             a recess). Ignored without time.
+        index: the :class:`VoxelIndex` of ``points_xyz`` (voxel ``VOXEL_M``), if already built.
 
     Returns:
         The :class:`LayerStats`.
@@ -272,7 +277,7 @@ def second_layer_stats(
         own_tk = np.sort(own_inv[primary] * t_span + (t_all[own[primary]] - t0))
 
     # ---- candidates: the points of the voxels the slab over each cell touches, per patch
-    grid = _VoxelIndex(pts, VOXEL_M)
+    grid = index if index is not None else VoxelIndex(pts, VOXEL_M)
     n_vox = int(np.prod(grid.span))
     centre_v = ((centre - grid.lo) / grid.size).astype(np.float32)
     steps_v = (steps / grid.size).astype(np.float32)

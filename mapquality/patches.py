@@ -44,7 +44,7 @@ class PatchSet:
         xy_hull_area: (P,) float64 area of the XY-projected 2D hull (m^2).
         plane_area: (P,) float64 area of the in-plane 2D hull (m^2).
         polygons: P arrays (K, 2) float64, in-plane hull vertices (counter-clockwise) in (u, v)
-            metres relative to the centroid.
+            metres relative to the centroid (a property, computed on first use).
         bbox_min, bbox_max: (P, 3) float64 axis-aligned bounds.
         time_mean, time_var: (P,) float64 seconds / seconds^2, or None without times.
         time_min, time_max: (P,) float64 seconds, or None without times.
@@ -65,7 +65,6 @@ class PatchSet:
     hull_volume: np.ndarray
     xy_hull_area: np.ndarray
     plane_area: np.ndarray
-    polygons: list[np.ndarray]
     bbox_min: np.ndarray
     bbox_max: np.ndarray
     time_mean: np.ndarray | None = None
@@ -75,10 +74,23 @@ class PatchSet:
     sigma_m: float | None = None
     sigma_source: str = ""
     info: dict[str, float | int | str] = field(default_factory=dict)
+    _points: np.ndarray | None = field(default=None, repr=False, compare=False)
+    _polygons: list[np.ndarray] | None = field(default=None, repr=False, compare=False)
 
     @property
     def n_patches(self) -> int:
         return int(self.n_points.shape[0])
+
+    @property
+    def polygons(self) -> list[np.ndarray]:
+        """P arrays (K, 2) float64: each patch's in-plane convex hull, vertices counter-clockwise,
+        in (u, v) metres from its centroid (empty for a degenerate patch). Computed on first use
+        (one Qhull call per patch; nothing in the classifier needs them)."""
+        if self._polygons is None:
+            if self._points is None:
+                raise ValueError("polygons need the hulls: call mapquality.patches.compute_hulls first")
+            self._polygons = _in_plane_polygons(self, self._points)
+        return self._polygons
 
     def indices(self, p: int) -> np.ndarray:
         """(n_points[p],) int64 point indices of patch ``p``."""
@@ -120,6 +132,7 @@ def build_patches(
     *,
     sigma_m: float | None = None,
     sigma_source: str = "",
+    hulls: bool = True,
 ) -> PatchSet:
     """Compute a :class:`PatchSet` from a per-point assignment.
 
@@ -129,6 +142,8 @@ def build_patches(
             of their first appearance when sorted ascending (so ids keep their relative order).
         times_s: (N,) float64 seconds, or None.
         sigma_m, sigma_source: recorded as given.
+        hulls: compute the convex hulls (:func:`compute_hulls`); False leaves their fields 0 and
+            ``polygons`` empty until :func:`compute_hulls` is called.
 
     Returns:
         The patch set; patches with fewer than 3 points are kept (their plane is degenerate, mse 0).
@@ -186,34 +201,7 @@ def build_patches(
         bbox_min = np.minimum.reduceat(q, seg, axis=0)
         bbox_max = np.maximum.reduceat(q, seg, axis=0)
 
-    # Hulls, per patch (Qhull). Pre-filtering to extreme candidates (Akl-Toussaint, exact) was
-    # measured on 1.3M points / 1,333 patches and did not pay: 3D slabs keep ~15-30% of their
-    # points and the per-patch overhead of the filter exceeds Qhull's own time.
-    # The degenerate-case tests (too few points, zero extent) are vectorised up front.
-    hull_volume = np.zeros(P)
-    xy_area = np.zeros(P)
-    plane_area = np.zeros(P)
-    polygons: list[np.ndarray] = []
-    uv_all = np.einsum("mk,mjk->mj", c, basis_uv[pid]) if P else np.zeros((0, 2))
-    ext3 = bbox_max - bbox_min
-    ext_uv = np.zeros((P, 2))
-    if P:
-        ext_uv = np.maximum.reduceat(uv_all, seg, axis=0) - np.minimum.reduceat(uv_all, seg, axis=0)
-    ok3 = (counts > 3) & np.all(ext3 > 1e-12, axis=1)
-    ok_xy = (counts > 2) & np.all(ext3[:, :2] > 1e-12, axis=1)
-    ok_uv = (counts > 2) & np.all(ext_uv > 1e-12, axis=1)
-    for p in range(P):
-        lo, hi = starts[p], starts[p + 1]
-        if ok3[p]:
-            hull_volume[p] = _qhull(c[lo:hi])[0]
-        if ok_xy[p]:
-            xy_area[p] = _qhull(c[lo:hi, :2])[0]
-        uv = uv_all[lo:hi]
-        verts = None
-        if ok_uv[p]:
-            plane_area[p], verts = _qhull(uv)
-        polygons.append(uv[verts] if verts is not None else uv[:0])
-
+    zeros = np.zeros(P)
     tm = tv = tmin = tmax = None
     if times_s is not None:
         t = np.asarray(times_s, dtype=np.float64).reshape(-1)[order]
@@ -223,7 +211,7 @@ def build_patches(
         tmin = np.minimum.reduceat(t, starts[:-1]) if P else np.zeros(0)
         tmax = np.maximum.reduceat(t, starts[:-1]) if P else np.zeros(0)
 
-    return PatchSet(
+    ps = PatchSet(
         assignment=new_assign,
         order=order.astype(np.int64),
         starts=starts,
@@ -234,10 +222,9 @@ def build_patches(
         basis_uv=basis_uv,
         eigenvalues=evals,
         mse=mse,
-        hull_volume=hull_volume,
-        xy_hull_area=xy_area,
-        plane_area=plane_area,
-        polygons=polygons,
+        hull_volume=zeros,
+        xy_hull_area=zeros.copy(),
+        plane_area=zeros.copy(),
         bbox_min=bbox_min,
         bbox_max=bbox_max,
         time_mean=tm,
@@ -247,3 +234,89 @@ def build_patches(
         sigma_m=sigma_m,
         sigma_source=sigma_source,
     )
+    if hulls:
+        compute_hulls(ps, pts)
+    return ps
+
+
+def compute_hulls(patches: PatchSet, points_xyz: np.ndarray) -> None:
+    """Fill in ``hull_volume``, ``xy_hull_area`` and ``plane_area`` (in place).
+
+    :func:`build_patches` calls this unless asked not to; :func:`mapquality.pipeline.prepare`
+    defers it so that the hulls overlap with the second-layer evidence, which does not need them.
+
+    One Qhull call per patch: the 3D hull gives the volume, and both areas follow from its
+    triangulated boundary exactly (Cauchy's projection formula: a convex body's shadow on the
+    plane orthogonal to ``e`` has area ``1/2 sum_t |a_t . e|`` over its boundary triangles'
+    vector areas ``a_t``; the shadow of the hull is the hull of the shadow). That replaces the
+    two 2D Qhull calls per patch (the calls, not the points, cost: ~80 us each). Patches whose
+    3D hull is degenerate (exactly coplanar points, fewer than 4) get 2D hulls as before.
+
+    Pre-filtering to extreme candidates (Akl-Toussaint, exact) was measured on 1.3M points /
+    1,333 patches and did not pay: 3D slabs keep ~15-30% of their points and the per-patch
+    overhead of the filter exceeds Qhull's own time. The degenerate-case tests (too few points,
+    zero extent) are vectorised up front.
+    """
+    from scipy.spatial import ConvexHull, QhullError  # imported on first use (Qhull loads slowly)
+
+    P = patches.n_patches
+    counts, starts = patches.n_points, patches.starts
+    c = np.asarray(points_xyz, dtype=np.float64)[patches.order] - np.repeat(patches.centroids, counts, axis=0)
+    hull_volume = np.zeros(P)
+    xy_area = np.zeros(P)
+    plane_area = np.zeros(P)
+    ext3 = patches.bbox_max - patches.bbox_min
+    ok3 = (counts > 3) & np.all(ext3 > 1e-12, axis=1)
+    tri_patch: list[np.ndarray] = []
+    tri_idx: list[np.ndarray] = []
+    flat: list[int] = []
+    for p in range(P):
+        lo, hi = starts[p], starts[p + 1]
+        if not ok3[p]:
+            flat.append(p)
+            continue
+        q = c[lo:hi]
+        try:
+            hull = ConvexHull(q)
+        except QhullError:  # exactly coplanar
+            flat.append(p)
+            continue
+        hull_volume[p] = hull.volume
+        tri_idx.append(hull.simplices + lo)
+        tri_patch.append(np.full(hull.simplices.shape[0], p))
+    if tri_idx:
+        t = c[np.concatenate(tri_idx)]
+        a2 = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])  # twice each triangle's vector area
+        tp = np.concatenate(tri_patch)
+        xy_area += np.bincount(tp, weights=np.abs(a2[:, 2]), minlength=P) / 4.0
+        plane_area += np.bincount(tp, weights=np.abs(np.einsum("ij,ij->i", a2, patches.normals[tp])), minlength=P) / 4.0
+    if flat:
+        fl = np.asarray(flat, dtype=np.int64)
+        ok_xy = (counts[fl] > 2) & np.all(ext3[fl, :2] > 1e-12, axis=1)
+        for p, okxy in zip(fl, ok_xy):
+            lo, hi = starts[p], starts[p + 1]
+            if okxy:
+                xy_area[p] = _qhull(c[lo:hi, :2])[0]
+            if counts[p] > 2:
+                uv = c[lo:hi] @ patches.basis_uv[p].T
+                if np.all(np.ptp(uv, axis=0) > 1e-12):
+                    plane_area[p] = _qhull(uv)[0]
+    patches.hull_volume = hull_volume
+    patches.xy_hull_area = xy_area
+    patches.plane_area = plane_area
+    patches._points = np.asarray(points_xyz)
+    patches._polygons = None
+
+
+def _in_plane_polygons(patches: PatchSet, points_xyz: np.ndarray) -> list[np.ndarray]:
+    """Each patch's in-plane convex hull (counter-clockwise (u, v) vertices; empty if degenerate)."""
+    out: list[np.ndarray] = []
+    pts = np.asarray(points_xyz, dtype=np.float64)
+    for p in range(patches.n_patches):
+        idx = patches.indices(p)
+        uv = (pts[idx] - patches.centroids[p]) @ patches.basis_uv[p].T
+        verts = None
+        if idx.size > 2 and np.all(np.ptp(uv, axis=0) > 1e-12):
+            verts = _qhull(uv)[1]
+        out.append(uv[verts] if verts is not None else uv[:0])
+    return out

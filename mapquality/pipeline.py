@@ -24,6 +24,7 @@ import os
 import platform
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -49,8 +50,8 @@ from mapquality.features import (
 )
 from mapquality.graph import PatchGraph, build_graph
 from mapquality.io.atomic import atomic_write
-from mapquality.layers import LayerStats, same_instant_sigma, second_layer_stats
-from mapquality.patches import PatchSet
+from mapquality.layers import LayerStats, VoxelIndex, same_instant_sigma, second_layer_stats
+from mapquality.patches import PatchSet, compute_hulls
 from mapquality.pointmap import PointMap
 from mapquality.segmentation import SegmentResult, segment
 from mapquality.segmentation import segment_map as _segment_map
@@ -163,36 +164,57 @@ class PreparedMap:
 def prepare(
     pmap: PointMap, config: PipelineConfig | None = None, *, progress: Progress | None = None
 ) -> PreparedMap:
-    """Segment ``pmap`` into patches, build the patch graph and the stage-1 features (steps 1-3)."""
+    """Segment ``pmap`` into patches, build the patch graph and the stage-1 features (steps 1-3).
+
+    The steps overlap on two worker threads where they do not depend on each other: the
+    second-layer evidence's voxel index and cell size (points only) while the map is segmented;
+    then the evidence itself (needs the patches, not their hulls or the graph) and the convex
+    hulls while this thread builds the patch graph; then the eq. 5-6 features (need hulls and
+    graph). numpy's array loops and sorts, Qhull and the KD-tree release the GIL for most of
+    their work (``bench/pipeline.py`` measures the whole command). Results do not depend on the
+    overlap: each step reads only what the steps before it wrote, and writes nothing another
+    running step reads.
+    """
     cfg = config or PipelineConfig()
     prog = progress or _noop
     timings: dict[str, float] = {}
+    pts, times = pmap.points_xyz, pmap.times_s
 
-    prog("segment", 0.0)
-    t0 = time.perf_counter()
-    patches = segment(pmap.points_xyz, pmap.times_s, cfg.segmentation)
-    timings["segment"] = time.perf_counter() - t0
-    logger.info(
-        "segmented %d points into %d patches (sigma %.4g m, %s)",
-        pmap.n_points, patches.n_patches, patches.sigma_m or float("nan"), patches.sigma_source,
-    )
-    prog("graph", 0.0)
-    t0 = time.perf_counter()
-    graph = build_graph(patches, pmap.points_xyz, cfg.graph)
-    timings["graph"] = time.perf_counter() - t0
-    prog("features", 0.0)
-    t0 = time.perf_counter()
-    node, edge, node_names, edge_names, layers, sub_timings = _stage1_features(
-        patches, pmap.points_xyz, pmap.times_s, graph, cfg
-    )
-    timings.update(sub_timings)
+    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="mapquality-prepare") as pool:
+        ours = cfg.flavour == "ours"
+        # what the second-layer evidence needs of the points alone, while the map is segmented
+        pre = pool.submit(_timed, _layer_prework, pts) if ours else None
+        prog("segment", 0.0)
+        t0 = time.perf_counter()
+        patches = segment(pts, times, cfg.segmentation, hulls=False)
+        timings["segment"] = time.perf_counter() - t0
+        logger.info(
+            "segmented %d points into %d patches (sigma %.4g m, %s)",
+            pmap.n_points, patches.n_patches, patches.sigma_m or float("nan"), patches.sigma_source,
+        )
+        sigma = _feature_sigma(patches, pts, times, cfg)
+        pending = pool.submit(_layer_stats, patches, pts, times, sigma, pre) if pre is not None else None
+        hulls = pool.submit(_timed, compute_hulls, patches, pts)
+        prog("graph", 0.0)
+        t0 = time.perf_counter()
+        graph = build_graph(patches, pts, cfg.graph)
+        timings["graph"] = time.perf_counter() - t0
+        prog("features", 0.0)
+        timings["hulls"] = hulls.result()[1]
+        t0 = time.perf_counter()
+        spatial = compute_stage1_features(patches, pts, graph, sigma_m=sigma, flavour=cfg.flavour)
+        timings["features"] = time.perf_counter() - t0
+        layers: LayerStats | None = None
+        if pending is not None:
+            layers, timings["layers"] = pending.result()
+    node, edge, node_names, edge_names = _assemble_stage1(spatial, patches, times, graph, layers)
     t_min: float | None = None
     t_src = ""
-    if pmap.times_s is not None:
+    if times is not None:
         if pmap.trajectory is not None and pmap.trajectory.t_min_s is not None:
             t_min, t_src = pmap.trajectory.t_min_s, "trajectory"
         else:
-            t_min, t_src = float(estimate_t_min(pmap.times_s)), "estimated"
+            t_min, t_src = float(estimate_t_min(times)), "estimated"
     prog("features", 1.0)
     return PreparedMap(
         pmap=pmap,
@@ -210,6 +232,72 @@ def prepare(
     )
 
 
+def _timed(fn: Callable[..., Any], *args: Any) -> tuple[Any, float]:
+    """``fn(*args)`` and the seconds it took."""
+    t0 = time.perf_counter()
+    out = fn(*args)
+    return out, time.perf_counter() - t0
+
+
+def _feature_sigma(
+    patches: PatchSet, points_xyz: np.ndarray, times_s: np.ndarray | None, cfg: PipelineConfig
+) -> float | None:
+    """The noise sigma the stage-1 features judge offsets by.
+
+    Flavour "ours" uses the sensor noise of data built at one instant
+    (:func:`mapquality.layers.same_instant_sigma`; the segmentation's sigma also holds the map's
+    pose errors), falling back to the segmentation's sigma without time."""
+    noise = same_instant_sigma(patches, points_xyz, times_s) if cfg.flavour == "ours" else None
+    return float(noise) if noise is not None else patches.sigma_m
+
+
+def _layer_prework(points_xyz: np.ndarray) -> tuple[float, VoxelIndex]:
+    """The second-layer occupancy cell (:func:`layer_cell_m`) and voxel index of the points."""
+    return layer_cell_m(points_xyz), VoxelIndex(np.asarray(points_xyz, dtype=np.float64))
+
+
+def _layer_stats(
+    patches: PatchSet, points_xyz: np.ndarray, times_s: np.ndarray | None, sigma: float | None,
+    pre: Future[tuple[tuple[float, VoxelIndex], float]] | float | None,
+) -> tuple[LayerStats, float]:
+    """The second-layer evidence and the seconds it took, including its share of the prework.
+
+    ``pre`` is the pending :func:`_layer_prework` (run while the map was segmented), or the
+    occupancy cell, or None (= :func:`layer_cell_m`)."""
+    t0 = time.perf_counter()
+    index: VoxelIndex | None = None
+    pre_s = 0.0
+    if isinstance(pre, Future):
+        (cell_m, index), pre_s = pre.result()
+    else:
+        cell_m = layer_cell_m(points_xyz) if pre is None else float(pre)
+    layers = second_layer_stats(
+        patches, points_xyz, times_s, sigma_m=float(sigma or 0.02), cell_m=cell_m, index=index
+    )
+    return layers, time.perf_counter() - t0 + pre_s
+
+
+def _assemble_stage1(
+    spatial: tuple[np.ndarray, np.ndarray, tuple[Sequence[str], Sequence[str]]],
+    patches: PatchSet,
+    times_s: np.ndarray | None,
+    graph: PatchGraph,
+    layers: LayerStats | None,
+) -> tuple[np.ndarray, np.ndarray, list[str], list[str]]:
+    """Node (P, F) and edge (E, G) stage-1 features and their names, from the eq. 5-6 (and ours)
+    features and, for flavour "ours", the second-layer and time columns."""
+    node, edge, names = spatial
+    node_names, edge_names = list(names[0]), list(names[1])
+    node = np.asarray(node, dtype=np.float64)
+    if layers is not None:
+        node = np.column_stack([node, *_layer_node_columns(layers, graph)])
+        node_names = [*node_names, *LAYER_NODE_NAMES]
+        node = np.column_stack([node, *_time_node_columns(patches if times_s is not None else None, layers)])
+        node_names = [*node_names, *TIME_NODE_NAMES]
+    edge_arr = np.asarray(edge, dtype=np.float64).reshape(len(graph.edges), len(edge_names))
+    return node, edge_arr, node_names, edge_names
+
+
 def _stage1_features(
     patches: PatchSet,
     points_xyz: np.ndarray,
@@ -218,39 +306,18 @@ def _stage1_features(
     cfg: PipelineConfig,
     *,
     cell_m: float | None = None,
-) -> tuple[np.ndarray, np.ndarray, list[str], list[str], LayerStats | None, dict[str, float]]:
-    """Stage-1 node and edge features of a segmented map (flavour ``cfg.flavour``); ``cell_m``
-    is the second-layer occupancy cell (None = :func:`layer_cell_m` of the points).
+) -> tuple[np.ndarray, np.ndarray, list[str], list[str], LayerStats | None]:
+    """Stage-1 node and edge features of a segmented map with hulls (flavour ``cfg.flavour``),
+    one step after the other, as :func:`prepare` computes them; ``cell_m`` is the second-layer
+    occupancy cell (None = :func:`layer_cell_m` of the points).
 
-    Flavour "ours" judges offsets against the sensor noise of data built at one instant
-    (:func:`mapquality.layers.same_instant_sigma`; the segmentation's sigma also holds the map's
-    pose errors), falling back to the segmentation's sigma without time.
-
-    Returns node (P, F), edge (E, G), their names, the second-layer evidence (None for flavour
-    "paper") and the seconds per step.
+    Returns node (P, F), edge (E, G), their names and the second-layer evidence (None for flavour
+    "paper").
     """
-    timings: dict[str, float] = {}
-    t0 = time.perf_counter()
-    noise = same_instant_sigma(patches, points_xyz, times_s) if cfg.flavour == "ours" else None
-    sigma = float(noise) if noise is not None else patches.sigma_m
-    node, edge, names = compute_stage1_features(patches, points_xyz, graph, sigma_m=sigma, flavour=cfg.flavour)
-    timings["features"] = time.perf_counter() - t0
-    node_names, edge_names = list(names[0]), list(names[1])
-    node = np.asarray(node, dtype=np.float64)
-    layers: LayerStats | None = None
-    if cfg.flavour == "ours":
-        t0 = time.perf_counter()
-        layers = second_layer_stats(
-            patches, points_xyz, times_s, sigma_m=float(sigma or 0.02),
-            cell_m=layer_cell_m(points_xyz) if cell_m is None else cell_m,
-        )
-        timings["layers"] = time.perf_counter() - t0
-        node = np.column_stack([node, *_layer_node_columns(layers, graph)])
-        node_names = [*node_names, *LAYER_NODE_NAMES]
-        node = np.column_stack([node, *_time_node_columns(patches if times_s is not None else None, layers)])
-        node_names = [*node_names, *TIME_NODE_NAMES]
-    edge_arr = np.asarray(edge, dtype=np.float64).reshape(len(graph.edges), len(edge_names))
-    return node, edge_arr, node_names, edge_names, layers, timings
+    sigma = _feature_sigma(patches, points_xyz, times_s, cfg)
+    spatial = compute_stage1_features(patches, points_xyz, graph, sigma_m=sigma, flavour=cfg.flavour)
+    layers = _layer_stats(patches, points_xyz, times_s, sigma, cell_m)[0] if cfg.flavour == "ours" else None
+    return (*_assemble_stage1(spatial, patches, times_s, graph, layers), layers)
 
 
 def layer_cell_m(points_xyz: np.ndarray, *, sample: int = 20_000, seed: int = 0) -> float:

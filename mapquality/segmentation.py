@@ -1170,6 +1170,8 @@ def segment(
     points_xyz: np.ndarray,
     times_s: np.ndarray | None = None,
     config: SegmentationConfig | None = None,
+    *,
+    hulls: bool = True,
 ) -> PatchSet:
     """Segment a map into plane patches.
 
@@ -1177,6 +1179,8 @@ def segment(
         points_xyz: (N, 3) float64 metres, local map frame.
         times_s: (N,) float64 seconds per point, or None.
         config: settings; default :class:`SegmentationConfig()`.
+        hulls: compute the patches' convex hulls; False defers them to
+            :func:`mapquality.patches.compute_hulls` (their fields stay 0 until then).
 
     Returns:
         The :class:`~mapquality.patches.PatchSet` (``assignment`` -1 = in no patch), with
@@ -1194,7 +1198,7 @@ def segment(
             raise MapFormatError(f"times_s has {t.shape[0]} values for {pts.shape[0]} points")
         times_s = t
     assignment, sigma, source, info = segment_assignment(pts, config)
-    ps = build_patches(pts, assignment, times_s, sigma_m=sigma, sigma_source=source)
+    ps = build_patches(pts, assignment, times_s, sigma_m=sigma, sigma_source=source, hulls=hulls)
     ps.info.update(info)
     return ps
 

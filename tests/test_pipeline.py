@@ -25,6 +25,24 @@ def prepared(maps):
     return [prepare(m) for m in maps]
 
 
+def test_overlapped_prepare_equals_the_serial_steps(maps, prepared):
+    # prepare runs the layer evidence, the hulls and the graph on worker threads; the features
+    # must be exactly those of the steps run one after the other
+    from mapquality.graph import build_graph
+    from mapquality.pipeline import _stage1_features
+    from mapquality.segmentation import segment
+
+    pm, m = prepared[0], maps[0]
+    patches = segment(m.points_xyz, m.times_s, pm.config.segmentation)
+    graph = build_graph(patches, m.points_xyz, pm.config.graph)
+    assert np.array_equal(graph.edges, pm.graph.edges)
+    node, edge, node_names, edge_names, layers = _stage1_features(patches, m.points_xyz, m.times_s, graph, pm.config)
+    assert node_names == pm.node_feature_names and edge_names == pm.edge_feature_names
+    assert np.array_equal(node, pm.node_features)
+    assert np.array_equal(edge, pm.edge_features)
+    assert {"segment", "hulls", "graph", "features", "layers"} <= set(pm.timings_s)
+
+
 @pytest.fixture(scope="module")
 def model(prepared):
     return MapQualityModel().fit(prepared[:2])

@@ -397,6 +397,55 @@ def test_build_patches_statistics_match_brute_force() -> None:
         assert ps.time_var[p] == pytest.approx(t[m].var())
 
 
+def test_hull_areas_from_the_3d_hull_match_2d_hulls() -> None:
+    # compute_hulls takes both areas from the 3D hull's boundary (Cauchy's projection formula);
+    # they must equal the 2D hulls of the projected points, and the polygons Qhull's 2D hull
+    from scipy.spatial import ConvexHull
+
+    from mapquality.patches import build_patches
+
+    rng = np.random.default_rng(4)
+    blocks = []
+    for k in range(6):  # tilted slabs of different shapes and thickness
+        q = rng.normal(size=(300, 3)) * [2.0 + k, 1.0, 0.02 * (k + 1)]
+        a, b = rng.uniform(0, np.pi, 2)
+        rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+        rx = np.array([[1, 0, 0], [0, np.cos(b), -np.sin(b)], [0, np.sin(b), np.cos(b)]])
+        blocks.append(q @ (rz @ rx).T + rng.normal(size=3) * 10)
+    flat = np.column_stack([rng.random((50, 2)) * 3.0, np.zeros(50)])  # exactly coplanar
+    pts = np.vstack(blocks + [flat])
+    assignment = np.repeat(np.arange(7), [300] * 6 + [50])
+    ps = build_patches(pts, assignment)
+    for p in range(7):
+        q = pts[assignment == p]
+        c = q - ps.centroids[p]
+        uv = c @ ps.basis_uv[p].T
+        assert ps.xy_hull_area[p] == pytest.approx(ConvexHull(q[:, :2]).volume, rel=1e-9)
+        assert ps.plane_area[p] == pytest.approx(ConvexHull(uv).volume, rel=1e-9)
+        h2 = ConvexHull(uv)
+        assert np.allclose(ps.polygons[p], uv[h2.vertices], atol=1e-12)
+        if p < 6:
+            assert ps.hull_volume[p] == pytest.approx(ConvexHull(q).volume, rel=1e-12)
+    assert ps.hull_volume[6] == 0.0  # coplanar: no volume, 2D hulls instead
+
+
+def test_deferred_hulls_are_filled_in_later() -> None:
+    from mapquality.patches import build_patches, compute_hulls
+
+    rng = np.random.default_rng(5)
+    pts = rng.normal(size=(400, 3)) * [2.0, 1.0, 0.05]
+    assignment = np.repeat([0, 1], 200)
+    full = build_patches(pts, assignment)
+    later = build_patches(pts, assignment, hulls=False)
+    assert np.all(later.hull_volume == 0) and np.all(later.plane_area == 0)
+    with pytest.raises(ValueError, match="compute_hulls"):
+        later.polygons
+    compute_hulls(later, pts)
+    for name in ("hull_volume", "xy_hull_area", "plane_area"):
+        assert np.array_equal(getattr(later, name), getattr(full, name))
+    assert all(np.array_equal(a, b) for a, b in zip(later.polygons, full.polygons))
+
+
 # ----------------------------------------------------------------------------- scores
 
 
