@@ -22,6 +22,7 @@ import json
 import logging
 import os
 import platform
+import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -108,6 +109,16 @@ class PreparedMap:
     timings_s: dict[str, float] = field(default_factory=dict)
     layers: LayerStats | None = None
     _untimed: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False, compare=False)
+    _untimed_lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state.pop("_untimed_lock", None)  # a lock cannot be pickled; a copy gets its own
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._untimed_lock = threading.Lock()
 
     @property
     def n_patches(self) -> int:
@@ -119,12 +130,15 @@ class PreparedMap:
         without time get, is trained on these, so that it sees what such a map will show it."""
         if self.pmap.times_s is None:
             return self.node_features, self.edge_features
-        if self._untimed is None:
-            cell = None if self.layers is None else self.layers.cell_m
-            node, edge, *_ = _stage1_features(
-                self.patches, self.pmap.points_xyz, None, self.graph, self.config, cell_m=cell
-            )
-            self._untimed = (node, edge)
+        # one computation however many threads ask at once (the inspector warms this up in the
+        # background after loading, and a retrain may ask for it meanwhile)
+        with self._untimed_lock:
+            if self._untimed is None:
+                cell = None if self.layers is None else self.layers.cell_m
+                node, edge, *_ = _stage1_features(
+                    self.patches, self.pmap.points_xyz, None, self.graph, self.config, cell_m=cell
+                )
+                self._untimed = (node, edge)
         return self._untimed
 
     def point_labels_to_patch(self, point_labels: np.ndarray) -> np.ndarray:

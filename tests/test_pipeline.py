@@ -43,6 +43,37 @@ def test_overlapped_prepare_equals_the_serial_steps(maps, prepared):
     assert {"segment", "hulls", "graph", "features", "layers"} <= set(pm.timings_s)
 
 
+def test_untimed_features_are_computed_once_for_concurrent_callers(prepared, monkeypatch):
+    import copy
+    import pickle
+    import threading
+    import time
+
+    import mapquality.pipeline as pipeline
+
+    pm = copy.copy(prepared[0])  # a copy: its own cache and lock
+    pm._untimed = None
+    calls = []
+    real = pipeline._stage1_features
+
+    def slow(*args, **kwargs):
+        calls.append(1)
+        time.sleep(0.2)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "_stage1_features", slow)
+    out = []
+    threads = [threading.Thread(target=lambda: out.append(pm.untimed_features())) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(calls) == 1
+    assert all(o[0] is out[0][0] for o in out)
+    again = pickle.loads(pickle.dumps(pm))  # the lock is not pickled; the copy gets a new one
+    assert np.array_equal(again.untimed_features()[0], out[0][0]) and len(calls) == 1
+
+
 @pytest.fixture(scope="module")
 def model(prepared):
     return MapQualityModel().fit(prepared[:2])
