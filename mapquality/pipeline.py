@@ -321,16 +321,21 @@ def _stage1_features(
     *,
     cell_m: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, list[str], list[str], LayerStats | None]:
-    """Stage-1 node and edge features of a segmented map with hulls (flavour ``cfg.flavour``),
-    one step after the other, as :func:`prepare` computes them; ``cell_m`` is the second-layer
-    occupancy cell (None = :func:`layer_cell_m` of the points).
+    """Stage-1 node and edge features of a segmented map with hulls and graph (flavour
+    ``cfg.flavour``), as :func:`prepare` computes them (the second-layer evidence on a worker
+    thread meanwhile); ``cell_m`` is the second-layer occupancy cell (None = :func:`layer_cell_m`
+    of the points).
 
     Returns node (P, F), edge (E, G), their names and the second-layer evidence (None for flavour
     "paper").
     """
     sigma = _feature_sigma(patches, points_xyz, times_s, cfg)
-    spatial = compute_stage1_features(patches, points_xyz, graph, sigma_m=sigma, flavour=cfg.flavour)
-    layers = _layer_stats(patches, points_xyz, times_s, sigma, cell_m)[0] if cfg.flavour == "ours" else None
+    layers: LayerStats | None = None
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="mapquality-layers") as pool:
+        pending = pool.submit(_layer_stats, patches, points_xyz, times_s, sigma, cell_m) if cfg.flavour == "ours" else None
+        spatial = compute_stage1_features(patches, points_xyz, graph, sigma_m=sigma, flavour=cfg.flavour)
+        if pending is not None:
+            layers = pending.result()[0]
     return (*_assemble_stage1(spatial, patches, times_s, graph, layers), layers)
 
 
