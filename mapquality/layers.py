@@ -376,7 +376,7 @@ def second_layer_stats(
     return LayerStats(share(layered), share(layered_near), share(loose), offset, gap, gap_med, float(cell_m))
 
 
-_PROBES_PER_CHUNK = 1_000_000
+_PROBES_PER_CHUNK = 250000
 
 
 def _densest_level(cell: np.ndarray, d: np.ndarray, C: int, width: float) -> np.ndarray:
