@@ -11,7 +11,9 @@ patch's points) and prints, for each method, accuracy, balanced accuracy, the co
 (c) node-only: ours without edges (logistic regression per stage);
 (d) thickness: a no-reference stage-1 baseline (MPV-like: suspicious when a patch's rms
     point-to-plane distance exceeds a threshold chosen on the training maps); no cause, so its
-    suspicious patches count as local errors (2); its stage-1 accuracy is the fair comparison.
+    suspicious patches count as local errors (2); its stage-1 accuracy is the fair comparison;
+(e) patch truth: the truth itself as the prediction, scored at point level too -- what a perfect
+    patch-level classifier would get there (the points of a mixed patch disagree with it).
 """
 
 from __future__ import annotations
@@ -36,6 +38,17 @@ def stage1_scores(truth: np.ndarray, pred: np.ndarray) -> dict:
     t = np.where(truth == 0, 0, np.where(truth == 1, 1, 2))
     p = np.where(pred == 1, 1, 2)
     return scores(t, p)
+
+
+def point_scores(maps: list, patch_preds: list[np.ndarray]) -> dict:
+    """Scores over the points in a patch (each gets its patch's label) against their own labels."""
+    t, p = [], []
+    for pm, pred in zip(maps, patch_preds):
+        a = pm.patches.assignment
+        inside = (a >= 0) & (pm.pmap.labels > 0)
+        t.append(pm.pmap.labels[inside])
+        p.append(np.asarray(pred)[a[inside]])
+    return scores(np.concatenate(t), np.concatenate(p))
 
 
 def main() -> None:
@@ -73,9 +86,9 @@ def main() -> None:
                 truth.append(pm.point_labels_to_patch(pm.pmap.labels))
                 pred.append(pr.patch_pred)
         t, p = np.concatenate(truth), np.concatenate(pred)
-        s, s1 = scores(t, p), stage1_scores(t, p)
+        s, s1, sp = scores(t, p), stage1_scores(t, p), point_scores(ptest, pred)
         rows.append([name, s["accuracy"], s["balanced_accuracy"], s1["accuracy"], s1["balanced_accuracy"],
-                     tp.seconds, tf.seconds, ti.seconds / len(ptest)])
+                     sp["accuracy"], sp["balanced_accuracy"], tp.seconds, tf.seconds, ti.seconds / len(ptest)])
         details.append(f"{name:14s} confusion {fmt_cm(s['confusion'])}  paper-form rows inferred: "
                        + " / ".join(" ".join(f"{v:.2f}" for v in r) for r in s["confusion_paper"]))
 
@@ -91,15 +104,24 @@ def main() -> None:
                 best, best_thr = b, float(thr)
     with Timer() as ti:
         t = np.concatenate([pm.point_labels_to_patch(pm.pmap.labels) for pm in ptest])
-        p = np.concatenate([np.where(np.sqrt(pm.patches.mse) > best_thr, 2, 1) for pm in ptest])
-    s, s1 = scores(t, p), stage1_scores(t, p)
+        pd = [np.where(np.sqrt(pm.patches.mse) > best_thr, 2, 1) for pm in ptest]
+        p = np.concatenate(pd)
+    s, s1, sp = scores(t, p), stage1_scores(t, p), point_scores(ptest, pd)
     rows.append(["(d) thickness", s["accuracy"], s["balanced_accuracy"], s1["accuracy"], s1["balanced_accuracy"],
-                 0.0, tf.seconds, ti.seconds / len(ptest)])
+                 sp["accuracy"], sp["balanced_accuracy"], 0.0, tf.seconds, ti.seconds / len(ptest)])
     details.append(f"{'(d) thickness':14s} confusion {fmt_cm(s['confusion'])}  (rms threshold {best_thr:.4f} m)")
+    # (e) the patch truth itself: a perfect patch classifier, scored at point level (its ceiling)
+    oracle = [pm.point_labels_to_patch(pm.pmap.labels) for pm in ptest]
+    so, so1, spo = scores(t, np.concatenate(oracle)), stage1_scores(t, np.concatenate(oracle)), point_scores(ptest, oracle)
+    rows.append(["(e) patch truth", so["accuracy"], so["balanced_accuracy"], so1["accuracy"], so1["balanced_accuracy"],
+                 spo["accuracy"], spo["balanced_accuracy"], 0.0, 0.0, 0.0])
 
     n_test = sum(pm.n_patches for pm in ptest)
     print(f"\npatch-level scores on {len(ptest)} unseen maps ({n_test} patches); the paper reports 0.7967 accuracy\n")
-    print(table(rows, ["method", "acc", "bal_acc", "stage1_acc", "stage1_bal", "prepare_s", "train_s", "predict_s/map"]))
+    print(table(rows, ["method", "acc", "bal_acc", "stage1_acc", "stage1_bal", "point_acc", "point_bal", "prepare_s",
+                       "train_s", "predict_s/map"]))
+    print("(point_acc / point_bal: every point in a patch gets its patch's label and is scored against its own; "
+          "(e) is a perfect patch-level classifier, the ceiling of that measure)")
     print()
     print("\n".join(details))
 
