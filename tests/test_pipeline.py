@@ -36,7 +36,7 @@ def test_overlapped_prepare_equals_the_serial_steps(maps, prepared):
     patches = segment(m.points_xyz, m.times_s, pm.config.segmentation)
     graph = build_graph(patches, m.points_xyz, pm.config.graph)
     assert np.array_equal(graph.edges, pm.graph.edges)
-    node, edge, node_names, edge_names, layers = _stage1_features(patches, m.points_xyz, m.times_s, graph, pm.config)
+    node, edge, node_names, edge_names, _ = _stage1_features(patches, m.points_xyz, m.times_s, graph, pm.config)
     assert node_names == pm.node_feature_names and edge_names == pm.edge_feature_names
     assert np.array_equal(node, pm.node_features)
     assert np.array_equal(edge, pm.edge_features)
@@ -49,7 +49,7 @@ def test_untimed_features_are_computed_once_for_concurrent_callers(prepared, mon
     import threading
     import time
 
-    import mapquality.pipeline as pipeline
+    from mapquality import pipeline
 
     pm = copy.copy(prepared[0])  # a copy: its own cache and lock
     pm._untimed = None

@@ -439,7 +439,7 @@ def test_deferred_hulls_are_filled_in_later() -> None:
     later = build_patches(pts, assignment, hulls=False)
     assert np.all(later.hull_volume == 0) and np.all(later.plane_area == 0)
     with pytest.raises(ValueError, match="compute_hulls"):
-        later.polygons
+        _ = later.polygons
     compute_hulls(later, pts)
     for name in ("hull_volume", "xy_hull_area", "plane_area"):
         assert np.array_equal(getattr(later, name), getattr(full, name))
