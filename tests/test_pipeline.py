@@ -43,6 +43,17 @@ def test_overlapped_prepare_equals_the_serial_steps(maps, prepared):
     assert {"segment", "hulls", "graph", "features", "layers"} <= set(pm.timings_s)
 
 
+def test_serial_prepare_gives_the_same_features(maps, prepared, monkeypatch):
+    # MAPQUALITY_SERIAL=1 runs the steps in the calling thread (less memory): same features
+    from mapquality.pipeline import SERIAL_ENV
+
+    monkeypatch.setenv(SERIAL_ENV, "1")
+    pm = prepare(maps[0])
+    assert np.array_equal(pm.node_features, prepared[0].node_features)
+    assert np.array_equal(pm.edge_features, prepared[0].edge_features)
+    assert np.array_equal(pm.untimed_features()[0], prepared[0].untimed_features()[0])
+
+
 def test_untimed_features_are_computed_once_for_concurrent_callers(prepared, monkeypatch):
     import copy
     import pickle
