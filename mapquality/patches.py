@@ -142,8 +142,8 @@ def build_patches(
             of their first appearance when sorted ascending (so ids keep their relative order).
         times_s: (N,) float64 seconds, or None.
         sigma_m, sigma_source: recorded as given.
-        hulls: compute the convex hulls (:func:`compute_hulls`); False leaves their fields 0 and
-            ``polygons`` empty until :func:`compute_hulls` is called.
+        hulls: compute the convex hulls (:func:`compute_hulls`); False leaves their fields 0
+            (and ``polygons`` raising ``ValueError``) until :func:`compute_hulls` is called.
 
     Returns:
         The patch set; patches with fewer than 3 points are kept (their plane is degenerate, mse 0).
