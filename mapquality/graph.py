@@ -155,14 +155,28 @@ def _candidate_pairs(lo: np.ndarray, hi: np.ndarray, radius: float) -> np.ndarra
     stop = np.searchsorted(lox, hi[o, 0] + radius, side="right")
     start = np.arange(1, o.size + 1)
     cnt = np.maximum(stop - start, 0)
-    sec = _ranges(start, cnt)
-    fst = np.repeat(np.arange(o.size), cnt)
-    a, b = o[fst], o[sec]
-    gap = np.maximum(np.maximum(lo[b] - hi[a], lo[a] - hi[b]), 0.0)
-    near = np.einsum("ck,ck->c", gap, gap) <= radius * radius
-    a, b = a[near], b[near]
-    pairs = np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1).astype(np.int64)
+    # the sweep's x-overlaps are many more than the pairs that pass the 3D gap: test them a
+    # block of boxes at a time (bounded memory, same pairs)
+    out = []
+    cum = np.cumsum(cnt)
+    b0 = 0
+    while b0 < o.size:
+        base = cum[b0 - 1] if b0 else 0
+        b1 = max(int(np.searchsorted(cum, base + _SWEEP_BLOCK, side="right")), b0 + 1)
+        sec = _ranges(start[b0:b1], cnt[b0:b1])
+        fst = np.repeat(np.arange(b0, b1), cnt[b0:b1])
+        a, b = o[fst], o[sec]
+        gap = np.maximum(np.maximum(lo[b] - hi[a], lo[a] - hi[b]), 0.0)
+        near = np.einsum("ck,ck->c", gap, gap) <= radius * radius
+        a, b = a[near], b[near]
+        out.append(np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1).astype(np.int64))
+        b0 = b1
+    pairs = np.concatenate(out) if out else np.zeros((0, 2), dtype=np.int64)
     return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+
+
+#: Box pairs of the x sweep tested at once by ``_candidate_pairs``.
+_SWEEP_BLOCK = 1_000_000
 
 
 @dataclass
@@ -287,16 +301,34 @@ def _gather(
     best_ax = use_y.astype(np.int64)
     V = index.order[0].size
     both = index.both if index.both is not None else np.r_[index.order[0], index.order[1]]
-    idx = both[_ranges(best_s + best_ax * V, best_c)]
-    pr = np.repeat(pair_ids, best_c)
-    # test the box axis by axis on 1-D arrays (far less memory traffic than one (n, 3)
-    # comparison; the axis the slab was cut on passes trivially)
-    r = reach[pr]
-    m = np.ones(idx.shape[0], dtype=bool)
-    for ax in range(3):
-        c = coords[idx, ax]
-        m &= (c >= lo_other[pr, ax] - r) & (c <= hi_other[pr, ax] + r)
-    return idx[m], pr[m]
+    first = best_s + best_ax * V
+    # the slabs hold several times more representatives than pass the box test: expand them a
+    # block of pairs at a time (bounded memory; the same result in the same order)
+    out_idx, out_pr = [], []
+    cum = np.cumsum(best_c)
+    b0 = 0
+    while b0 < pair_ids.size:
+        base = cum[b0 - 1] if b0 else 0
+        b1 = max(int(np.searchsorted(cum, base + _GATHER_BLOCK, side="right")), b0 + 1)
+        idx = both[_ranges(first[b0:b1], best_c[b0:b1])]
+        pr = np.repeat(pair_ids[b0:b1], best_c[b0:b1])
+        # test the box axis by axis on 1-D arrays (far less memory traffic than one (n, 3)
+        # comparison; the axis the slab was cut on passes trivially)
+        r = reach[pr]
+        m = np.ones(idx.shape[0], dtype=bool)
+        for ax in range(3):
+            c = coords[idx, ax]
+            m &= (c >= lo_other[pr, ax] - r) & (c <= hi_other[pr, ax] + r)
+        out_idx.append(idx[m])
+        out_pr.append(pr[m])
+        b0 = b1
+    if not out_idx:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=pair_ids.dtype)
+    return np.concatenate(out_idx), np.concatenate(out_pr)
+
+
+#: Slab representatives expanded at once by ``_gather``.
+_GATHER_BLOCK = 1_000_000
 
 
 def _nearest_within_pairs(
@@ -451,19 +483,37 @@ def _pair_rho(
     Only representatives within ``reach`` of the other patch's box take part.
     """
     C = pa.shape[0]
-    pid = np.arange(C, dtype=np.int64)
     index = _axis_index(sub.rep_pts, sub.rep_node)
-    ia, qa = _gather(pid, pa, index, lo[pb], hi[pb], reach, sub.rep_pts)
-    ib, qb = _gather(pid, pb, index, lo[pa], hi[pa], reach, sub.rep_pts)
-    ub = float(reach.max(initial=0.0)) + 1e-9
-    da, ja = _nearest_within_pairs(sub.rep_pts[ia], qa, sub.rep_pts[ib], qb, spacing, ub)
-    rho, arg = _argmin_per_group(qa, da, C)
-    rho = np.where(rho <= reach + 1e-9, rho, np.inf)
+    rho = np.full(C, np.inf)
     cp = np.zeros((C, 2, 3))
-    ok = (arg >= 0) & np.isfinite(rho)
-    cp[ok, 0] = sub.rep_pts[ia[arg[ok]]]
-    cp[ok, 1] = sub.rep_pts[ib[ja[arg[ok]]]]
+    # pairs a block at a time (the KD-tree and the gathered slabs of all pairs at once were the
+    # peak memory of the whole classification); each pair's distance is its own, so the result
+    # does not depend on the blocks
+    reps = np.diff(sub.rep_start)
+    cum = np.cumsum(reps[pa] + reps[pb])
+    c0 = 0
+    while c0 < C:
+        base = cum[c0 - 1] if c0 else 0
+        c1 = max(int(np.searchsorted(cum, base + _PAIR_BLOCK, side="right")), c0 + 1)
+        pid = np.arange(c1 - c0, dtype=np.int64)
+        a, b, r = pa[c0:c1], pb[c0:c1], reach[c0:c1]
+        ia, qa = _gather(pid, a, index, lo[b], hi[b], r, sub.rep_pts)
+        ib, qb = _gather(pid, b, index, lo[a], hi[a], r, sub.rep_pts)
+        ub = float(r.max(initial=0.0)) + 1e-9
+        da, ja = _nearest_within_pairs(sub.rep_pts[ia], qa, sub.rep_pts[ib], qb, spacing, ub)
+        rb, arg = _argmin_per_group(qa, da, c1 - c0)
+        rb = np.where(rb <= r + 1e-9, rb, np.inf)
+        ok = (arg >= 0) & np.isfinite(rb)
+        rho[c0:c1] = rb
+        sel = np.flatnonzero(ok) + c0
+        cp[sel, 0] = sub.rep_pts[ia[arg[ok]]]
+        cp[sel, 1] = sub.rep_pts[ib[ja[arg[ok]]]]
+        c0 = c1
     return rho, cp
+
+
+#: Representatives (both sides, summed over pairs) handled at once by ``_pair_rho``.
+_PAIR_BLOCK = 2_000_000
 
 
 def _k_closest(pa: np.ndarray, pb: np.ndarray, rho: np.ndarray, k: int) -> np.ndarray:

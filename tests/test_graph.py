@@ -125,6 +125,28 @@ def test_matches_brute_force_on_random_patches() -> None:
     assert len({tuple(e) for e in g.edges.tolist()}) == g.n_edges
 
 
+def test_blocks_of_pairs_give_the_same_graph(monkeypatch) -> None:
+    # the sweep, the slab gathers and the pair distances run a block at a time (bounded
+    # memory); tiny blocks must give the exact brute-force graph too
+    import mapquality.graph as graph_mod
+
+    rng = np.random.default_rng(8)
+    parts = []
+    for _ in range(30):
+        c = rng.uniform(0, 5, 3)
+        parts.append(c + rng.uniform(-0.4, 0.4, (50, 3)) * np.array([1, 1, 0.05]))
+    pts, ps = assemble(parts)
+    whole = build_graph(ps, pts, GraphConfig(k=3, radius_m=0.8, subsample_m=0.0))
+    for name, size in (("_SWEEP_BLOCK", 7), ("_GATHER_BLOCK", 100), ("_PAIR_BLOCK", 150)):
+        monkeypatch.setattr(graph_mod, name, size)
+    blocked = build_graph(ps, pts, GraphConfig(k=3, radius_m=0.8, subsample_m=0.0))
+    ref, ref_rho = brute_graph(parts, 3, 0.8)
+    for g in (whole, blocked):
+        assert {tuple(e) for e in g.edges.tolist()} == ref
+        for e, r in zip(g.edges.tolist(), g.rho):
+            assert r == pytest.approx(ref_rho[tuple(e)], abs=1e-12)
+
+
 def test_subset_graph_uses_positions() -> None:
     parts = [grid(0, 0.1, 0, 0.1, 0), grid(0.3, 0.4, 0, 0.1, 0), grid(0.5, 0.6, 0, 0.1, 0)]
     pts, ps = assemble(parts)
