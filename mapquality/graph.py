@@ -308,8 +308,8 @@ def _gather(
     cum = np.cumsum(best_c)
     b0 = 0
     while b0 < pair_ids.size:
-        base = cum[b0 - 1] if b0 else 0
-        b1 = max(int(np.searchsorted(cum, base + _GATHER_BLOCK, side="right")), b0 + 1)
+        done = int(cum[b0 - 1]) if b0 else 0
+        b1 = max(int(np.searchsorted(cum, done + _GATHER_BLOCK, side="right")), b0 + 1)
         idx = both[_ranges(first[b0:b1], best_c[b0:b1])]
         pr = np.repeat(pair_ids[b0:b1], best_c[b0:b1])
         # test the box axis by axis on 1-D arrays (far less memory traffic than one (n, 3)
