@@ -247,7 +247,7 @@ def prepare(
 
 
 #: Environment variable: "1" runs :func:`prepare`'s steps one after the other in the calling
-#: thread (lower peak memory, ~1.6x less on a 1.3M-point map, at ~1.4x the time).
+#: thread (lower peak memory: about a third less on a 1.3M-point map, at ~1.4x the time).
 SERIAL_ENV = "MAPQUALITY_SERIAL"
 
 
