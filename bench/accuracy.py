@@ -14,6 +14,10 @@ patch's points) and prints, for each method, accuracy, balanced accuracy, the co
     suspicious patches count as local errors (2); its stage-1 accuracy is the fair comparison;
 (e) patch truth: the truth itself as the prediction, scored at point level too -- what a perfect
     patch-level classifier would get there (the points of a mixed patch disagree with it).
+
+``--smooth-truth CUBE_M [--smooth-threshold F]`` is a what-if for the truth rule: the labels are
+first smoothed over cubes of each true surface (majority, or suspicious at a share F), then
+everything runs as above against the smoothed labels.
 """
 
 from __future__ import annotations
@@ -51,16 +55,48 @@ def point_scores(maps: list, patch_preds: list[np.ndarray]) -> dict:
     return scores(np.concatenate(t), np.concatenate(p))
 
 
+def smoothed_truth(pmap, cube_m: float, threshold: float | None):
+    """The map with its ``label`` field smoothed over cubes of ``cube_m`` (map frame) per true
+    surface: every point takes its cube's majority label (``threshold`` None), or is suspicious
+    when at least ``threshold`` of the cube's points are (the more common suspicious class).
+    A what-if for the truth rule, not a score of ours against the real truth."""
+    from mapquality.voxels import unique_sorted
+
+    lab, x, surf = pmap.labels, pmap.points_xyz, pmap.fields["surface"].astype(np.int64)
+    ijk = np.floor((x - x.min(axis=0)) / cube_m).astype(np.int64)
+    span = ijk.max(axis=0) + 1
+    key = ((surf - surf.min()) * span[0] + ijk[:, 0]) * span[1] + ijk[:, 1]
+    key = key * span[2] + ijk[:, 2]
+    g = np.searchsorted(unique_sorted(key), key)
+    cnt = np.stack([np.bincount(g, weights=(lab == c)) for c in (1, 2, 3)], axis=1)
+    if threshold is None:
+        new = np.argmax(cnt, axis=1) + 1
+    else:
+        susp = cnt[:, 1] + cnt[:, 2] >= threshold * cnt.sum(axis=1)
+        new = np.where(susp, np.where(cnt[:, 1] >= cnt[:, 2], 2, 3), 1)
+    return pmap.with_fields(label=new.astype(np.uint8)[g])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--preset", default="paper")
     ap.add_argument("--train", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--test", type=int, nargs="+", default=[11, 12])
+    ap.add_argument("--smooth-truth", type=float, default=None, metavar="CUBE_M",
+                    help="what-if: smooth the truth labels over cubes of this size per surface first")
+    ap.add_argument("--smooth-threshold", type=float, default=None, metavar="F",
+                    help="with --smooth-truth: a cube is suspicious when this share of its points is "
+                         "(default: its majority label)")
     args = ap.parse_args()
 
     t0 = time.perf_counter()
     train_maps = [synth_map(args.preset, s) for s in args.train]
     test_maps = [synth_map(args.preset, s) for s in args.test]
+    if args.smooth_truth is not None:
+        train_maps = [smoothed_truth(m, args.smooth_truth, args.smooth_threshold) for m in train_maps]
+        test_maps = [smoothed_truth(m, args.smooth_truth, args.smooth_threshold) for m in test_maps]
+        print(f"what-if: truth smoothed over {args.smooth_truth} m cubes per surface "
+              f"({'majority' if args.smooth_threshold is None else f'suspicious at >= {args.smooth_threshold}'})")
     print(f"synthetic {args.preset}: train seeds {args.train}, test seeds {args.test} "
           f"({sum(m.n_points for m in train_maps + test_maps)} points, {time.perf_counter() - t0:.1f} s to make/load)")
 
