@@ -44,6 +44,11 @@ between a layered point and the mean time of the patch's own layer in its cell (
 or without a layer). The gap is the temporal cue of stage 2 in its most direct form: a copy built
 seconds apart points to a failed scan match, one built minutes apart to a missed loop closure.
 
+With time, :func:`slot_evidence` also scores the seconds of the recording: a failed scan match
+moves everything the sensor saw in them, so the share of a second's points that lie off the other
+surfaces marks it, and a sparse ghost of one or two points per cell still comes from a second
+that is bad everywhere (stage 2 uses it: a failed match is a burst, a revisit a long stretch).
+
 The offsets are judged against ``sigma``; :func:`same_instant_sigma` estimates the sensor's own
 noise from points built at one instant, which the segmentation's spatial sigma (inflated by the
 very pose errors looked for) is not.
@@ -109,6 +114,8 @@ class LayerStats:
         doubled_gap_s: (P,) float64 seconds, NaN where there is no time or no second layer.
         doubled_gap_median_s: (P,) float64 seconds, the median of the same time gaps.
         cell_m: the occupancy cell it was computed with (metres).
+        slot_own, slot_copy, burst_own, burst_copy: (P,) float64, the time-slot evidence of
+            :func:`slot_evidence` (None without time).
     """
 
     doubled_share: np.ndarray
@@ -118,6 +125,10 @@ class LayerStats:
     doubled_gap_s: np.ndarray
     doubled_gap_median_s: np.ndarray
     cell_m: float
+    slot_own: np.ndarray | None = None
+    slot_copy: np.ndarray | None = None
+    burst_own: np.ndarray | None = None
+    burst_copy: np.ndarray | None = None
 
 
 def same_instant_sigma(
@@ -286,6 +297,8 @@ def second_layer_stats(
     layered = np.zeros(C, dtype=bool)
     layered_near = np.zeros(C, dtype=bool)
     hits_patch, hits_off, hits_gap = [], [], []
+    off_pt = np.zeros(pts.shape[0], dtype=bool)  # second-layer point of some patch's cell
+    loose_hits: list[tuple[np.ndarray, np.ndarray]] = []
     cells_per_chunk = max(1, _PROBES_PER_CHUNK // steps.size)
     c0 = 0
     while c0 < C:
@@ -347,6 +360,9 @@ def second_layer_stats(
         if ci.size == 0:
             continue
         loose[ci] = True
+        if t_all is not None:
+            off_pt[cand] = True
+            loose_hits.append((cand.astype(np.int32), ci.astype(np.int32)))
         # a copy is a *layer*: >= min_points in one cell at about the same signed offset (bins
         # of layer_m); clutter (foliage, cars, people) scatters over many offsets
         lb = np.floor(d / lay).astype(np.int64)
@@ -373,7 +389,79 @@ def second_layer_stats(
         g = np.concatenate(hits_gap) if hits_gap else np.zeros(0)
         gap = _grouped_quantile(hp, g, P, gap_quantile)
         gap_med = _grouped_quantile(hp, g, P, 0.5)
-    return LayerStats(share(layered), share(layered_near), share(loose), offset, gap, gap_med, float(cell_m))
+    slot_own = slot_copy = burst_own = burst_copy = None
+    if t_all is not None:
+        hc = np.concatenate([h[0] for h in loose_hits]) if loose_hits else np.zeros(0, dtype=np.int32)
+        hi = np.concatenate([h[1] for h in loose_hits]) if loose_hits else np.zeros(0, dtype=np.int32)
+        slot_own, slot_copy, burst_own, burst_copy = slot_evidence(
+            t_all, off_pt, own, pid, counts, hc, hi, cell_patch, ccount)
+    return LayerStats(share(layered), share(layered_near), share(loose), offset, gap, gap_med, float(cell_m),
+                      slot_own, slot_copy, burst_own, burst_copy)
+
+
+#: Time slot of :func:`slot_evidence` (seconds) and the running window its burst is taken
+#: against (slots): a failed scan match lasts seconds, a revisit minutes.
+SLOT_S = 1.0
+BURST_SLOTS = 61
+
+
+def slot_evidence(
+    times_s: np.ndarray,
+    off: np.ndarray,
+    own: np.ndarray,
+    own_patch: np.ndarray,
+    counts: np.ndarray,
+    hit_point: np.ndarray,
+    hit_cell: np.ndarray,
+    cell_patch: np.ndarray,
+    cell_count: np.ndarray,
+    *,
+    slot_s: float = SLOT_S,
+    burst_slots: int = BURST_SLOTS,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Which seconds of the recording disagree with the rest of the map.
+
+    A failed scan match moves *everything* the sensor saw in those seconds, and a revisit after a
+    missed loop closure everything it saw in those minutes: their points lie off the surfaces the
+    rest of the data built. So per time slot (``slot_s``) the share of its points that are
+    second-layer points of some patch (``off``) is a score of that slot; its *burst* is the score
+    minus its running median over ``burst_slots`` slots (a failed match stands out from the
+    seconds around it, a long revisit does not). Per patch:
+
+    * ``slot_own``: the mean slot score of the patch's own points (the patch *is* bad data);
+    * ``slot_copy``: over the patch's occupancy cells, point-weighted, the highest slot score
+      among the second-layer points found in the cell (bad data lies on top of the patch: a
+      sparse ghost of one or two points per cell still comes from a slot that is bad everywhere);
+    * ``burst_own``, ``burst_copy``: the same with the burst.
+
+    Args:
+        times_s: (N,) seconds per point. off: (N,) bool, the point is a second-layer point.
+        own, own_patch, counts: the patches' points (grouped), their patch, points per patch.
+        hit_point, hit_cell: second-layer points and the occupancy cell each was found in.
+        cell_patch, cell_count: each cell's patch and own point count.
+
+    Returns:
+        ``(slot_own, slot_copy, burst_own, burst_copy)``, (P,) float64 each.
+    """
+    from scipy.ndimage import median_filter
+
+    P = counts.shape[0]
+    C = cell_patch.shape[0]
+    slot = np.floor((times_s - times_s.min()) / slot_s).astype(np.int64)
+    n_slot = np.bincount(slot)
+    score = np.bincount(slot, weights=off, minlength=n_slot.size) / np.maximum(n_slot, 1)
+    burst = score - median_filter(score, size=burst_slots, mode="nearest")
+    n = np.maximum(counts, 1).astype(np.float64)
+    out = []
+    for sc in (score, burst):
+        mine = np.bincount(own_patch, weights=sc[slot[own]], minlength=P) / n
+        top = np.full(C, -np.inf)
+        if hit_point.size:
+            np.maximum.at(top, hit_cell, sc[slot[hit_point]])
+        top = np.where(np.isfinite(top), top, 0.0)
+        copy = np.bincount(cell_patch, weights=cell_count * top, minlength=P) / n
+        out += [mine, copy]
+    return out[0], out[1], out[2], out[3]
 
 
 _PROBES_PER_CHUNK = 250000

@@ -167,9 +167,11 @@ class PreparedMap:
             # the time gap between a patch and the copy in front of / behind it (NaN = no copy)
             L = self.layers
             gap, gap_med = L.doubled_gap_s[sub], L.doubled_gap_median_s[sub]
+            slots = [np.zeros(sub.size) if v is None else v[sub]
+                     for v in (L.slot_own, L.slot_copy, L.burst_own, L.burst_copy)]
             node2 = np.column_stack([
                 node2, np.log1p(np.nan_to_num(gap, nan=0.0)), np.isfinite(gap).astype(float),
-                np.log1p(np.nan_to_num(gap_med, nan=0.0)), L.doubled_share[sub],
+                np.log1p(np.nan_to_num(gap_med, nan=0.0)), L.doubled_share[sub], *slots,
             ])
             names2 = ([*names2[0], *STAGE2_LAYER_NAMES], list(names2[1]))
         return node2, np.asarray(g2.edges, dtype=np.int64).reshape(-1, 2), edge2, names2
@@ -382,8 +384,11 @@ def layer_cell_m(points_xyz: np.ndarray, *, sample: int = 20_000, seed: int = 0)
 LAYER_NODE_NAMES = ("doubled_share", "doubled_share_near", "loose_share", "nbr_max_doubled_share")
 
 #: Stage-2 columns from the second-layer evidence: the time gap to the copy (low quantile and
-#: median, log seconds), whether there is a copy, and how much of the patch is doubled.
-STAGE2_LAYER_NAMES = ("log_doubled_gap_s", "has_copy", "log_doubled_gap_median_s", "doubled_share")
+#: median, log seconds), whether there is a copy, how much of the patch is doubled, and the
+#: time-slot evidence (:func:`mapquality.layers.slot_evidence`: bad seconds of the recording,
+#: and whether they are a burst, as a failed scan match is, or a long stretch, as a revisit is).
+STAGE2_LAYER_NAMES = ("log_doubled_gap_s", "has_copy", "log_doubled_gap_median_s", "doubled_share",
+                      "slot_own", "slot_copy", "burst_own", "burst_copy")
 
 
 #: Stage-1 columns from time (flavour "ours"; all 0 for a map without time). They let stage 1 use

@@ -112,3 +112,45 @@ def test_copy_merged_into_the_patch_is_seen(rng):
     assert np.allclose(s.doubled_gap_s, 190.0)
     one = build_patches(a, np.zeros(len(a), dtype=np.int64), t[: len(a)])
     assert second_layer_stats(one, a, t[: len(a)], sigma_m=0.005).doubled_share[0] == 0.0
+
+
+def test_slot_evidence_exact_on_a_tiny_case():
+    """Slot scores are the share of a second's points that are second-layer points; a patch's
+    own score is its points' mean, its copy score the top score of the points found in its cells
+    (point-weighted over cells); the burst subtracts the running median."""
+    from mapquality.layers import slot_evidence
+
+    t = np.array([0.5] * 4 + [1.5] * 4 + [2.5] * 2)
+    off = np.array([0, 0, 0, 0, 1, 1, 1, 0, 0, 0], dtype=bool)  # slot scores 0, 0.75, 0
+    own = np.arange(8)
+    own_patch = np.repeat([0, 1], 4)
+    counts = np.array([4, 4])
+    # point 5 (slot 1) lies on patch 0's only cell; patch 1's cell has no second-layer point
+    out = slot_evidence(t, off, own, own_patch, counts, np.array([5]), np.array([0]),
+                        np.array([0, 1]), np.array([4, 4]), burst_slots=3)
+    slot_own, slot_copy, burst_own, burst_copy = out
+    assert np.allclose(slot_own, [0.0, 0.75]) and np.allclose(slot_copy, [0.75, 0.0])
+    # running median over 3 slots is 0 everywhere, so the bursts equal the scores here
+    assert np.allclose(burst_own, [0.0, 0.75]) and np.allclose(burst_copy, [0.75, 0.0])
+
+
+def test_ghost_seconds_score_high_and_reach_the_wall(rng):
+    """A wall built over 20 s and a ghost of it, 0.3 m off, built in 2 of those seconds (a failed
+    scan match): the ghost's seconds score high, the wall sees a copy from them, a wall alone
+    does not."""
+    wall = sample_plane(rng, [0, 0, 0], X, Z, 4, 3, spacing=0.05, sigma=0.003)
+    ghost = sample_plane(rng, [0, 0.3, 0], X, Z, 4, 3, spacing=0.1, sigma=0.003)
+    t_wall = rng.uniform(0, 18, len(wall))
+    t_wall[t_wall >= 8] += 2.0  # in seconds 8-10 everything the sensor saw is displaced: the ghost
+    t_ghost = rng.uniform(8, 10, len(ghost))
+    pts = np.concatenate([wall, ghost])
+    t = np.concatenate([t_wall, t_ghost])
+    assign = np.concatenate([np.zeros(len(wall), int), np.full(len(ghost), -1)])
+    patches = build_patches(pts, assign, t)
+    s = second_layer_stats(patches, pts, t, sigma_m=0.005)
+    assert s.slot_copy[0] > 0.4 and s.burst_copy[0] > 0.3
+    alone = build_patches(wall, np.zeros(len(wall), int), t_wall)
+    s0 = second_layer_stats(alone, wall, t_wall, sigma_m=0.005)
+    assert s0.slot_copy[0] == 0.0 and s0.slot_own[0] == 0.0
+    none = second_layer_stats(alone, wall, None, sigma_m=0.005)
+    assert none.slot_own is None
