@@ -260,7 +260,7 @@ class _Inline(Executor):
         fut: Future[Any] = Future()
         try:
             fut.set_result(fn(*args, **kwargs))
-        except BaseException as exc:  # noqa: BLE001  (delivered by result(), as a pool would)
+        except Exception as exc:  # delivered by result(), as a pool would; Ctrl-C goes at once
             fut.set_exception(exc)
         return fut
 
