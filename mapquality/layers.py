@@ -403,6 +403,8 @@ def second_layer_stats(
 #: against (slots): a failed scan match lasts seconds, a revisit minutes.
 SLOT_S = 1.0
 BURST_SLOTS = 61
+#: At most this many slots (longer recordings get longer slots).
+MAX_SLOTS = 2_000_000
 
 
 def slot_evidence(
@@ -447,7 +449,10 @@ def slot_evidence(
 
     P = counts.shape[0]
     C = cell_patch.shape[0]
-    slot = np.floor((times_s - times_s.min()) / slot_s).astype(np.int64)
+    rel = times_s - times_s.min()
+    # a recording of weeks (or a time field that is not a clock) would need too many slots
+    slot_s = max(slot_s, float(rel.max(initial=0.0)) / MAX_SLOTS)
+    slot = np.floor(rel / slot_s).astype(np.int64)
     n_slot = np.bincount(slot)
     score = np.bincount(slot, weights=off, minlength=n_slot.size) / np.maximum(n_slot, 1)
     burst = score - median_filter(score, size=burst_slots, mode="nearest")

@@ -154,3 +154,14 @@ def test_ghost_seconds_score_high_and_reach_the_wall(rng):
     assert s0.slot_copy[0] == 0.0 and s0.slot_own[0] == 0.0
     none = second_layer_stats(alone, wall, None, sigma_m=0.005)
     assert none.slot_own is None
+
+
+def test_slot_evidence_bounds_its_slots():
+    """A time field spanning centuries (not a clock) must not allocate a slot per second."""
+    from mapquality.layers import MAX_SLOTS, slot_evidence
+
+    t = np.array([0.0, 1e10, 2e10, 3e10])
+    off = np.array([0, 1, 0, 0], dtype=bool)
+    out = slot_evidence(t, off, np.arange(4), np.zeros(4, int), np.array([4]), np.zeros(0, int),
+                        np.zeros(0, int), np.array([0]), np.array([4]))
+    assert np.allclose(out[0], [0.25]) and MAX_SLOTS < 1e10
