@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -141,6 +142,19 @@ def _ranges(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
     return np.arange(total, dtype=np.int64) + shift
 
 
+def _blocks(sizes: np.ndarray, budget: int) -> Iterator[tuple[int, int]]:
+    """Consecutive ranges ``[b0, b1)`` of items whose ``sizes`` sum to at most ``budget`` (at
+    least one item per range): the work of a vectorised step done a block at a time, to bound
+    its temporaries."""
+    cum = np.cumsum(sizes)
+    b0 = 0
+    while b0 < sizes.shape[0]:
+        done = int(cum[b0 - 1]) if b0 else 0
+        b1 = max(int(np.searchsorted(cum, done + budget, side="right")), b0 + 1)
+        yield b0, b1
+        b0 = b1
+
+
 def _candidate_pairs(lo: np.ndarray, hi: np.ndarray, radius: float) -> np.ndarray:
     """(C, 2) int64 pairs a < b whose boxes are within ``radius`` (Euclidean box gap).
 
@@ -158,11 +172,7 @@ def _candidate_pairs(lo: np.ndarray, hi: np.ndarray, radius: float) -> np.ndarra
     # the sweep's x-overlaps are many more than the pairs that pass the 3D gap: test them a
     # block of boxes at a time (bounded memory, same pairs)
     out = []
-    cum = np.cumsum(cnt)
-    b0 = 0
-    while b0 < o.size:
-        base = cum[b0 - 1] if b0 else 0
-        b1 = max(int(np.searchsorted(cum, base + _SWEEP_BLOCK, side="right")), b0 + 1)
+    for b0, b1 in _blocks(cnt, _SWEEP_BLOCK):
         sec = _ranges(start[b0:b1], cnt[b0:b1])
         fst = np.repeat(np.arange(b0, b1), cnt[b0:b1])
         a, b = o[fst], o[sec]
@@ -170,7 +180,6 @@ def _candidate_pairs(lo: np.ndarray, hi: np.ndarray, radius: float) -> np.ndarra
         near = np.einsum("ck,ck->c", gap, gap) <= radius * radius
         a, b = a[near], b[near]
         out.append(np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1).astype(np.int64))
-        b0 = b1
     pairs = np.concatenate(out) if out else np.zeros((0, 2), dtype=np.int64)
     return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
 
@@ -305,11 +314,7 @@ def _gather(
     # the slabs hold several times more representatives than pass the box test: expand them a
     # block of pairs at a time (bounded memory; the same result in the same order)
     out_idx, out_pr = [], []
-    cum = np.cumsum(best_c)
-    b0 = 0
-    while b0 < pair_ids.size:
-        done = int(cum[b0 - 1]) if b0 else 0
-        b1 = max(int(np.searchsorted(cum, done + _GATHER_BLOCK, side="right")), b0 + 1)
+    for b0, b1 in _blocks(best_c, _GATHER_BLOCK):
         idx = both[_ranges(first[b0:b1], best_c[b0:b1])]
         pr = np.repeat(pair_ids[b0:b1], best_c[b0:b1])
         # test the box axis by axis on 1-D arrays (far less memory traffic than one (n, 3)
@@ -321,7 +326,6 @@ def _gather(
             m &= (c >= lo_other[pr, ax] - r) & (c <= hi_other[pr, ax] + r)
         out_idx.append(idx[m])
         out_pr.append(pr[m])
-        b0 = b1
     if not out_idx:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=pair_ids.dtype)
     return np.concatenate(out_idx), np.concatenate(out_pr)
@@ -490,11 +494,7 @@ def _pair_rho(
     # peak memory of the whole classification); each pair's distance is its own, so the result
     # does not depend on the blocks
     reps = np.diff(sub.rep_start)
-    cum = np.cumsum(reps[pa] + reps[pb])
-    c0 = 0
-    while c0 < C:
-        base = cum[c0 - 1] if c0 else 0
-        c1 = max(int(np.searchsorted(cum, base + _PAIR_BLOCK, side="right")), c0 + 1)
+    for c0, c1 in _blocks(reps[pa] + reps[pb], _PAIR_BLOCK):
         pid = np.arange(c1 - c0, dtype=np.int64)
         a, b, r = pa[c0:c1], pb[c0:c1], reach[c0:c1]
         ia, qa = _gather(pid, a, index, lo[b], hi[b], r, sub.rep_pts)
@@ -508,7 +508,6 @@ def _pair_rho(
         sel = np.flatnonzero(ok) + c0
         cp[sel, 0] = sub.rep_pts[ia[arg[ok]]]
         cp[sel, 1] = sub.rep_pts[ib[ja[arg[ok]]]]
-        c0 = c1
     return rho, cp
 
 

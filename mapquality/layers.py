@@ -11,9 +11,10 @@ For a patch ``p`` with unit normal ``n``, in-plane axes ``(u, v)`` and noise ``s
 point ``q`` that is not in ``p`` and lies in ``p``'s footprint is a **second-layer point** when
 
 * its offset along the normal is beyond the noise and within reach:
-  ``max(3 sigma, 3 cm) < |n . (q - x) - level| <= max_offset_m``, where ``level`` is the median
-  offset of ``p``'s own points in the same cell (so a tile that is not perfectly flat, or a merged
-  thick patch whose copies lie inside it, is judged cell by cell);
+  ``max(3 sigma, 3 cm) < |n . (q - x) - level| <= max_offset_m``, where ``level`` is the offset
+  of ``p``'s own densest layer in the same cell (the mean over the two adjacent ``layer_m`` bins
+  holding most of its points there; so a tile that is not perfectly flat, or a merged thick
+  patch whose copies lie inside it, is judged cell by cell);
 * it falls into a cell of ``p``'s own 2D occupancy grid (cell ``cell_m``): the patch really covers
   that spot, so a door recessed into a hole of a facade, or a kerb next to the road, is not on top
   of the facade or road (occupancy, unlike a convex hull, keeps holes);
@@ -297,7 +298,6 @@ def second_layer_stats(
     layered = np.zeros(C, dtype=bool)
     layered_near = np.zeros(C, dtype=bool)
     hits_patch, hits_off, hits_gap = [], [], []
-    off_pt = np.zeros(pts.shape[0], dtype=bool)  # second-layer point of some patch's cell
     loose_hits: list[tuple[np.ndarray, np.ndarray]] = []
     cells_per_chunk = max(1, _PROBES_PER_CHUNK // steps.size)
     c0 = 0
@@ -361,7 +361,6 @@ def second_layer_stats(
             continue
         loose[ci] = True
         if t_all is not None:
-            off_pt[cand] = True
             loose_hits.append((cand.astype(np.int32), ci.astype(np.int32)))
         # a copy is a *layer*: >= min_points in one cell at about the same signed offset (bins
         # of layer_m); clutter (foliage, cars, people) scatters over many offsets
@@ -393,6 +392,8 @@ def second_layer_stats(
     if t_all is not None:
         hc = np.concatenate([h[0] for h in loose_hits]) if loose_hits else np.zeros(0, dtype=np.int32)
         hi = np.concatenate([h[1] for h in loose_hits]) if loose_hits else np.zeros(0, dtype=np.int32)
+        off_pt = np.zeros(pts.shape[0], dtype=bool)  # a second-layer point of some patch's cell
+        off_pt[hc] = True
         slot_own, slot_copy, burst_own, burst_copy = slot_evidence(
             t_all, off_pt, own, pid, counts, hc, hi, cell_patch, ccount)
     return LayerStats(share(layered), share(layered_near), share(loose), offset, gap, gap_med, float(cell_m),

@@ -102,19 +102,25 @@ def test_symmetrised_union_and_radius() -> None:
     assert [0, 6] in g2.edges.tolist()
 
 
+def random_slabs(seed: int, n: int, extent: float, half: float, size: int) -> list[np.ndarray]:
+    """``n`` thin random slabs of ``size`` points, centres in a cube of side ``extent``."""
+    rng = np.random.default_rng(seed)
+    return [rng.uniform(0, extent, 3) + rng.uniform(-half, half, (size, 3)) * np.array([1, 1, 0.05])
+            for _ in range(n)]
+
+
+def assert_brute_force(g: PatchGraph, parts: list[np.ndarray], k: int, radius: float) -> None:
+    ref, ref_rho = brute_graph(parts, k, radius)
+    assert {tuple(e) for e in g.edges.tolist()} == ref
+    for e, r in zip(g.edges.tolist(), g.rho):
+        assert r == pytest.approx(ref_rho[tuple(e)], abs=1e-12)
+
+
 def test_matches_brute_force_on_random_patches() -> None:
-    rng = np.random.default_rng(3)
-    parts = []
-    for _ in range(9):
-        c = rng.uniform(0, 3, 3)
-        parts.append(c + rng.uniform(-0.3, 0.3, (40, 3)) * np.array([1, 1, 0.05]))
+    parts = random_slabs(3, 9, 3.0, 0.3, 40)
     pts, ps = assemble(parts)
     for k in (1, 2, 4):
-        g = build_graph(ps, pts, GraphConfig(k=k, radius_m=0.8, subsample_m=0.0))
-        ref, ref_rho = brute_graph(parts, k, 0.8)
-        assert {tuple(e) for e in g.edges.tolist()} == ref
-        for e, r in zip(g.edges.tolist(), g.rho):
-            assert r == pytest.approx(ref_rho[tuple(e)], abs=1e-12)
+        assert_brute_force(build_graph(ps, pts, GraphConfig(k=k, radius_m=0.8, subsample_m=0.0)), parts, k, 0.8)
     # subsampled: every rho is an upper bound of the exact one within the documented slack
     h = 0.1
     g = build_graph(ps, pts, GraphConfig(k=4, radius_m=0.8, subsample_m=h))
@@ -130,21 +136,14 @@ def test_blocks_of_pairs_give_the_same_graph(monkeypatch) -> None:
     # memory); tiny blocks must give the exact brute-force graph too
     import mapquality.graph as graph_mod
 
-    rng = np.random.default_rng(8)
-    parts = []
-    for _ in range(30):
-        c = rng.uniform(0, 5, 3)
-        parts.append(c + rng.uniform(-0.4, 0.4, (50, 3)) * np.array([1, 1, 0.05]))
+    parts = random_slabs(8, 30, 5.0, 0.4, 50)
     pts, ps = assemble(parts)
     whole = build_graph(ps, pts, GraphConfig(k=3, radius_m=0.8, subsample_m=0.0))
     for name, size in (("_SWEEP_BLOCK", 7), ("_GATHER_BLOCK", 100), ("_PAIR_BLOCK", 150)):
         monkeypatch.setattr(graph_mod, name, size)
     blocked = build_graph(ps, pts, GraphConfig(k=3, radius_m=0.8, subsample_m=0.0))
-    ref, ref_rho = brute_graph(parts, 3, 0.8)
     for g in (whole, blocked):
-        assert {tuple(e) for e in g.edges.tolist()} == ref
-        for e, r in zip(g.edges.tolist(), g.rho):
-            assert r == pytest.approx(ref_rho[tuple(e)], abs=1e-12)
+        assert_brute_force(g, parts, 3, 0.8)
 
 
 def test_subset_graph_uses_positions() -> None:
