@@ -17,6 +17,13 @@ each peak RSS is its own):
 Quality against the true ``surface``: spc and mIoU from
 :func:`mapquality.segmentation.segmentation_scores`.
 
+The synthetic maps are built with pose errors (drift, failed scan matches, missed loop closures:
+about a third of the points are displaced), so a true surface is not one plane in the map. Rows
+``ours@true`` and ``open3d@true`` (synthetic scenes up to ``--open3d-max`` points) segment the
+same points placed with the true poses: the difference to ``ours`` / ``open3d`` is what the
+map's own errors cost. ``ours-sensor`` runs the assignment with ``sigma`` given as the simulated
+sensor's range noise (2 cm; ``--sigma`` on the command line) instead of estimated.
+
 Run: ``.venv/bin/python bench/segmentation.py [--sizes 300000 1000000 3000000] [--no-open3d]``.
 """
 
@@ -127,17 +134,23 @@ def load_scene(n_points: int, seed: int) -> tuple[Path, str]:
         gen = "synth"
     except ImportError:
         gen = "fallback"
-    path = CACHE / f"seg_{gen}_{n_points}_{seed}.npz"
+    path = CACHE / f"seg_{gen}2_{n_points}_{seed}.npz"
     if not path.exists():
         if gen == "synth":
-            from mapquality.synth import synthesize
+            from mapquality.synth import preset_config, simulate
 
             preset = "paper" if n_points <= 2_000_000 else "large"
-            pm = synthesize(preset=preset, seed=seed, n_points=n_points)
-            pts, times, surf = pm.points_xyz, pm.times_s, pm.fields["surface"]
+            # simulate() is what synthesize() runs: the same map, plus the true-frame returns
+            run = simulate(preset_config(preset, n_points=n_points), seed)
+            pts, times, surf = run.map_xyz, run.returns.times_s, run.returns.surface
+            true_xyz = run.returns.xyz
+            noise = run.config.noise_sigma_m
         else:
             pts, times, surf = fallback_scene(n_points, seed)
-        np.savez(path, xyz=pts, time=times, surface=np.asarray(surf, dtype=np.int32))
+            true_xyz = pts
+            noise = 0.02
+        np.savez(path, xyz=pts, time=times, surface=np.asarray(surf, dtype=np.int32),
+                 true_xyz=true_xyz, noise_sigma_m=noise)
     return path, gen
 
 
@@ -157,7 +170,9 @@ def _peak_mb() -> float:
 
 def _worker(method: str, path: str) -> dict:
     d = np.load(path)
-    pts, times, surf = d["xyz"], d["time"], d["surface"]
+    method, _, frame = method.partition("@")
+    pts = d["true_xyz"] if frame == "true" else d["xyz"]
+    times, surf = d["time"], d["surface"]
     from mapquality.segmentation import segment, segment_assignment, segmentation_scores
 
     t0 = time.perf_counter()
@@ -169,6 +184,12 @@ def _worker(method: str, path: str) -> dict:
         extra = {"sigma_m": ps.sigma_m, "voxel": ps.info.get("voxel_size_m")}
     elif method == "ours-assign":
         assignment, sigma, _, _ = segment_assignment(pts)
+        extra = {"sigma_m": sigma}
+    elif method == "ours-sensor":  # sigma = the sensor's range noise, as a user may give it
+        from mapquality.segmentation import SegmentationConfig
+
+        sigma = float(d["noise_sigma_m"]) if "noise_sigma_m" in d.files else 0.02
+        assignment = segment_assignment(pts, SegmentationConfig(sigma_m=sigma))[0]
         extra = {"sigma_m": sigma}
     elif method == "ours-notile":
         from mapquality.segmentation import SegmentationConfig
@@ -211,6 +232,8 @@ def _worker(method: str, path: str) -> dict:
     cpu = time.process_time() - c0  # all threads of this process (Open3D uses several)
     sc = segmentation_scores(assignment, surf)
     rss = _peak_mb()
+    if frame:
+        method = f"{method}@{frame}"
     return {"method": method, "seconds": seconds, "cpu_s": cpu, "peak_mb": rss, **sc, **extra}
 
 
@@ -278,6 +301,10 @@ def main() -> None:
         methods = ["ours", "ours-assign", "ours-notile"]
         if not args.no_open3d and n <= args.open3d_max:
             methods += ["open3d", "open3d-default"]
+        if gen == "synth" and n <= args.open3d_max:
+            # the same points placed with the TRUE poses: what the map's own errors cost
+            methods += ["ours@true", "ours-sensor", "ours-sensor@true"]
+            methods += [] if args.no_open3d else ["open3d@true"]
         for m in methods:
             r = _run_sub(m, path)
             r["n"] = n
@@ -299,6 +326,7 @@ def main() -> None:
         "purity",
         "n_patches",
         "coverage",
+        "sigma_m",
     ]
     print("  ".join(f"{h:>11}" for h in hdr))
     for r in rows:

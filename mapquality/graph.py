@@ -54,9 +54,9 @@ class GraphConfig:
             and misaligned corners (errors of a few decimetres) without joining separate
             structures of a street scene.
         subsample_m: voxel side (metres) of the per-patch subsample on which ``rho`` is measured;
-            small relative to ``radius_m`` (0.2 m: about 1.6 s for the 1.1 M patch points and
-            4,800 patches of a synthetic ``paper`` map, 2.4 s at 0.15 m; rho within a few
-            decimetres). 0 = exact distances on all points.
+            small relative to ``radius_m`` (rho is then within a few decimetres of the exact
+            distance; a finer subsample costs time roughly as the number of subsample points).
+            0 = exact distances on all points.
     """
 
     k: int = 4

@@ -209,7 +209,13 @@ def prepare(
             pmap.n_points, patches.n_patches, patches.sigma_m or float("nan"), patches.sigma_source,
         )
         sigma = _feature_sigma(patches, pts, times, cfg)
-        pending = pool.submit(_layer_stats, patches, pts, times, sigma, pre) if pre is not None else None
+
+        def layers_job(pre: Future[tuple[tuple[float, VoxelIndex], float]]) -> tuple[LayerStats, float]:
+            (cell_m, index), pre_s = pre.result()
+            layers, seconds = _timed(_layer_stats, patches, pts, times, sigma, cell_m, index)
+            return layers, seconds + pre_s  # the evidence's time includes its prework
+
+        pending = pool.submit(layers_job, pre) if pre is not None else None
         hulls = pool.submit(_timed, compute_hulls, patches, pts)
         prog("graph", 0.0)
         t0 = time.perf_counter()
@@ -298,23 +304,14 @@ def _layer_prework(points_xyz: np.ndarray) -> tuple[float, VoxelIndex]:
 
 def _layer_stats(
     patches: PatchSet, points_xyz: np.ndarray, times_s: np.ndarray | None, sigma: float | None,
-    pre: Future[tuple[tuple[float, VoxelIndex], float]] | float | None,
-) -> tuple[LayerStats, float]:
-    """The second-layer evidence and the seconds it took, including its share of the prework.
-
-    ``pre`` is the pending :func:`_layer_prework` (run while the map was segmented), or the
-    occupancy cell, or None (= :func:`layer_cell_m`)."""
-    t0 = time.perf_counter()
-    index: VoxelIndex | None = None
-    pre_s = 0.0
-    if isinstance(pre, Future):
-        (cell_m, index), pre_s = pre.result()
-    else:
-        cell_m = layer_cell_m(points_xyz) if pre is None else float(pre)
-    layers = second_layer_stats(
-        patches, points_xyz, times_s, sigma_m=float(sigma or 0.02), cell_m=cell_m, index=index
+    cell_m: float | None, index: VoxelIndex | None = None,
+) -> LayerStats:
+    """The second-layer evidence on occupancy cells of ``cell_m`` (None = :func:`layer_cell_m`),
+    using the points' voxel ``index`` when one was built already."""
+    return second_layer_stats(
+        patches, points_xyz, times_s, sigma_m=float(sigma or 0.02),
+        cell_m=layer_cell_m(points_xyz) if cell_m is None else cell_m, index=index,
     )
-    return layers, time.perf_counter() - t0 + pre_s
 
 
 def _assemble_stage1(
@@ -358,10 +355,13 @@ def _stage1_features(
     sigma = _feature_sigma(patches, points_xyz, times_s, cfg)
     layers: LayerStats | None = None
     with _workers(1) as pool:
-        pending = pool.submit(_layer_stats, patches, points_xyz, times_s, sigma, cell_m) if cfg.flavour == "ours" else None
+        pending = (
+            pool.submit(_layer_stats, patches, points_xyz, times_s, sigma, cell_m)
+            if cfg.flavour == "ours" else None
+        )
         spatial = compute_stage1_features(patches, points_xyz, graph, sigma_m=sigma, flavour=cfg.flavour)
         if pending is not None:
-            layers = pending.result()[0]
+            layers = pending.result()
     return (*_assemble_stage1(spatial, patches, times_s, graph, layers), layers)
 
 

@@ -158,10 +158,18 @@ def test_ghost_seconds_score_high_and_reach_the_wall(rng):
 
 def test_slot_evidence_bounds_its_slots():
     """A time field spanning centuries (not a clock) must not allocate a slot per second."""
-    from mapquality.layers import MAX_SLOTS, slot_evidence
+    import tracemalloc
+
+    from mapquality.layers import slot_evidence
 
     t = np.array([0.0, 1e10, 2e10, 3e10])
     off = np.array([0, 1, 0, 0], dtype=bool)
-    out = slot_evidence(t, off, np.arange(4), np.zeros(4, int), np.array([4]), np.zeros(0, int),
-                        np.zeros(0, int), np.array([0]), np.array([4]))
-    assert np.allclose(out[0], [0.25]) and MAX_SLOTS < 1e10
+    tracemalloc.start()
+    try:
+        out = slot_evidence(t, off, np.arange(4), np.zeros(4, int), np.array([4]), np.zeros(0, int),
+                            np.zeros(0, int), np.array([0]), np.array([4]))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert np.allclose(out[0], [0.25])
+    assert peak < 200e6  # one slot per second would need 3e10 slots (hundreds of GB)
