@@ -964,6 +964,13 @@ def segment_assignment(
         if est is None:
             logger.warning("too few planar cells to estimate sigma; using sigma_floor_m")
             est = cfg.sigma_floor_m
+        elif est < cfg.sigma_floor_m:
+            # noise-free or quantised coordinates, or only grazing views of quiet surfaces (the
+            # estimate is a low quantile over flat cells): the floor is a guess, say so
+            logger.warning(
+                "estimated noise sigma %.2g m is below sigma_floor_m; using %.2g m (give the "
+                "sensor's range noise with --sigma if it is known)", est, cfg.sigma_floor_m,
+            )
         sigma = est
     sigma = max(sigma, cfg.sigma_floor_m)
     info["sigma_m"] = sigma

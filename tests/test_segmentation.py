@@ -286,10 +286,16 @@ def test_estimate_sigma_needs_planar_cells() -> None:
         estimate_sigma(np.random.default_rng(0).random((5, 3)))
 
 
-def test_sigma_floor_applies_to_perfect_planes() -> None:
+def test_sigma_floor_applies_to_perfect_planes(caplog: pytest.LogCaptureFixture) -> None:
     pts, _ = l_corner(0.0)
-    ps = segment(pts)
+    with caplog.at_level("WARNING", logger="mapquality.segmentation"):
+        ps = segment(pts)
     assert ps.sigma_m == SegmentationConfig().sigma_floor_m
+    assert "below sigma_floor_m" in caplog.text and "--sigma" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="mapquality.segmentation"):
+        segment(l_corner(0.01)[0])  # noisy planes: the estimate is above the floor, no warning
+    assert "sigma_floor_m" not in caplog.text
 
 
 # ----------------------------------------------------------------------------- errors / config
