@@ -60,9 +60,16 @@ several patches (it lowers the best-patch IoU of that surface); ``tile_size_m=No
 tiling.
 
 **Noise scale.** Every distance threshold is a multiple of the range-noise ``sigma`` (a fixed 5 cm
-fails at sigma = 3 cm). ``sigma`` comes from the config, or is estimated from the data by
-:func:`estimate_sigma` (cells sized to the point spacing, a low quantile refined by pooling the
-clean cells: robust to doubled surfaces); the result records which (``PatchSet.sigma_source``).
+fails at sigma = 3 cm). ``sigma`` comes from the config, or is estimated from the data: on the
+flat cells of the level-0 grid, grouped by orientation (level, sloped, steep), a low quantile
+per group refined by pooling the clean cells (robust to doubled surfaces), and the largest of
+the groups' values (:func:`_sigma_by_orientation`: a lidar's noise across a surface falls with
+the incidence angle, and thresholds set by the quietest orientation -- a street sensor's
+grazing view of the ground -- would reject the facades); when too few cells qualify, by
+:func:`estimate_sigma` (all orientations pooled, cells sized to the point spacing). The result
+records which (``PatchSet.sigma_source``). On the synthetic maps the grouped estimate is about
+the simulated 2 cm range noise with or without pose errors, where the pooled one gives the
+ground's few mm without errors (the sigma column of ``bench/segmentation.py``).
 It decides what is planar, what is a doubled cell and what merges. Attaching points uses a
 second scale, each region's own measured thickness (``attach_rms``): a surface built on two
 passes a few cm apart, or with pose jitter, is thicker than the sensor noise, and a point within
@@ -313,6 +320,11 @@ def _sigma_from_grid(
     l0 = np.concatenate(l0_l)
     if n.size < max(min_cells, 3):
         return None
+    return _pooled_sigma(n, l0)
+
+
+def _pooled_sigma(n: np.ndarray, l0: np.ndarray) -> float:
+    """Robust sigma from cells of ``n`` points with smallest PCA eigenvalue ``l0`` (population)."""
     k = n - 3.0  # residual degrees of freedom of a fitted plane
     # sqrt(l0 * n / k) estimates sigma. Contamination (edges, corners, small structures, curved,
     # doubled or misaligned cells) only ever inflates it, so the estimate is the lower decile,
@@ -335,6 +347,41 @@ def _sigma_from_grid(
         return rough
     return float(np.sqrt(np.sum(l0[clean] * n[clean]) / np.sum(k[clean])))
 
+
+def _sigma_by_orientation(pca: _CellPCA, min_points: int = 10) -> float | None:
+    """Range-noise sigma from the segmentation grid's flat cells, by surface orientation.
+
+    A lidar's noise is along the beam, so across a surface it is the range noise times the
+    cosine of the incidence angle: a street-level sensor sees the ground at grazing angles (a few
+    mm across it) and facades more head-on (about the range noise), an aerial one the other way
+    round. One low quantile over all flat cells finds the quietest orientation, and thresholds
+    set from it reject the cells of the others as not planar. So the flat cells (as in
+    :func:`_sigma_from_grid`, with at least ``min_points`` points) are grouped by the angle of
+    their normal to the vertical -- level (< 30 deg), sloped, steep (> 60 deg) -- and each
+    group holding at least :data:`ORIENT_MIN_CELLS` cells and :data:`ORIENT_MIN_SHARE` of the
+    flat cells gets the robust estimate of :func:`_pooled_sigma`; the largest is returned: the
+    noise of the noisiest common orientation. On the grid's own cells (0.5 m for dense maps,
+    smaller than the cells of :func:`estimate_sigma`) drifted passes inflate the estimate far
+    less. None when no group qualifies.
+    """
+    ev = pca.evals
+    flat = (pca.counts >= max(min_points, 6)) & (ev[:, 0] <= 0.25 * ev[:, 1]) & (ev[:, 1] >= 0.04 * ev[:, 2])
+    idx = np.flatnonzero(flat)
+    if idx.size < ORIENT_MIN_CELLS:
+        return None
+    nz = np.abs(pca.evecs.axis(idx, 0)[:, 2])
+    group = np.digitize(nz, [0.5, math.sqrt(3.0) / 2.0])  # 0 steep, 1 sloped, 2 level
+    n = pca.counts[idx].astype(np.float64)
+    l0 = ev[idx, 0]
+    need = max(ORIENT_MIN_CELLS, ORIENT_MIN_SHARE * idx.size)
+    est = [_pooled_sigma(n[m], l0[m]) for m in (group == g for g in range(3)) if m.sum() >= need]
+    return max(est) if est else None
+
+
+#: An orientation group of flat cells counts for the noise estimate with at least this many cells...
+ORIENT_MIN_CELLS = 50
+#: ... and this share of all flat cells (a few sloped cells at wall feet are edges, not surfaces).
+ORIENT_MIN_SHARE = 0.1
 
 #: The sigma estimate is this percentile of the per-cell residual sigmas (see _sigma_from_grid)...
 _Q_LOW = 10.0
@@ -468,7 +515,10 @@ def estimate_sigma(
     min_cell_points: int = 10,
     max_points: int = SIGMA_MAX_POINTS,
 ) -> float:
-    """Estimate the range-noise standard deviation from local plane fits.
+    """Estimate the range-noise standard deviation from local plane fits, all orientations pooled.
+
+    (:func:`segment` estimates by orientation on its own grid first, see "Noise scale" in the
+    module docstring, and uses this when too few cells qualify.)
 
     The map is cut into cubic cells whose side adapts to the point spacing
     (:func:`sigma_cell_size`: the median point's cell holds ~30 points, so a planar cell has
@@ -959,7 +1009,9 @@ def segment_assignment(
     if cfg.sigma_m is not None:
         sigma, source = float(cfg.sigma_m), "config"
     else:
-        est, _ = _estimate_sigma_local(pts, None, 10, SIGMA_MAX_POINTS)
+        est = _sigma_by_orientation(pca)
+        if est is None:
+            est, _ = _estimate_sigma_local(pts, None, 10, SIGMA_MAX_POINTS)
         source = "estimated"
         if est is None:
             logger.warning("too few planar cells to estimate sigma; using sigma_floor_m")

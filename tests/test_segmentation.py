@@ -281,6 +281,28 @@ def test_estimate_sigma_on_synthetic_small_map_with_and_without_pose_errors() ->
     assert s_clean < s_err <= 0.035
 
 
+def _street(seed: int = 0):
+    """A 12 x 8 m ground seen grazing (3 mm across it) between two 4 m facades seen head-on (2 cm):
+    a street lidar's noise is along the beam, so it differs with the surface's orientation."""
+    ground, g_id = _scene([((0, 0, 0), X, Y, 12.0, 8.0)], 0.003, seed)
+    walls, w_id = _scene([((0, 0, 0), X, Z, 12.0, 4.0), ((0, 8, 0), X, Z, 12.0, 4.0)], 0.02, seed + 1)
+    return np.concatenate([ground, walls]), np.concatenate([g_id, w_id + 1])
+
+
+def test_sigma_estimate_follows_the_noisiest_orientation() -> None:
+    pts, surface = _street()
+    # pooled over all cells, the quiet ground's cells set the low quantile
+    assert estimate_sigma(pts) < 0.01
+    ps = segment(pts)
+    assert ps.sigma_source == "estimated" and ps.sigma_m == pytest.approx(0.02, rel=0.15)
+    # each surface is exactly its 3 m tiles: ground 4 x 3, each facade 4 x 2
+    assert ps.n_patches == 12 + 2 * 8
+    assert segmentation_scores(ps.assignment, surface)["spc"] > 0.99
+    # with the ground's noise as sigma the facades' cells fail the planarity test and fall apart
+    quiet = segment_assignment(pts, SegmentationConfig(sigma_m=estimate_sigma(pts)))[0]
+    assert np.unique(quiet[quiet >= 0]).size > 2 * ps.n_patches
+
+
 def test_estimate_sigma_needs_planar_cells() -> None:
     with pytest.raises(SegmentationError, match="planar cells"):
         estimate_sigma(np.random.default_rng(0).random((5, 3)))
