@@ -29,7 +29,9 @@ class CrfConfig:
             n_labelled / (2 * n_class), so a rare class counts as much as the common one; None = 1.
         tied_edge_weights: one weight per edge feature for both agreeing pairs (the paper's single
             edge weight) instead of separate weights for (+,+) and (-,-) pairs.
-        max_iter: L-BFGS-B iteration cap.
+        max_iter: L-BFGS-B iteration cap. Default 2000: the stage-1 step basis makes the
+            objective ill-conditioned, and fits on one labelled map (the inspector's retrain) took
+            about 550 iterations to meet the tolerance, past the old cap of 500.
         use_edges: False drops every edge (node-only logistic regression), an ablation baseline.
         pairwise: ``"agreement"`` rewards agreeing pairs, (+,+) by compatibility and (-,-) by
             incompatibility (DESIGN's form); ``"ising"`` is the paper's ``lambda x_ij y_i y_j``.
@@ -44,7 +46,7 @@ class CrfConfig:
     l2: float = 1.0
     class_weight: Literal["balanced"] | None = "balanced"
     tied_edge_weights: bool = False
-    max_iter: int = 500
+    max_iter: int = 2000
     use_edges: bool = True
     pairwise: Literal["agreement", "ising"] = "agreement"
     stage1_steps: int = 6

@@ -440,7 +440,7 @@ class BinaryCRF:
         tied_edge_weights: bool = False,
         class_weight: ClassWeight = None,
         pairwise: Pairwise = "agreement",
-        max_iter: int = 500,
+        max_iter: int = 2000,
         tol: float = 1e-7,
     ) -> None:
         self.l2 = l2

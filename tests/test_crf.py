@@ -515,7 +515,7 @@ def test_get_set_params() -> None:
         "tied_edge_weights": False,
         "class_weight": "balanced",
         "pairwise": "agreement",
-        "max_iter": 500,
+        "max_iter": 2000,
         "tol": 1e-7,
     }
     assert m.set_params(tied_edge_weights=True) is m and m.tied_edge_weights
