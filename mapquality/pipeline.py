@@ -208,14 +208,26 @@ def prepare(
             "segmented %d points into %d patches (sigma %.4g m, %s)",
             pmap.n_points, patches.n_patches, patches.sigma_m or float("nan"), patches.sigma_source,
         )
-        sigma = _feature_sigma(patches, pts, times, cfg)
+        # the features' noise sigma is needed by the evidence first and by the features after the
+        # graph: the evidence's worker computes it, off this thread's path
+        sigma_box: Future[float | None] = Future()
 
         def layers_job(pre: Future[tuple[tuple[float, VoxelIndex], float]]) -> tuple[LayerStats, float]:
+            try:
+                sigma = _feature_sigma(patches, pts, times, cfg)
+            except BaseException as exc:
+                sigma_box.set_exception(exc)  # the features' wait fails too instead of hanging
+                raise
+            sigma_box.set_result(sigma)
             (cell_m, index), pre_s = pre.result()
             layers, seconds = _timed(_layer_stats, patches, pts, times, sigma, cell_m, index)
             return layers, seconds + pre_s  # the evidence's time includes its prework
 
-        pending = pool.submit(layers_job, pre) if pre is not None else None
+        pending = None
+        if pre is not None:
+            pending = pool.submit(layers_job, pre)
+        else:
+            sigma_box.set_result(_feature_sigma(patches, pts, times, cfg))
         hulls = pool.submit(_timed, compute_hulls, patches, pts)
         prog("graph", 0.0)
         t0 = time.perf_counter()
@@ -224,6 +236,7 @@ def prepare(
         prog("features", 0.0)
         timings["hulls"] = hulls.result()[1]
         t0 = time.perf_counter()
+        sigma = sigma_box.result()
         spatial = compute_stage1_features(patches, pts, graph, sigma_m=sigma, flavour=cfg.flavour)
         timings["features"] = time.perf_counter() - t0
         layers: LayerStats | None = None

@@ -54,6 +54,32 @@ def test_serial_prepare_gives_the_same_features(maps, prepared, monkeypatch):
     assert np.array_equal(pm.untimed_features()[0], prepared[0].untimed_features()[0])
 
 
+def test_prepare_reports_a_failing_worker_step_instead_of_hanging(maps, monkeypatch):
+    # the features' noise sigma is computed on a worker thread and awaited by the features step:
+    # a failure there must reach the caller
+    import threading
+
+    import mapquality.pipeline as pl
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("sigma step failed")
+
+    monkeypatch.setattr(pl, "same_instant_sigma", broken)
+    raised: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            prepare(maps[0])
+        except BaseException as exc:  # noqa: BLE001  (the test inspects it)
+            raised.append(exc)
+
+    th = threading.Thread(target=run, daemon=True)  # a hang must not keep pytest from exiting
+    th.start()
+    th.join(timeout=120)
+    assert not th.is_alive(), "prepare hung on a failed worker step"
+    assert len(raised) == 1 and "sigma step failed" in str(raised[0])
+
+
 def test_untimed_features_are_computed_once_for_concurrent_callers(prepared, monkeypatch):
     import copy
     import pickle
