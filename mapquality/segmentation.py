@@ -301,9 +301,7 @@ def _sigma_from_grid(
     than ``min_cells`` cells are usable."""
     min_points = max(min_points, 6)
     ok = counts >= min_points
-    # flat: thickness at most half the narrower in-plane spread, and not a line (a single scan
-    # line in a cell has a tiny lambda_0 whatever the range noise)
-    flat = ok & (evals[:, 0] <= 0.25 * evals[:, 1]) & (evals[:, 1] >= 0.04 * evals[:, 2])
+    flat = _flat_cells(counts, evals, min_points)
     n_l = [counts[flat]]
     l0_l = [evals[flat, 0]]
     # cells holding two parallel layers (a doubled wall) are not flat: split them along their
@@ -312,7 +310,7 @@ def _sigma_from_grid(
     if cand.size:
         sel, g = _select(cell_sorted, cand, counts.shape[0])
         cnt, _, _, ev = _two_means_halves(xyz_sorted, g, sel, cen[cand], evecs.axis(cand, 0))
-        hflat = (cnt >= min_points) & (ev[:, 0] <= 0.25 * ev[:, 1]) & (ev[:, 1] >= 0.04 * ev[:, 2])
+        hflat = _flat_cells(cnt, ev, min_points)
         both = np.repeat(hflat[0::2] & hflat[1::2], 2)
         n_l.append(cnt[both])
         l0_l.append(ev[both, 0])
@@ -321,6 +319,17 @@ def _sigma_from_grid(
     if n.size < max(min_cells, 3):
         return None
     return _pooled_sigma(n, l0)
+
+
+def _flat_cells(counts: np.ndarray, evals: np.ndarray, min_points: int) -> np.ndarray:
+    """(C,) bool: cells of at least ``min_points`` points that are flat -- thickness at most half
+    the narrower in-plane spread, and not a line (a single scan line in a cell has a tiny
+    lambda_0 whatever the range noise). ``evals`` (C, 3) ascending PCA eigenvalues."""
+    return (
+        (counts >= min_points)
+        & (evals[:, 0] <= 0.25 * evals[:, 1])
+        & (evals[:, 1] >= 0.04 * evals[:, 2])
+    )
 
 
 def _pooled_sigma(n: np.ndarray, l0: np.ndarray) -> float:
@@ -365,8 +374,7 @@ def _sigma_by_orientation(pca: _CellPCA, min_points: int = 10) -> float | None:
     less. None when no group qualifies.
     """
     ev = pca.evals
-    flat = (pca.counts >= max(min_points, 6)) & (ev[:, 0] <= 0.25 * ev[:, 1]) & (ev[:, 1] >= 0.04 * ev[:, 2])
-    idx = np.flatnonzero(flat)
+    idx = np.flatnonzero(_flat_cells(pca.counts, ev, max(min_points, 6)))
     if idx.size < ORIENT_MIN_CELLS:
         return None
     nz = np.abs(pca.evecs.axis(idx, 0)[:, 2])
