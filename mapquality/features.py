@@ -208,7 +208,7 @@ def _residual_stats(
     """Per patch: excess kurtosis of the point-to-plane residuals and share beyond 3 sigma."""
     pid = patches.patch_of_points()
     P = patches.n_patches
-    d = np.einsum("mk,mk->m", pts[patches.order] - patches.centroids[pid], patches.normals[pid])
+    d = patches.plane_coords(pts)[0]
     cnt = np.maximum(patches.n_points, 1).astype(np.float64)
     m2 = np.bincount(pid, weights=d * d, minlength=P) / cnt
     m4 = np.bincount(pid, weights=d**4, minlength=P) / cnt

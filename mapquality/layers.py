@@ -157,13 +157,11 @@ def same_instant_sigma(
     """
     if times_s is None or patches.n_patches == 0:
         return None
-    a = patches.assignment
-    ok = np.flatnonzero(a >= 0)
-    pa = a[ok]
-    x = np.asarray(points_xyz, dtype=np.float64)[ok] - patches.centroids[pa]
-    r = np.einsum("ij,ij->i", x, patches.normals[pa])
-    u = np.floor(np.einsum("ij,ij->i", x, patches.basis_uv[pa, 0]) / cell_m).astype(np.int64)
-    v = np.floor(np.einsum("ij,ij->i", x, patches.basis_uv[pa, 1]) / cell_m).astype(np.int64)
+    ok = patches.order
+    pa = patches.patch_of_points()
+    r, u_m, v_m = patches.plane_coords(points_xyz)
+    u = np.floor(u_m / cell_m).astype(np.int64)
+    v = np.floor(v_m / cell_m).astype(np.int64)
     tb = np.floor((times_s[ok] - times_s[ok].min()) / time_bin_s).astype(np.int64)
     u -= u.min()
     v -= v.min()
@@ -246,10 +244,9 @@ def second_layer_stats(
     counts = np.diff(patches.starts)
     pid = np.repeat(np.arange(P), counts)
     own = patches.order
-    x = pts[own] - cen[pid]
-    od = np.einsum("ij,ij->i", x, Nrm[pid])
-    cu = np.floor(np.einsum("ij,ij->i", x, U[pid]) / cell_m).astype(np.int64)
-    cv = np.floor(np.einsum("ij,ij->i", x, V[pid]) / cell_m).astype(np.int64)
+    od, u_m, v_m = patches.plane_coords(points_xyz)
+    cu = np.floor(u_m / cell_m).astype(np.int64)
+    cv = np.floor(v_m / cell_m).astype(np.int64)
     nonempty = counts > 0
     base_u = np.zeros(P, dtype=np.int64)
     base_v = np.zeros(P, dtype=np.int64)

@@ -77,9 +77,11 @@ def patch_cells(patches: PatchSet, points_xyz: np.ndarray, cell_m: np.ndarray) -
     P = patches.n_patches
     pid = patches.patch_of_points()
     q = np.asarray(points_xyz, dtype=np.float64)[patches.order]
-    rel = q - patches.centroids[pid]
-    uv = np.einsum("mk,mjk->mj", rel, patches.basis_uv[pid])
-    ij = np.floor(uv / cell_m[pid, None]).astype(np.int64)
+    r, u, v = patches.plane_coords(points_xyz)
+    # the points in their patch's (u, v, normal) frame: orthonormal, so the per-cell covariance
+    # below has the eigenvalues it has in map coordinates
+    rel = (u, v, r)
+    ij = np.floor(np.stack([u, v], axis=1) / cell_m[pid, None]).astype(np.int64)
     cmin = np.zeros((P, 2), dtype=np.int64)
     cmax = np.zeros((P, 2), dtype=np.int64)
     full = patches.n_points > 0
@@ -97,20 +99,19 @@ def patch_cells(patches: PatchSet, points_xyz: np.ndarray, cell_m: np.ndarray) -
     xyz = np.zeros((C, 3))
     for d in range(3):
         xyz[:, d] = np.bincount(inv, weights=q[:, d], minlength=C) / np.maximum(cnt, 1)
-    r = np.einsum("mk,mk->m", rel, patches.normals[pid])
     nc = np.maximum(cnt, 1)
     r_mean = np.bincount(inv, weights=r, minlength=C) / nc
     r_var = np.maximum(np.bincount(inv, weights=r * r, minlength=C) / nc - r_mean**2, 0.0)
     # per-cell covariance from moments of the patch-centred coordinates (well conditioned)
     m1 = (
-        np.stack([np.bincount(inv, weights=rel[:, a], minlength=C) for a in range(3)], axis=1)
+        np.stack([np.bincount(inv, weights=rel[a], minlength=C) for a in range(3)], axis=1)
         / nc[:, None]
     )
     cov = np.empty((C, 3, 3))
     for a in range(3):
         for b in range(a, 3):
             v = (
-                np.bincount(inv, weights=rel[:, a] * rel[:, b], minlength=C) / nc
+                np.bincount(inv, weights=rel[a] * rel[b], minlength=C) / nc
                 - m1[:, a] * m1[:, b]
             )
             cov[:, a, b] = v

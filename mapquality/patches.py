@@ -76,6 +76,14 @@ class PatchSet:
     info: dict[str, float | int | str] = field(default_factory=dict)
     _points: np.ndarray | None = field(default=None, repr=False, compare=False)
     _polygons: list[np.ndarray] | None = field(default=None, repr=False, compare=False)
+    _coords: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = field(
+        default=None, repr=False, compare=False
+    )
+
+    def __getstate__(self) -> dict[str, object]:
+        state = dict(self.__dict__)
+        state["_coords"] = None  # a cache of ~24 bytes per point: recomputed on demand
+        return state
 
     @property
     def n_patches(self) -> int:
@@ -99,6 +107,25 @@ class PatchSet:
     def patch_of_points(self) -> np.ndarray:
         """(M,) int64 patch id for each entry of ``order``."""
         return np.repeat(np.arange(self.n_patches, dtype=np.int64), self.n_points)
+
+    def plane_coords(self, points_xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The points ``order`` lists in their patch's frame: (M,) float64 each, the signed
+        distance along the normal and the in-plane u and v, metres from the centroid.
+
+        Several steps of a classification need them (noise, second-layer evidence, occupancy
+        cells, residual statistics); they are kept for the last ``points_xyz`` array asked for
+        (the same object: a different array is computed afresh). Not locked: two threads asking
+        first at once both compute it, with the same result."""
+        c = self._coords
+        if c is not None and c[0] is points_xyz:
+            return c[1], c[2], c[3]
+        pid = self.patch_of_points()
+        x = np.asarray(points_xyz, dtype=np.float64)[self.order] - self.centroids[pid]
+        r = np.einsum("ij,ij->i", x, self.normals[pid])
+        u = np.einsum("ij,ij->i", x, self.basis_uv[pid, 0])
+        v = np.einsum("ij,ij->i", x, self.basis_uv[pid, 1])
+        self._coords = (points_xyz, r, u, v)
+        return r, u, v
 
 
 def _orient(normals: np.ndarray) -> np.ndarray:

@@ -173,3 +173,36 @@ def test_slot_evidence_bounds_its_slots():
         tracemalloc.stop()
     assert np.allclose(out[0], [0.25])
     assert peak < 200e6  # one slot per second would need 3e10 slots (hundreds of GB)
+
+
+def test_plane_coords_are_the_points_in_their_patch_frame_and_cached_per_points_array():
+    import pickle
+
+    # patch 0: four points of the plane z = 1 (a square of side 2 centred on (1, 1)), one of them
+    # 0.1 above it; patch 1: a vertical square x = 5. Points listed out of patch order.
+    pts = np.array([
+        [0.0, 0.0, 1.0], [5.0, 0.0, 0.0], [2.0, 0.0, 1.0], [5.0, 2.0, 0.0],
+        [2.0, 2.0, 1.0], [5.0, 0.0, 2.0], [0.0, 2.0, 1.0], [5.0, 2.0, 2.0], [1.0, 1.0, 1.1],
+    ])
+    assign = np.array([0, 1, 0, 1, 0, 1, 0, 1, 0])
+    ps = build_patches(pts, assign, hulls=False)
+    r, u, v = ps.plane_coords(pts)
+    # brute force: each listed point minus its patch's centroid, on the patch's normal and axes
+    pid = ps.patch_of_points()
+    rel = pts[ps.order] - ps.centroids[pid]
+    assert np.allclose(r, np.einsum("ij,ij->i", rel, ps.normals[pid]), atol=1e-12)
+    assert np.allclose(u, np.einsum("ij,ij->i", rel, ps.basis_uv[pid, 0]), atol=1e-12)
+    assert np.allclose(v, np.einsum("ij,ij->i", rel, ps.basis_uv[pid, 1]), atol=1e-12)
+    # the in-plane distances are the true ones: |r| is 0.08 for the raised point (0.1 above the
+    # plane fitted to 5 points, 0.02 above z = 1), 0.02 for the other four of patch 0
+    first = ps.order[: ps.starts[1]]
+    assert np.allclose(np.abs(r[: ps.starts[1]]), np.where(first == 8, 0.08, 0.02), atol=1e-9)
+    assert np.allclose(np.abs(r[ps.starts[1]:]), 0.0, atol=1e-12)
+    assert np.allclose(np.hypot(u, v)[ps.starts[1]:], np.sqrt(2.0))
+    # the same array again: the cached arrays; another array (moved points): computed afresh
+    assert ps.plane_coords(pts)[0] is r
+    moved = pts + np.array([0.0, 0.0, 0.5])
+    r2 = ps.plane_coords(moved)[0]
+    assert r2 is not r and not np.allclose(r2[: ps.starts[1]], r[: ps.starts[1]])
+    # a pickled copy does not carry the cache
+    assert pickle.loads(pickle.dumps(ps))._coords is None
