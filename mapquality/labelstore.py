@@ -3,8 +3,9 @@
 The sidecar of ``scan.ply`` is ``scan.ply.labels.npz``. It holds:
 
 * ``labels``: (N,) uint8 label codes (0 = unlabelled, 1..3 as in :mod:`mapquality.labels`);
-* ``edit_seq``: (N,) int32, the sequence number of the edit that last set each point (0 = never),
-  so every point's label can be traced to an entry of the edit log;
+* ``edit_seq``: (N,) the sequence number of the edit that last set each point (0 = never), so
+  every point's label can be traced to an entry of the edit log (uint16 while the log's numbers
+  fit, int32 after; read back as int32);
 * ``map_key``: the :func:`map_key` of the map the labels belong to;
 * ``log``: a JSON list of edits ``{"seq", "time", "client", "label", "n_points", "kind"}``
   (``kind`` is ``"label"``, ``"undo"`` or ``"redo"``; ``time`` is Unix seconds).
@@ -26,7 +27,6 @@ the history lives in memory, the labels themselves are always on disk.
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import logging
 import os
@@ -34,7 +34,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, BinaryIO, Literal
 
 import numpy as np
 
@@ -95,12 +95,6 @@ class Edit:
     client: str
     time_s: float
     kind: Literal["label", "undo", "redo"] = "label"
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temp file in the same folder, fsync and os.replace."""
-    with atomic_write(path) as fh:
-        fh.write(data)
 
 
 class LabelStore:
@@ -223,22 +217,25 @@ class LabelStore:
             return np.bincount(self._labels, minlength=4)[:4].astype(np.int64)
 
     # ------------------------------------------------------------------ writing
-    def _serialise(self) -> bytes:
-        buf = io.BytesIO()
+    def _write(self, fh: BinaryIO) -> None:
+        seq = self._edit_seq
+        last = int(self._log[-1]["seq"]) if self._log else 0
+        if last <= np.iinfo(np.uint16).max:  # every number fits: a third less to write and fsync
+            seq = seq.astype(np.uint16)
         np.savez(
-            buf,
+            fh,
             format_version=np.int64(FORMAT_VERSION),
             map_key=np.str_(self.key),
             labels=self._labels,
-            edit_seq=self._edit_seq,
+            edit_seq=seq,
             log=np.str_(json.dumps(self._log)),
         )
-        return buf.getvalue()
 
     def save(self) -> None:
-        """Write the sidecar atomically (every edit calls this)."""
-        with self._lock:
-            _atomic_write_bytes(self.path, self._serialise())
+        """Write the sidecar atomically (every edit calls this): into a temporary file in the same
+        folder, fsynced, then moved over the old one."""
+        with self._lock, atomic_write(self.path) as fh:
+            self._write(fh)
 
     def _apply(
         self,

@@ -165,3 +165,30 @@ def test_bad_input(tmp_path: Path) -> None:
     mask[[2, 5]] = True
     s.set_labels(mask, 3)
     assert list(np.flatnonzero(s.labels)) == [2, 5]
+
+
+def test_edit_numbers_are_stored_narrow_while_they_fit_and_wide_after(tmp_path: Path) -> None:
+    import json
+
+    pts = _points()
+    s = _store(tmp_path, pts)
+    s.set_labels(np.array([0, 1]), 1)
+    s.set_labels(np.array([2]), 3)
+    with np.load(s.path) as z:
+        assert z["edit_seq"].dtype == np.uint16
+    assert list(_store(tmp_path, pts).edit_seq) == [1, 1, 2, 0, 0, 0, 0, 0, 0, 0]
+    # a sidecar whose log has reached 70,000 edits (written as an older version would)
+    seq = np.zeros(10, dtype=np.int32)
+    seq[4] = 70_000
+    log = [{"seq": 70_000, "time": 0.0, "client": "", "label": 2, "n_points": 1, "kind": "label"}]
+    labels = np.zeros(10, dtype=np.uint8)
+    labels[4] = 2
+    np.savez(s.path, format_version=np.int64(1), map_key=np.str_(map_key(pts)), labels=labels,
+             edit_seq=seq, log=np.str_(json.dumps(log)))
+    big = _store(tmp_path, pts)
+    assert big.set_labels(np.array([5]), 1).seq == 70_001
+    with np.load(big.path) as z:
+        assert z["edit_seq"].dtype == np.int32
+    again = _store(tmp_path, pts)
+    assert again.edit_seq[4] == 70_000 and again.edit_seq[5] == 70_001
+    assert list(again.labels[[4, 5]]) == [2, 1]
