@@ -30,8 +30,8 @@ class CrfConfig:
         tied_edge_weights: one weight per edge feature for both agreeing pairs (the paper's single
             edge weight) instead of separate weights for (+,+) and (-,-) pairs.
         max_iter: L-BFGS-B iteration cap. Default 2000: the stage-1 step basis makes the
-            objective ill-conditioned, and fits on one labelled map (the inspector's retrain) took
-            about 550 iterations to meet the tolerance, past the old cap of 500.
+            objective ill-conditioned, and a fit on one labelled map (the inspector's retrain) can
+            need more than the old cap of 500 iterations to meet the tolerance.
         use_edges: False drops every edge (node-only logistic regression), an ablation baseline.
         pairwise: ``"agreement"`` rewards agreeing pairs, (+,+) by compatibility and (-,-) by
             incompatibility (DESIGN's form); ``"ising"`` is the paper's ``lambda x_ij y_i y_j``.

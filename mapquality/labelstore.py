@@ -4,8 +4,8 @@ The sidecar of ``scan.ply`` is ``scan.ply.labels.npz``. It holds:
 
 * ``labels``: (N,) uint8 label codes (0 = unlabelled, 1..3 as in :mod:`mapquality.labels`);
 * ``edit_seq``: (N,) the sequence number of the edit that last set each point (0 = never), so
-  every point's label can be traced to an entry of the edit log (uint16 while the log's numbers
-  fit, int32 after; read back as int32);
+  every point's label can be traced to an entry of the edit log (uint16 while the numbers fit,
+  int32 after; read back as int32);
 * ``map_key``: the :func:`map_key` of the map the labels belong to;
 * ``log``: a JSON list of edits ``{"seq", "time", "client", "label", "n_points", "kind"}``
   (``kind`` is ``"label"``, ``"undo"`` or ``"redo"``; ``time`` is Unix seconds).
@@ -219,8 +219,7 @@ class LabelStore:
     # ------------------------------------------------------------------ writing
     def _write(self, fh: BinaryIO) -> None:
         seq = self._edit_seq
-        last = int(self._log[-1]["seq"]) if self._log else 0
-        if last <= np.iinfo(np.uint16).max:  # every number fits: a third less to write and fsync
+        if int(seq.max(initial=0)) <= np.iinfo(np.uint16).max:  # a third less to write and fsync
             seq = seq.astype(np.uint16)
         np.savez(
             fh,

@@ -241,8 +241,8 @@ def second_layer_stats(
     cen = patches.centroids
 
     # ---- each patch's own occupancy cells (global ids; a patch's cells are contiguous)
-    counts = np.diff(patches.starts)
-    pid = np.repeat(np.arange(P), counts)
+    counts = patches.n_points
+    pid = patches.patch_of_points()
     own = patches.order
     od, u_m, v_m = patches.plane_coords(points_xyz)
     cu = np.floor(u_m / cell_m).astype(np.int64)

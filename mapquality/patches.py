@@ -338,12 +338,12 @@ def compute_hulls(patches: PatchSet, points_xyz: np.ndarray) -> None:
 def _in_plane_polygons(patches: PatchSet, points_xyz: np.ndarray) -> list[np.ndarray]:
     """Each patch's in-plane convex hull (counter-clockwise (u, v) vertices; empty if degenerate)."""
     out: list[np.ndarray] = []
-    pts = np.asarray(points_xyz, dtype=np.float64)
+    _, u, v = patches.plane_coords(points_xyz)
+    uv_all = np.stack([u, v], axis=1)
     for p in range(patches.n_patches):
-        idx = patches.indices(p)
-        uv = (pts[idx] - patches.centroids[p]) @ patches.basis_uv[p].T
+        uv = uv_all[patches.starts[p] : patches.starts[p + 1]]
         verts = None
-        if idx.size > 2 and np.all(np.ptp(uv, axis=0) > 1e-12):
+        if uv.shape[0] > 2 and np.all(np.ptp(uv, axis=0) > 1e-12):
             verts = _qhull(uv)[1]
         out.append(uv[verts] if verts is not None else uv[:0])
     return out
