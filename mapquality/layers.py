@@ -194,7 +194,7 @@ def second_layer_stats(
     min_points: int = 3,
     layer_m: float | None = None,
     gap_quantile: float = 0.1,
-    same_pose_s: float = 0.3,
+    same_pose_s: float = 0.05,
     index: VoxelIndex | None = None,
 ) -> LayerStats:
     """Second-layer evidence of every patch.
@@ -215,9 +215,14 @@ def second_layer_stats(
         gap_quantile: which quantile of the copies' time gaps is reported (a low one: a failed
             scan match has *some* copy built seconds apart, a missed loop closure has none).
         same_pose_s: a point built within this many seconds of one of the patch's own points in
-            the same cell shares that point's pose (a few scans of a spinning LiDAR), so it cannot
-            be a copy of it: it is structure seen at once (a window behind a facade, the reveal of
-            a recess). Ignored without time.
+            the same cell shares that point's pose, so it cannot be a copy of it: it is
+            structure seen at once (a window behind a facade, the reveal of a recess). Default
+            0.05 s: a spinning LiDAR sweeps a spot once per revolution, its points there within
+            milliseconds, and comes back after a revolution (>= 0.05 s up to 20 Hz) with a new
+            pose, which a failed scan match can have got wrong. (0.3 s, "a few scans", made
+            every map shorter than that blind: three real Ouster frames stacked without their
+            poses, 25 cm apart, showed no copy at all; ``bench/realdata.py``.) Ignored without
+            time.
         index: the :class:`VoxelIndex` of ``points_xyz`` (voxel ``VOXEL_M``), if already built.
 
     Returns:

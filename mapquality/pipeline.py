@@ -303,11 +303,17 @@ def _feature_sigma(
 ) -> float | None:
     """The noise sigma the stage-1 features judge offsets by.
 
-    Flavour "ours" uses the sensor noise of data built at one instant
+    A sigma the user gave (``cfg.segmentation.sigma_m``) is used as given. Otherwise flavour
+    "ours" uses the sensor noise of data built at one instant
     (:func:`mapquality.layers.same_instant_sigma`; the segmentation's sigma also holds the map's
-    pose errors), falling back to the segmentation's sigma without time."""
+    pose errors), never below ``sigma_floor_m`` (the reason is in
+    :class:`~mapquality.segmentation.SegmentationConfig`), and falls back to the segmentation's
+    sigma without time."""
+    seg = cfg.segmentation
+    if seg.sigma_m is not None:
+        return float(seg.sigma_m)
     noise = same_instant_sigma(patches, points_xyz, times_s) if cfg.flavour == "ours" else None
-    return float(noise) if noise is not None else patches.sigma_m
+    return max(float(noise), seg.sigma_floor_m) if noise is not None else patches.sigma_m
 
 
 def _layer_prework(points_xyz: np.ndarray) -> tuple[float, VoxelIndex]:

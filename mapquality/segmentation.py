@@ -166,8 +166,15 @@ class SegmentationConfig:
             lone tilted cell (a corner cell whose short second arm still passes the thickness
             test) would otherwise become a spurious diagonal patch.
         sigma_m: range-noise standard deviation (m); None (default) = estimate from the data.
-        sigma_floor_m: lower bound on the sigma used (m), so a noise-free map still has usable
-            thresholds. Default 0.002.
+        sigma_floor_m: lower bound on an *estimated* sigma (m); a sigma given as ``sigma_m`` is
+            used as given. Default 0.01: the range accuracy of robotics LiDARs is about
+            +-1-3 cm, and scans registered by a working SLAM or ICP agree to about that, however
+            quiet each scan looks on its own (voxel-filtered or averaged scans show a few mm:
+            the two fast_gicp Velodyne scans in ../shared/data estimate 1.5-5 mm). Judged against
+            a few mm, every registration residual of a good map reads as a doubled surface and
+            real misregistrations drown in them (``bench/realdata.py``: at the estimated sigma a
+            0.3 m shift between those scans was flagged on 2% of their overlap, the given
+            registration on 4%; with the 1 cm floor 23% and 4%).
         attach_sigmas: a point joins a region whose plane is within this many sigma. Default 4.0.
         attach_min_m: ... but never less than this distance (m). Default 0.0.
         attach_rms: ... or within this many RMS point-to-plane distances of the region (its
@@ -211,7 +218,7 @@ class SegmentationConfig:
     refit_passes: int = 1
     min_region_cells: int = 2
     sigma_m: float | None = None
-    sigma_floor_m: float = 0.002
+    sigma_floor_m: float = 0.01
     attach_sigmas: float = 4.0
     attach_min_m: float = 0.0
     attach_rms: float = 3.0
@@ -1025,14 +1032,13 @@ def segment_assignment(
             logger.warning("too few planar cells to estimate sigma; using sigma_floor_m")
             est = cfg.sigma_floor_m
         elif est < cfg.sigma_floor_m:
-            # noise-free or quantised coordinates, or only grazing views of quiet surfaces (the
-            # estimate is a low quantile over flat cells): the floor is a guess, say so
+            # a quiet (filtered, averaged) or noise-free map: offsets below the floor are not
+            # judged mapping errors; say so, a survey-grade map may want a smaller sigma
             logger.warning(
                 "estimated noise sigma %.2g m is below sigma_floor_m; using %.2g m (give the "
                 "sensor's range noise with --sigma if it is known)", est, cfg.sigma_floor_m,
             )
-        sigma = est
-    sigma = max(sigma, cfg.sigma_floor_m)
+        sigma = max(est, cfg.sigma_floor_m)
     info["sigma_m"] = sigma
     lap("sigma")
 

@@ -62,11 +62,14 @@ def test_scattered_clutter_is_not_a_layer(rng):
 
 def test_structure_seen_at_the_same_instant_is_not_a_copy(rng):
     """A surface 0.3 m behind a wall, built in the same sweep, is structure (one pose, no
-    disagreement); the same geometry built 5 s later is a copy."""
+    disagreement); the same geometry built one revolution (0.1 s) or 5 s later is a copy."""
     wall = sample_plane(rng, [0, 0, 0], X, Z, 4, 3, spacing=0.05, sigma=0.003)
     behind = sample_plane(rng, [0, 0.3, 0], X, Z, 4, 3, spacing=0.05, sigma=0.003)
-    same, _ = _stats([(wall, 0), (behind, 1)], times=[10.0, 10.1])
+    same, _ = _stats([(wall, 0), (behind, 1)], times=[10.0, 10.02])
     assert same.doubled_share.max() == 0.0 and same.loose_share.max() == 0.0
+    next_scan, _ = _stats([(wall, 0), (behind, 1)], times=[10.0, 10.1])
+    assert next_scan.doubled_share.min() > 0.95
+    assert np.allclose(next_scan.doubled_gap_s, 0.1)
     later, _ = _stats([(wall, 0), (behind, 1)], times=[10.0, 15.0])
     assert later.doubled_share.min() > 0.95
     assert np.allclose(later.doubled_gap_s, 5.0) and np.allclose(later.doubled_gap_median_s, 5.0)

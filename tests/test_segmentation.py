@@ -316,7 +316,7 @@ def test_sigma_floor_applies_to_perfect_planes(caplog: pytest.LogCaptureFixture)
     assert "below sigma_floor_m" in caplog.text and "--sigma" in caplog.text
     caplog.clear()
     with caplog.at_level("WARNING", logger="mapquality.segmentation"):
-        segment(l_corner(0.01)[0])  # noisy planes: the estimate is above the floor, no warning
+        segment(l_corner(0.02)[0])  # noisy planes: the estimate is above the floor, no warning
     assert "sigma_floor_m" not in caplog.text
 
 

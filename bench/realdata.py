@@ -1,0 +1,228 @@
+"""Real scans, registered right and wrong: does the bundled model flag what a bad registration doubles?
+
+    .venv/bin/python bench/realdata.py [--data ../shared/data]
+
+There is no error truth for the real maps in ../shared/data, but two of them come with the
+registration that puts their scans together, so an error can be made on purpose, on real sensor
+data, and compared with the registration as given:
+
+* **fast_gicp**: two real Velodyne scans near a building (no time) and the 4x4 transform between
+  them. The second scan is placed with that transform, then with it spoilt by a shift along x
+  (5, 10, 30 cm) or a turn about the scan's origin (1, 2 degrees), then with none (identity). Each
+  map is classified without time, then with one time stamp per scan (1 s apart).
+* **Ouster**: three real OS-1-128 frames (per-point time, 0.3 s in all) in the sensor frame and
+  their three poses. The frames are placed with their poses, then with the middle frame's pose
+  spoilt (a failed scan match of one frame: 10 cm along y, or 1 degree of yaw), then all in the
+  sensor frame (no poses: the sensor moved 25 cm per frame).
+
+What a wrong registration *visibly* doubles (the truth each map is scored against): a point whose
+displacement from its right place differs, **along its surface normal**, by at least
+``--visible-m`` (3 cm) from that of a point of another scan within ``--near-m`` (15 cm) of it
+(both placed right). That is the synthetic maps' truth rule restricted to what geometry can show:
+a wall slid along itself, or ground shifted horizontally, is not visible as a second layer and is
+not counted. Normals from the 16 nearest points of the rightly placed map.
+
+Printed per map: patches flagged suspicious / all; **recall**, the share of visibly doubled points
+whose patch is flagged (points in no patch count as missed); **false alarms**, the share of the
+other points whose patch is flagged; and how the flagged patches split between local error (2) and
+missed loop closure (3); and the median offset of the copy the second-layer evidence found in the
+flagged patches (``LayerStats.doubled_offset_m``): the registrations as given are not perfect
+either, and a flag there over a copy several centimetres away is not noise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import table  # noqa: E402
+
+from mapquality.io import read_map  # noqa: E402
+from mapquality.pipeline import MapQualityModel, default_model_path, prepare  # noqa: E402
+from mapquality.pointmap import PointMap  # noqa: E402
+
+FAST_GICP = ("mobile/fast_gicp_251370668.pcd", "mobile/fast_gicp_251371071.pcd", "mobile/fast_gicp_relative.txt")
+OUSTER = ("mobile/OS-1-128_v2.3.0_1024x10_lb_n3_points_sensorframe.npz",
+          "mobile/OS-1-128_v2.3.0_1024x10_lb_n3_poses_kitti.txt")
+
+
+def normals(xyz: np.ndarray, k: int = 16) -> np.ndarray:
+    """(N, 3) unit normal of each point: smallest PCA axis of its k nearest points."""
+    _, nn = cKDTree(xyz).query(xyz, k=k)
+    nb = xyz[nn] - xyz[nn].mean(axis=1, keepdims=True)
+    _, vec = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))
+    return vec[:, :, 0]
+
+
+def visibly_doubled(right: np.ndarray, placed: np.ndarray, scan: np.ndarray, nrm: np.ndarray,
+                    near_m: float, visible_m: float, k: int = 8) -> np.ndarray:
+    """(N,) bool, the truth of the module docstring: some point of another scan within ``near_m``
+    (right placements) whose displacement differs from this point's by >= ``visible_m`` along
+    this point's normal."""
+    disp = placed - right
+    out = np.zeros(right.shape[0], dtype=bool)
+    for s in np.unique(scan):
+        mine, other = np.flatnonzero(scan == s), np.flatnonzero(scan != s)
+        if other.size == 0:
+            continue
+        d, j = cKDTree(right[other]).query(right[mine], k=min(k, other.size), distance_upper_bound=near_m)
+        d, j = d.reshape(mine.size, -1), j.reshape(mine.size, -1)
+        ok = np.isfinite(d)
+        q = other[np.where(ok, j, 0)]
+        dn = np.einsum("nkj,nj->nk", disp[q] - disp[mine][:, None, :], nrm[mine])
+        out[mine] = (ok & (np.abs(dn) >= visible_m)).any(axis=1)
+    return out
+
+
+def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, doubled: np.ndarray) -> dict:
+    t0 = time.perf_counter()
+    pm = prepare(PointMap(xyz, times), model.config)
+    pred = np.asarray(model.predict(pm).patch_pred)
+    a = pm.patches.assignment
+    point = np.where(a >= 0, pred[np.maximum(a, 0)], 0)
+    flagged = point > 1
+    return {
+        "flagged": f"{int((pred > 1).sum())} / {pm.n_patches}",
+        "local / loop": f"{int((pred == 2).sum())} / {int((pred == 3).sum())}",
+        "doubled pts": f"{doubled.mean():.3f}",
+        "recall": float(flagged[doubled].mean()) if doubled.any() else float("nan"),
+        "false alarms": float(flagged[~doubled].mean()),
+        "copy offset cm": 100.0 * float(np.median(pm.layers.doubled_offset_m[pred > 1])) if (pred > 1).any() else float("nan"),
+        "sigma cm": 100.0 * float(pm.patches.sigma_m or float("nan")),
+        "s": time.perf_counter() - t0,
+    }
+
+
+def turn_about(T: np.ndarray, yaw_deg: float, shift: tuple[float, float, float]) -> np.ndarray:
+    """``T`` followed by a turn about the z axis through T's origin and a shift (both world)."""
+    E = np.eye(4)
+    E[:3, :3] = Rotation.from_euler("z", yaw_deg, degrees=True).as_matrix()
+    c = T[:3, 3]
+    E[:3, 3] = c - E[:3, :3] @ c + np.asarray(shift)
+    return E @ T
+
+
+def fast_gicp_rows(data: Path, model: MapQualityModel, near_m: float, visible_m: float) -> list[list]:
+    a = read_map(data / FAST_GICP[0]).world_xyz()
+    b = read_map(data / FAST_GICP[1]).world_xyz()
+    T = np.loadtxt(data / FAST_GICP[2])
+    scan = np.r_[np.zeros(len(a), int), np.ones(len(b), int)]
+
+    def place(M: np.ndarray) -> np.ndarray:
+        return np.vstack([a, b @ M[:3, :3].T + M[:3, 3]])
+
+    right = place(T)
+    nrm = normals(right)
+    cases = [("as registered", T)]
+    cases += [(f"shift {d * 100:.0f} cm", turn_about(T, 0.0, (d, 0.0, 0.0))) for d in (0.05, 0.1, 0.3)]
+    cases += [(f"turn {y:g} deg", turn_about(T, y, (0.0, 0.0, 0.0))) for y in (1.0, 2.0)]
+    cases += [("unregistered (identity)", np.eye(4))]
+    rows = []
+    for name, M in cases:
+        placed = place(M)
+        doubled = visibly_doubled(right, placed, scan, nrm, near_m, visible_m)
+        for times, tname in ((None, "none"), (scan.astype(float), "1 s per scan")):
+            r = score(model, placed, times, doubled)
+            rows.append(["fast_gicp", name, tname, *r.values()])
+    return rows
+
+
+def ouster_rows(data: Path, model: MapQualityModel, near_m: float, visible_m: float) -> list[list]:
+    d = np.load(data / OUSTER[0])
+    x = d["xyz"].astype(np.float64)
+    t = (d["t_ns"] - d["t_ns"].min()) / 1e9
+    K = np.loadtxt(data / OUSTER[1]).reshape(-1, 3, 4)
+    frame = np.minimum((t / 0.1).astype(int), K.shape[0] - 1)  # 10 Hz: 0.1 s per frame
+
+    def place(poses: np.ndarray) -> np.ndarray:
+        return np.einsum("nij,nj->ni", poses[frame, :, :3], x) + poses[frame, :, 3]
+
+    right = place(K)
+    nrm = normals(right)
+
+    def spoil(yaw_deg: float, shift: tuple[float, float, float]) -> np.ndarray:
+        P = K.copy()
+        M = np.eye(4)
+        M[:3, :] = K[1]
+        P[1] = turn_about(M, yaw_deg, shift)[:3, :]
+        return P
+
+    none = np.tile(np.c_[np.eye(3), np.zeros(3)], (K.shape[0], 1, 1))
+    cases = [("with its poses", K), ("middle frame 10 cm off", spoil(0.0, (0.0, 0.1, 0.0))),
+             ("middle frame 1 deg off", spoil(1.0, (0.0, 0.0, 0.0))), ("no poses (sensor frame)", none)]
+    rows = []
+    for name, P in cases:
+        placed = place(P)
+        doubled = visibly_doubled(right, placed, frame, nrm, near_m, visible_m)
+        r = score(model, placed, t, doubled)
+        rows.append(["Ouster", name, "per point", *r.values()])
+    return rows
+
+
+def icp_check(data: Path) -> None:
+    """How far a point-to-plane ICP (open3d) moves the fast_gicp transform as given."""
+    import open3d as o3d
+
+    a = read_map(data / FAST_GICP[0]).world_xyz()
+    b = read_map(data / FAST_GICP[1]).world_xyz()
+    T = np.loadtxt(data / FAST_GICP[2])
+    A = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(a))
+    B = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(b))
+    A.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.5, max_nn=30))
+    reg = o3d.pipelines.registration
+    for reach in (0.2, 0.1, 0.05):
+        res = reg.registration_icp(B, A, reach, T, reg.TransformationEstimationPointToPlane(),
+                                   reg.ICPConvergenceCriteria(max_iteration=100))
+        D = np.linalg.inv(T) @ res.transformation
+        turn = np.degrees(np.linalg.norm(Rotation.from_matrix(D[:3, :3]).as_rotvec()))
+        print(f"ICP (reach {reach * 100:.0f} cm) moves the given fast_gicp transform by "
+              f"{np.linalg.norm(D[:3, 3]) * 100:.1f} cm and {turn:.2f} deg (inlier rmse "
+              f"{res.inlier_rmse * 100:.1f} cm)")
+    print()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
+    ap.add_argument("--model", type=Path, default=None, help="model JSON (default: the bundled model)")
+    ap.add_argument("--near-m", type=float, default=0.15)
+    ap.add_argument("--visible-m", type=float, default=0.03)
+    ap.add_argument("--sigma-floor-m", type=float, default=None,
+                    help="override the model's sigma_floor_m (ablation of the 1 cm floor)")
+    ap.add_argument("--same-pose-s", type=float, default=None,
+                    help="override the second-layer evidence's same_pose_s (ablation of 0.05 s)")
+    ap.add_argument("--icp", action="store_true",
+                    help="also refine the fast_gicp transform by point-to-plane ICP (open3d) and print the change")
+    args = ap.parse_args()
+    if not (args.data / FAST_GICP[0]).exists():
+        sys.exit(f"error: the shared real data was not found under {args.data} (give --data)")
+    model = MapQualityModel.load(args.model or default_model_path())
+    if args.sigma_floor_m is not None:
+        seg = dataclasses.replace(model.config.segmentation, sigma_floor_m=args.sigma_floor_m)
+        model.config = dataclasses.replace(model.config, segmentation=seg)
+    if args.same_pose_s is not None:
+        import mapquality.pipeline as pipeline
+        from mapquality.layers import second_layer_stats
+
+        pipeline.second_layer_stats = functools.partial(second_layer_stats, same_pose_s=args.same_pose_s)
+    if args.icp:
+        icp_check(args.data)
+    rows = fast_gicp_rows(args.data, model, args.near_m, args.visible_m)
+    rows += ouster_rows(args.data, model, args.near_m, args.visible_m)
+    print(f"model: {args.model or default_model_path()}; visibly doubled = normal offset >= "
+          f"{args.visible_m * 100:g} cm to another scan's point within {args.near_m * 100:g} cm\n")
+    print(table(rows, ["data", "registration", "time", "flagged patches", "local / loop", "doubled pts",
+                       "recall", "false alarms", "copy offset cm", "sigma cm", "s"]))
+
+
+if __name__ == "__main__":
+    main()
