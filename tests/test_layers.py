@@ -209,3 +209,24 @@ def test_plane_coords_are_the_points_in_their_patch_frame_and_cached_per_points_
     assert r2 is not r and not np.allclose(r2[: ps.starts[1]], r[: ps.starts[1]])
     # a pickled copy does not carry the cache
     assert pickle.loads(pickle.dumps(ps))._coords is None
+
+
+def test_feature_sigma_is_floored_unless_given(rng):
+    """The features judge offsets by the same-instant noise, never below sigma_floor_m (a quiet
+    filtered scan's 3 mm would make registration residuals look like copies); a sigma the user
+    gave is used as given."""
+    import dataclasses
+
+    from mapquality.config import PipelineConfig
+    from mapquality.pipeline import _feature_sigma
+
+    pts = sample_plane(rng, [0, 0, 0], X, Z, 8, 3, spacing=0.05, sigma=0.003)
+    t = np.linspace(0, 0.4, len(pts))
+    patches = build_patches(pts, np.zeros(len(pts), dtype=np.int64), t)
+    cfg = PipelineConfig()
+    from mapquality.layers import same_instant_sigma
+
+    assert abs(same_instant_sigma(patches, pts, t) - 0.003) < 0.0005  # the scan's own noise
+    assert _feature_sigma(patches, pts, t, cfg) == cfg.segmentation.sigma_floor_m
+    given = dataclasses.replace(cfg, segmentation=dataclasses.replace(cfg.segmentation, sigma_m=0.004))
+    assert _feature_sigma(patches, pts, t, given) == 0.004

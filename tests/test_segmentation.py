@@ -320,6 +320,14 @@ def test_sigma_floor_applies_to_perfect_planes(caplog: pytest.LogCaptureFixture)
     assert "sigma_floor_m" not in caplog.text
 
 
+def test_a_given_sigma_is_used_as_given_even_below_the_floor() -> None:
+    pts, _ = l_corner(0.0)
+    cfg = SegmentationConfig(sigma_m=0.003)
+    assert cfg.sigma_m < cfg.sigma_floor_m
+    ps = segment(pts, config=cfg)
+    assert (ps.sigma_m, ps.sigma_source) == (0.003, "config")
+
+
 # ----------------------------------------------------------------------------- errors / config
 
 

@@ -85,3 +85,34 @@ def test_kitti_poses_parse() -> None:
     assert tr.positions_xyz[2, 0] == pytest.approx(0.4978255321866780)
     np.testing.assert_allclose(np.linalg.norm(tr.quats_xyzw, axis=1), 1.0)
     assert tr.t_min_s == pytest.approx(0.1)
+
+
+def _ouster_frames(middle_shift_m: float) -> "object":
+    """The three real Ouster frames placed with their poses, the middle one shifted along y."""
+    from mapquality.pointmap import PointMap
+
+    d = np.load(DATA / "mobile/OS-1-128_v2.3.0_1024x10_lb_n3_points_sensorframe.npz")
+    x = d["xyz"].astype(np.float64)
+    t = (d["t_ns"] - d["t_ns"].min()) / 1e9
+    poses = np.loadtxt(DATA / "mobile/OS-1-128_v2.3.0_1024x10_lb_n3_poses_kitti.txt").reshape(-1, 3, 4)
+    poses[1, 1, 3] += middle_shift_m
+    frame = np.minimum((t / 0.1).astype(int), 2)
+    xyz = np.einsum("nij,nj->ni", poses[frame, :, :3], x) + poses[frame, :, 3]
+    return PointMap(xyz, t)
+
+
+@pytest.mark.slow
+def test_a_misplaced_real_frame_is_flagged_and_the_posed_frames_are_not() -> None:
+    """Real sensor data, 0.3 s long: a failed registration of one frame (10 cm) must show, the
+    frames as posed must not (a same-pose window of a few scans made such maps blind)."""
+    from mapquality.pipeline import MapQualityModel, default_model_path, prepare
+
+    model = MapQualityModel.load(default_model_path())
+    flagged = []
+    for shift in (0.0, 0.1):
+        pm = prepare(_ouster_frames(shift), model.config)
+        pred = np.asarray(model.predict(pm).patch_pred)
+        a = pm.patches.assignment
+        flagged.append(float((np.where(a >= 0, pred[np.maximum(a, 0)], 1) > 1).mean()))
+    assert flagged[0] < 0.01
+    assert flagged[1] > 10 * max(flagged[0], 0.005)
