@@ -55,7 +55,7 @@ OUSTER = ("mobile/OS-1-128_v2.3.0_1024x10_lb_n3_points_sensorframe.npz",
           "mobile/OS-1-128_v2.3.0_1024x10_lb_n3_poses_kitti.txt")
 
 
-def normals(xyz: np.ndarray, k: int = 16) -> np.ndarray:
+def normals(xyz: np.ndarray, k: int = 64) -> np.ndarray:
     """(N, 3) unit normal of each point: smallest PCA axis of its k nearest points."""
     _, nn = cKDTree(xyz).query(xyz, k=k)
     nb = xyz[nn] - xyz[nn].mean(axis=1, keepdims=True)
