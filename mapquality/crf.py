@@ -49,7 +49,6 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
-import scipy.optimize
 import scipy.sparse
 import scipy.special
 
@@ -515,6 +514,8 @@ class BinaryCRF:
         n_f1 = design.n_features + 1
         n_theta = design.X.shape[1]
         bounds = [(None, None)] * n_f1 + [(0.0, None)] * (n_theta - n_f1)
+        import scipy.optimize  # here: predicting (classify, the inspector) never needs it (~0.1 s)
+
         with single_threaded_blas():
             res = scipy.optimize.minimize(
                 pseudo_likelihood_objective,
