@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import sys
 import time
 from pathlib import Path
@@ -199,7 +198,7 @@ def main() -> None:
     ap.add_argument("--sigma-floor-m", type=float, default=None,
                     help="override the model's sigma_floor_m (ablation of the 1 cm floor)")
     ap.add_argument("--same-pose-s", type=float, default=None,
-                    help="override the second-layer evidence's same_pose_s (ablation of 0.05 s)")
+                    help="override the model's layers.same_pose_s (ablation of 0.05 s)")
     ap.add_argument("--icp", action="store_true",
                     help="also refine the fast_gicp transform by point-to-plane ICP (open3d) and print the change")
     args = ap.parse_args()
@@ -210,10 +209,8 @@ def main() -> None:
         seg = dataclasses.replace(model.config.segmentation, sigma_floor_m=args.sigma_floor_m)
         model.config = dataclasses.replace(model.config, segmentation=seg)
     if args.same_pose_s is not None:
-        import mapquality.pipeline as pipeline
-        from mapquality.layers import second_layer_stats
-
-        pipeline.second_layer_stats = functools.partial(second_layer_stats, same_pose_s=args.same_pose_s)
+        layers = dataclasses.replace(model.config.layers, same_pose_s=args.same_pose_s)
+        model.config = dataclasses.replace(model.config, layers=layers)
     if args.icp:
         icp_check(args.data)
     rows = fast_gicp_rows(args.data, model, args.near_m, args.visible_m)

@@ -64,6 +64,30 @@ class CrfConfig:
             raise ValueError(f"CrfConfig.stage1_steps must be an integer in 0..64, got {self.stage1_steps!r}")
 
 
+#: ``same_pose_s`` of the model files written before it was a setting (they were trained with it).
+LEGACY_SAME_POSE_S = 0.3
+
+
+@dataclass(frozen=True)
+class LayerConfig:
+    """Settings of the second-layer evidence (:func:`mapquality.layers.second_layer_stats`).
+
+    Attributes:
+        same_pose_s: a point built within this many seconds of one of a patch's own points in the
+            same spot shares its pose, so it is structure, not a copy. Default 0.05 s: a
+            spinning lidar sweeps a spot once per revolution and comes back a revolution
+            (>= 0.05 s up to 20 Hz) later with a new pose, which a failed scan match can have got
+            wrong (the reason in full at ``second_layer_stats``). Model files written before this
+            setting existed load with 0.3 s, what they were trained with.
+    """
+
+    same_pose_s: float = 0.05
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.same_pose_s, (int, float)) and 0 <= self.same_pose_s < float("inf")):
+            raise ValueError(f"LayerConfig.same_pose_s must be a finite number >= 0, got {self.same_pose_s!r}")
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
     """Everything the two-stage classifier needs, saved inside every model file.
@@ -72,6 +96,7 @@ class PipelineConfig:
         segmentation: plane-patch region growing.
         graph: the patch neighbourhood (k closest within radius s).
         crf: learning settings.
+        layers: the second-layer evidence (flavour "ours").
         flavour: ``"ours"`` (richer, transformed features) or ``"paper"`` (raw eqs. 5-8 features,
             one edge weight per stage), the latter for comparison with the paper.
     """
@@ -80,6 +105,7 @@ class PipelineConfig:
     graph: GraphConfig = field(default_factory=GraphConfig)
     crf: CrfConfig = field(default_factory=CrfConfig)
     flavour: Flavour = "ours"
+    layers: LayerConfig = field(default_factory=LayerConfig)
 
     def __post_init__(self) -> None:
         if self.flavour not in ("ours", "paper"):
@@ -97,6 +123,8 @@ class PipelineConfig:
                 graph=_build(GraphConfig, data.get("graph", {})),
                 crf=_build(CrfConfig, data.get("crf", {})),
                 flavour=data.get("flavour", "ours"),
+                # a file from before the setting existed was trained with the old value
+                layers=_build(LayerConfig, data.get("layers", {"same_pose_s": LEGACY_SAME_POSE_S})),
             )
         except (TypeError, ValueError) as exc:
             raise ModelFormatError(f"model config is invalid: {exc}") from exc

@@ -220,7 +220,7 @@ def prepare(
                 raise
             sigma_box.set_result(sigma)
             (cell_m, index), pre_s = pre.result()
-            layers, seconds = _timed(_layer_stats, patches, pts, times, sigma, cell_m, index)
+            layers, seconds = _timed(_layer_stats, patches, pts, times, sigma, cell_m, cfg, index)
             return layers, seconds + pre_s  # the evidence's time includes its prework
 
         pending = None
@@ -323,13 +323,14 @@ def _layer_prework(points_xyz: np.ndarray) -> tuple[float, VoxelIndex]:
 
 def _layer_stats(
     patches: PatchSet, points_xyz: np.ndarray, times_s: np.ndarray | None, sigma: float | None,
-    cell_m: float | None, index: VoxelIndex | None = None,
+    cell_m: float | None, cfg: PipelineConfig, index: VoxelIndex | None = None,
 ) -> LayerStats:
     """The second-layer evidence on occupancy cells of ``cell_m`` (None = :func:`layer_cell_m`),
-    using the points' voxel ``index`` when one was built already."""
+    with the settings ``cfg.layers``, using the points' voxel ``index`` when one was built already."""
     return second_layer_stats(
         patches, points_xyz, times_s, sigma_m=float(sigma or 0.02),
         cell_m=layer_cell_m(points_xyz) if cell_m is None else cell_m, index=index,
+        same_pose_s=cfg.layers.same_pose_s,
     )
 
 
@@ -375,7 +376,7 @@ def _stage1_features(
     layers: LayerStats | None = None
     with _workers(1) as pool:
         pending = (
-            pool.submit(_layer_stats, patches, points_xyz, times_s, sigma, cell_m)
+            pool.submit(_layer_stats, patches, points_xyz, times_s, sigma, cell_m, cfg)
             if cfg.flavour == "ours" else None
         )
         spatial = compute_stage1_features(patches, points_xyz, graph, sigma_m=sigma, flavour=cfg.flavour)

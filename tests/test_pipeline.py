@@ -209,6 +209,31 @@ def test_config_round_trip_and_validation():
         PipelineConfig(flavour="other")  # type: ignore[arg-type]
 
 
+def test_model_files_keep_the_same_pose_window_they_were_trained_with(maps, monkeypatch):
+    """``layers.same_pose_s`` is saved with the model; a file from before the setting existed was
+    trained with 0.3 s and loads with it; prepare hands the model's value to the evidence."""
+    import mapquality.pipeline as pl
+    from mapquality.config import LEGACY_SAME_POSE_S, LayerConfig
+
+    assert PipelineConfig().layers.same_pose_s == 0.05
+    legacy = PipelineConfig().to_dict()
+    del legacy["layers"]
+    assert PipelineConfig.from_dict(legacy).layers.same_pose_s == LEGACY_SAME_POSE_S == 0.3
+    assert PipelineConfig.from_dict(PipelineConfig().to_dict()).layers.same_pose_s == 0.05
+    with pytest.raises(ModelFormatError, match="same_pose_s"):
+        PipelineConfig.from_dict({"layers": {"same_pose_s": -1}})
+    seen: list[float] = []
+    real = pl.second_layer_stats
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs["same_pose_s"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pl, "second_layer_stats", spy)
+    prepare(maps[0], PipelineConfig(layers=LayerConfig(same_pose_s=0.2)))
+    assert seen == [0.2]
+
+
 @pytest.mark.parametrize("kind", ["no patch", "one patch"])
 def test_maps_with_no_patch_graph_classify(model, kind):
     """Vegetation gives no patch at all, one small wall a patch without neighbours: both classify
