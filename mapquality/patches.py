@@ -49,7 +49,8 @@ class PatchSet:
         time_mean, time_var: (P,) float64 seconds / seconds^2, or None without times.
         time_min, time_max: (P,) float64 seconds, or None without times.
         sigma_m: the range-noise sigma the segmentation used (metres), if known.
-        sigma_source: ``"config"`` or ``"estimated"`` (or ``""`` when not from segmentation).
+        sigma_source: ``"config"``, ``"estimated"`` or ``"floor"`` (the estimate was below
+            ``sigma_floor_m``); ``""`` when not from segmentation.
     """
 
     assignment: np.ndarray

@@ -992,8 +992,9 @@ def segment_assignment(
 
     Returns:
         ``(assignment, sigma_m, sigma_source, info)``: assignment (N,) int64 region ids (not
-        necessarily contiguous), -1 = in no patch; the sigma used (m); ``"config"`` or
-        ``"estimated"``; and an info dict (voxel size, cell counts, ...).
+        necessarily contiguous), -1 = in no patch; the sigma used (m); ``"config"``,
+        ``"estimated"`` or ``"floor"`` (the estimate was below ``sigma_floor_m``, or none was
+        possible); and an info dict (voxel size, cell counts, ...).
 
     Raises:
         EmptyMapError, MapFormatError: bad points.
@@ -1038,6 +1039,8 @@ def segment_assignment(
                 "estimated noise sigma %.2g m is below sigma_floor_m; using %.2g m (give the "
                 "sensor's range noise with --sigma if it is known)", est, cfg.sigma_floor_m,
             )
+        if est < cfg.sigma_floor_m or math.isclose(est, cfg.sigma_floor_m):
+            source = "floor"  # what is used is the floor, not what was estimated
         sigma = max(est, cfg.sigma_floor_m)
     info["sigma_m"] = sigma
     lap("sigma")
@@ -1257,7 +1260,7 @@ def segment(
 
     Returns:
         The :class:`~mapquality.patches.PatchSet` (``assignment`` -1 = in no patch), with
-        ``sigma_m`` and ``sigma_source`` (``"config"`` | ``"estimated"``) set and ``info`` holding
+        ``sigma_m`` and ``sigma_source`` (``"config"`` | ``"estimated"`` | ``"floor"``) set and ``info`` holding
         the voxel size used and counts.
 
     Raises:

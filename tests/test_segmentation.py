@@ -92,7 +92,11 @@ def test_box_room_gives_six_patches(sigma: float) -> None:
     assert sorted(_majority_matches(ps.assignment, surface).values()) == [0, 1, 2, 3, 4, 5]
     sc = segmentation_scores(ps.assignment, surface)
     assert sc["spc"] >= 0.95
-    assert ps.sigma_source == "estimated"
+    # a noise-free room estimates below the 1 cm floor and says the floor was used; a noisier one
+    # says estimated (at the floor itself, either)
+    floor = SegmentationConfig().sigma_floor_m
+    expected = {"floor"} if sigma < floor else {"estimated"} if sigma > floor else {"floor", "estimated"}
+    assert ps.sigma_source in expected
 
 
 def test_parallel_walls_in_one_voxel_stay_two_patches_with_config_sigma() -> None:
@@ -312,7 +316,7 @@ def test_sigma_floor_applies_to_perfect_planes(caplog: pytest.LogCaptureFixture)
     pts, _ = l_corner(0.0)
     with caplog.at_level("WARNING", logger="mapquality.segmentation"):
         ps = segment(pts)
-    assert ps.sigma_m == SegmentationConfig().sigma_floor_m
+    assert ps.sigma_m == SegmentationConfig().sigma_floor_m and ps.sigma_source == "floor"
     assert "below sigma_floor_m" in caplog.text and "--sigma" in caplog.text
     caplog.clear()
     with caplog.at_level("WARNING", logger="mapquality.segmentation"):
@@ -538,7 +542,7 @@ def test_real_maps_segment_sensibly(shared_data: Path, name: str) -> None:
     pm = read_map(path)
     ps = segment(pm.points_xyz, pm.times_s)
     n = pm.n_points
-    assert ps.sigma_source == "estimated" and ps.sigma_m > 0
+    assert ps.sigma_source in ("estimated", "floor") and ps.sigma_m >= SegmentationConfig().sigma_floor_m
     # sensible: enough patches, no more than one per min_patch_points, and the patches hold a
     # real share of the points of these maps of buildings, ground and streets
     assert REAL_MAPS[name] <= ps.n_patches <= n // SegmentationConfig().min_patch_points
