@@ -172,9 +172,10 @@ class SegmentationConfig:
             quiet each scan looks on its own (voxel-filtered or averaged scans show a few mm:
             the two fast_gicp Velodyne scans in ../shared/data estimate 1.5-5 mm). Judged against
             a few mm, every registration residual of a good map reads as a doubled surface and
-            real misregistrations drown in them (``bench/realdata.py``: at the estimated sigma a
-            0.3 m shift between those scans was flagged on 2% of their overlap, the given
-            registration on 4%; with the 1 cm floor 23% and 4%).
+            real misregistrations drown in them (``bench/realdata.py``, without time: a 30 cm
+            shift between those scans was flagged on 3% of its visibly doubled points at the
+            estimated sigma, on 34% with the 1 cm floor; the points flagged elsewhere 4% either
+            way).
         attach_sigmas: a point joins a region whose plane is within this many sigma. Default 4.0.
         attach_min_m: ... but never less than this distance (m). Default 0.0.
         attach_rms: ... or within this many RMS point-to-plane distances of the region (its
