@@ -174,8 +174,8 @@ class SegmentationConfig:
             a few mm, every registration residual of a good map reads as a doubled surface and
             real misregistrations drown in them (``bench/realdata.py``, without time: a 30 cm
             shift between those scans was flagged on 3% of its visibly doubled points at the
-            estimated sigma, on 34% with the 1 cm floor; the points flagged elsewhere 4% either
-            way).
+            estimated sigma, on 34% with the 1 cm floor; the scans as registered had 3.5% and
+            4.0% of their points flagged).
         attach_sigmas: a point joins a region whose plane is within this many sigma. Default 4.0.
         attach_min_m: ... but never less than this distance (m). Default 0.0.
         attach_rms: ... or within this many RMS point-to-plane distances of the region (its
