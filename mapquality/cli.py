@@ -97,6 +97,8 @@ def cmd_segment(args: argparse.Namespace) -> int:
     from mapquality.io import write_map
     from mapquality.segmentation import segment_map  # not pipeline's: no scipy on this path
 
+    from mapquality.segmentation import floor_notice
+
     pmap = _read(args.map, args)
     out, res = segment_map(pmap, _config(args).segmentation)
     write_map(args.out, out)
@@ -104,6 +106,9 @@ def cmd_segment(args: argparse.Namespace) -> int:
         f"wrote {args.out}: {res.n_patches} patches covering {res.points_in_patches} of {pmap.n_points} "
         f"points (noise sigma {res.sigma_m:.4f} m, {res.sigma_source})"
     )
+    note = floor_notice(res.sigma_m, res.sigma_source, res.info)
+    if note:
+        print(f"note: {note}", file=sys.stderr)
     return 0
 
 

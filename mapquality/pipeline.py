@@ -54,7 +54,7 @@ from mapquality.io.atomic import atomic_write
 from mapquality.layers import LayerStats, VoxelIndex, same_instant_sigma, second_layer_stats
 from mapquality.patches import PatchSet, compute_hulls
 from mapquality.pointmap import PointMap
-from mapquality.segmentation import SegmentResult, segment
+from mapquality.segmentation import SegmentResult, floor_notice, segment
 from mapquality.segmentation import segment_map as _segment_map
 
 logger = logging.getLogger(__name__)
@@ -740,6 +740,9 @@ class MapQualityModel:
         pm = m if isinstance(m, PreparedMap) else prepare(m, self.config, progress=progress)
         timings: dict[str, float] = {}
         notices: list[str] = []
+        floored = floor_notice(pm.patches.sigma_m, pm.patches.sigma_source, pm.patches.info)
+        if floored:
+            notices.append(floored)
         P = pm.n_patches
 
         prog("stage1", 0.0)

@@ -83,7 +83,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -1030,13 +1030,15 @@ def segment_assignment(
         if est is None:
             est, _ = _estimate_sigma_local(pts, None, 10, SIGMA_MAX_POINTS)
         source = "estimated"
+        info["sigma_estimate_m"] = float("nan") if est is None else float(est)
         if est is None:
             logger.warning("too few planar cells to estimate sigma; using sigma_floor_m")
             est = cfg.sigma_floor_m
         elif est < cfg.sigma_floor_m:
             # a quiet (filtered, averaged) or noise-free map: offsets below the floor are not
-            # judged mapping errors; say so, a survey-grade map may want a smaller sigma
-            logger.warning(
+            # judged mapping errors. The user-facing commands say so (floor_notice); the log
+            # keeps the numbers for library users
+            logger.info(
                 "estimated noise sigma %.2g m is below sigma_floor_m; using %.2g m (give the "
                 "sensor's range noise with --sigma if it is known)", est, cfg.sigma_floor_m,
             )
@@ -1088,6 +1090,20 @@ def segment_assignment(
         lap("final_attach")
     info["n_patches"] = R
     return assignment, sigma, source, info
+
+
+def floor_notice(sigma_m: float | None, sigma_source: str, info: dict[str, float | int | str]) -> str | None:
+    """The sentence for the user when the noise sigma used is ``sigma_floor_m`` rather than the
+    estimate (``sigma_source == "floor"``), else None."""
+    if sigma_source != "floor" or sigma_m is None:
+        return None
+    est = float(info.get("sigma_estimate_m", float("nan")))
+    seen = f"estimated at {est * 1000:.1f} mm" if math.isfinite(est) else "not estimable (too few flat spots)"
+    return (
+        f"the map's noise was {seen}; {sigma_m * 100:.1f} cm (sigma_floor_m) was used instead, so "
+        f"offsets under about {3 * sigma_m * 100:.0f} cm are not judged errors; if the sensor is more "
+        "accurate than that, give its range noise with --sigma"
+    )
 
 
 def _no_planes() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -1288,6 +1304,7 @@ class SegmentResult:
     points_in_patches: int
     sigma_m: float
     sigma_source: str
+    info: dict[str, float | int | str] = field(default_factory=dict)
 
 
 def segment_map(
@@ -1299,14 +1316,14 @@ def segment_map(
     :func:`segment` gets: ids made contiguous in ascending order, as ``build_patches`` does.
     The ``mapquality segment`` command is this function; it needs no scipy.
     """
-    assign, sigma, source, _ = segment_assignment(pmap.points_xyz, config)
+    assign, sigma, source, info = segment_assignment(pmap.points_xyz, config)
     inside = assign >= 0
     used = np.zeros(int(assign.max()) + 1 if inside.any() else 0, dtype=bool)
     used[assign[inside]] = True
     dense = np.cumsum(used) - 1  # ids in ascending order, as np.unique(..., return_inverse) would
     patch = np.full(pmap.n_points, -1, dtype=np.int32)
     patch[inside] = dense[assign[inside]]
-    res = SegmentResult(int(used.sum()), int(inside.sum()), float(sigma), source)
+    res = SegmentResult(int(used.sum()), int(inside.sum()), float(sigma), source, info)
     return pmap.with_fields(patch=patch), res
 
 

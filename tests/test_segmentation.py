@@ -312,16 +312,21 @@ def test_estimate_sigma_needs_planar_cells() -> None:
         estimate_sigma(np.random.default_rng(0).random((5, 3)))
 
 
-def test_sigma_floor_applies_to_perfect_planes(caplog: pytest.LogCaptureFixture) -> None:
+def test_sigma_floor_applies_to_perfect_planes() -> None:
+    from mapquality.segmentation import floor_notice
+
     pts, _ = l_corner(0.0)
-    with caplog.at_level("WARNING", logger="mapquality.segmentation"):
-        ps = segment(pts)
+    ps = segment(pts)
     assert ps.sigma_m == SegmentationConfig().sigma_floor_m and ps.sigma_source == "floor"
-    assert "below sigma_floor_m" in caplog.text and "--sigma" in caplog.text
-    caplog.clear()
-    with caplog.at_level("WARNING", logger="mapquality.segmentation"):
-        segment(l_corner(0.02)[0])  # noisy planes: the estimate is above the floor, no warning
-    assert "sigma_floor_m" not in caplog.text
+    assert ps.info["sigma_estimate_m"] < 0.001  # what was estimated is kept
+    note = floor_notice(ps.sigma_m, ps.sigma_source, ps.info)
+    assert note is not None and "1.0 cm (sigma_floor_m) was used" in note and "--sigma" in note
+    assert "under about 3 cm" in note
+    noisy = segment(l_corner(0.02)[0])  # the estimate is above the floor: no notice
+    assert noisy.sigma_source == "estimated"
+    assert floor_notice(noisy.sigma_m, noisy.sigma_source, noisy.info) is None
+    given = segment(pts, config=SegmentationConfig(sigma_m=0.003))
+    assert floor_notice(given.sigma_m, given.sigma_source, given.info) is None
 
 
 def test_a_given_sigma_is_used_as_given_even_below_the_floor() -> None:
