@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import shutil
 import tempfile
@@ -110,7 +111,11 @@ class InspectorServer:
         work_dir: Path | None = None,
         upload_limit_bytes: int = UPLOAD_LIMIT_BYTES,
         n_folds: int = 3,
+        sigma_m: float | None = None,
     ) -> None:
+        if sigma_m is not None and not (math.isfinite(sigma_m) and sigma_m > 0):
+            raise ValueError(f"sigma must be a finite number of metres > 0, found {sigma_m!r}")
+        self.sigma_m = sigma_m  # the sensor's range noise, when the user gave it (--sigma)
         self.work_dir = Path(work_dir) if work_dir is not None else default_work_dir()
         self.upload_limit_bytes = int(upload_limit_bytes)
         self.n_folds = int(n_folds)
@@ -185,9 +190,16 @@ class InspectorServer:
         self.model_history = [(self.model, self.model_path)] if self.model is not None else []
 
     def _config(self) -> Any:
+        """The current model's settings (defaults without a model), with a given --sigma."""
+        import dataclasses
+
         from mapquality.config import PipelineConfig
 
-        return self.model.config if self.model is not None else PipelineConfig()
+        cfg = self.model.config if self.model is not None else PipelineConfig()
+        if self.sigma_m is not None:
+            seg = dataclasses.replace(cfg.segmentation, sigma_m=self.sigma_m)
+            cfg = dataclasses.replace(cfg, segmentation=seg)
+        return cfg
 
     def _resolve_map(self, map_path: Path | None) -> Path:
         """A writable map path: the given one, a copy in work_dir if its folder is read-only, or a sample."""
@@ -972,9 +984,11 @@ def run_server(
     *,
     block: bool = True,
     work_dir: Path | None = None,
+    sigma_m: float | None = None,
 ) -> InspectorServer:
-    """Start the inspector; with ``block`` serve until Ctrl-C, else return the running server."""
-    srv = InspectorServer(map_path, model_path, host, port, work_dir=work_dir)
+    """Start the inspector; with ``block`` serve until Ctrl-C, else return the running server.
+    ``sigma_m``: the sensor's range noise (metres) for every map it loads, else estimated."""
+    srv = InspectorServer(map_path, model_path, host, port, work_dir=work_dir, sigma_m=sigma_m)
     logger.info("inspector at http://%s:%d", host, srv.port)
     if block:
         try:

@@ -19,6 +19,19 @@ logger = logging.getLogger("mapquality")
 TIME_UNITS = ("auto", "s", "ms", "us", "ns")
 
 
+def _metres(text: str) -> float:
+    """argparse type of --sigma: a finite number of metres > 0."""
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a number of metres > 0 (e.g. 0.02), found {text!r}")
+    return value
+
+
 def _add_map_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--time-field", default=None, help="name of the per-point time field (default: auto)")
     p.add_argument("--time-unit", default="auto", choices=TIME_UNITS, help="unit of the time field")
@@ -28,7 +41,7 @@ def _add_map_options(p: argparse.ArgumentParser) -> None:
 
 def _add_model_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", type=Path, default=None, help="model JSON (default: the bundled model)")
-    p.add_argument("--sigma", type=float, default=None, help="range-noise sigma in metres (default: estimated)")
+    p.add_argument("--sigma", type=_metres, default=None, help="range-noise sigma in metres (default: estimated)")
 
 
 def _read(path: Path, args: argparse.Namespace) -> Any:
@@ -199,7 +212,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             "'mapquality.apps' (install the mapquality package with its app/ folder)"
         )
     run_server = found[0].load()
-    run_server(args.map, args.model, host=args.host, port=args.port)
+    run_server(args.map, args.model, host=args.host, port=args.port, sigma_m=args.sigma)
     return 0
 
 
@@ -228,7 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("segment", help="add a `patch` field (plane patches by region growing)")
     p.add_argument("map", type=Path)
     p.add_argument("-o", "--out", type=Path, required=True)
-    p.add_argument("--sigma", type=float, default=None, help="range-noise sigma in metres (default: estimated)")
+    p.add_argument("--sigma", type=_metres, default=None, help="range-noise sigma in metres (default: estimated)")
     _add_map_options(p)
     p.set_defaults(func=cmd_segment)
 
@@ -236,7 +249,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("maps", type=Path, nargs="+")
     p.add_argument("-o", "--out", type=Path, required=True)
     p.add_argument("--flavour", choices=("ours", "paper"), default="ours")
-    p.add_argument("--sigma", type=float, default=None, help="range-noise sigma in metres (default: estimated)")
+    p.add_argument("--sigma", type=_metres, default=None, help="range-noise sigma in metres (default: estimated)")
     _add_map_options(p)
     p.set_defaults(func=cmd_train)
 
@@ -260,6 +273,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", type=Path, default=None, help="model JSON (default: the bundled model)")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--sigma", type=_metres, default=None, help="range-noise sigma in metres (default: estimated)")
     p.set_defaults(func=cmd_serve)
     return parser
 

@@ -106,6 +106,12 @@ def test_synth_then_train_then_evaluate(tmp_path):
     assert 0.0 <= ev["accuracy"] <= 1.0
 
 
+def test_a_bad_sigma_is_a_usage_error_saying_what_was_expected():
+    res = run("classify", "map.ply", "-o", "out.ply", "--sigma", "-0.01")
+    assert res.returncode == 2 and "expected a number of metres > 0" in res.stderr
+    assert "--sigma" in run("serve", "--help").stdout
+
+
 def test_serve_finds_the_inspector_through_its_entry_point():
     from importlib.metadata import entry_points
 

@@ -111,6 +111,30 @@ def test_server_start_label_restart_stop(tmp_path: Path) -> None:
         srv2.stop()
 
 
+def test_server_tells_of_the_noise_floor_and_takes_a_given_sigma(tmp_path: Path) -> None:
+    """The tiny map's 5 mm noise is below the 1 cm floor: the map notices say so; with a sigma
+    given (``serve --sigma``) it is used, for loading and for the retrained model's settings."""
+    pytest.importorskip("mapquality.pipeline", reason="needs the library pipeline (mapquality.pipeline)")
+    from app.server import run_server
+
+    path = tiny_map(tmp_path / "tiny.ply")
+    for sigma in (None, 0.005):
+        srv = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", sigma_m=sigma)
+        try:
+            assert srv.wait_ready(120), srv.status_text
+            ps = srv.session.prepared.patches
+            floor_noted = any("sigma_floor_m" in n for n in srv.map_notices)
+            if sigma is None:
+                assert ps.sigma_source == "floor" and floor_noted, srv.map_notices
+            else:
+                assert (ps.sigma_m, ps.sigma_source) == (0.005, "config") and not floor_noted
+                assert srv._config().segmentation.sigma_m == 0.005
+        finally:
+            srv.stop()
+    with pytest.raises(ValueError, match="sigma"):
+        run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", sigma_m=-1.0)
+
+
 def test_bad_model_path_raises(tmp_path: Path) -> None:
     pytest.importorskip("mapquality.pipeline", reason="needs the library pipeline (mapquality.pipeline)")
     from app.server import run_server
