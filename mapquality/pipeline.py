@@ -17,6 +17,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import getpass
 import json
 import logging
@@ -94,6 +95,8 @@ class PreparedMap:
         config: the settings it was prepared with.
         timings_s: seconds per step.
         layers: second-layer evidence per patch (flavour "ours"; see :mod:`mapquality.layers`).
+        notices: plain sentences for the user about the map as prepared (a prediction repeats
+            them), e.g. a time field that is no clock.
     """
 
     pmap: PointMap
@@ -108,6 +111,7 @@ class PreparedMap:
     config: PipelineConfig
     timings_s: dict[str, float] = field(default_factory=dict)
     layers: LayerStats | None = None
+    notices: list[str] = field(default_factory=list)
     _untimed: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False, compare=False)
     _untimed_lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
@@ -194,6 +198,7 @@ def prepare(
     cfg = config or PipelineConfig()
     prog = progress or _noop
     timings: dict[str, float] = {}
+    pmap, notices = _without_constant_time(pmap)
     pts, times = pmap.points_xyz, pmap.times_s
 
     with _workers(2) as pool:
@@ -264,7 +269,26 @@ def prepare(
         config=cfg,
         timings_s=timings,
         layers=layers,
+        notices=notices,
     )
+
+
+def _without_constant_time(pmap: PointMap) -> tuple[PointMap, list[str]]:
+    """``pmap`` unchanged, or, when its time field holds one value for every point (a LAS file
+    whose ``gps_time`` was never filled in, a per-file stamp), the map without time -- the value
+    kept as the plain field ``time``, in seconds, as the writers store time -- and a notice. A
+    constant is no clock: nothing can be told apart by it, and eq. 8's t_min has no meaning."""
+    t = pmap.times_s
+    if t is None or float(t.max()) > float(t.min()):
+        return pmap, []
+    src = pmap.time_field or "time"
+    name = "time" if "time" not in pmap.fields else f"{src}_constant"
+    note = (f"the map's time field '{src}' holds one value for every point, so it is no clock: the map is "
+            f"treated as a map without time (the value is kept as the field '{name}')")
+    logger.info("%s", note)  # the commands and the inspector show it as a note
+    out = dataclasses.replace(pmap, times_s=None, time_field=None, time_unit=None,
+                              fields={**pmap.fields, name: t})
+    return out, [note]
 
 
 #: Environment variable: "1" runs :func:`prepare`'s steps one after the other in the calling
@@ -695,7 +719,8 @@ class MapQualityModel:
             node2, edges2, edge2, names2 = pm.stage2_inputs(sub)
             samples2.append((node2, edges2, edge2))
             y2.append(np.where(t[sub] == 3, 1, -1).astype(np.int64))
-        self.notices_: list[str] = []
+        # what the maps' preparation had to say (a time field that is no clock), once each
+        self.notices_: list[str] = list(dict.fromkeys(n for pm in prepared for n in pm.notices))
         if y2 and _balanced_ok(np.concatenate(y2)):
             transform2 = FeatureTransform().fit(np.concatenate([s[0] for s in samples2]))
             crf2, info2 = self._fit_stage(
@@ -739,7 +764,7 @@ class MapQualityModel:
         prog = progress or _noop
         pm = m if isinstance(m, PreparedMap) else prepare(m, self.config, progress=progress)
         timings: dict[str, float] = {}
-        notices: list[str] = []
+        notices: list[str] = list(pm.notices)
         floored = floor_notice(pm.patches.sigma_m, pm.patches.sigma_source, pm.patches.info)
         if floored:
             notices.append(floored)

@@ -97,9 +97,10 @@ def format_summary(d: dict[str, Any]) -> str:
     if t is None:
         lines.append("time: none (stage 2 needs per-point time)")
     else:
+        clock = "" if t["span_s"] > 0 else "; one value for every point: no clock, classified as a map without time"
         lines.append(
             f"time: field '{t['field']}' in {t['unit']}, {t['min_s']:.6f} .. {t['max_s']:.6f} s "
-            f"(span {_fmt_duration(t['span_s'])})"
+            f"(span {_fmt_duration(t['span_s'])}{clock})"
         )
     if d.get("labels") is not None:
         lines.append("labels: " + _fmt_counts(d["labels"], n))

@@ -636,6 +636,9 @@ def test_describe_map_pinned() -> None:
     no_time = describe_map(PointMap(np.zeros((1, 3))))
     assert no_time["time"] is None and no_time["labels"] is None
     assert "time: none" in format_summary(no_time)
+    constant = format_summary(describe_map(PointMap(np.zeros((2, 3)), np.zeros(2), time_field="gps_time")))
+    assert "no clock, classified as a map without time" in constant
+    assert "no clock" not in text
 
 
 def test_trajectory_class_rejects_empty() -> None:

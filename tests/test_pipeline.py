@@ -234,6 +234,24 @@ def test_model_files_keep_the_same_pose_window_they_were_trained_with(maps, monk
     assert seen == [0.2]
 
 
+def test_a_time_field_that_is_no_clock_is_treated_as_no_time(model, maps):
+    """A LAS file whose gps_time was never filled in: one value for every point. The map is
+    classified as a map without time (spatial-only stage 1, no stage 2), the user is told why,
+    and the values are not lost: the written map keeps its time, the prepared one a plain field."""
+    from mapquality.pointmap import PointMap
+
+    m = maps[0]
+    const = PointMap(m.points_xyz, np.full(m.n_points, 7.5), fields=dict(m.fields), time_field="gps_time")
+    out, pred, pm = classify_map(const, model)
+    untimed = classify_map(PointMap(m.points_xyz, None, fields=dict(m.fields)), model)[1]
+    np.testing.assert_array_equal(pred.patch_pred, untimed.patch_pred)
+    assert pm.pmap.times_s is None and np.all(pm.pmap.fields["time"] == 7.5)
+    assert np.all(out.times_s == 7.5)
+    assert any("'gps_time' holds one value for every point" in n for n in pred.notices)
+    trained = MapQualityModel(model.config).fit([const], [m.labels])
+    assert trained.stage2_ is None and any("no clock" in n for n in trained.notices_)
+
+
 @pytest.mark.parametrize("kind", ["no patch", "one patch"])
 def test_maps_with_no_patch_graph_classify(model, kind):
     """Vegetation gives no patch at all, one small wall a patch without neighbours: both classify
