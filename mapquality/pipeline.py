@@ -209,6 +209,8 @@ def prepare(
         t0 = time.perf_counter()
         patches = segment(pts, times, cfg.segmentation, hulls=False)
         timings["segment"] = time.perf_counter() - t0
+        if patches.n_patches == 0:
+            notices.append(_no_patch_notice(pts, cfg))
         logger.info(
             "segmented %d points into %d patches (sigma %.4g m, %s)",
             pmap.n_points, patches.n_patches, patches.sigma_m or float("nan"), patches.sigma_source,
@@ -271,6 +273,19 @@ def prepare(
         layers=layers,
         notices=notices,
     )
+
+
+def _no_patch_notice(points_xyz: np.ndarray, cfg: PipelineConfig) -> str:
+    """What to tell a user whose map gave no plane patch at all."""
+    n = points_xyz.shape[0]
+    spacing = ""
+    if n >= 2:
+        idx = np.random.default_rng(0).choice(n, size=min(n, 5000), replace=False)
+        d, _ = cKDTree(points_xyz).query(points_xyz[idx], k=2)
+        spacing = f" (median point spacing {float(np.median(d[:, 1])):.3g} in the map's unit)"
+    return (f"no plane patch was found in {n:,} points{spacing}: the method needs planar surfaces "
+            f"(ground, walls) of at least {cfg.segmentation.min_patch_points} points, in metres; a map "
+            "in millimetres or feet, a very sparse one, or one without planes gives none")
 
 
 def _without_constant_time(pmap: PointMap) -> tuple[PointMap, list[str]]:

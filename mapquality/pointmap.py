@@ -100,6 +100,12 @@ class PointMap:
             t = np.asarray(self.times_s, dtype=np.float64).reshape(-1)
             if t.shape[0] != n:
                 raise MapFormatError(f"time has {t.shape[0]} values for {n} points")
+            bad = int(n - np.count_nonzero(np.isfinite(t)))
+            if bad:
+                raise MapFormatError(
+                    f"time has {bad} non-finite values: expected a finite time per point (the map "
+                    "readers drop such points with a warning)"
+                )
             self.times_s = t
         for name, arr in list(self.fields.items()):
             a = np.asarray(arr)

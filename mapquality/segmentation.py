@@ -1032,7 +1032,7 @@ def segment_assignment(
         source = "estimated"
         info["sigma_estimate_m"] = float("nan") if est is None else float(est)
         if est is None:
-            logger.warning("too few planar cells to estimate sigma; using sigma_floor_m")
+            logger.info("too few planar cells to estimate sigma; using sigma_floor_m")  # floor_notice says it
             est = cfg.sigma_floor_m
         elif est < cfg.sigma_floor_m:
             # a quiet (filtered, averaged) or noise-free map: offsets below the floor are not

@@ -644,3 +644,10 @@ def test_describe_map_pinned() -> None:
 def test_trajectory_class_rejects_empty() -> None:
     with pytest.raises(MapFormatError):
         Trajectory(np.zeros(0), np.zeros((0, 3)))
+
+
+def test_a_point_map_refuses_non_finite_times() -> None:
+    """Readers drop points with a non-finite time (with a warning); a map built directly with one
+    is refused, saying what was expected, instead of a NaN reaching the time features."""
+    with pytest.raises(MapFormatError, match="1 non-finite values: expected a finite time per point"):
+        PointMap(np.zeros((3, 3)), np.array([0.0, np.nan, 1.0]))

@@ -269,6 +269,8 @@ def test_maps_with_no_patch_graph_classify(model, kind):
         m = PointMap(points_xyz=pts, times_s=times, source=kind)
         out, pred, pm = classify_map(m, model)
         assert pm.n_patches == (0 if kind == "no patch" else 1)
+        if kind == "no patch":  # the user is told what the method needs
+            assert any("no plane patch was found in 3,000 points" in n for n in pred.notices)
         if kind == "one patch":  # 5 mm of noise: the user is told the 1 cm floor was used
             assert pm.patches.sigma_source == "floor"
             assert any("sigma_floor_m" in n and "--sigma" in n for n in pred.notices)
