@@ -28,6 +28,7 @@ import viser
 from app import picking, views
 from app.state import MapSession, RetrainResult, retrain
 from mapquality.errors import MapQualityError
+from mapquality.io.maps import READ_EXTENSIONS
 from mapquality.labels import LABEL_COLORS, LABEL_SHORT_NAMES
 from mapquality.labelstore import LabelStore, load_labels, sidecar_path
 
@@ -37,7 +38,7 @@ NotificationColor = Literal["blue", "red", "green", "yellow", "gray", "orange"]
 
 UPLOAD_LIMIT_BYTES = 512 * 1024 * 1024
 PICK_TOLERANCE_PX = 8.0
-MAP_SUFFIXES = (".ply", ".pcd", ".las", ".laz", ".npz")
+MAP_SUFFIXES = READ_EXTENSIONS  # every format read_map reads
 
 
 def default_work_dir() -> Path:

@@ -651,3 +651,45 @@ def test_a_point_map_refuses_non_finite_times() -> None:
     is refused, saying what was expected, instead of a NaN reaching the time features."""
     with pytest.raises(MapFormatError, match="1 non-finite values: expected a finite time per point"):
         PointMap(np.zeros((3, 3)), np.array([0.0, np.nan, 1.0]))
+
+
+def _write_e57(path: Path, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Two scans of one floor patch: the second in its own frame, posed by a 90 degree turn about
+    z and a 10 m shift. Returns the points of each scan in its own frame."""
+    pye57 = pytest.importorskip("pye57")
+    from scipy.spatial.transform import Rotation
+
+    n = 3000
+    u, v = rng.uniform(0, 5, (2, n))
+    local = np.c_[u, v, rng.normal(0, 0.01, n)]
+    data = {"cartesianX": local[:, 0], "cartesianY": local[:, 1], "cartesianZ": local[:, 2],
+            "intensity": rng.random(n).astype(np.float32), "colorRed": np.full(n, 200, np.uint8),
+            "colorGreen": np.full(n, 10, np.uint8), "colorBlue": np.full(n, 30, np.uint8)}
+    e57 = pye57.E57(str(path), mode="w")
+    e57.write_scan_raw(data, name="s0")
+    x, y, z, w = Rotation.from_euler("z", 90, degrees=True).as_quat()
+    e57.write_scan_raw(data, name="s1", rotation=np.array([w, x, y, z]), translation=np.array([10.0, 0, 0]))
+    e57.close()
+    return local, local
+
+
+def test_e57_scans_are_read_with_their_poses(tmp_path: Path) -> None:
+    path = tmp_path / "survey.e57"
+    a, b = _write_e57(path, np.random.default_rng(0))
+    m = read_map(path)
+    assert m.n_points == len(a) + len(b) and m.times_s is None
+    assert m.metadata["format"] == "e57" and m.metadata["e57_scans"] == 2
+    np.testing.assert_array_equal(m.fields["scan"], np.repeat([0, 1], len(a)))
+    # scan 0 as stored; scan 1 turned by 90 degrees about z, then shifted 10 m along x
+    np.testing.assert_allclose(m.points_xyz[: len(a)], a, atol=1e-6)
+    posed = np.c_[10.0 - b[:, 1], b[:, 0], b[:, 2]]
+    np.testing.assert_allclose(m.points_xyz[len(a):], posed, atol=1e-6)
+    assert set(np.unique(m.fields["red"])) == {200} and m.fields["intensity"].dtype == np.float32
+
+
+def test_a_corrupt_e57_is_one_clear_error(tmp_path: Path) -> None:
+    pytest.importorskip("pye57")
+    bad = tmp_path / "bad.e57"
+    bad.write_bytes(b"ASTM-E57" + b"\0" * 100)
+    with pytest.raises(MapFormatError, match="not a readable E57 file"):
+        read_map(bad)

@@ -7,6 +7,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from mapquality.errors import MapFormatError
+from mapquality.io.e57 import read_e57
 from mapquality.io.las import read_las
 from mapquality.io.npz import read_npz, write_npz
 from mapquality.io.pcd import read_pcd
@@ -20,6 +21,7 @@ _READERS: dict[str, Callable[..., PointMap]] = {
     ".las": read_las,
     ".laz": read_las,
     ".npz": read_npz,
+    ".e57": read_e57,
 }
 _WRITERS: dict[str, Callable[[Path, PointMap], None]] = {".ply": write_ply, ".npz": write_npz}
 
@@ -36,7 +38,7 @@ def read_map(
     time_unit: TimeUnitArg = "auto",
     shift_origin: bool | None = None,
 ) -> PointMap:
-    """Read a point-cloud map (PLY, PCD, LAS, LAZ or NPZ, by extension).
+    """Read a point-cloud map (PLY, PCD, LAS, LAZ, NPZ or E57, by extension).
 
     Args:
         path: the map file.
