@@ -199,6 +199,7 @@ def prepare(
     prog = progress or _noop
     timings: dict[str, float] = {}
     pmap, notices = _without_constant_time(pmap)
+    notices += _unit_notices(pmap)
     pts, times = pmap.points_xyz, pmap.times_s
 
     with _workers(2) as pool:
@@ -273,6 +274,18 @@ def prepare(
         layers=layers,
         notices=notices,
     )
+
+
+def _unit_notices(pmap: PointMap) -> list[str]:
+    """A notice when the map's file says its coordinates are not in metres (a LAS coordinate
+    system in feet): every distance setting (tiles, neighbourhood, noise floor) is in metres."""
+    factor = pmap.metadata.get("metres_per_unit")
+    if not isinstance(factor, (int, float)) or abs(float(factor) - 1.0) <= 0.01:
+        return []
+    unit = pmap.metadata.get("linear_unit", "its unit")
+    return [f"the map's coordinate unit is the {unit} ({float(factor):.6g} m, as its file says), but "
+            "mapquality's distances (3 m tiles, 1 m neighbourhood, the 1 cm noise floor) are metres: "
+            f"scale the map to metres (x {float(factor):.6g}) for them to mean what they say"]
 
 
 def _no_patch_notice(points_xyz: np.ndarray, cfg: PipelineConfig) -> str:

@@ -38,7 +38,7 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
         ``{"source", "format", "n_points", "fields": {name: dtype}, "extent": {"min", "max",
         "size"} (world coordinates, file units), "origin", "time": None | {"field", "unit",
         "min_s", "max_s", "span_s"}, "labels": None | {code: {"name", "count"}}, "pred": same,
-        "dropped_non_finite"}``. Time values are seconds; ``pred`` counts appear when the map carries
+        "dropped_non_finite"}``; ``unit`` ({name, metres}) when the file says its coordinate unit. Time values are seconds; ``pred`` counts appear when the map carries
         the classifier's ``pred`` field.
     """
     lo = pmap.points_xyz.min(axis=0) + pmap.origin_xyz
@@ -55,6 +55,8 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
         "fields": {name: str(np.asarray(a).dtype) for name, a in pmap.fields.items()},
         "extent": {"min": lo.tolist(), "max": hi.tolist(), "size": (hi - lo).tolist()},
         "origin": pmap.origin_xyz.tolist(),
+        "unit": None if "linear_unit" not in pmap.metadata else {
+            "name": pmap.metadata["linear_unit"], "metres": pmap.metadata.get("metres_per_unit")},
         "time": time,
         "labels": _code_counts(pmap.fields["label"]) if "label" in pmap.fields else None,
         "pred": _code_counts(pmap.fields["pred"]) if "pred" in pmap.fields else None,
@@ -93,6 +95,9 @@ def format_summary(d: dict[str, Any]) -> str:
     )
     if any(d["origin"]):
         lines.append("local origin: " + " ".join(f"{v:.0f}" for v in d["origin"]))
+    if d.get("unit"):
+        u = d["unit"]
+        lines.append(f"unit: {u['name']} ({u['metres']:.6g} m; mapquality's distances are metres)")
     t = d["time"]
     if t is None:
         lines.append("time: none (stage 2 needs per-point time)")

@@ -693,3 +693,29 @@ def test_a_corrupt_e57_is_one_clear_error(tmp_path: Path) -> None:
     bad.write_bytes(b"ASTM-E57" + b"\0" * 100)
     with pytest.raises(MapFormatError, match="not a readable E57 file"):
         read_map(bad)
+
+
+def test_las_coordinate_unit_is_read_and_a_foot_map_is_told(tmp_path: Path) -> None:
+    """A LAS file whose coordinate system is in US survey feet (WKT): the unit is recorded, `info`
+    shows it, and classifying it says that mapquality's distances are metres."""
+    laspy = pytest.importorskip("laspy")
+    from mapquality.io.las import linear_unit
+    from mapquality.pipeline import _unit_notices
+
+    wkt = ('PROJCS["NAD83 / Oregon GIC Lambert (ft)",GEOGCS["NAD83",UNIT["degree",0.0174532925199433]],'
+           'PROJECTION["Lambert_Conformal_Conic_2SP"],UNIT["US survey foot",0.304800609601219]]')
+    hdr = laspy.LasHeader(point_format=3, version="1.2")
+    hdr.vlrs.append(laspy.vlrs.known.WktCoordinateSystemVlr(wkt))
+    las = laspy.LasData(hdr)
+    las.x, las.y, las.z = np.arange(5.0), np.arange(5.0), np.zeros(5)
+    las.write(str(tmp_path / "ft.las"))
+    m = read_map(tmp_path / "ft.las")
+    assert m.metadata["linear_unit"] == "US survey foot"
+    assert m.metadata["metres_per_unit"] == pytest.approx(1200 / 3937)
+    assert "unit: US survey foot (0.304801 m" in format_summary(describe_map(m))
+    note = _unit_notices(m)
+    assert len(note) == 1 and "distances (3 m tiles" in note[0] and "x 0.3048" in note[0]
+    # a metre map, or one that says nothing, gets no notice
+    assert _unit_notices(PointMap(np.zeros((2, 3)), metadata={"linear_unit": "metre", "metres_per_unit": 1.0})) == []
+    assert _unit_notices(PointMap(np.zeros((2, 3)))) == []
+    assert linear_unit([]) is None

@@ -71,6 +71,13 @@ def test_large_coordinate_laz_gets_a_whole_metre_origin() -> None:
     assert {"gps_time"} & set(m.fields) == set() and {"red", "nir", "Deviation"} <= set(m.fields)
 
 
+def test_las_units_from_the_geokeys_and_the_wkt() -> None:
+    # autzen_trim: ProjLinearUnitsGeoKey 9002 (foot); the Lambert-93 file: a WKT2 in metres
+    assert read_map(DATA / "aerial/autzen_trim.laz").metadata["linear_unit"] == "foot"
+    assert read_map(DATA / "aerial/las_with_several_extra_byte_bloc.laz").metadata["metres_per_unit"] == 1.0
+    assert "linear_unit" not in read_map(DATA / "aerial/sample_c.las").metadata
+
+
 def test_ouster_npz_time_in_nanoseconds() -> None:
     m = read_map(DATA / "mobile/OS-1-128_v2.3.0_1024x10_lb_n3_points_sensorframe.npz")
     assert (m.time_field, m.time_unit) == ("t_ns", "ns")

@@ -63,7 +63,39 @@ def read_las_columns(path: str | os.PathLike[str]) -> tuple[np.ndarray, dict[str
         "las_scales": [float(v) for v in hdr.scales],
         "las_offsets": [float(v) for v in hdr.offsets],
     }
+    unit = linear_unit(hdr.vlrs)
+    if unit is not None:
+        meta["linear_unit"], meta["metres_per_unit"] = unit
     return xyz, columns, meta
+
+
+#: EPSG linear unit codes of GeoTIFF's ProjLinearUnitsGeoKey (3076): name, metres per unit.
+_EPSG_UNITS = {9001: ("metre", 1.0), 9002: ("foot", 0.3048), 9003: ("US survey foot", 1200.0 / 3937.0)}
+_ANGULAR = ("degree", "radian", "grad", "second", "minute")
+
+
+def linear_unit(vlrs: Any) -> tuple[str, float] | None:
+    """The horizontal unit of a LAS file's coordinate system, ``(name, metres per unit)``: from
+    the GeoKey directory's ProjLinearUnitsGeoKey (3076), else from the last length ``UNIT[...]``
+    of the WKT; None when the file says neither."""
+    import re
+
+    wkt = ""
+    for vlr in vlrs:
+        keys = getattr(vlr, "geo_keys", None)
+        if keys is not None:
+            for k in keys:
+                if int(k.id) == 3076 and int(k.tiff_tag_location) == 0 and int(k.value_offset) in _EPSG_UNITS:
+                    return _EPSG_UNITS[int(k.value_offset)]
+        text = getattr(vlr, "string", None)
+        if isinstance(text, str):
+            wkt += text
+    found = [
+        (name, float(factor))
+        for name, factor in re.findall(r'UNIT\["([^"]+)"\s*,\s*([0-9.eE+-]+)', wkt)
+        if not any(a in name.lower() for a in _ANGULAR)
+    ]
+    return found[-1] if found else None
 
 
 def read_las(
