@@ -677,7 +677,7 @@ def test_e57_scans_are_read_with_their_poses(tmp_path: Path) -> None:
     path = tmp_path / "survey.e57"
     a, b = _write_e57(path, np.random.default_rng(0))
     m = read_map(path)
-    assert m.n_points == len(a) + len(b) and m.times_s is None
+    assert m.n_points == len(a) + len(b) and m.times_s is None  # pye57 writes no start times
     assert m.metadata["format"] == "e57" and m.metadata["e57_scans"] == 2
     np.testing.assert_array_equal(m.fields["scan"], np.repeat([0, 1], len(a)))
     # scan 0 as stored; scan 1 turned by 90 degrees about z, then shifted 10 m along x
@@ -685,6 +685,29 @@ def test_e57_scans_are_read_with_their_poses(tmp_path: Path) -> None:
     posed = np.c_[10.0 - b[:, 1], b[:, 0], b[:, 2]]
     np.testing.assert_allclose(m.points_xyz[len(a):], posed, atol=1e-6)
     assert set(np.unique(m.fields["red"])) == {200} and m.fields["intensity"].dtype == np.float32
+
+
+def test_e57_scan_start_times_become_the_points_times(tmp_path: Path) -> None:
+    """Each scan's acquisitionStart (GPS seconds) is its points' time; scans without one (pye57
+    writes 0) leave the map without time."""
+    import types
+
+    pye57 = pytest.importorskip("pye57")
+    rng = np.random.default_rng(1)
+    pts = rng.random((200, 3))
+    data = {"cartesianX": pts[:, 0], "cartesianY": pts[:, 1], "cartesianZ": pts[:, 2]}
+    path = tmp_path / "timed.e57"
+    e57 = pye57.E57(str(path), mode="w")
+    for k, start in enumerate((1.0e9, 1.0e9 + 600.0)):
+        hdr = types.SimpleNamespace(acquisitionStart_dateTimeValue=start, name=f"s{k}",
+                                    rotation=np.array([1.0, 0, 0, 0]), translation=np.zeros(3))
+        hdr.xMinimum, hdr.yMinimum, hdr.zMinimum = pts.min(axis=0)
+        hdr.xMaximum, hdr.yMaximum, hdr.zMaximum = pts.max(axis=0)
+        e57.write_scan_raw(data, name=f"s{k}", scan_header=hdr)
+    e57.close()
+    m = read_map(path)
+    assert m.time_field == "gps_time" and m.time_unit == "s"
+    np.testing.assert_array_equal(m.times_s, np.repeat([1.0e9, 1.0e9 + 600.0], 200))
 
 
 def test_a_corrupt_e57_is_one_clear_error(tmp_path: Path) -> None:

@@ -8,9 +8,11 @@ standard), one after the other; the fields are ``scan`` (int32, the scan's index
 marks invalid (``cartesianInvalidState`` != 0) are dropped. Scans stored only in spherical
 coordinates are converted by pye57.
 
-Time: pye57 does not read E57's per-point ``timeStamp``, so an E57 map has no per-point time (stage 1
-only; the ``scan`` field tells which points were scanned together). Give a time another way (PLY,
-LAS, NPZ) to get stage 2.
+Time: when every scan records when it started (``acquisitionStart``, GPS seconds, not 0), each
+point gets its scan's start as its time, in a field ``gps_time`` (seconds): the points of one
+scan share one pose, and scans minutes apart that disagree are told from ones seconds apart, as
+the two stages need. Per-point ``timeStamp`` values are not read (pye57 does not read them).
+Without start times the map has no time (stage 1 only).
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ def read_e57_columns(path: str | os.PathLike[str]) -> tuple[np.ndarray, dict[str
     src = str(path)
     xyz_parts: list[np.ndarray] = []
     scan_parts: list[np.ndarray] = []
+    starts: list[float] = []
     extra: dict[str, list[np.ndarray]] = {"intensity": [], "red": [], "green": [], "blue": []}
     try:
         e57 = pye57.E57(src)
@@ -59,6 +62,7 @@ def read_e57_columns(path: str | os.PathLike[str]) -> tuple[np.ndarray, dict[str
                     keep = np.asarray(data["cartesianInvalidState"]) == 0
                 xyz_parts.append(xyz[keep].astype(np.float64))
                 scan_parts.append(np.full(int(keep.sum()), k, dtype=np.int32))
+                starts.append(_acquisition_start(header))
                 for name, key, dtype in (("intensity", "intensity", np.float32), ("red", "colorRed", np.uint8),
                                          ("green", "colorGreen", np.uint8), ("blue", "colorBlue", np.uint8)):
                     if key in data:
@@ -74,7 +78,18 @@ def read_e57_columns(path: str | os.PathLike[str]) -> tuple[np.ndarray, dict[str
     for name, parts in extra.items():
         if len(parts) == len(xyz_parts):  # only a field every scan has
             columns[name] = np.concatenate(parts)
+    t = np.asarray(starts)
+    if np.all(np.isfinite(t) & (t > 0)):
+        columns["gps_time"] = np.repeat(t, [p.shape[0] for p in xyz_parts])
     return np.concatenate(xyz_parts), columns, {"format": "e57", "e57_scans": len(xyz_parts)}
+
+
+def _acquisition_start(header: Any) -> float:
+    """A scan's ``acquisitionStart`` dateTimeValue (GPS seconds), NaN when it has none."""
+    try:
+        return float(header.acquisitionStart["dateTimeValue"].value())
+    except Exception:  # noqa: BLE001  (absent or malformed: the scan has no start time)
+        return float("nan")
 
 
 def read_e57(
@@ -84,8 +99,7 @@ def read_e57(
     time_unit: TimeUnitArg = "auto",
     shift_origin: bool | None = None,
 ) -> PointMap:
-    """Read an E57 map (see :func:`mapquality.io.read_map` for the arguments; E57 maps carry no
-    time, so ``time_field`` can only name none of its fields)."""
+    """Read an E57 map (see :func:`mapquality.io.read_map` for the arguments)."""
     from mapquality.io.assemble import assemble_map
 
     xyz, columns, meta = read_e57_columns(path)
