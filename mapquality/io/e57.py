@@ -4,9 +4,8 @@ A terrestrial or mobile survey often comes as an E57 file of several scans, each
 with a pose (rotation quaternion + translation) into the file's common frame. All scans are read
 with their poses applied (``x, y, z`` in the common frame, float64, the file's unit: metres by the
 standard), one after the other; the fields are ``scan`` (int32, the scan's index in the file), and
-``intensity`` (float32) and ``red, green, blue`` (uint8) where every scan has them. Points a scan
-marks invalid (``cartesianInvalidState`` != 0) are dropped. Scans stored only in spherical
-coordinates are converted by pye57.
+``intensity`` (float32) and ``red, green, blue`` (uint8) where every scan has them. pye57 drops the
+points a scan marks invalid and converts scans stored in spherical coordinates.
 
 Time: when every scan records when it started (``acquisitionStart``, GPS seconds, not 0), each
 point gets its scan's start as its time, in a field ``gps_time`` (seconds): the points of one
@@ -56,17 +55,15 @@ def read_e57_columns(path: str | os.PathLike[str]) -> tuple[np.ndarray, dict[str
                 data = e57.read_scan(k, intensity="intensity" in fields,
                                      colors={"colorRed", "colorGreen", "colorBlue"} <= fields,
                                      transform=True, ignore_missing_fields=True)
+                # pye57 has dropped the points marked invalid and converted spherical coordinates
                 xyz = np.column_stack([data["cartesianX"], data["cartesianY"], data["cartesianZ"]])
-                keep = np.ones(xyz.shape[0], dtype=bool)
-                if "cartesianInvalidState" in data:
-                    keep = np.asarray(data["cartesianInvalidState"]) == 0
-                xyz_parts.append(xyz[keep].astype(np.float64))
-                scan_parts.append(np.full(int(keep.sum()), k, dtype=np.int32))
+                xyz_parts.append(xyz.astype(np.float64))
+                scan_parts.append(np.full(xyz.shape[0], k, dtype=np.int32))
                 starts.append(_acquisition_start(header))
                 for name, key, dtype in (("intensity", "intensity", np.float32), ("red", "colorRed", np.uint8),
                                          ("green", "colorGreen", np.uint8), ("blue", "colorBlue", np.uint8)):
                     if key in data:
-                        extra[name].append(np.asarray(data[key])[keep].astype(dtype))
+                        extra[name].append(np.asarray(data[key]).astype(dtype))
         finally:
             e57.close()
     # libE57Format raises its own exception types (and RuntimeError) for anything unreadable
