@@ -742,3 +742,16 @@ def test_las_coordinate_unit_is_read_and_a_foot_map_is_told(tmp_path: Path) -> N
     assert _unit_notices(PointMap(np.zeros((2, 3)), metadata={"linear_unit": "metre", "metres_per_unit": 1.0})) == []
     assert _unit_notices(PointMap(np.zeros((2, 3)))) == []
     assert linear_unit([]) is None
+
+
+def test_e57_points_marked_invalid_are_not_in_the_map(tmp_path: Path) -> None:
+    pye57 = pytest.importorskip("pye57")
+    pts = np.random.default_rng(2).random((100, 3))
+    invalid = np.zeros(100, dtype=np.int8)
+    invalid[::4] = 1
+    e57 = pye57.E57(str(tmp_path / "inv.e57"), mode="w")
+    e57.write_scan_raw({"cartesianX": pts[:, 0], "cartesianY": pts[:, 1], "cartesianZ": pts[:, 2],
+                        "cartesianInvalidState": invalid}, name="s0")
+    e57.close()
+    m = read_map(tmp_path / "inv.e57")
+    np.testing.assert_allclose(m.points_xyz, pts[invalid == 0], atol=1e-6)
