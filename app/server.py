@@ -393,7 +393,7 @@ class InspectorServer:
             h["plot_holder"] = gui.add_folder("Validation confusion matrix", visible=False)
         with tabs.add_tab("Files", viser.Icon.FILE):
             h["upload"] = gui.add_upload_button("Open a map (upload)", icon=viser.Icon.UPLOAD,
-                                                hint=f"PLY, PCD, LAS/LAZ, NPZ up to {self.upload_limit_bytes // 2**20} MB")
+                                                hint=f"PLY, PCD, LAS/LAZ, NPZ, E57 up to {self.upload_limit_bytes // 2**20} MB")
             h["upload"].on_upload(lambda e: self._on_upload(e.client, e.target.value))
             for key, label in (("dl_map", "Download labelled map (PLY)"), ("dl_model", "Download model (JSON)"),
                                ("dl_labels", "Download labels (NPZ)"), ("dl_html", "Export scene (HTML)")):
