@@ -192,15 +192,10 @@ class InspectorServer:
 
     def _config(self) -> Any:
         """The current model's settings (defaults without a model), with a given --sigma."""
-        import dataclasses
-
         from mapquality.config import PipelineConfig
 
         cfg = self.model.config if self.model is not None else PipelineConfig()
-        if self.sigma_m is not None:
-            seg = dataclasses.replace(cfg.segmentation, sigma_m=self.sigma_m)
-            cfg = dataclasses.replace(cfg, segmentation=seg)
-        return cfg
+        return cfg.with_sigma(self.sigma_m)
 
     def _resolve_map(self, map_path: Path | None) -> Path:
         """A writable map path: the given one, a copy in work_dir if its folder is read-only, or a sample."""

@@ -27,7 +27,8 @@ whose patch is flagged (points in no patch count as missed); **false alarms**, t
 other points whose patch is flagged; and how the flagged patches split between local error (2) and
 missed loop closure (3); and the median offset of the copy the second-layer evidence found in the
 flagged patches (``LayerStats.doubled_offset_m``): the registrations as given are not perfect
-either, and a flag there over a copy several centimetres away is not noise.
+either, and a flag there over a copy several centimetres away is not noise; the noise sigma used
+and the one estimated (they differ where the estimate is below ``sigma_floor_m``).
 """
 
 from __future__ import annotations
@@ -97,6 +98,7 @@ def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, dou
         "false alarms": float(flagged[~doubled].mean()),
         "copy offset cm": 100.0 * float(np.median(pm.layers.doubled_offset_m[pred > 1])) if (pred > 1).any() else float("nan"),
         "sigma cm": 100.0 * float(pm.patches.sigma_m or float("nan")),
+        "estimate cm": 100.0 * float(pm.patches.info.get("sigma_estimate_m", float("nan"))),
         "s": time.perf_counter() - t0,
     }
 
@@ -218,7 +220,7 @@ def main() -> None:
     print(f"model: {args.model or default_model_path()}; visibly doubled = normal offset >= "
           f"{args.visible_m * 100:g} cm to another scan's point within {args.near_m * 100:g} cm\n")
     print(table(rows, ["data", "registration", "time", "flagged patches", "local / loop", "doubled pts",
-                       "recall", "false alarms", "copy offset cm", "sigma cm", "s"]))
+                       "recall", "false alarms", "copy offset cm", "sigma cm", "estimate cm", "s"]))
 
 
 if __name__ == "__main__":

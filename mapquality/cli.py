@@ -39,9 +39,13 @@ def _add_map_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trajectory-times", type=Path, default=None, help="times file for a KITTI trajectory")
 
 
+def _add_sigma_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--sigma", type=_metres, default=None, help="range-noise sigma in metres (default: estimated)")
+
+
 def _add_model_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", type=Path, default=None, help="model JSON (default: the bundled model)")
-    p.add_argument("--sigma", type=_metres, default=None, help="range-noise sigma in metres (default: estimated)")
+    _add_sigma_option(p)
 
 
 def _read(path: Path, args: argparse.Namespace) -> Any:
@@ -54,15 +58,9 @@ def _read(path: Path, args: argparse.Namespace) -> Any:
 
 
 def _config(args: argparse.Namespace) -> Any:
-    import dataclasses
-
     from mapquality.config import PipelineConfig
 
-    cfg = PipelineConfig(flavour=getattr(args, "flavour", None) or "ours")
-    sigma = getattr(args, "sigma", None)
-    if sigma is not None:
-        cfg = dataclasses.replace(cfg, segmentation=dataclasses.replace(cfg.segmentation, sigma_m=sigma))
-    return cfg
+    return PipelineConfig(flavour=getattr(args, "flavour", None) or "ours").with_sigma(getattr(args, "sigma", None))
 
 
 def _load_model(path: Path | None) -> Any:
@@ -73,12 +71,7 @@ def _load_model(path: Path | None) -> Any:
 
 def _with_overrides(model: Any, args: argparse.Namespace) -> Any:
     """Apply a --sigma override to a loaded model's segmentation settings."""
-    import dataclasses
-
-    if getattr(args, "sigma", None) is None:
-        return model
-    seg = dataclasses.replace(model.config.segmentation, sigma_m=args.sigma)
-    model.config = dataclasses.replace(model.config, segmentation=seg)
+    model.config = model.config.with_sigma(getattr(args, "sigma", None))
     return model
 
 
@@ -108,9 +101,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 def cmd_segment(args: argparse.Namespace) -> int:
     from mapquality.io import write_map
-    from mapquality.segmentation import segment_map  # not pipeline's: no scipy on this path
-
-    from mapquality.segmentation import floor_notice
+    from mapquality.segmentation import floor_notice, segment_map  # not pipeline's: no scipy on this path
 
     pmap = _read(args.map, args)
     out, res = segment_map(pmap, _config(args).segmentation)
@@ -241,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("segment", help="add a `patch` field (plane patches by region growing)")
     p.add_argument("map", type=Path)
     p.add_argument("-o", "--out", type=Path, required=True)
-    p.add_argument("--sigma", type=_metres, default=None, help="range-noise sigma in metres (default: estimated)")
+    _add_sigma_option(p)
     _add_map_options(p)
     p.set_defaults(func=cmd_segment)
 
@@ -249,7 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("maps", type=Path, nargs="+")
     p.add_argument("-o", "--out", type=Path, required=True)
     p.add_argument("--flavour", choices=("ours", "paper"), default="ours")
-    p.add_argument("--sigma", type=_metres, default=None, help="range-noise sigma in metres (default: estimated)")
+    _add_sigma_option(p)
     _add_map_options(p)
     p.set_defaults(func=cmd_train)
 
@@ -273,7 +264,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", type=Path, default=None, help="model JSON (default: the bundled model)")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8080)
-    p.add_argument("--sigma", type=_metres, default=None, help="range-noise sigma in metres (default: estimated)")
+    _add_sigma_option(p)
     p.set_defaults(func=cmd_serve)
     return parser
 

@@ -114,6 +114,13 @@ class PipelineConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    def with_sigma(self, sigma_m: float | None) -> PipelineConfig:
+        """These settings with the sensor's range noise ``sigma_m`` (metres) given to the
+        segmentation (and so to the features); unchanged when ``sigma_m`` is None."""
+        if sigma_m is None:
+            return self
+        return dataclasses.replace(self, segmentation=dataclasses.replace(self.segmentation, sigma_m=sigma_m))
+
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PipelineConfig:
         """Inverse of :meth:`to_dict`; unknown keys are an error (a model from a newer version)."""

@@ -95,8 +95,9 @@ class PreparedMap:
         config: the settings it was prepared with.
         timings_s: seconds per step.
         layers: second-layer evidence per patch (flavour "ours"; see :mod:`mapquality.layers`).
-        notices: plain sentences for the user about the map as prepared (a prediction repeats
-            them), e.g. a time field that is no clock.
+        notices: plain sentences for the user about the map as prepared (a prediction and a
+            model's fit repeat them): a time field that is no clock, a coordinate unit other
+            than the metre, no plane patch at all, a noise estimate below the floor.
     """
 
     pmap: PointMap
@@ -199,7 +200,7 @@ def prepare(
     prog = progress or _noop
     timings: dict[str, float] = {}
     pmap, notices = _without_constant_time(pmap)
-    notices += _unit_notices(pmap)
+    notices += _unit_notices(pmap, cfg)
     pts, times = pmap.points_xyz, pmap.times_s
 
     with _workers(2) as pool:
@@ -212,6 +213,9 @@ def prepare(
         timings["segment"] = time.perf_counter() - t0
         if patches.n_patches == 0:
             notices.append(_no_patch_notice(pts, cfg))
+        floored = floor_notice(patches.sigma_m, patches.sigma_source, patches.info)
+        if floored:
+            notices.append(floored)
         logger.info(
             "segmented %d points into %d patches (sigma %.4g m, %s)",
             pmap.n_points, patches.n_patches, patches.sigma_m or float("nan"), patches.sigma_source,
@@ -276,15 +280,18 @@ def prepare(
     )
 
 
-def _unit_notices(pmap: PointMap) -> list[str]:
+def _unit_notices(pmap: PointMap, cfg: PipelineConfig) -> list[str]:
     """A notice when the map's file says its coordinates are not in metres (a LAS coordinate
     system in feet): every distance setting (tiles, neighbourhood, noise floor) is in metres."""
     factor = pmap.metadata.get("metres_per_unit")
     if not isinstance(factor, (int, float)) or abs(float(factor) - 1.0) <= 0.01:
         return []
     unit = pmap.metadata.get("linear_unit", "its unit")
+    seg = cfg.segmentation
+    tiles = "" if seg.tile_size_m is None else f"{seg.tile_size_m:g} m tiles, "
     return [f"the map's coordinate unit is the {unit} ({float(factor):.6g} m, as its file says), but "
-            "mapquality's distances (3 m tiles, 1 m neighbourhood, the 1 cm noise floor) are metres: "
+            f"mapquality's distances ({tiles}{cfg.graph.radius_m:g} m neighbourhood, the "
+            f"{seg.sigma_floor_m * 100:g} cm noise floor) are metres: "
             f"scale the map to metres (x {float(factor):.6g}) for them to mean what they say"]
 
 
@@ -793,9 +800,6 @@ class MapQualityModel:
         pm = m if isinstance(m, PreparedMap) else prepare(m, self.config, progress=progress)
         timings: dict[str, float] = {}
         notices: list[str] = list(pm.notices)
-        floored = floor_notice(pm.patches.sigma_m, pm.patches.sigma_source, pm.patches.info)
-        if floored:
-            notices.append(floored)
         P = pm.n_patches
 
         prog("stage1", 0.0)

@@ -38,8 +38,9 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
         ``{"source", "format", "n_points", "fields": {name: dtype}, "extent": {"min", "max",
         "size"} (world coordinates, file units), "origin", "time": None | {"field", "unit",
         "min_s", "max_s", "span_s"}, "labels": None | {code: {"name", "count"}}, "pred": same,
-        "dropped_non_finite"}``; ``unit`` ({name, metres}) when the file says its coordinate unit. Time values are seconds; ``pred`` counts appear when the map carries
-        the classifier's ``pred`` field.
+        "dropped_non_finite"}``, and ``unit`` ({name, metres}) when the file says its coordinate
+        unit. Time values are seconds; ``pred`` counts appear when the map carries the
+        classifier's ``pred`` field.
     """
     lo = pmap.points_xyz.min(axis=0) + pmap.origin_xyz
     hi = pmap.points_xyz.max(axis=0) + pmap.origin_xyz

@@ -653,9 +653,9 @@ def test_a_point_map_refuses_non_finite_times() -> None:
         PointMap(np.zeros((3, 3)), np.array([0.0, np.nan, 1.0]))
 
 
-def _write_e57(path: Path, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Two scans of one floor patch: the second in its own frame, posed by a 90 degree turn about
-    z and a 10 m shift. Returns the points of each scan in its own frame."""
+def _write_e57(path: Path, rng: np.random.Generator) -> np.ndarray:
+    """Two scans of the same floor patch in their own frames, the second posed by a 90 degree turn
+    about z and a 10 m shift. Returns the patch's points in a scan's own frame."""
     pye57 = pytest.importorskip("pye57")
     from scipy.spatial.transform import Rotation
 
@@ -670,12 +670,12 @@ def _write_e57(path: Path, rng: np.random.Generator) -> tuple[np.ndarray, np.nda
     x, y, z, w = Rotation.from_euler("z", 90, degrees=True).as_quat()
     e57.write_scan_raw(data, name="s1", rotation=np.array([w, x, y, z]), translation=np.array([10.0, 0, 0]))
     e57.close()
-    return local, local
+    return local
 
 
 def test_e57_scans_are_read_with_their_poses(tmp_path: Path) -> None:
     path = tmp_path / "survey.e57"
-    a, b = _write_e57(path, np.random.default_rng(0))
+    a = b = _write_e57(path, np.random.default_rng(0))
     m = read_map(path)
     assert m.n_points == len(a) + len(b) and m.times_s is None  # pye57 writes no start times
     assert m.metadata["format"] == "e57" and m.metadata["e57_scans"] == 2
@@ -723,6 +723,7 @@ def test_las_coordinate_unit_is_read_and_a_foot_map_is_told(tmp_path: Path) -> N
     shows it, and classifying it says that mapquality's distances are metres."""
     laspy = pytest.importorskip("laspy")
     from mapquality.io.las import linear_unit
+    from mapquality.config import PipelineConfig
     from mapquality.pipeline import _unit_notices
 
     wkt = ('PROJCS["NAD83 / Oregon GIC Lambert (ft)",GEOGCS["NAD83",UNIT["degree",0.0174532925199433]],'
@@ -736,11 +737,12 @@ def test_las_coordinate_unit_is_read_and_a_foot_map_is_told(tmp_path: Path) -> N
     assert m.metadata["linear_unit"] == "US survey foot"
     assert m.metadata["metres_per_unit"] == pytest.approx(1200 / 3937)
     assert "unit: US survey foot (0.304801 m" in format_summary(describe_map(m))
-    note = _unit_notices(m)
+    note = _unit_notices(m, PipelineConfig())
     assert len(note) == 1 and "distances (3 m tiles" in note[0] and "x 0.3048" in note[0]
     # a metre map, or one that says nothing, gets no notice
-    assert _unit_notices(PointMap(np.zeros((2, 3)), metadata={"linear_unit": "metre", "metres_per_unit": 1.0})) == []
-    assert _unit_notices(PointMap(np.zeros((2, 3)))) == []
+    metre = PointMap(np.zeros((2, 3)), metadata={"linear_unit": "metre", "metres_per_unit": 1.0})
+    assert _unit_notices(metre, PipelineConfig()) == []
+    assert _unit_notices(PointMap(np.zeros((2, 3))), PipelineConfig()) == []
     assert linear_unit([]) is None
 
 
