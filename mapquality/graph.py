@@ -10,8 +10,11 @@ The search is vectorised throughout:
 1. *Prune by bounding boxes*: only pairs whose axis-aligned boxes lie within ``radius_m`` of each
    other can be neighbours (a sweep along x, then the 3D box gap).
 2. *Voxel subsamples*: every patch is thinned to one real point per voxel of side
-   ``subsample_m`` (the first point of the voxel); every point lies in its representative's
-   voxel, within ``sqrt(3) * subsample_m`` of it.
+   ``subsample_m`` (the patch's first point in the voxel); every point lies in its
+   representative's voxel, within ``sqrt(3) * subsample_m`` of it. The voxel grid is anchored at
+   the lowest corner of all the map's patches, whichever patches a graph is built over, so a
+   pair's distance depends on the pair alone: :class:`GraphCache` keeps the pair distances of a
+   map and every graph over a subset of its patches (stage 2) is cut from them.
 3. *Shortlist*: distances between twice-coarser subsamples (representatives of the
    representatives) for all candidate pairs; each patch keeps its ``k + 2`` closest.
 4. *Distances*: for the shortlisted pairs, the closest distance between the two subsamples,
@@ -32,6 +35,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -199,15 +203,17 @@ class _Subsample:
 
 
 def _subsample(
-    pts: np.ndarray, node_of_pt: np.ndarray, lo: np.ndarray, hi: np.ndarray, h: float
+    pts: np.ndarray, node_of_pt: np.ndarray, lo: np.ndarray, hi: np.ndarray, h: float,
+    origin: np.ndarray,
 ) -> _Subsample:
+    """One representative per voxel of side ``h`` (grid anchored at ``origin``) and node: the
+    node's first point in that voxel, in the order given."""
     n = lo.shape[0]
     counts_node = np.bincount(node_of_pt, minlength=n)
     if h <= 0:
         rep_start = np.zeros(n + 1, dtype=np.int64)
         np.cumsum(counts_node, out=rep_start[1:])
         return _Subsample(pts, node_of_pt, rep_start, np.zeros(n))
-    origin = pts.min(axis=0)
     g = np.floor((pts - origin) / h).astype(np.int64)
     ok = counts_node > 0
     gmin = np.where(ok[:, None], np.floor((np.where(ok[:, None], lo, 0.0) - origin) / h), 0).astype(
@@ -231,7 +237,7 @@ def _subsample(
     m1 = dims[:, 2]
     off = base - (gmin[:, 0] * m0 + gmin[:, 1] * m1 + gmin[:, 2])
     key = off[node_of_pt] + g[:, 0] * m0[node_of_pt] + g[:, 1] * m1[node_of_pt] + g[:, 2]
-    order = np.argsort(key)
+    order = np.argsort(key, kind="stable")
     ks = key[order]
     first = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
     rep_idx = order[first]
@@ -367,31 +373,7 @@ def _argmin_per_group(
     return best, arg
 
 
-def build_graph(
-    patches: PatchSet,
-    points_xyz: np.ndarray,
-    config: GraphConfig | None = None,
-    *,
-    subset: np.ndarray | None = None,
-) -> PatchGraph:
-    """The k-closest-patches graph of the paper (section 4, steps 2 and 6).
-
-    Args:
-        patches: the plane patches.
-        points_xyz: (N, 3) float64 metres, the map points ``patches`` was built from.
-        config: neighbourhood settings (defaults: :class:`GraphConfig`).
-        subset: optional (n,) integer patch ids, distinct, in any order: the graph is built over
-            these patches only (stage 2 runs over the suspicious patches) and its edges are
-            positions into ``subset`` (see :class:`PatchGraph`).
-
-    Returns:
-        The symmetrised graph.
-
-    Raises:
-        FeatureInputError: ``points_xyz`` is not (N, 3) for the N points of ``patches``, or
-            ``subset`` holds duplicates or ids outside 0..P-1.
-    """
-    cfg = config or GraphConfig()
+def _check_points(patches: PatchSet, points_xyz: np.ndarray) -> np.ndarray:
     pts_all = np.asarray(points_xyz, dtype=np.float64)
     if (
         pts_all.ndim != 2
@@ -402,72 +384,208 @@ def build_graph(
             f"points must be ({patches.assignment.shape[0]}, 3) for this patch set, found shape "
             f"{pts_all.shape}"
         )
+    return pts_all
+
+
+def _check_subset(patches: PatchSet, subset: np.ndarray | None) -> np.ndarray:
     P = patches.n_patches
     if subset is None:
-        nodes = np.arange(P, dtype=np.int64)
+        return np.arange(P, dtype=np.int64)
+    nodes = np.asarray(subset).astype(np.int64, copy=False).reshape(-1)
+    if nodes.size and (nodes.min() < 0 or nodes.max() >= P):
+        raise FeatureInputError(
+            f"subset ids must lie in 0..{P - 1}, found range {nodes.min()}..{nodes.max()}"
+        )
+    n_dup = nodes.size - np.unique(nodes).size
+    if n_dup:
+        raise FeatureInputError(f"subset must hold distinct patch ids, found {n_dup} duplicates")
+    return nodes
+
+
+@dataclass
+class _PairSetup:
+    """Steps 1-2 over a set of patches, in patch ids (internal): boxes, subsamples, the
+    candidate pairs and their coarse distances."""
+
+    lo: np.ndarray  # (P, 3) box per patch (inf / -inf for empty patches and non-members)
+    hi: np.ndarray
+    sub: _Subsample  # indexed by patch id (non-members have no representatives)
+    pa: np.ndarray  # (C,) candidate pairs, patch ids, pa < pb, sorted
+    pb: np.ndarray
+    rho1: np.ndarray  # (C,) coarse distance (radius when there is no coarse step)
+    keep: np.ndarray  # (C,) bool: the pair can be within the radius
+    spacing: float
+
+
+def _pair_setup(
+    patches: PatchSet, pts_all: np.ndarray, nodes: np.ndarray, cfg: GraphConfig
+) -> _PairSetup:
+    P = patches.n_patches
+    counts = patches.n_points[nodes]
+    idx = patches.order[_ranges(patches.starts[nodes], counts)]
+    pid = np.repeat(nodes, counts)
+    member = np.zeros(P, dtype=bool)
+    member[nodes] = True
+    member &= patches.n_points > 0
+    lo = np.where(member[:, None], patches.bbox_min, np.inf)
+    hi = np.where(member[:, None], patches.bbox_max, -np.inf)
+    # the voxel grids are anchored on the whole map's patches (not on this set's), so a patch's
+    # subsample, and every pair distance, is the same in every graph it takes part in
+    full = patches.n_points > 0
+    origin = patches.bbox_min[full].min(axis=0)
+    extent = float(np.max(patches.bbox_max[full].max(axis=0) - origin))
+    spacing = extent + 2.0 * cfg.radius_m + 1.0
+    h = float(cfg.subsample_m)
+    sub = _subsample(pts_all[idx], pid, lo, hi, h, origin)
+    pairs = _candidate_pairs(lo, hi, cfg.radius_m)
+    pa, pb = pairs[:, 0], pairs[:, 1]
+    if h > 0 and pa.size:
+        coarse = _subsample(sub.rep_pts, sub.rep_node, lo, hi, 2.0 * h, origin)
+        slack = sub.err + coarse.err  # a point lies within this of its coarse representative
+        rho1, _ = _pair_rho(pa, pb, coarse, lo, hi, np.full(pa.shape[0], cfg.radius_m), spacing)
+        keep = np.isfinite(rho1) & (rho1 - slack[pa] - slack[pb] <= cfg.radius_m)
     else:
-        nodes = np.asarray(subset).astype(np.int64, copy=False).reshape(-1)
-        if nodes.size and (nodes.min() < 0 or nodes.max() >= P):
+        rho1 = np.full(pa.shape[0], cfg.radius_m)
+        keep = np.ones(pa.shape[0], dtype=bool)
+    return _PairSetup(lo, hi, sub, pa, pb, rho1, keep, spacing)
+
+
+class GraphCache:
+    """The pair distances of one map's patches, kept for the graphs of its patch subsets.
+
+    Stage 2 builds a graph over the suspicious patches of every prediction (and a training fit
+    over the truly suspicious ones): the same patches, subsamples and pair distances each time.
+    The cache does steps 1-2 once over all patches (:func:`build_graph` with ``cache=`` then
+    restricts them to the subset) and remembers every fine pair distance computed, so a subset
+    graph costs only its new pairs. The graph is the same as without the cache: every pair's
+    distance depends on the pair alone (the voxel grids are anchored on the whole map).
+
+    Safe to share between threads (one lock around the memo).
+    """
+
+    def __init__(self, patches: PatchSet, points_xyz: np.ndarray, config: GraphConfig | None = None) -> None:
+        self.config = config or GraphConfig()
+        self.n_patches = patches.n_patches
+        pts_all = _check_points(patches, points_xyz)
+        self._setup = (
+            _pair_setup(patches, pts_all, np.arange(self.n_patches, dtype=np.int64), self.config)
+            if self.n_patches >= 2 and int((patches.n_points > 0).sum()) >= 2 else None
+        )
+        C = 0 if self._setup is None else self._setup.pa.shape[0]
+        self._done = np.zeros(C, dtype=bool)
+        self._rho = np.full(C, np.inf)
+        self._cp = np.zeros((C, 2, 3))
+        self._lock = threading.Lock()
+
+    def __getstate__(self) -> dict[str, object]:
+        state = dict(self.__dict__)
+        state.pop("_lock", None)
+        return state
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
+
+    def _fine(self, ci: np.ndarray, reach: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Fine distances (and points) of the cached pairs ``ci``, computing the new ones."""
+        st = self._setup
+        assert st is not None
+        with self._lock:
+            miss = ~self._done[ci]
+            if miss.any():
+                m = ci[miss]
+                rho, cp = _pair_rho(st.pa[m], st.pb[m], st.sub, st.lo, st.hi, reach[miss], st.spacing)
+                self._rho[m] = rho
+                self._cp[m] = cp
+                self._done[m] = True
+            return self._rho[ci], self._cp[ci]
+
+
+def build_graph(
+    patches: PatchSet,
+    points_xyz: np.ndarray,
+    config: GraphConfig | None = None,
+    *,
+    subset: np.ndarray | None = None,
+    cache: GraphCache | None = None,
+) -> PatchGraph:
+    """The k-closest-patches graph of the paper (section 4, steps 2 and 6).
+
+    Args:
+        patches: the plane patches.
+        points_xyz: (N, 3) float64 metres, the map points ``patches`` was built from.
+        config: neighbourhood settings (defaults: :class:`GraphConfig`; the cache's when a
+            cache is given).
+        subset: optional (n,) integer patch ids, distinct, in any order: the graph is built over
+            these patches only (stage 2 runs over the suspicious patches) and its edges are
+            positions into ``subset`` (see :class:`PatchGraph`).
+        cache: a :class:`GraphCache` of these patches and points: the same graph, from the
+            cached pair distances.
+
+    Returns:
+        The symmetrised graph.
+
+    Raises:
+        FeatureInputError: ``points_xyz`` is not (N, 3) for the N points of ``patches``,
+            ``subset`` holds duplicates or ids outside 0..P-1, or ``cache`` is of other patches.
+    """
+    if cache is not None:
+        cfg = cache.config
+        if cache.n_patches != patches.n_patches:
             raise FeatureInputError(
-                f"subset ids must lie in 0..{P - 1}, found range {nodes.min()}..{nodes.max()}"
+                f"the graph cache is of {cache.n_patches} patches, expected {patches.n_patches}"
             )
-        n_dup = nodes.size - np.unique(nodes).size
-        if n_dup:
-            raise FeatureInputError(
-                f"subset must hold distinct patch ids, found {n_dup} duplicates"
-            )
+    else:
+        cfg = config or GraphConfig()
+    pts_all = _check_points(patches, points_xyz)
+    P = patches.n_patches
+    nodes = _check_subset(patches, subset)
     n = int(nodes.shape[0])
     nonempty = patches.n_points[nodes] > 0 if n else np.zeros(0, dtype=bool)
     if n < 2 or int(nonempty.sum()) < 2:
         return _empty_graph(nodes)
+    pos = np.full(P, -1, dtype=np.int64)
+    pos[nodes] = np.arange(n)
 
-    # Points of the nodes, grouped by node position.
-    counts = patches.n_points[nodes]
-    idx = patches.order[_ranges(patches.starts[nodes], counts)]
-    node_of_pt = np.repeat(np.arange(n, dtype=np.int64), counts)
-    pts = pts_all[idx]
-    lo = np.where(nonempty[:, None], patches.bbox_min[nodes], np.inf)
-    hi = np.where(nonempty[:, None], patches.bbox_max[nodes], -np.inf)
-    sub = _subsample(pts, node_of_pt, lo, hi, float(cfg.subsample_m))
-
-    # Step 1: candidate pairs by bounding boxes.
-    pairs = _candidate_pairs(lo, hi, cfg.radius_m)
-    if pairs.shape[0] == 0:
-        return _empty_graph(nodes)
-    pa, pb = pairs[:, 0], pairs[:, 1]
-    extent = float(np.max(pts.max(axis=0) - pts.min(axis=0)))
-    spacing = extent + 2.0 * cfg.radius_m + 1.0
-
-    # Step 2: coarse distances for all candidates on a twice coarser subsample (representatives
-    # of the representatives), to shortlist each patch's k + 2 closest.
-    h = float(cfg.subsample_m)
-    if h > 0:
-        coarse = _subsample(sub.rep_pts, sub.rep_node, lo, hi, 2.0 * h)
-        slack = sub.err + coarse.err  # a point lies within this of its coarse representative
-        rho1, _ = _pair_rho(pa, pb, coarse, lo, hi, np.full(pa.shape[0], cfg.radius_m), spacing)
-        keep = np.isfinite(rho1) & (rho1 - slack[pa] - slack[pb] <= cfg.radius_m)
-        pa, pb, rho1 = pa[keep], pb[keep], rho1[keep]
-        short = _k_closest(pa, pb, rho1, cfg.k + 2)
-        pa, pb, rho1 = pa[short], pb[short], rho1[short]
-        reach = np.minimum(rho1, cfg.radius_m)
+    # Steps 1-2: candidate pairs by bounding boxes, their coarse distances.
+    if cache is not None:
+        st = cache._setup
+        if st is None:
+            return _empty_graph(nodes)
+        ci = np.flatnonzero((pos[st.pa] >= 0) & (pos[st.pb] >= 0) & st.keep)
     else:
-        reach = np.full(pa.shape[0], cfg.radius_m)
+        st = _pair_setup(patches, pts_all, nodes, cfg)
+        ci = np.flatnonzero(st.keep)
+    if ci.size == 0:
+        return _empty_graph(nodes)
+    # each patch's k + 2 closest by the coarse distance (positions: ties go to the lower one)
+    if cfg.subsample_m > 0:
+        ci = ci[_k_closest(pos[st.pa[ci]], pos[st.pb[ci]], st.rho1[ci], cfg.k + 2)]
+    reach = np.minimum(st.rho1[ci], cfg.radius_m)
 
     # Step 3: distances on the subsample for the shortlisted pairs.
-    rho, cp = _pair_rho(pa, pb, sub, lo, hi, reach, spacing)
+    if cache is not None:
+        rho, cp = cache._fine(ci, reach)
+    else:
+        rho, cp = _pair_rho(st.pa[ci], st.pb[ci], st.sub, st.lo, st.hi, reach, st.spacing)
     within = rho <= cfg.radius_m
-    pa, pb, rho, cp = pa[within], pb[within], rho[within], cp[within]
-    if pa.shape[0] == 0:
+    ci, rho, cp = ci[within], rho[within], cp[within]
+    if ci.size == 0:
         return _empty_graph(nodes)
-    chosen = _k_closest(pa, pb, rho, cfg.k)
-    logger.debug(
-        "patch graph: %d nodes, %d candidate pairs, %d edges", n, pairs.shape[0], chosen.size
-    )
+    a, b = pos[st.pa[ci]], pos[st.pb[ci]]
+    chosen = _k_closest(a, b, rho, cfg.k)
+    a, b, rho, cp = a[chosen], b[chosen], rho[chosen], cp[chosen]
+    # edges as positions, the lower first (a subset in any order may reverse a pair)
+    flip = a > b
+    a, b = np.where(flip, b, a), np.where(flip, a, b)
+    cp = np.where(flip[:, None, None], cp[:, ::-1], cp)
+    o = np.lexsort((b, a))
+    logger.debug("patch graph: %d nodes, %d candidate pairs, %d edges", n, st.pa.shape[0], o.size)
     return PatchGraph(
         nodes=nodes,
-        edges=np.stack([pa[chosen], pb[chosen]], axis=1).astype(np.int64),
-        rho=rho[chosen].astype(np.float64),
-        closest_points=cp[chosen],
+        edges=np.stack([a[o], b[o]], axis=1).astype(np.int64),
+        rho=rho[o].astype(np.float64),
+        closest_points=cp[o],
     )
 
 
@@ -508,6 +626,9 @@ def _pair_rho(
         sel = np.flatnonzero(ok) + c0
         cp[sel, 0] = sub.rep_pts[ia[arg[ok]]]
         cp[sel, 1] = sub.rep_pts[ib[ja[arg[ok]]]]
+        # the distance of the points themselves: the KD-tree's, of points moved apart along x,
+        # may differ in the last bits with the pair's place in the block
+        rho[sel] = np.linalg.norm(cp[sel, 0] - cp[sel, 1], axis=1)
     return rho, cp
 
 

@@ -50,7 +50,7 @@ from mapquality.features import (
     compute_stage2_features,
     estimate_t_min,
 )
-from mapquality.graph import PatchGraph, build_graph
+from mapquality.graph import GraphCache, PatchGraph, build_graph
 from mapquality.io.atomic import atomic_write
 from mapquality.layers import LayerStats, VoxelIndex, same_instant_sigma, second_layer_stats
 from mapquality.patches import PatchSet, compute_hulls
@@ -98,6 +98,8 @@ class PreparedMap:
         notices: plain sentences for the user about the map as prepared (a prediction and a
             model's fit repeat them): a time field that is no clock, a coordinate unit other
             than the metre, no plane patch at all, a noise estimate below the floor.
+        graph_cache: the patch-pair distances behind ``graph``, reused by every stage-2 graph
+            (None: computed afresh each time; the same graphs).
     """
 
     pmap: PointMap
@@ -113,6 +115,7 @@ class PreparedMap:
     timings_s: dict[str, float] = field(default_factory=dict)
     layers: LayerStats | None = None
     notices: list[str] = field(default_factory=list)
+    graph_cache: GraphCache | None = field(default=None, repr=False, compare=False)
     _untimed: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False, compare=False)
     _untimed_lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
@@ -163,7 +166,8 @@ class PreparedMap:
         if self.t_min_s is None:
             raise MissingTimeError("stage 2 needs per-point time; the map has none")
         sub = np.asarray(subset, dtype=np.int64)
-        g2 = build_graph(self.patches, self.pmap.points_xyz, self.config.graph, subset=sub)
+        g2 = build_graph(self.patches, self.pmap.points_xyz, self.config.graph, subset=sub,
+                         cache=self.graph_cache)
         node2, edge2, names2 = compute_stage2_features(
             self.patches, g2, t_min_s=self.t_min_s, flavour=self.config.flavour, subset=sub
         )
@@ -243,7 +247,8 @@ def prepare(
         hulls = pool.submit(_timed, compute_hulls, patches, pts)
         prog("graph", 0.0)
         t0 = time.perf_counter()
-        graph = build_graph(patches, pts, cfg.graph)
+        graph_cache = GraphCache(patches, pts, cfg.graph)
+        graph = build_graph(patches, pts, cache=graph_cache)
         timings["graph"] = time.perf_counter() - t0
         prog("features", 0.0)
         timings["hulls"] = hulls.result()[1]
@@ -277,6 +282,7 @@ def prepare(
         timings_s=timings,
         layers=layers,
         notices=notices,
+        graph_cache=graph_cache,
     )
 
 

@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial.distance import cdist
 
 from mapquality.errors import FeatureInputError
-from mapquality.graph import GraphConfig, PatchGraph, build_graph
+from mapquality.graph import GraphCache, GraphConfig, PatchGraph, build_graph
 from mapquality.patches import build_patches
 
 
@@ -144,6 +144,35 @@ def test_blocks_of_pairs_give_the_same_graph(monkeypatch) -> None:
     blocked = build_graph(ps, pts, GraphConfig(k=3, radius_m=0.8, subsample_m=0.0))
     for g in (whole, blocked):
         assert_brute_force(g, parts, 3, 0.8)
+
+
+def same_graph(a: PatchGraph, b: PatchGraph) -> None:
+    assert a.nodes.tolist() == b.nodes.tolist()
+    assert a.edges.tolist() == b.edges.tolist()
+    np.testing.assert_array_equal(a.rho, b.rho)
+    np.testing.assert_array_equal(a.closest_points, b.closest_points)
+
+
+@pytest.mark.parametrize("h", [0.0, 0.1])
+def test_cached_subset_graphs_equal_fresh_ones(h: float) -> None:
+    # stage 2 builds a graph over each prediction's suspicious patches from the map's cache of
+    # pair distances: it must be the graph built afresh, for any subset, in any order, however
+    # many graphs the cache has served before (its memo fills up as they come)
+    parts = random_slabs(5, 40, 6.0, 0.5, 60)
+    pts, ps = assemble(parts)
+    cfg = GraphConfig(k=3, radius_m=1.0, subsample_m=h)
+    cache = GraphCache(ps, pts, cfg)
+    same_graph(build_graph(ps, pts, cache=cache), build_graph(ps, pts, cfg))
+    rng = np.random.default_rng(0)
+    for size in (2, 7, 20, 33, 40):
+        sub = rng.permutation(40)[:size]
+        for s in (sub, np.sort(sub)):
+            same_graph(build_graph(ps, pts, cfg, subset=s, cache=cache), build_graph(ps, pts, cfg, subset=s))
+    if h == 0.0:
+        assert_brute_force(build_graph(ps, pts, subset=np.arange(40), cache=cache), parts, 3, 1.0)
+    with pytest.raises(FeatureInputError, match="cache"):
+        p2, ps2 = assemble(parts[:5])
+        build_graph(ps2, p2, cache=cache)
 
 
 def test_subset_graph_uses_positions() -> None:
