@@ -14,6 +14,12 @@ patch's points) and prints, for each method, accuracy, balanced accuracy, the co
     suspicious patches count as local errors (2); its stage-1 accuracy is the fair comparison;
 (e) patch truth: the truth itself as the prediction, scored at point level too -- what a perfect
     patch-level classifier would get there (the points of a mixed patch disagree with it).
+(f) bundled: the model shipped with the package (``mapquality/models/default_model.json``, trained on
+    seeds 901-905), on the same unseen maps: what a user gets without ``--model``.
+
+For (a) and (f) it also prints how well the probabilities are calibrated (expected calibration
+error over 10 bins): stage-1 p(suspicious) against the truth, calibrated and as the class-weighted
+fit gives it, and each patch's confidence against its prediction being right.
 
 ``--smooth-truth CUBE_M [--smooth-threshold F]`` is a what-if for the truth rule: the labels are
 first smoothed over cubes of each true surface (majority, or suspicious at a share F), then
@@ -35,7 +41,7 @@ from _common import Timer, fmt_cm, synth_map, table  # noqa: E402
 
 from mapquality.config import CrfConfig, PipelineConfig  # noqa: E402
 from mapquality.evaluation import scores  # noqa: E402
-from mapquality.pipeline import MapQualityModel, prepare  # noqa: E402
+from mapquality.pipeline import MapQualityModel, default_model_path, prepare  # noqa: E402
 
 
 def stage1_scores(truth: np.ndarray, pred: np.ndarray) -> dict:
@@ -77,6 +83,18 @@ def smoothed_truth(pmap, cube_m: float, threshold: float | None):
     return pmap.with_fields(label=new.astype(np.uint8)[g])
 
 
+def calibration_error(p: np.ndarray, outcome: np.ndarray, bins: int = 10) -> float:
+    """Expected calibration error: the mean over probability bins (share-weighted) of |mean p -
+    observed frequency|."""
+    idx = np.clip((np.asarray(p) * bins).astype(int), 0, bins - 1)
+    err = 0.0
+    for b in range(bins):
+        m = idx == b
+        if m.any():
+            err += m.mean() * abs(float(p[m].mean()) - float(outcome[m].mean()))
+    return err
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--preset", default="paper")
@@ -107,6 +125,37 @@ def main() -> None:
     }
     rows, details = [], []
     prepared_cache: dict[str, tuple[list, list]] = {}
+
+    def evaluate(name: str, model: MapQualityModel, ptest: list, prepare_s: float, train_s: float) -> None:
+        truth, pred, p_susp, conf = [], [], [], []
+        with Timer() as ti:
+            for pm in ptest:
+                pr = model.predict(pm)
+                truth.append(pm.point_labels_to_patch(pm.pmap.labels))
+                pred.append(pr.patch_pred)
+                p_susp.append(pr.p_suspicious)
+                conf.append(pr.patch_confidence)
+        t, p = np.concatenate(truth), np.concatenate(pred)
+        s, s1, sp = scores(t, p), stage1_scores(t, p), point_scores(ptest, pred)
+        rows.append([name, s["accuracy"], s["balanced_accuracy"], s1["accuracy"], s1["balanced_accuracy"],
+                     sp["accuracy"], sp["balanced_accuracy"], prepare_s, train_s, ti.seconds / len(ptest)])
+        details.append(f"{name:14s} confusion {fmt_cm(s['confusion'])}  paper-form rows inferred: "
+                       + " / ".join(" ".join(f"{v:.2f}" for v in r) for r in s["confusion_paper"]))
+        if model.config.flavour == "ours" and model.config.crf.use_edges:
+            # are the probabilities what they say? p(suspicious) against the truth, and the
+            # confidence against being right; "uncalibrated" = the class-weighted fit's own BP
+            # marginals, before BinaryCRF.fit_calibration's map
+            k = t > 0
+            ps, cf, right = np.concatenate(p_susp)[k], np.concatenate(conf)[k], (p == t)[k]
+            ca, cb = model.stage1_.crf.calibration_
+            logit_plaus = np.log(np.clip(1 - ps, 1e-15, 1)) - np.log(np.clip(ps, 1e-15, 1))
+            raw_ps = 1.0 - 1.0 / (1.0 + np.exp(-(logit_plaus - cb) / ca))
+            details.append(
+                f"{name:14s} calibration (expected calibration error, 10 bins): stage-1 p(suspicious) "
+                f"{calibration_error(ps, (t[k] >= 2).astype(float)):.3f} (uncalibrated: "
+                f"{calibration_error(raw_ps, (t[k] >= 2).astype(float)):.3f}); confidence vs right "
+                f"{calibration_error(cf, right.astype(float)):.3f}")
+
     for name, cfg in configs.items():
         with Timer() as tp:
             key = cfg.flavour
@@ -115,18 +164,11 @@ def main() -> None:
             ptrain, ptest = prepared_cache[key]
         with Timer() as tf:
             model = MapQualityModel(cfg).fit(ptrain)
-        truth, pred = [], []
-        with Timer() as ti:
-            for pm in ptest:
-                pr = model.predict(pm)
-                truth.append(pm.point_labels_to_patch(pm.pmap.labels))
-                pred.append(pr.patch_pred)
-        t, p = np.concatenate(truth), np.concatenate(pred)
-        s, s1, sp = scores(t, p), stage1_scores(t, p), point_scores(ptest, pred)
-        rows.append([name, s["accuracy"], s["balanced_accuracy"], s1["accuracy"], s1["balanced_accuracy"],
-                     sp["accuracy"], sp["balanced_accuracy"], tp.seconds, tf.seconds, ti.seconds / len(ptest)])
-        details.append(f"{name:14s} confusion {fmt_cm(s['confusion'])}  paper-form rows inferred: "
-                       + " / ".join(" ".join(f"{v:.2f}" for v in r) for r in s["confusion_paper"]))
+        evaluate(name, model, ptest, tp.seconds, tf.seconds)
+    # (f) the model a user gets without --model (trained on other seeds, 901-905: see
+    # scripts/train_default_model.py), on the same unseen maps
+    bundled = MapQualityModel.load(default_model_path())
+    evaluate("(f) bundled", bundled, prepared_cache["ours"][1], 0.0, 0.0)
 
     # (d) thickness threshold (no reference, stage 1 only)
     ptrain, ptest = prepared_cache["ours"]

@@ -37,6 +37,11 @@ the patch graph (degree ~4), and cheap (vectorised over directed edges, damped, 
 The local conditional given the MAP neighbours is overconfident (neighbours are taken as certain)
 and mean field is overconfident by construction, hence BP. The MAP labelling (:meth:`predict`) is
 joint, so a node's MAP label can disagree with its marginal's majority in rare frustrated cases.
+With class weights the marginals are those of the re-weighted training set (``"balanced"``: as if
+both classes were equally common), and a model's own form bends them too, so
+:meth:`BinaryCRF.fit_calibration` fits ``P = expit(a h + b)`` to the BP log-odds ``h`` of labelled
+graphs (Platt scaling, unweighted: the data's own class shares) and
+:meth:`BinaryCRF.calibrated_proba` applies it.
 """
 
 from __future__ import annotations
@@ -428,6 +433,8 @@ class BinaryCRF:
         edge_weights_neg_: (G,) float64 ``lam_neg >= 0``.
         n_features_in_: F; n_edge_features_in_: G.
         fit_info_: ``{"iterations", "converged", "objective", "n_labelled", "message"}``.
+        calibration_: ``(a, b)`` of :meth:`calibrated_proba`; ``(1, 0)`` until
+            :meth:`fit_calibration` (the marginals as they are).
     """
 
     _PARAMS = ("l2", "tied_edge_weights", "class_weight", "pairwise", "max_iter", "tol")
@@ -535,6 +542,7 @@ class BinaryCRF:
         self.edge_weights_neg_ = np.maximum(lam_n, 0.0)
         self.n_features_in_ = design.n_features
         self.n_edge_features_in_ = design.n_edge_features
+        self.calibration_ = (1.0, 0.0)
         self.fit_info_ = {
             "iterations": int(res.nit),
             "converged": bool(res.success),
@@ -594,6 +602,52 @@ class BinaryCRF:
         """(N,) float64 ``P(y_i = +1 | x)``, loopy-BP marginals (exact on forests)."""
         return scipy.special.expit(self.decision_function(graph))
 
+    def fit_calibration(
+        self, graphs: GraphSample | Sequence[GraphSample], labels: np.ndarray | Sequence[np.ndarray]
+    ) -> BinaryCRF:
+        """Fit the calibration ``P(y_i = +1) = expit(a h_i + b)`` of the BP log-odds ``h`` on labelled
+        graphs (labels +1 / -1; 0 = left out), by unweighted maximum likelihood (Platt scaling).
+
+        A class-weighted fit's marginals are those of its re-weighted training set, and its
+        edges, regularisation and clipped features bend them further: this maps them to the
+        frequencies of the graphs given. The MAP decision is not touched (balanced: a missed error
+        and a false alarm count alike); the probabilities are what a confidence should say.
+        Returns ``self``.
+        """
+        self._check_fitted()
+        g_list, l_list = _as_samples(graphs, labels)
+        h_l, y_l = [], []
+        for graph, lab in zip(g_list, l_list):
+            y = np.asarray(lab)
+            known = y != 0
+            if known.any():
+                h_l.append(self.decision_function(graph)[known])
+                y_l.append((y[known] == 1).astype(np.float64))
+        if not h_l:
+            return self
+        h, yv = np.concatenate(h_l), np.concatenate(y_l)
+        if yv.min() == yv.max():
+            return self  # one class only: nothing to calibrate against
+
+        def nll(ab: np.ndarray) -> tuple[float, np.ndarray]:
+            z = ab[0] * h + ab[1]
+            r = scipy.special.expit(z) - yv
+            return float(np.sum(np.logaddexp(0.0, z) - yv * z)), np.array([r @ h, r.sum()])
+
+        import scipy.optimize
+
+        res = scipy.optimize.minimize(nll, np.array([1.0, 0.0]), jac=True, method="BFGS")
+        a, b = (float(v) for v in res.x)
+        if math.isfinite(a) and math.isfinite(b) and a > 0:
+            self.calibration_ = (a, b)
+        return self
+
+    def calibrated_proba(self, graph: GraphSample) -> np.ndarray:
+        """(N,) float64 ``P(y_i = +1 | x)`` calibrated by :meth:`fit_calibration` (the BP
+        marginals themselves before it)."""
+        a, b = self.calibration_
+        return scipy.special.expit(a * self.decision_function(graph) + b)
+
     def conditional_proba(self, graph: GraphSample, y: np.ndarray) -> np.ndarray:
         """(N,) float64 local conditionals ``P(y_i = +1 | y_N(i), x)``; ``y`` in {+1, -1, 0}.
 
@@ -646,6 +700,7 @@ class BinaryCRF:
             "n_features_in": int(self.n_features_in_),
             "n_edge_features_in": int(self.n_edge_features_in_),
             "fit_info": dict(self.fit_info_),
+            "calibration": [float(v) for v in self.calibration_],
         }
 
     @classmethod
@@ -677,6 +732,8 @@ class BinaryCRF:
             lp = np.asarray(data["edge_weights_pos"], dtype=np.float64)
             ln = np.asarray(data["edge_weights_neg"], dtype=np.float64)
             info = dict(data["fit_info"])
+            # models written before it: the marginals as they are
+            cal = tuple(float(v) for v in data.get("calibration", (1.0, 0.0)))
         except (KeyError, TypeError, ValueError) as exc:
             raise ModelFormatError(
                 f"CRF model: expected the to_dict() fields, found {exc!r}"
@@ -689,10 +746,13 @@ class BinaryCRF:
         allw = np.concatenate([w, lp, ln])
         if not np.all(np.isfinite(allw)) or (n_g and min(lp.min(), ln.min()) < 0):
             raise ModelFormatError("CRF model: expected finite weights and edge weights >= 0")
+        if len(cal) != 2 or not all(math.isfinite(v) for v in cal) or cal[0] <= 0:
+            raise ModelFormatError(f"CRF model: expected calibration [a > 0, b], found {list(cal)}")
         model.node_weights_ = w
         model.edge_weights_pos_ = lp
         model.edge_weights_neg_ = ln
         model.n_features_in_ = n_f
         model.n_edge_features_in_ = n_g
         model.fit_info_ = info
+        model.calibration_ = (cal[0], cal[1])
         return model

@@ -517,7 +517,12 @@ class Prediction:
 
     Attributes:
         patch_pred: (P,) uint8 label 1..3 per patch.
-        patch_confidence: (P,) float64 in [0, 1], probability of the predicted label.
+        patch_confidence: (P,) float64 in [0, 1], probability of the predicted label
+            (``p_suspicious`` and ``p_loop`` combined). The labels are decided with balanced
+            class weights, so that a missed error and a false alarm count alike, but the
+            probabilities are calibrated to the training maps' frequencies
+            (:meth:`mapquality.crf.BinaryCRF.fit_calibration`): a patch flagged at the margin can
+            have a confidence below 0.5. ``bench/accuracy.py`` prints their calibration.
         p_suspicious: (P,) float64 stage-1 probability of "suspicious".
         p_loop: (P,) float64 stage-2 probability of "missed loop closure"; nan outside stage 2.
         point_pred: (N,) uint8 label per point, 0 for points in no patch.
@@ -651,7 +656,7 @@ class MapQualityModel:
         edges). The choice and its scores are kept in the model's provenance.
         """
         if not self.config.crf.use_edges or all(len(s[1]) == 0 for s in samples):
-            crf = self._crf().fit(samples, labels)
+            crf = self._crf().fit(samples, labels).fit_calibration(samples, labels)
             return crf, {"choice": "node-only", "edge_scale": 0.0}
         full = self._crf().fit(samples, labels)
         node_only = self._crf().fit([(s[0], s[1][:0], s[2][:0]) for s in samples], labels)
@@ -671,6 +676,7 @@ class MapQualityModel:
             bal = scores(np.where(truth[known] == 1, 1, 2), np.where(pred[known] == 1, 1, 2))["balanced_accuracy"]
             results.append((round(float(bal), 4), name, alpha, c))
         best = max(results, key=lambda r: r[0])  # first of the best: the simplest
+        best[3].fit_calibration(samples, labels)
         return best[3], {
             "choice": best[1],
             "edge_scale": best[2],
@@ -817,7 +823,7 @@ class MapQualityModel:
         phi1 = st1.transform.transform(pm.node_features[:, : st1.transform.mean_.shape[0]])
         sample1 = self._sample(phi1, pm.graph.edges, pm.edge_features)
         y1 = st1.crf.predict(sample1) if P else np.zeros(0, dtype=np.int64)
-        p_plaus = st1.crf.predict_proba(sample1) if P else np.zeros(0)
+        p_plaus = st1.crf.calibrated_proba(sample1) if P else np.zeros(0)
         timings["stage1"] = time.perf_counter() - t0
         prog("stage1", 1.0)
 
@@ -841,7 +847,7 @@ class MapQualityModel:
                 phi2 = self.stage2_.transform.transform(node2)
                 sample2 = self._sample(phi2, edges2, edge2)
                 y2 = self.stage2_.crf.predict(sample2)
-                p_loop[sub] = self.stage2_.crf.predict_proba(sample2)
+                p_loop[sub] = self.stage2_.crf.calibrated_proba(sample2)
                 pred[sub] = np.where(y2 == 1, 3, 2).astype(np.uint8)
                 phi2_full = np.full((P, phi2.shape[1]), np.nan)
                 phi2_full[sub] = phi2

@@ -4,6 +4,12 @@
 
 Training seeds (900+) are disjoint from every seed the tests, benchmarks and sample maps use, so
 no figure in the README is measured on a map the default model was trained on.
+
+More paper maps were tried (seeds 901-904, with and without the small ones): on the held-out
+paper seeds 21 and 22 they scored accuracy 0.825-0.833 against 0.808 for this recipe (balanced
+0.778-0.786 against 0.776), but on the real Ouster frames as posed (``bench/realdata.py --model
+M``) they flagged 35-41 patches, 1.1-1.4% of the points, against 3 patches, 0.07%: more flags on
+a map that has no known error, so this recipe stays.
 """
 
 from __future__ import annotations

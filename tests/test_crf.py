@@ -464,6 +464,44 @@ def test_class_weights() -> None:
     assert bal.node_weights_[-1] < none.node_weights_[-1]
 
 
+def test_calibration_undoes_the_class_weights() -> None:
+    # features that say nothing, 1 in 4 patches suspicious (-1): the balanced fit learns even
+    # odds (its training set, re-weighted, is half and half); calibrated on the labelled graph,
+    # the probability is the data's 0.75; the MAP decision stays the balanced one
+    n = 400
+    phi = np.zeros((n, 1))
+    y = np.where(np.arange(n) % 4 == 0, -1, 1)
+    graph = (phi, np.zeros((0, 2), dtype=np.int64), np.zeros((0, 1)))
+    bal = BinaryCRF(class_weight="balanced").fit(graph, y)
+    np.testing.assert_allclose(bal.predict_proba(graph), 0.5, atol=1e-6)
+    np.testing.assert_allclose(bal.calibrated_proba(graph), 0.5, atol=1e-6)  # not calibrated yet
+    before = bal.predict(graph)
+    bal.fit_calibration(graph, y)
+    np.testing.assert_allclose(bal.calibrated_proba(graph), 0.75, atol=1e-6)
+    np.testing.assert_array_equal(bal.predict(graph), before)
+    # an informative feature, labels drawn from a known logistic model: the calibrated
+    # probabilities of the balanced fit are those of the model that drew them
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(20000, 1))
+    true_p = 1.0 / (1.0 + np.exp(-(2.0 * x[:, 0] + 1.5)))
+    y2 = np.where(rng.random(20000) < true_p, 1, -1)
+    g2 = (x, np.zeros((0, 2), dtype=np.int64), np.zeros((0, 1)))
+    m = BinaryCRF(class_weight="balanced", l2=0.0).fit(g2, y2)
+    assert np.abs(m.predict_proba(g2) - true_p).mean() > 0.05  # the weights bend them
+    m.fit_calibration(g2, y2)
+    assert np.abs(m.calibrated_proba(g2) - true_p).mean() < 0.01
+    # kept in the model file; files from before it load uncalibrated
+    again = BinaryCRF.from_dict(json.loads(json.dumps(bal.to_dict())))
+    np.testing.assert_array_equal(again.calibrated_proba(graph), bal.calibrated_proba(graph))
+    legacy = bal.to_dict()
+    del legacy["calibration"]
+    np.testing.assert_array_equal(BinaryCRF.from_dict(legacy).calibrated_proba(graph), bal.predict_proba(graph))
+    bad = bal.to_dict()
+    bad["calibration"] = [-1.0, 0.0]
+    with pytest.raises(ModelFormatError, match="calibration"):
+        BinaryCRF.from_dict(bad)
+
+
 def test_training_errors() -> None:
     rng = np.random.default_rng(0)
     graph = small_sample(rng, n=10)
