@@ -147,6 +147,23 @@ def test_model_json_round_trip_is_exact(model, prepared, tmp_path):
     assert np.array_equal(a.patch_confidence, b.patch_confidence)
 
 
+def test_kept_pair_distances_give_the_same_predictions_and_fits(model, prepared):
+    # stage 2's graphs (in every prediction and training fit) are cut from the prepared map's
+    # kept pair distances: the same labels, confidences and fitted weights as built afresh
+    import copy
+
+    pm = prepared[2]
+    assert pm.graph_cache is not None
+    fresh = copy.copy(pm)
+    fresh.graph_cache = None
+    a, b = model.predict(pm), model.predict(fresh)
+    assert np.array_equal(a.patch_pred, b.patch_pred)
+    assert np.array_equal(a.patch_confidence, b.patch_confidence, equal_nan=True)
+    m1 = MapQualityModel(model.config).fit([pm], spatial_stage=False)
+    m2 = MapQualityModel(model.config).fit([fresh], spatial_stage=False)
+    assert m1.stage2_.crf.to_dict()["node_weights"] == m2.stage2_.crf.to_dict()["node_weights"]
+
+
 def test_refit_gives_the_same_model(model, prepared):
     again = MapQualityModel().fit(prepared[:2])
     assert again.to_json()["stage1"] == model.to_json()["stage1"]
