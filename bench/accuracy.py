@@ -150,11 +150,15 @@ def main() -> None:
             ca, cb = model.stage1_.crf.calibration_
             logit_plaus = np.log(np.clip(1 - ps, 1e-15, 1)) - np.log(np.clip(ps, 1e-15, 1))
             raw_ps = 1.0 - 1.0 / (1.0 + np.exp(-(logit_plaus - cb) / ca))
+            lp = model.provenance_.get("labelled_patches", {})
+            n_lab = sum(int(v) for v in lp.values())
+            train_share = (int(lp.get("2", 0)) + int(lp.get("3", 0))) / max(n_lab, 1)
             details.append(
                 f"{name:14s} calibration (expected calibration error, 10 bins): stage-1 p(suspicious) "
                 f"{calibration_error(ps, (t[k] >= 2).astype(float)):.3f} (uncalibrated: "
                 f"{calibration_error(raw_ps, (t[k] >= 2).astype(float)):.3f}); confidence vs right "
-                f"{calibration_error(cf, right.astype(float)):.3f}")
+                f"{calibration_error(cf, right.astype(float)):.3f}; suspicious patches: "
+                f"{train_share:.0%} of its training maps', {float((t[k] >= 2).mean()):.0%} of these")
 
     for name, cfg in configs.items():
         with Timer() as tp:
