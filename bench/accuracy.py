@@ -35,6 +35,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.special import expit, logit
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import Timer, fmt_cm, synth_map, table  # noqa: E402
@@ -148,8 +149,8 @@ def main() -> None:
             k = t > 0
             ps, cf, right = np.concatenate(p_susp)[k], np.concatenate(conf)[k], (p == t)[k]
             ca, cb = model.stage1_.crf.calibration_
-            logit_plaus = np.log(np.clip(1 - ps, 1e-15, 1)) - np.log(np.clip(ps, 1e-15, 1))
-            raw_ps = 1.0 - 1.0 / (1.0 + np.exp(-(logit_plaus - cb) / ca))
+            h = (logit(np.clip(1.0 - ps, 1e-15, 1.0 - 1e-15)) - cb) / ca  # BP log-odds of plausible
+            raw_ps = expit(-h)
             lp = model.provenance_.get("labelled_patches", {})
             n_lab = sum(int(v) for v in lp.values())
             train_share = (int(lp.get("2", 0)) + int(lp.get("3", 0))) / max(n_lab, 1)

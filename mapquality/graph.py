@@ -472,8 +472,7 @@ class GraphCache:
             if self.n_patches >= 2 and int((patches.n_points > 0).sum()) >= 2 else None
         )
         C = 0 if self._setup is None else self._setup.pa.shape[0]
-        self._done = np.zeros(C, dtype=bool)
-        self._rho = np.full(C, np.inf)
+        self._rho = np.full(C, np.nan)  # NaN = not measured yet (inf = nothing within reach)
         self._cp = np.zeros((C, 2, 3))
         self._lock = threading.Lock()
 
@@ -491,13 +490,12 @@ class GraphCache:
         st = self._setup
         assert st is not None
         with self._lock:
-            miss = ~self._done[ci]
+            miss = np.isnan(self._rho[ci])
             if miss.any():
                 m = ci[miss]
-                rho, cp = _pair_rho(st.pa[m], st.pb[m], st.sub, st.lo, st.hi, reach[miss], st.spacing)
-                self._rho[m] = rho
-                self._cp[m] = cp
-                self._done[m] = True
+                self._rho[m], self._cp[m] = _pair_rho(
+                    st.pa[m], st.pb[m], st.sub, st.lo, st.hi, reach[miss], st.spacing
+                )
             return self._rho[ci], self._cp[ci]
 
 

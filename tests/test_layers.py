@@ -215,8 +215,6 @@ def test_feature_sigma_is_floored_unless_given(rng):
     """The features judge offsets by the same-instant noise, never below sigma_floor_m (a quiet
     filtered scan's 3 mm would make registration residuals look like copies); a sigma the user
     gave is used as given."""
-    import dataclasses
-
     from mapquality.config import PipelineConfig
     from mapquality.pipeline import _feature_sigma
 
@@ -228,5 +226,4 @@ def test_feature_sigma_is_floored_unless_given(rng):
 
     assert abs(same_instant_sigma(patches, pts, t) - 0.003) < 0.0005  # the scan's own noise
     assert _feature_sigma(patches, pts, t, cfg) == cfg.segmentation.sigma_floor_m
-    given = dataclasses.replace(cfg, segmentation=dataclasses.replace(cfg.segmentation, sigma_m=0.004))
-    assert _feature_sigma(patches, pts, t, given) == 0.004
+    assert _feature_sigma(patches, pts, t, cfg.with_sigma(0.004)) == 0.004
