@@ -41,6 +41,14 @@ class CrfConfig:
             monotone steps. Default 6 (on synthetic ``paper`` maps, 0 -> 6 raised unseen-map
             accuracy by ~3.5 points; stage 2, with fewer patches, does better without). Not
             used by the paper flavour.
+        stage1_signs: keep the stage-1 weights of the features with a physical direction on
+            that side (``mapquality.pipeline.STAGE1_SIGNS``: a doubled, thick or badly aligned
+            patch is never evidence of a plausible one, a flat one never of a suspicious one),
+            steps included, so each such feature's effect is monotone the right way. Without it
+            the fit may give one of two correlated evidence features the wrong sign to offset the
+            other, which holds on maps like the training maps but not on another sensor's.
+            Not used by the paper flavour. Model files written before the setting load with
+            False (what they were trained with).
     """
 
     l2: float = 1.0
@@ -50,6 +58,7 @@ class CrfConfig:
     use_edges: bool = True
     pairwise: Literal["agreement", "ising"] = "agreement"
     stage1_steps: int = 6
+    stage1_signs: bool = True
 
     def __post_init__(self) -> None:
         if self.pairwise not in ("agreement", "ising"):
@@ -128,7 +137,8 @@ class PipelineConfig:
             return cls(
                 segmentation=_build(SegmentationConfig, data.get("segmentation", {})),
                 graph=_build(GraphConfig, data.get("graph", {})),
-                crf=_build(CrfConfig, data.get("crf", {})),
+                # a file from before stage1_signs existed was trained without them
+                crf=_build(CrfConfig, {"stage1_signs": False, **data.get("crf", {})}),
                 flavour=data.get("flavour", "ours"),
                 # a file from before the setting existed was trained with the old value
                 layers=_build(LayerConfig, data.get("layers", {"same_pose_s": LEGACY_SAME_POSE_S})),

@@ -76,6 +76,9 @@ __all__ = [
     "pseudo_likelihood_objective",
 ]
 
+#: L-BFGS-B bounds of a node weight by its sign constraint (``BinaryCRF(node_signs=...)``).
+_SIGN_BOUNDS: dict[int, tuple[float | None, float | None]] = {1: (0.0, None), -1: (None, 0.0), 0: (None, None)}
+
 GraphSample = tuple[np.ndarray, np.ndarray, np.ndarray]
 """``(node_features (N, F) float64, edges (E, 2) int64, edge_features (E, G) float64 in [0, 1])``."""
 
@@ -426,6 +429,10 @@ class BinaryCRF:
         max_iter: L-BFGS-B iterations at most.
         tol: L-BFGS-B ``gtol``: largest projected-gradient entry of the normalised (per unit
             class weight) objective at convergence.
+        node_signs: None, or one of -1, 0, +1 per node feature: +1 keeps that feature's weight
+            >= 0 (more of it can only speak for label +1), -1 keeps it <= 0, 0 leaves it free (a
+            physical prior the caller knows, such as "a doubled surface is never evidence of a
+            plausible one"; the bias is always free).
 
     Attributes:
         node_weights_: (F + 1,) float64 ``w``; the last entry is the bias.
@@ -437,7 +444,7 @@ class BinaryCRF:
             :meth:`fit_calibration` (the marginals as they are).
     """
 
-    _PARAMS = ("l2", "tied_edge_weights", "class_weight", "pairwise", "max_iter", "tol")
+    _PARAMS = ("l2", "tied_edge_weights", "class_weight", "pairwise", "max_iter", "tol", "node_signs")
 
     def __init__(
         self,
@@ -448,6 +455,7 @@ class BinaryCRF:
         pairwise: Pairwise = "agreement",
         max_iter: int = 2000,
         tol: float = 1e-7,
+        node_signs: Sequence[int] | None = None,
     ) -> None:
         self.l2 = l2
         self.tied_edge_weights = tied_edge_weights
@@ -455,6 +463,7 @@ class BinaryCRF:
         self.pairwise = pairwise
         self.max_iter = max_iter
         self.tol = tol
+        self.node_signs = None if node_signs is None else tuple(int(v) for v in node_signs)
 
     # -- scikit-learn protocol ---------------------------------------------------------------
     def get_params(self, deep: bool = True) -> dict[str, Any]:
@@ -483,6 +492,8 @@ class BinaryCRF:
         if not (isinstance(self.tol, (int, float)) and self.tol > 0):
             raise ValueError(f"tol: expected a number > 0, found {self.tol!r}")
         _class_weights(np.array([1.0, -1.0]), self.class_weight)
+        if self.node_signs is not None and any(v not in (-1, 0, 1) for v in self.node_signs):
+            raise ValueError(f"node_signs: expected -1, 0 or +1 per node feature, found {self.node_signs!r}")
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "node_weights_"):
@@ -520,7 +531,15 @@ class BinaryCRF:
         )
         n_f1 = design.n_features + 1
         n_theta = design.X.shape[1]
-        bounds = [(None, None)] * n_f1 + [(0.0, None)] * (n_theta - n_f1)
+        node_bounds: list[tuple[float | None, float | None]] = [(None, None)] * n_f1
+        if self.node_signs is not None:
+            if len(self.node_signs) != design.n_features:
+                raise ValueError(
+                    f"node_signs: expected one sign per node feature ({design.n_features}), "
+                    f"found {len(self.node_signs)}"
+                )
+            node_bounds = [_SIGN_BOUNDS[v] for v in self.node_signs] + [(None, None)]  # bias free
+        bounds = node_bounds + [(0.0, None)] * (n_theta - n_f1)
         import scipy.optimize  # here: predicting (classify, the inspector) never needs it (~0.1 s)
 
         with single_threaded_blas():
@@ -693,6 +712,7 @@ class BinaryCRF:
                 "pairwise": str(self.pairwise),
                 "max_iter": int(self.max_iter),
                 "tol": float(self.tol),
+                "node_signs": None if self.node_signs is None else list(self.node_signs),
             },
             "node_weights": [float(v) for v in self.node_weights_],
             "edge_weights_pos": [float(v) for v in self.edge_weights_pos_],

@@ -790,6 +790,15 @@ class FeatureTransform:
         """Columns :meth:`transform` returns."""
         return int(self.mean_.shape[0] + sum(t.size for t in self.thresholds_))
 
+    def column_parents(self) -> np.ndarray:
+        """(n_outputs,) int64: the input column each output column of :meth:`transform` comes
+        from (the standardised columns, then each column's step indicators)."""
+        if not hasattr(self, "mean_"):
+            raise NotFittedError("FeatureTransform is not fitted: call fit() first")
+        F = int(self.mean_.shape[0])
+        steps = [np.full(t.size, f, dtype=np.int64) for f, t in enumerate(self.thresholds_)]
+        return np.concatenate([np.arange(F, dtype=np.int64), *steps])
+
     def _apply_log(self, A: np.ndarray) -> np.ndarray:
         Z = A.copy()
         lc = self.log_columns_

@@ -484,6 +484,32 @@ STAGE2_LAYER_NAMES = ("log_doubled_gap_s", "has_copy", "log_doubled_gap_median_s
 TIME_NODE_NAMES = ("log_doubled_gap_s", "has_copy", "log_doubled_gap_median_s", "log_time_std_s", "log_time_span_s")
 
 
+#: The physical direction of stage-1 node features (+1: more of it speaks only for "plausible",
+#: -1: only for "suspicious"); with ``CrfConfig.stage1_signs`` their weights, steps included,
+#: are held on that side. A flat patch (eq. 5's x1) is what a consistent surface gives; a thick
+#: one, one whose cells lie at different offsets, or one with a second layer of points in front
+#: of or behind it, is what a doubled surface gives; a neighbour that overlaps or crosses it
+#: badly (low compatibility) is the paper's eq. 6 cue. Features without such a reason (shape,
+#: orientation, density, time) stay free.
+STAGE1_SIGNS: dict[str, int] = {
+    "x1_inv_mse": 1,
+    "thickness_over_sigma": -1,
+    "local_thickness": -1,
+    "thick_cell_share": -1,
+    "cell_offset_spread": -1,
+    "nbr_mean_local_thickness": -1,
+    "nbr_mean_thick_cell_share": -1,
+    "nbr_min_x_ij": 1,
+    "nbr_min_overlap_compat_0.1m": 1,
+    "nbr_min_overlap_compat_0.3m": 1,
+    "nbr_min_overlap_compat_1m": 1,
+    "nbr_min_cross_compat": 1,
+    "nbr_min_pass_compat": 1,
+    "doubled_share_near": -1,
+    "loose_share": -1,
+}
+
+
 def _time_node_columns(patches: PatchSet | None, layers: LayerStats) -> list[np.ndarray]:
     """The TIME_NODE_NAMES columns; all 0 when ``patches`` is None (the map has no time)."""
     P = layers.doubled_share.shape[0]
@@ -603,7 +629,7 @@ class MapQualityModel:
         self.config = config or PipelineConfig()
 
     # ------------------------------------------------------------------ learning
-    def _crf(self) -> BinaryCRF:
+    def _crf(self, node_signs: Sequence[int] | None = None) -> BinaryCRF:
         """The stage estimator. The paper flavour uses the paper's single edge weight per stage,
         ``lambda * x_ij * y_i * y_j`` (Ising form); ours rewards agreeing pairs separately."""
         c = self.config.crf
@@ -614,6 +640,7 @@ class MapQualityModel:
             class_weight=c.class_weight,
             max_iter=c.max_iter,
             pairwise="ising" if paper else c.pairwise,
+            node_signs=node_signs,
         )
 
     def _sample(
@@ -638,11 +665,19 @@ class MapQualityModel:
             self._sample(transform.transform(f[0][:, :n_cols]), pm.graph.edges, f[1])
             for f, pm in zip(feats, prepared)
         ]
-        crf, info[key] = self._fit_stage(samples, y1)
-        return _Stage(transform, crf, prepared[0].node_feature_names[:n_cols], prepared[0].edge_feature_names)
+        names = prepared[0].node_feature_names[:n_cols]
+        signs = None
+        if self.config.crf.stage1_signs and self.config.flavour == "ours":
+            by_name = np.array([STAGE1_SIGNS.get(n, 0) for n in names], dtype=np.int64)
+            signs = by_name[transform.column_parents()].tolist()
+        crf, info[key] = self._fit_stage(samples, y1, signs)
+        return _Stage(transform, crf, names, prepared[0].edge_feature_names)
 
     def _fit_stage(
-        self, samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]], labels: list[np.ndarray]
+        self,
+        samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+        labels: list[np.ndarray],
+        node_signs: Sequence[int] | None = None,
     ) -> tuple[BinaryCRF, dict[str, Any]]:
         """Fit one stage's CRF by pseudo-likelihood, then calibrate its edge strength for MAP.
 
@@ -656,10 +691,10 @@ class MapQualityModel:
         edges). The choice and its scores are kept in the model's provenance.
         """
         if not self.config.crf.use_edges or all(len(s[1]) == 0 for s in samples):
-            crf = self._crf().fit(samples, labels).fit_calibration(samples, labels)
+            crf = self._crf(node_signs).fit(samples, labels).fit_calibration(samples, labels)
             return crf, {"choice": "node-only", "edge_scale": 0.0}
-        full = self._crf().fit(samples, labels)
-        node_only = self._crf().fit([(s[0], s[1][:0], s[2][:0]) for s in samples], labels)
+        full = self._crf(node_signs).fit(samples, labels)
+        node_only = self._crf(node_signs).fit([(s[0], s[1][:0], s[2][:0]) for s in samples], labels)
         candidates: list[tuple[str, float, BinaryCRF]] = []
         for alpha in (0.0, *EDGE_SCALES):
             c = copy.deepcopy(full)

@@ -405,6 +405,33 @@ def test_edge_weights_stay_at_the_bound_when_data_is_anti_correlated() -> None:
     assert model.edge_weights_pos_.tolist() == [0.0] and model.edge_weights_neg_.tolist() == [0.0]
 
 
+def test_node_signs_hold_a_weight_on_its_side() -> None:
+    # both features speak for +1; feature 1 is held <= 0. The constrained optimum then has its
+    # weight exactly at the bound, and the rest equals the fit without that feature at all
+    rng = np.random.default_rng(4)
+    graph = small_sample(rng, n=200, f=2, g=1, p=0.03)
+    phi, e, ef = graph
+    y = np.where(phi[:, 0] + phi[:, 1] + 0.5 * rng.normal(size=200) > 0, 1, -1)
+    free = BinaryCRF(l2=0.5).fit(graph, y)
+    assert free.node_weights_[0] > 0.3 and free.node_weights_[1] > 0.3
+    held = BinaryCRF(l2=0.5, node_signs=[0, -1]).fit(graph, y)
+    assert held.node_weights_[1] == 0.0
+    without = BinaryCRF(l2=0.5).fit((np.c_[phi[:, :1], np.zeros(200)], e, ef), y)
+    np.testing.assert_allclose(held.node_weights_, without.node_weights_, atol=1e-4)
+    np.testing.assert_allclose(held.edge_weights_pos_, without.edge_weights_pos_, atol=1e-4)
+    # a sign the data agrees with changes nothing
+    agree = BinaryCRF(l2=0.5, node_signs=[1, 1]).fit(graph, y)
+    np.testing.assert_allclose(agree.node_weights_, free.node_weights_, atol=1e-5)
+    assert np.array_equal(agree.predict(graph), free.predict(graph))
+    # kept in the model file
+    back = BinaryCRF.from_dict(json.loads(json.dumps(held.to_dict())))
+    assert back.get_params()["node_signs"] == (0, -1)
+    with pytest.raises(ValueError, match="one sign per node feature"):
+        BinaryCRF(node_signs=[1]).fit(graph, y)
+    with pytest.raises(ValueError, match="-1, 0 or"):
+        BinaryCRF(node_signs=[2, 0]).fit(graph, y)
+
+
 def test_fit_shape_and_tied_and_ising_weights() -> None:
     rng = np.random.default_rng(1)
     graph = small_sample(rng, n=80, f=3, g=2, p=0.06)
@@ -555,6 +582,7 @@ def test_get_set_params() -> None:
         "pairwise": "agreement",
         "max_iter": 2000,
         "tol": 1e-7,
+        "node_signs": None,
     }
     assert m.set_params(tied_edge_weights=True) is m and m.tied_edge_weights
     assert BinaryCRF(**m.get_params()).get_params() == m.get_params()

@@ -408,3 +408,6 @@ def test_transform_steps_are_indicators_at_training_quantiles():
     assert np.array_equal(back.transform(X), Z)
     plain = FeatureTransform(log=False, clip=None).fit(X)
     assert plain.n_outputs == 2 and plain.transform(X).shape == (100, 2)
+    # which input column each output comes from (how a sign on a feature reaches its steps)
+    assert t.column_parents().tolist() == [0, 1, 0, 0, 0] + [1] * len(t.thresholds_[1])
+    assert plain.column_parents().tolist() == [0, 1]

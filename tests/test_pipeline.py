@@ -226,6 +226,24 @@ def test_config_round_trip_and_validation():
         PipelineConfig(flavour="other")  # type: ignore[arg-type]
 
 
+def test_stage1_weights_keep_their_physical_sign(model):
+    """With ``CrfConfig.stage1_signs`` (the default) every stage-1 weight of a feature in
+    STAGE1_SIGNS, its steps included, is on that feature's side, in both stage-1 models; a
+    model file from before the setting was trained without it and loads so."""
+    from mapquality.pipeline import STAGE1_SIGNS
+
+    assert model.config.crf.stage1_signs
+    for st in (model.stage1_, model.stage1_spatial_):
+        sign = np.array([STAGE1_SIGNS.get(n, 0) for n in st.node_names])[st.transform.column_parents()]
+        w = st.crf.node_weights_[:-1]
+        assert (sign != 0).sum() > 20 and np.all(w[sign > 0] >= 0) and np.all(w[sign < 0] <= 0)
+        assert np.any(w[sign == 0] < 0) and np.any(w[sign == 0] > 0)  # the others stay free
+    legacy = PipelineConfig().to_dict()
+    del legacy["crf"]["stage1_signs"]
+    assert PipelineConfig.from_dict(legacy).crf.stage1_signs is False
+    assert PipelineConfig.from_dict(PipelineConfig().to_dict()).crf.stage1_signs is True
+
+
 def test_model_files_keep_the_same_pose_window_they_were_trained_with(maps, monkeypatch):
     """``layers.same_pose_s`` is saved with the model; a file from before the setting existed was
     trained with 0.3 s and loads with it; prepare hands the model's value to the evidence."""
