@@ -24,7 +24,8 @@ not counted. Normals from the 16 nearest points of the rightly placed map.
 
 Printed per map: patches flagged suspicious / all; **recall**, the share of visibly doubled points
 whose patch is flagged (points in no patch count as missed); **false alarms**, the share of the
-other points whose patch is flagged; and how the flagged patches split between local error (2) and
+other points whose patch is flagged (**of them far**: those whose patch's copy was found 20 cm
+or more away); and how the flagged patches split between local error (2) and
 missed loop closure (3); and the median offset of the copy the second-layer evidence found in the
 flagged patches (``LayerStats.doubled_offset_m``): the registrations as given are not perfect
 either, and a flag there over a copy several centimetres away is not noise; the noise sigma used
@@ -90,12 +91,17 @@ def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, dou
     a = pm.patches.assignment
     point = np.where(a >= 0, pred[np.maximum(a, 0)], 0)
     flagged = point > 1
+    # a flag whose copy lies 20 cm or more away: more likely structure at a distance (a wall
+    # behind a fence, a room seen through a window) than a registration residual
+    far_patch = (pred > 1) & (pm.layers.doubled_offset_m >= 0.2)
+    far = np.where(a >= 0, far_patch[np.maximum(a, 0)], False)
     return {
         "flagged": f"{int((pred > 1).sum())} / {pm.n_patches}",
         "local / loop": f"{int((pred == 2).sum())} / {int((pred == 3).sum())}",
         "doubled pts": f"{doubled.mean():.3f}",
         "recall": float(flagged[doubled].mean()) if doubled.any() else float("nan"),
         "false alarms": float(flagged[~doubled].mean()),
+        "of them far": float(far[~doubled].mean()),
         "copy offset cm": 100.0 * float(np.median(pm.layers.doubled_offset_m[pred > 1])) if (pred > 1).any() else float("nan"),
         "sigma cm": 100.0 * float(pm.patches.sigma_m or float("nan")),
         "estimate cm": 100.0 * float(pm.patches.info.get("sigma_estimate_m", float("nan"))),
@@ -220,7 +226,7 @@ def main() -> None:
     print(f"model: {args.model or default_model_path()}; visibly doubled = normal offset >= "
           f"{args.visible_m * 100:g} cm to another scan's point within {args.near_m * 100:g} cm\n")
     print(table(rows, ["data", "registration", "time", "flagged patches", "local / loop", "doubled pts",
-                       "recall", "false alarms", "copy offset cm", "sigma cm", "estimate cm", "s"]))
+                       "recall", "false alarms", "of them far", "copy offset cm", "sigma cm", "estimate cm", "s"]))
 
 
 if __name__ == "__main__":
