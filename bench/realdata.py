@@ -14,6 +14,8 @@ data, and compared with the registration as given:
   their three poses. The frames are placed with their poses, then with the middle frame's pose
   spoilt (a failed scan match of one frame: 10 cm along y, or 1 degree of yaw), then all in the
   sensor frame (no poses: the sensor moved 25 cm per frame).
+* **sample_c** (airborne, 4 flight lines over 287 s, per-point GPS time): as given, then with its
+  largest line raised by 0.3 and 1 ft (a strip misaligned in height).
 
 What a wrong registration *visibly* doubles (the truth each map is scored against): a point whose
 displacement from its right place differs, **along its surface normal**, by at least
@@ -52,6 +54,8 @@ from mapquality.pipeline import MapQualityModel, default_model_path, prepare  # 
 from mapquality.pointmap import PointMap  # noqa: E402
 
 FAST_GICP = ("mobile/fast_gicp_251370668.pcd", "mobile/fast_gicp_251371071.pcd", "mobile/fast_gicp_relative.txt")
+AERIAL = "aerial/sample_c.las"
+FOOT_M = 0.3048
 OUSTER = ("mobile/OS-1-128_v2.3.0_1024x10_lb_n3_points_sensorframe.npz",
           "mobile/OS-1-128_v2.3.0_1024x10_lb_n3_poses_kitti.txt")
 
@@ -175,6 +179,31 @@ def ouster_rows(data: Path, model: MapQualityModel, near_m: float, visible_m: fl
     return rows
 
 
+def aerial_rows(data: Path, model: MapQualityModel, near_m: float, visible_m: float) -> list[list]:
+    """An airborne survey's flight lines (``point_source_id``), as given and with its largest
+    line raised (a strip misaligned in height, the typical airborne error). sample_c's units are
+    probably feet (the file does not say; the reader keeps them), so the raises are in feet (0.3 ft
+    = 9 cm, 1 ft = 30 cm)."""
+    m = read_map(data / AERIAL)
+    line = np.asarray(m.fields["point_source_id"]).astype(np.int64)
+    ids, counts = np.unique(line, return_counts=True)
+    big = line == ids[np.argmax(counts)]
+    right = m.points_xyz
+    nrm = normals(right)
+    # the flight lines interleave at the point spacing, far wider than a mobile scan's: "near"
+    # is two median spacings here; the visible offset is visible_m in feet
+    spacing = float(np.median(cKDTree(right).query(right, k=2)[0][:, 1]))
+    near, visible = max(near_m / FOOT_M, 2.0 * spacing), visible_m / FOOT_M
+    rows = []
+    for dz in (0.0, 0.3, 1.0):
+        placed = right.copy()
+        placed[big, 2] += dz
+        doubled = visibly_doubled(right, placed, line, nrm, near, visible)
+        r = score(model, placed, m.times_s, doubled)
+        rows.append(["sample_c", "as given" if dz == 0 else f"largest line raised {dz:g} ft", "per point", *r.values()])
+    return rows
+
+
 def icp_check(data: Path) -> None:
     """How far a point-to-plane ICP (open3d) moves the fast_gicp transform as given."""
     import open3d as o3d
@@ -223,6 +252,7 @@ def main() -> None:
         icp_check(args.data)
     rows = fast_gicp_rows(args.data, model, args.near_m, args.visible_m)
     rows += ouster_rows(args.data, model, args.near_m, args.visible_m)
+    rows += aerial_rows(args.data, model, args.near_m, args.visible_m)
     print(f"model: {args.model or default_model_path()}; visibly doubled = normal offset >= "
           f"{args.visible_m * 100:g} cm to another scan's point within {args.near_m * 100:g} cm\n")
     print(table(rows, ["data", "registration", "time", "flagged patches", "local / loop", "doubled pts",

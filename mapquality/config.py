@@ -88,9 +88,14 @@ class LayerConfig:
             (>= 0.05 s up to 20 Hz) later with a new pose, which a failed scan match can have got
             wrong (the reason in full at ``second_layer_stats``). Model files written before this
             setting existed load with 0.3 s, what they were trained with.
+        sparse_layers: also count a copy as a layer when it is sparse, one point or so per spot,
+            but at one offset across the patch (``second_layer_stats``): an airborne flight
+            line's points over a roof, a failed match's ghost. Model files written before this
+            setting load with False, what they were trained with.
     """
 
     same_pose_s: float = 0.05
+    sparse_layers: bool = True
 
     def __post_init__(self) -> None:
         if not (isinstance(self.same_pose_s, (int, float)) and 0 <= self.same_pose_s < float("inf")):
@@ -141,7 +146,8 @@ class PipelineConfig:
                 crf=_build(CrfConfig, {"stage1_signs": False, **data.get("crf", {})}),
                 flavour=data.get("flavour", "ours"),
                 # a file from before the setting existed was trained with the old value
-                layers=_build(LayerConfig, data.get("layers", {"same_pose_s": LEGACY_SAME_POSE_S})),
+                layers=_build(LayerConfig, {"sparse_layers": False,
+                                            **data.get("layers", {"same_pose_s": LEGACY_SAME_POSE_S})}),
             )
         except (TypeError, ValueError) as exc:
             raise ModelFormatError(f"model config is invalid: {exc}") from exc

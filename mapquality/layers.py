@@ -28,7 +28,13 @@ point ``q`` that is not in ``p`` and lies in ``p``'s footprint is a **second-lay
 
 A cell is **doubled** when its second-layer points form a *layer*: at least ``min_points`` of them
 at about the same signed offset (bins of ``layer_m``) — a copy of a surface is itself a surface,
-while foliage, cars and people in front of a wall scatter over many offsets.
+while foliage, cars and people in front of a wall scatter over many offsets. A sparse copy, one
+point or so per cell (an airborne flight line over a roof, the ghost a failed scan match of a
+16-beam sensor leaves), is a layer across the patch instead: with ``sparse_layers``, a second-layer
+point also counts when its offset (a window of two bins) holds second-layer points in at least
+``SPARSE_LAYER_CELL_SHARE`` of the patch's cells and ``SPARSE_LAYER_POINT_SHARE`` of all its
+second-layer points (on ``bench/realdata.py``'s airborne map, a flight line raised 0.3 ft was
+seen by no cell rule at all).
 
 Candidates are gathered from a 0.5 m voxel index by probing the slab ``|d| <= max_offset_m`` over
 each occupied cell every ``PROBE_STEP_M`` (voxels that only clip the slab's rim may be missed: a
@@ -196,6 +202,7 @@ def second_layer_stats(
     gap_quantile: float = 0.1,
     same_pose_s: float = 0.05,
     index: VoxelIndex | None = None,
+    sparse_layers: bool = True,
 ) -> LayerStats:
     """Second-layer evidence of every patch.
 
@@ -224,6 +231,8 @@ def second_layer_stats(
             poses, 25 cm apart, showed no copy at all; ``bench/realdata.py``.) Ignored without
             time.
         index: the :class:`VoxelIndex` of ``points_xyz`` (voxel ``VOXEL_M``), if already built.
+        sparse_layers: also count a sparse copy that is a layer across the patch (module
+            docstring); False = the per-cell rule alone (model files from before the setting).
 
     Returns:
         The :class:`LayerStats`.
@@ -290,6 +299,7 @@ def second_layer_stats(
         t_span = float(t_all.max() - t0) + 10.0 * same_pose_s + 1.0
         own_tk = np.sort(own_inv[primary] * t_span + (t_all[own[primary]] - t0))
 
+    n_cells_of = np.bincount(cell_patch, minlength=P)
     # ---- candidates: the points of the voxels the slab over each cell touches, per patch
     grid = index if index is not None else VoxelIndex(pts, VOXEL_M)
     n_vox = int(np.prod(grid.span))
@@ -368,8 +378,11 @@ def second_layer_stats(
         # of layer_m); clutter (foliage, cars, people) scatters over many offsets
         lb = np.floor(d / lay).astype(np.int64)
         lb -= lb.min()
-        _, inv, lcnt = np.unique(ci * (int(lb.max()) + 1) + lb, return_inverse=True, return_counts=True)
+        nb = int(lb.max()) + 2
+        _, inv, lcnt = np.unique(ci * nb + lb, return_inverse=True, return_counts=True)
         in_layer = lcnt[inv.reshape(-1)] >= min_points
+        if sparse_layers:
+            in_layer |= _patch_wide_layer(pp, ci, lb, nb, cell_patch, n_cells_of, min_points)
         layered[ci[in_layer]] = True
         layered_near[ci[in_layer & (off <= near_offset_m)]] = True
         hits_patch.append(pp[in_layer])
@@ -400,6 +413,47 @@ def second_layer_stats(
             t_all, off_pt, own, pid, counts, hc, hi, cell_patch, ccount)
     return LayerStats(share(layered), share(layered_near), share(loose), offset, gap, gap_med, float(cell_m),
                       slot_own, slot_copy, burst_own, burst_copy)
+
+
+#: A sparse copy (one or two points per cell) counts as a layer when its points lie at one
+#: offset (a window of two ``layer_m`` bins) in at least this share of the patch's occupied
+#: cells, and in at least ``min_points`` of them ...
+SPARSE_LAYER_CELL_SHARE = 0.2
+#: ... and that offset holds at least this share of all the patch's second-layer points
+#: (foliage or a car in front of a wall scatters over every offset, a copy sits at one).
+SPARSE_LAYER_POINT_SHARE = 0.5
+
+
+def _patch_wide_layer(
+    pp: np.ndarray, ci: np.ndarray, lb: np.ndarray, nb: int, cell_patch: np.ndarray,
+    n_cells_of: np.ndarray, min_points: int,
+) -> np.ndarray:
+    """(M,) bool: second-layer points (patch ``pp``, cell ``ci``, offset bin ``lb`` < ``nb - 1``)
+    whose offset is a layer over the patch: in the window of two bins holding the point's bin
+    (with the one below or the one above: a copy at a bin edge splits over two), the distinct
+    cells number at least ``min_points`` and SPARSE_LAYER_CELL_SHARE of the patch's occupied
+    cells (``n_cells_of``), and the points at least SPARSE_LAYER_POINT_SHARE of the patch's
+    second-layer points. Chunks hold whole patches, so these counts are the patch's."""
+    if pp.size == 0:
+        return np.zeros(0, dtype=bool)
+    cb = np.unique(ci * nb + lb)  # distinct (cell, bin): a cell counts once per bin
+    pb_cells = cell_patch[cb // nb] * nb + cb % nb
+    k_cells, n_cells = np.unique(pb_cells, return_counts=True)
+    k_pts, n_pts = np.unique(pp * nb + lb, return_counts=True)
+
+    def look(keys: np.ndarray, n: np.ndarray, key: np.ndarray) -> np.ndarray:
+        j = np.minimum(np.searchsorted(keys, key), keys.size - 1)
+        return np.where(keys[j] == key, n[j], 0)
+
+    own = pp * nb + lb
+    c0, p0 = look(k_cells, n_cells, own), look(k_pts, n_pts, own)
+    total = np.bincount(pp, minlength=int(pp.max()) + 1)[pp]
+    need_cells = np.maximum(float(min_points), SPARSE_LAYER_CELL_SHARE * n_cells_of[pp])
+    ok = np.zeros(pp.size, dtype=bool)
+    for other in (own - 1, own + 1):  # a cell in both bins counts twice: an upper bound
+        ok |= ((c0 + look(k_cells, n_cells, other) >= need_cells)
+               & (p0 + look(k_pts, n_pts, other) >= SPARSE_LAYER_POINT_SHARE * total))
+    return ok
 
 
 #: Time slot of :func:`slot_evidence` (seconds) and the running window its burst is taken

@@ -396,6 +396,7 @@ def _layer_stats(
         patches, points_xyz, times_s, sigma_m=float(sigma or 0.02),
         cell_m=layer_cell_m(points_xyz) if cell_m is None else cell_m, index=index,
         same_pose_s=cfg.layers.same_pose_s,
+        sparse_layers=cfg.layers.sparse_layers,
     )
 
 

@@ -11,12 +11,12 @@ from mapquality.patches import build_patches
 X, Y, Z = np.eye(3)
 
 
-def _stats(parts, times=None, sigma=0.005):
+def _stats(parts, times=None, sigma=0.005, **kwargs):
     pts = np.concatenate([p for p, _ in parts])
     assign = np.concatenate([np.full(len(p), a) for p, a in parts])
     t = None if times is None else np.concatenate([np.full(len(p), tt, float) for (p, _), tt in zip(parts, times)])
     patches = build_patches(pts, assign, t)
-    return second_layer_stats(patches, pts, t, sigma_m=sigma), patches
+    return second_layer_stats(patches, pts, t, sigma_m=sigma, **kwargs), patches
 
 
 def test_doubled_wall_is_seen_from_both_copies(rng):
@@ -51,6 +51,34 @@ def test_corner_recessed_door_and_far_wall_are_not_copies(rng):
     far = sample_plane(rng, [0, 4.0, 0], X, Z, 4, 3, spacing=0.05, sigma=0.003)
     s, _ = _stats([(wall_a, 0), (far, 1)])
     assert s.doubled_share.max() == 0.0
+
+
+def _one_point_per_cell(rng, n_cells_u, n_cells_v, offset, cell=0.25, keep=1.0):
+    """A sparse copy of a wall (plane y = 0, x in [0, 4], z in [0, 3]): one point in each
+    0.25 m occupancy cell (those of a share ``keep``), ``offset`` in front of it."""
+    u, v = np.meshgrid(np.arange(n_cells_u), np.arange(n_cells_v), indexing="ij")
+    uv = (np.c_[u.ravel(), v.ravel()] + rng.uniform(0.2, 0.8, (u.size, 2))) * cell
+    uv = uv[rng.random(len(uv)) < keep]
+    return np.c_[uv[:, 0], np.full(len(uv), offset) + rng.normal(0, 0.003, len(uv)), uv[:, 1]]
+
+
+def test_a_sparse_copy_is_a_layer_over_the_patch(rng):
+    """A copy with one point per cell (an airborne flight line, a failed match's ghost) is a layer
+    across the patch's cells, though no cell holds min_points of it; a few such points over a
+    small part of the patch are not, and neither is one point per cell at random offsets."""
+    wall = sample_plane(rng, [0, 0, 0], X, Z, 4, 3, spacing=0.05, sigma=0.003)
+    ghost = _one_point_per_cell(rng, 16, 12, 0.3)
+    s, _ = _stats([(wall, 0), (ghost, -1)], times=[10.0, 130.0])
+    assert s.doubled_share[0] > 0.95 and abs(s.doubled_offset_m[0] - 0.3) < 0.02
+    cells_only, _ = _stats([(wall, 0), (ghost, -1)], times=[10.0, 130.0], sparse_layers=False)
+    assert cells_only.doubled_share[0] == 0.0 and cells_only.loose_share[0] > 0.95
+    few = _one_point_per_cell(rng, 16, 12, 0.3, keep=0.1)  # ~10% of the cells, under the 20% needed
+    s, _ = _stats([(wall, 0), (few, -1)], times=[10.0, 130.0])
+    assert s.doubled_share[0] == 0.0 and s.loose_share[0] > 0.05
+    scattered = ghost.copy()
+    scattered[:, 1] = rng.uniform(0.05, 2.0, len(ghost))
+    s, _ = _stats([(wall, 0), (scattered, -1)], times=[10.0, 130.0])
+    assert s.doubled_share[0] < 0.05 and s.loose_share[0] > 0.95
 
 
 def test_scattered_clutter_is_not_a_layer(rng):

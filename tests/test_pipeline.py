@@ -254,6 +254,11 @@ def test_model_files_keep_the_same_pose_window_they_were_trained_with(maps, monk
     legacy = PipelineConfig().to_dict()
     del legacy["layers"]
     assert PipelineConfig.from_dict(legacy).layers.same_pose_s == LEGACY_SAME_POSE_S == 0.3
+    # the sparse-copy rule came later: files without it were trained with the cell rule alone
+    assert PipelineConfig.from_dict(legacy).layers.sparse_layers is False
+    assert PipelineConfig.from_dict({"layers": {"same_pose_s": 0.05}}).layers.sparse_layers is False
+    assert PipelineConfig().layers.sparse_layers is True
+    assert PipelineConfig.from_dict(PipelineConfig().to_dict()).layers.sparse_layers is True
     assert PipelineConfig.from_dict(PipelineConfig().to_dict()).layers.same_pose_s == 0.05
     with pytest.raises(ModelFormatError, match="same_pose_s"):
         PipelineConfig.from_dict({"layers": {"same_pose_s": -1}})
@@ -261,12 +266,12 @@ def test_model_files_keep_the_same_pose_window_they_were_trained_with(maps, monk
     real = pl.second_layer_stats
 
     def spy(*args, **kwargs):
-        seen.append(kwargs["same_pose_s"])
+        seen.append((kwargs["same_pose_s"], kwargs["sparse_layers"]))
         return real(*args, **kwargs)
 
     monkeypatch.setattr(pl, "second_layer_stats", spy)
-    prepare(maps[0], PipelineConfig(layers=LayerConfig(same_pose_s=0.2)))
-    assert seen == [0.2]
+    prepare(maps[0], PipelineConfig(layers=LayerConfig(same_pose_s=0.2, sparse_layers=False)))
+    assert seen == [(0.2, False)]
 
 
 def test_a_time_field_that_is_no_clock_is_treated_as_no_time(model, maps):

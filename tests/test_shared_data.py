@@ -123,3 +123,27 @@ def test_a_misplaced_real_frame_is_flagged_and_the_posed_frames_are_not() -> Non
         flagged.append(float((np.where(a >= 0, pred[np.maximum(a, 0)], 1) > 1).mean()))
     assert flagged[0] < 0.01
     assert flagged[1] > 10 * max(flagged[0], 0.005)
+
+
+@pytest.mark.slow
+def test_a_raised_airborne_flight_line_is_flagged_and_the_survey_as_given_is_not() -> None:
+    """Real airborne data (sample_c: four flight lines minutes apart, a point or so per square
+    metre of each): its largest line raised 0.3 ft (9 cm) leaves a sparse copy over the roofs,
+    which only the patch-wide layer rule sees; the survey as given must stay unflagged."""
+    from mapquality.pipeline import MapQualityModel, default_model_path, prepare
+    from mapquality.pointmap import PointMap
+
+    model = MapQualityModel.load(default_model_path())
+    m = read_map(DATA / "aerial/sample_c.las")
+    line = np.asarray(m.fields["point_source_id"])
+    ids, counts = np.unique(line, return_counts=True)
+    flagged = []
+    for dz in (0.0, 0.3):
+        xyz = m.points_xyz.copy()
+        xyz[line == ids[np.argmax(counts)], 2] += dz
+        pm = prepare(PointMap(xyz, m.times_s), model.config)
+        pred = np.asarray(model.predict(pm).patch_pred)
+        a = pm.patches.assignment
+        flagged.append(float((np.where(a >= 0, pred[np.maximum(a, 0)], 1) > 1).mean()))
+    assert flagged[0] < 0.01
+    assert flagged[1] > 0.1
