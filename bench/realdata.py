@@ -88,7 +88,9 @@ def visibly_doubled(right: np.ndarray, placed: np.ndarray, scan: np.ndarray, nrm
     return out
 
 
-def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, doubled: np.ndarray) -> dict:
+def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, doubled: np.ndarray,
+          unit_m: float = 1.0) -> dict:
+    """The printed row; ``unit_m`` is the map's length unit in metres (lengths printed in cm)."""
     t0 = time.perf_counter()
     pm = prepare(PointMap(xyz, times), model.config)
     pred = np.asarray(model.predict(pm).patch_pred)
@@ -106,9 +108,9 @@ def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, dou
         "recall": float(flagged[doubled].mean()) if doubled.any() else float("nan"),
         "false alarms": float(flagged[~doubled].mean()),
         "of them far": float(far[~doubled].mean()),
-        "copy offset cm": 100.0 * float(np.median(pm.layers.doubled_offset_m[pred > 1])) if (pred > 1).any() else float("nan"),
-        "sigma cm": 100.0 * float(pm.patches.sigma_m or float("nan")),
-        "estimate cm": 100.0 * float(pm.patches.info.get("sigma_estimate_m", float("nan"))),
+        "copy offset cm": 100.0 * unit_m * float(np.median(pm.layers.doubled_offset_m[pred > 1])) if (pred > 1).any() else float("nan"),
+        "sigma cm": 100.0 * unit_m * float(pm.patches.sigma_m or float("nan")),
+        "estimate cm": 100.0 * unit_m * float(pm.patches.info.get("sigma_estimate_m", float("nan"))),
         "s": time.perf_counter() - t0,
     }
 
@@ -199,7 +201,7 @@ def aerial_rows(data: Path, model: MapQualityModel, near_m: float, visible_m: fl
         placed = right.copy()
         placed[big, 2] += dz
         doubled = visibly_doubled(right, placed, line, nrm, near, visible)
-        r = score(model, placed, m.times_s, doubled)
+        r = score(model, placed, m.times_s, doubled, unit_m=FOOT_M)
         rows.append(["sample_c", "as given" if dz == 0 else f"largest line raised {dz:g} ft", "per point", *r.values()])
     return rows
 
