@@ -385,6 +385,17 @@ class MapSession:
             "features": list(zip(pm.node_feature_names, raw.tolist(), tr.tolist())),
             "centroid": ps.centroids[p].tolist(),
         }
+        lay = pm.layers
+        if lay is not None:
+            # the second-layer evidence in words (views.evidence_sentence): where a copy is and
+            # how far, which is what the user checks a flag against
+            info["evidence"] = {
+                "doubled_share": float(lay.doubled_share[p]),
+                "near_share": float(lay.doubled_share_near[p]),
+                "loose_share": float(lay.loose_share[p]),
+                "offset_m": float(lay.doubled_offset_m[p]),
+                "gap_s": float(lay.doubled_gap_median_s[p]),
+            }
         if pred is not None and pred.stage2_features is not None and np.isfinite(pred.stage2_features[p]).any():
             names = [f"t{k + 1}" for k in range(pred.stage2_features.shape[1])]
             info["stage2_features"] = list(zip(names, pred.stage2_features[p].tolist()))

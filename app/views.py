@@ -8,6 +8,7 @@ from __future__ import annotations
 import base64
 import html
 import json
+import math
 from importlib import resources
 from typing import Any, Literal
 
@@ -132,27 +133,46 @@ def _fmt(x: Any) -> str:
     return f"{v:.4g}"
 
 
+def evidence_sentence(ev: dict[str, float]) -> str:
+    """The second-layer evidence of a patch in words (``InspectorState.patch_info()["evidence"]``):
+    how much of it has a copy, how far away and how long after, or that it has none."""
+    share, near, loose = ev["doubled_share"], ev["near_share"], ev["loose_share"]
+    if share > 0:
+        text = (f"copy: {share:.0%} of its points have a second layer of points "
+                f"{ev['offset_m'] * 100:.0f} cm in front of or behind them (median)")
+        if near < share:
+            text += f", {near:.0%} within 1 m"
+        if math.isfinite(ev["gap_s"]):
+            text += f", built {_fmt(ev['gap_s'])} s apart (median)"
+        return text
+    if loose > 0:
+        return f"no copy; {loose:.0%} of its points have stray points off the surface within 2.5 m"
+    return "no copy: nothing off the surface within 2.5 m"
+
+
 def patch_panel_markdown(info: dict[str, Any]) -> str:
     """Markdown for the patch panel from :meth:`app.state.InspectorState.patch_info`."""
     if not info:
         return "_Click a patch (shift+click adds, ctrl+click removes, shift+drag selects a box)._"
-    lines = [
+    head = [
         f"**Patch {info['id']}** · {info['n_points']:,} points",
         f"predicted **{info['pred_name']}** ({_fmt(info['confidence'])}) · hand: **{info['hand_name']}**",
         f"p(suspicious) {_fmt(info['p_suspicious'])} · p(loop | susp.) {_fmt(info['p_loop'])}",
     ]
+    if info.get("evidence") is not None:
+        head.append(evidence_sentence(info["evidence"]))
     if info.get("time_span") is not None:
         t0, t1 = info["time_span"]
-        lines.append(f"time {_fmt(t0)} – {_fmt(t1)} s (span {_fmt(t1 - t0)} s)")
-    lines.append(f"neighbours: {', '.join(str(n) for n in info['neighbours']) or 'none'}")
-    lines.append("\n| feature | raw | transformed |\n|---|---:|---:|")
-    for name, raw, tr in info["features"]:
-        lines.append(f"| {html.escape(name)} | {_fmt(raw)} | {_fmt(tr)} |")
-    for name, tr in info.get("stage2_features", []):
-        lines.append(f"| {html.escape(name)} (stage 2) | | {_fmt(tr)} |")
+        head.append(f"time {_fmt(t0)} – {_fmt(t1)} s (span {_fmt(t1 - t0)} s)")
+    head.append(f"neighbours: {', '.join(str(n) for n in info['neighbours']) or 'none'}")
     if info.get("n_selected", 1) > 1:
-        lines.insert(0, f"_{info['n_selected']} patches selected; showing the last clicked._\n")
-    return "\n\n".join(lines[:5]) + "\n" + "\n".join(lines[5:])
+        head.insert(0, f"_{info['n_selected']} patches selected; showing the last clicked._")
+    table = ["| feature | raw | transformed |", "|---|---:|---:|"]
+    for name, raw, tr in info["features"]:
+        table.append(f"| {html.escape(name)} | {_fmt(raw)} | {_fmt(tr)} |")
+    for name, tr in info.get("stage2_features", []):
+        table.append(f"| {html.escape(name)} (stage 2) | | {_fmt(tr)} |")
+    return "\n\n".join(head) + "\n\n" + "\n".join(table)
 
 
 def export_html(points_xyz: np.ndarray, colors: np.ndarray, *, title: str, budget: int = 300_000, seed: int = 0) -> str:

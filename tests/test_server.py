@@ -83,6 +83,27 @@ def test_legend_counts() -> None:
     assert "| plausible | 2 | 0 |" in md and "| loop closure | 0 | 1 |" in md and "| unlabelled | – | 2 |" in md
 
 
+def test_patch_panel_says_where_the_copy_is() -> None:
+    ev = {"doubled_share": 0.87, "near_share": 0.5, "loose_share": 0.9, "offset_m": 1.234, "gap_s": 120.0}
+    assert views.evidence_sentence(ev) == (
+        "copy: 87% of its points have a second layer of points 123 cm in front of or behind them "
+        "(median), 50% within 1 m, built 120 s apart (median)")
+    no_time = dict(ev, near_share=0.87, gap_s=float("nan"))
+    assert views.evidence_sentence(no_time) == (
+        "copy: 87% of its points have a second layer of points 123 cm in front of or behind them (median)")
+    assert views.evidence_sentence(dict(ev, doubled_share=0.0, loose_share=0.4)) == (
+        "no copy; 40% of its points have stray points off the surface within 2.5 m")
+    assert views.evidence_sentence(dict(ev, doubled_share=0.0, loose_share=0.0)) == (
+        "no copy: nothing off the surface within 2.5 m")
+    info = {"id": 7, "n_points": 1200, "pred_name": "local error", "confidence": 0.8, "hand_name": "–",
+            "p_suspicious": 0.8, "p_loop": 0.1, "neighbours": [3, 9], "evidence": ev,
+            "features": [("x1_inv_mse", 2.0, 0.5)], "time_span": (1.0, 3.0)}
+    md = views.patch_panel_markdown(info)
+    paragraphs = md.split("\n\n")
+    assert paragraphs[3].startswith("copy: 87%") and paragraphs[5] == "neighbours: 3, 9"
+    assert paragraphs[6] == "| feature | raw | transformed |\n|---|---:|---:|\n| x1_inv_mse | 2 | 0.5 |"
+
+
 @pytest.mark.slow
 def test_server_start_label_restart_stop(tmp_path: Path) -> None:
     pytest.importorskip("mapquality.pipeline", reason="needs the library pipeline (mapquality.pipeline)")
@@ -94,6 +115,9 @@ def test_server_start_label_restart_stop(tmp_path: Path) -> None:
         assert srv.wait_ready(120), srv.status_text
         s = srv.session
         assert s is not None and s.n_patches >= 3
+        ev = s.patch_info(0)["evidence"]
+        assert ev["doubled_share"] == float(s.prepared.layers.doubled_share[0])
+        assert ev["offset_m"] == float(s.prepared.layers.doubled_offset_m[0])
         dt = srv.relabel([0, 1], 2, client="test")
         assert dt > 0
         labels = s.store.labels
