@@ -488,10 +488,13 @@ TIME_NODE_NAMES = ("log_doubled_gap_s", "has_copy", "log_doubled_gap_median_s", 
 #: The physical direction of stage-1 node features (+1: more of it speaks only for "plausible",
 #: -1: only for "suspicious"); with ``CrfConfig.stage1_signs`` their weights, steps included,
 #: are held on that side. A flat patch (eq. 5's x1) is what a consistent surface gives; a thick
-#: one, one whose cells lie at different offsets, or one with a second layer of points in front
-#: of or behind it, is what a doubled surface gives; a neighbour that overlaps or crosses it
-#: badly (low compatibility) is the paper's eq. 6 cue. Features without such a reason (shape,
-#: orientation, density, time) stay free.
+#: one, one whose cells lie at different offsets, or one with a copy within 1 m
+#: (``doubled_share_near``) or any second-layer point in front of or behind it, is what a doubled
+#: surface gives; a neighbour that overlaps or crosses it badly (low compatibility) is the paper's
+#: eq. 6 cue. Features without such a reason stay free: shape, orientation, density, time, and
+#: the doubled share out to 2.5 m and its neighbours' maximum (a layer a metre or two away is as
+#: often structure, a wall behind a fence, as a copy; holding them too gave about the same on
+#: ``bench/realdata.py``, so the reason decides).
 STAGE1_SIGNS: dict[str, int] = {
     "x1_inv_mse": 1,
     "thickness_over_sigma": -1,
