@@ -133,6 +133,14 @@ def _fmt(x: Any) -> str:
     return f"{v:.4g}"
 
 
+def _fmt_p(x: Any) -> str:
+    """A probability to two decimals ("<0.01" / ">0.99" at the ends, "–" when there is none)."""
+    v = float(x)
+    if not math.isfinite(v):
+        return "–"
+    return "<0.01" if v < 0.005 else ">0.99" if v > 0.995 else f"{v:.2f}"
+
+
 def evidence_sentence(ev: dict[str, float]) -> str:
     """The second-layer evidence of a patch in words (``InspectorState.patch_info()["evidence"]``):
     how much of it has a copy, how far away and how long after, or that it has none."""
@@ -156,8 +164,8 @@ def patch_panel_markdown(info: dict[str, Any]) -> str:
         return "_Click a patch (shift+click adds, ctrl+click removes, shift+drag selects a box)._"
     head = [
         f"**Patch {info['id']}** · {info['n_points']:,} points",
-        f"predicted **{info['pred_name']}** ({_fmt(info['confidence'])}) · hand: **{info['hand_name']}**",
-        f"p(suspicious) {_fmt(info['p_suspicious'])} · p(loop | susp.) {_fmt(info['p_loop'])}",
+        f"predicted **{info['pred_name']}** ({_fmt_p(info['confidence'])}) · hand: **{info['hand_name']}**",
+        f"p(suspicious) {_fmt_p(info['p_suspicious'])} · p(loop | susp.) {_fmt_p(info['p_loop'])}",
     ]
     if info.get("evidence") is not None:
         head.append(evidence_sentence(info["evidence"]))

@@ -100,6 +100,9 @@ def test_patch_panel_says_where_the_copy_is() -> None:
             "features": [("x1_inv_mse", 2.0, 0.5)], "time_span": (1.0, 3.0)}
     md = views.patch_panel_markdown(info)
     paragraphs = md.split("\n\n")
+    assert paragraphs[1].startswith("predicted **local error** (0.80)") and paragraphs[2] == "p(suspicious) 0.80 · p(loop | susp.) 0.10"
+    tiny = views.patch_panel_markdown(dict(info, p_suspicious=2e-7, p_loop=float("nan"), confidence=0.9999))
+    assert "p(suspicious) <0.01 · p(loop | susp.) –" in tiny and "(>0.99)" in tiny
     assert paragraphs[3].startswith("copy: 87%") and paragraphs[5] == "neighbours: 3, 9"
     assert paragraphs[6] == "| feature | raw | transformed |\n|---|---:|---:|\n| x1_inv_mse | 2 | 0.5 |"
 
