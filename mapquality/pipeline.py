@@ -1027,19 +1027,29 @@ def report(pm: PreparedMap, pred: Prediction, model: MapQualityModel) -> dict[st
     """A JSON-serialisable summary of a classification, with a per-patch table."""
     counts = pred.counts()
     patches = pm.patches
+    lay = pm.layers
+
+    def num(v: float, nd: int) -> float | None:
+        return round(float(v), nd) if np.isfinite(v) else None
+
     table = []
     for p in range(pm.n_patches):
-        table.append(
-            {
-                "patch": p,
-                "n_points": int(patches.n_points[p]),
-                "centroid": [round(float(v), 4) for v in (patches.centroids[p] + pm.pmap.origin_xyz)],
-                "pred": int(pred.patch_pred[p]),
-                "confidence": round(float(pred.patch_confidence[p]), 4),
-                "p_suspicious": round(float(pred.p_suspicious[p]), 4),
-                "p_loop": None if not np.isfinite(pred.p_loop[p]) else round(float(pred.p_loop[p]), 4),
-            }
-        )
+        row: dict[str, Any] = {
+            "patch": p,
+            "n_points": int(patches.n_points[p]),
+            "centroid": [round(float(v), 4) for v in (patches.centroids[p] + pm.pmap.origin_xyz)],
+            "pred": int(pred.patch_pred[p]),
+            "confidence": round(float(pred.patch_confidence[p]), 4),
+            "p_suspicious": round(float(pred.p_suspicious[p]), 4),
+            "p_loop": num(pred.p_loop[p], 4),
+        }
+        if lay is not None:
+            # the reason behind a flag: how much of the patch has a copy, how far, built how
+            # long apart (None without a copy, or without time)
+            row["copy_share"] = round(float(lay.doubled_share[p]), 4)
+            row["copy_offset_m"] = num(lay.doubled_offset_m[p], 4) if lay.doubled_share[p] > 0 else None
+            row["copy_gap_s"] = num(lay.doubled_gap_median_s[p], 3)
+        table.append(row)
     return {
         "map": pm.pmap.source,
         "n_points": pm.pmap.n_points,

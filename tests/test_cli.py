@@ -77,7 +77,9 @@ def test_every_sample_map_runs_through_every_command(sample, tmp_path):
     assert np.allclose(classified.world_xyz(), src.world_xyz())  # same points, same order
     for name in ("patch", "pred", "confidence", "label"):
         assert name in classified.fields
-    assert json.loads(rep.read_text())["n_patches"] > 0
+    table = json.loads(rep.read_text())
+    assert table["n_patches"] > 0
+    assert {"copy_share", "copy_offset_m", "copy_gap_s"} <= set(table["patches"][0])
     res = run("evaluate", sample, "--json")
     assert res.returncode == 0, res.stderr
     ev = json.loads(res.stdout)

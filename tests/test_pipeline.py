@@ -226,6 +226,22 @@ def test_config_round_trip_and_validation():
         PipelineConfig(flavour="other")  # type: ignore[arg-type]
 
 
+def test_report_gives_the_copy_behind_each_patch(model, prepared):
+    from mapquality.pipeline import report
+
+    pm = prepared[2]
+    rows = report(pm, model.predict(pm), model)["patches"]
+    lay = pm.layers
+    assert [r["copy_share"] for r in rows] == [round(float(v), 4) for v in lay.doubled_share]
+    for r, share, off, gap in zip(rows, lay.doubled_share, lay.doubled_offset_m, lay.doubled_gap_median_s):
+        assert (r["copy_offset_m"] is None) == (share == 0)
+        if r["copy_offset_m"] is not None:
+            assert r["copy_offset_m"] == round(float(off), 4) > 0
+        assert r["copy_gap_s"] == (round(float(gap), 3) if np.isfinite(gap) else None)
+    assert any(r["copy_offset_m"] is not None and r["copy_gap_s"] is not None for r in rows)
+    json.dumps(rows, allow_nan=False)  # plain JSON: no NaN, no numpy types
+
+
 def test_stage1_weights_keep_their_physical_sign(model):
     """With ``CrfConfig.stage1_signs`` (the default) every stage-1 weight of a feature in
     STAGE1_SIGNS, its steps included, is on that feature's side, in both stage-1 models; a
