@@ -363,6 +363,10 @@ class InspectorServer:
             h["redo"].on_click(lambda e: self._on_undo(e.client, redo=True))
             h["next"] = gui.add_button("Next most uncertain", icon=viser.Icon.PLAYER_TRACK_NEXT)
             h["next"].on_click(lambda e: self._on_next(e.client))
+            h["next_susp"] = gui.add_button(
+                "Next suspicious", icon=viser.Icon.ALERT_TRIANGLE,
+                hint="fly to the largest unvisited patch flagged suspicious, with no hand label")
+            h["next_susp"].on_click(lambda e: self._on_next(e.client, suspicious=True))
             h["clear"] = gui.add_button("Clear selection", icon=viser.Icon.X)
             h["clear"].on_click(lambda e: self._select(e.client, [], "replace"))
             h["panel"] = gui.add_markdown(views.patch_panel_markdown({}))
@@ -642,14 +646,15 @@ class InspectorServer:
                 return
             self._after_edit(edit.indices)
 
-    def _on_next(self, client: viser.ClientHandle) -> None:
+    def _on_next(self, client: viser.ClientHandle, suspicious: bool = False) -> None:
         ui = self._ui(client)
         s = self.session
         if s is None:
             return
-        p = s.most_uncertain(ui.visited)
+        p = s.most_suspicious(ui.visited) if suspicious else s.most_uncertain(ui.visited)
         if p < 0:
-            self._notify(ui, "Review queue empty", "Every patch is hand-labelled or visited.", color="green")
+            what = "flagged patch" if suspicious else "patch"
+            self._notify(ui, "Review queue empty", f"Every {what} is hand-labelled or visited.", color="green")
             return
         ui.visited.add(p)
         self._select(client, [p], "replace")

@@ -362,6 +362,20 @@ class MapSession:
         p = int(np.argmin(conf)) if conf.size else -1
         return p if p >= 0 and np.isfinite(conf[p]) else -1
 
+    def most_suspicious(self, exclude: set[int]) -> int:
+        """The largest patch predicted suspicious (2 or 3) with no hand label, not in
+        ``exclude``; -1 if none. Largest first: a review of the flags starts where most of the
+        map is at stake."""
+        if self.prediction is None:
+            return -1
+        size = self.prepared.patches.n_points.astype(np.float64)
+        size[np.asarray(self.prediction.patch_pred) < 2] = -np.inf
+        size[self.patch_hand_labels() > 0] = -np.inf
+        if exclude:
+            size[np.fromiter(exclude, dtype=np.int64)] = -np.inf
+        p = int(np.argmax(size)) if size.size else -1
+        return p if p >= 0 and np.isfinite(size[p]) else -1
+
     def patch_info(self, p: int) -> dict[str, Any]:
         """Everything the patch panel shows about patch ``p``."""
         pm = self.prepared

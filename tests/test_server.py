@@ -138,6 +138,34 @@ def test_server_start_label_restart_stop(tmp_path: Path) -> None:
         srv2.stop()
 
 
+@pytest.mark.slow
+def test_next_suspicious_goes_largest_first_and_skips_labelled_and_visited(tmp_path: Path) -> None:
+    import dataclasses
+
+    from app.server import run_server
+
+    srv = run_server(tiny_map(tmp_path / "tiny.ply"), None, port=free_port(), block=False,
+                     work_dir=tmp_path / "work")
+    try:
+        assert srv.wait_ready(120), srv.status_text
+        s = srv.session
+        pred = np.asarray(s.prediction.patch_pred).copy()
+        pred[:] = 1
+        assert s.most_suspicious(set()) == -1  # nothing flagged: the queue is empty
+        sizes = s.prepared.patches.n_points
+        flagged = np.argsort(-sizes)[[4, 1, 7]]  # three patches, not the three largest
+        pred[flagged] = [2, 3, 2]
+        s.prediction = dataclasses.replace(s.prediction, patch_pred=pred)
+        by_size = sorted((int(p) for p in flagged), key=lambda p: (-sizes[p], p))  # ties: lower id
+        assert s.most_suspicious(set()) == by_size[0]
+        assert s.most_suspicious({by_size[0]}) == by_size[1]
+        srv.relabel([by_size[1]], 1, client="test")  # a hand label takes it out of the queue
+        assert s.most_suspicious({by_size[0]}) == by_size[2]
+        assert s.most_suspicious({by_size[0], by_size[2]}) == -1
+    finally:
+        srv.stop()
+
+
 def test_server_tells_of_the_noise_floor_and_takes_a_given_sigma(tmp_path: Path) -> None:
     """The tiny map's 5 mm noise is below the 1 cm floor: the map notices say so; with a sigma
     given (``serve --sigma``) it is used, for loading and for the retrained model's settings."""

@@ -190,6 +190,31 @@ def test_garbage_upload_keeps_server(browser: Any, srv: Any, tmp_path: Path) -> 
     page2.close()
 
 
+def test_next_suspicious_flies_to_a_flagged_patch(browser: Any, srv: Any) -> None:
+    import dataclasses
+
+    s = srv.session
+    before = s.prediction
+    pred = np.asarray(before.patch_pred).copy()
+    pred[:] = 1
+    hand = s.patch_hand_labels()
+    target = int(np.flatnonzero(hand == 0)[0])  # an unlabelled patch, flagged for this test
+    pred[target] = 2
+    s.prediction = dataclasses.replace(before, patch_pred=pred)
+    try:
+        page, ui = open_page(browser, srv)
+        cam0 = np.array(ui.client.camera.position)
+        page.get_by_role("button", name="Next suspicious").click()
+        wait_for(lambda: ui.selection == [target], 15, f"patch {target} to be selected")
+        page.get_by_text(f"Patch {target}").first.wait_for(timeout=10_000)
+        wait_for(lambda: np.linalg.norm(np.array(ui.client.camera.position) - cam0) > 1e-3, 10, "the camera to fly")
+        page.get_by_role("button", name="Next suspicious").click()  # it was the only one
+        page.get_by_text("Every flagged patch is hand-labelled or visited.").first.wait_for(timeout=10_000)
+        page.close()
+    finally:
+        s.prediction = before
+
+
 def test_retrain_shows_confusion_matrix(browser: Any, srv: Any) -> None:
     page, ui = open_page(browser, srv)
     s = srv.session
