@@ -701,6 +701,14 @@ class InspectorServer:
                 f"\n**Spatial-block validation** ({self.n_folds} folds, {r.n_validated} labelled patches): "
                 f"accuracy {_pct(ev.get('accuracy'))}, balanced {_pct(ev.get('balanced_accuracy'))} · "
                 f"**{r.n_changed} predictions changed** · {r.seconds:.1f} s")
+            if r.before is not None:
+                b = r.before
+                worse = (b.get("balanced_accuracy") or 0.0) > (ev.get("balanced_accuracy") or 0.0)
+                lines.append(
+                    f"\nthe model before, on the same patches: accuracy {_pct(b.get('accuracy'))}, "
+                    f"balanced {_pct(b.get('balanced_accuracy'))}"
+                    + (" — **better than the retrain**: label more (a second map helps most) or "
+                       "revert" if worse else ""))
             lines.append("\n| class | precision | recall | support |\n|---|---:|---:|---:|")
             for name, pc in (ev.get("per_class") or {}).items():
                 lines.append(f"| {name} | {_pct(pc.get('precision'))} | {_pct(pc.get('recall'))} | {pc.get('support', '')} |")

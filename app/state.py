@@ -102,6 +102,10 @@ class RetrainResult:
         notices: plain sentences (folds skipped, stage 2 not trained ...).
         seconds: wall time of the whole retrain (final fit, prediction, validation).
         fit_seconds: wall time until the final model and its prediction existed (``on_fitted``).
+        before: :func:`mapquality.evaluation.evaluate_patches` of the model before the retrain on
+            the same validated patches (its prediction as shown), or None when there was none:
+            whether the retrain beats what the map had. (A model retrained on this map before
+            has seen some of these labels, so it is favoured; the bundled model has seen none.)
     """
 
     model: Any
@@ -112,6 +116,7 @@ class RetrainResult:
     notices: list[str] = field(default_factory=list)
     seconds: float = 0.0
     fit_seconds: float = 0.0
+    before: dict[str, Any] | None = None
 
 
 def retrain(
@@ -199,6 +204,9 @@ def retrain(
             held_pred[test] = m.predict(prepared).patch_pred[test]
     validated = (truth > 0) & (held_pred > 0)
     evaluation = evaluate_patches(truth[validated], held_pred[validated])
+    before = None
+    if old_patch_pred is not None and validated.any():
+        before = evaluate_patches(truth[validated], np.asarray(old_patch_pred)[validated])
     n_changed = (
         int((pred.patch_pred != old_patch_pred).sum())
         if old_patch_pred is not None
@@ -214,6 +222,7 @@ def retrain(
         notices=notices,
         seconds=time.perf_counter() - t0,
         fit_seconds=fit_seconds,
+        before=before,
     )
 
 

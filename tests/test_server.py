@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import socket
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -37,6 +40,20 @@ def tiny_map(path: Path, seed: int = 0) -> Path:
     t = np.concatenate([np.linspace(0, 50, len(p)) + 100 * k for k, p in enumerate(parts)])
     write_ply(path, PointMap(pts, t, source=str(path)))
     return path
+
+
+@contextlib.contextmanager
+def served(tmp_path: Path) -> Iterator[Any]:
+    """The inspector server on a tiny map, ready; stopped afterwards."""
+    from app.server import run_server
+
+    srv = run_server(tiny_map(tmp_path / "tiny.ply"), None, port=free_port(), block=False,
+                     work_dir=tmp_path / "work")
+    try:
+        assert srv.wait_ready(120), srv.status_text
+        yield srv
+    finally:
+        srv.stop()
 
 
 def test_spatial_block_folds_exact() -> None:
@@ -142,12 +159,7 @@ def test_server_start_label_restart_stop(tmp_path: Path) -> None:
 def test_next_suspicious_goes_largest_first_and_skips_labelled_and_visited(tmp_path: Path) -> None:
     import dataclasses
 
-    from app.server import run_server
-
-    srv = run_server(tiny_map(tmp_path / "tiny.ply"), None, port=free_port(), block=False,
-                     work_dir=tmp_path / "work")
-    try:
-        assert srv.wait_ready(120), srv.status_text
+    with served(tmp_path) as srv:
         s = srv.session
         pred = np.asarray(s.prediction.patch_pred).copy()
         pred[:] = 1
@@ -162,8 +174,23 @@ def test_next_suspicious_goes_largest_first_and_skips_labelled_and_visited(tmp_p
         srv.relabel([by_size[1]], 1, client="test")  # a hand label takes it out of the queue
         assert s.most_suspicious({by_size[0]}) == by_size[2]
         assert s.most_suspicious({by_size[0], by_size[2]}) == -1
-    finally:
-        srv.stop()
+
+
+@pytest.mark.slow
+def test_retrain_scores_the_model_before_on_the_same_patches(tmp_path: Path) -> None:
+    from app.state import retrain
+
+    with served(tmp_path) as srv:
+        pm = srv.session.prepared
+        big = np.argsort(-pm.patches.n_points)
+        labels = np.zeros(pm.pmap.n_points, dtype=np.uint8)
+        for k, lab in zip(big[:8], [1, 2, 1, 2, 1, 2, 1, 2]):
+            labels[pm.patches.indices(int(k))] = lab
+        truth = pm.point_labels_to_patch(labels)
+        perfect = np.where(truth > 0, truth, 1).astype(np.uint8)  # a model right on every label
+        r = retrain(pm, labels, perfect, n_folds=2)
+        assert r.n_validated > 0 and r.before is not None and r.before["accuracy"] == 1.0
+        assert retrain(pm, labels, None, n_folds=2).before is None
 
 
 def test_server_tells_of_the_noise_floor_and_takes_a_given_sigma(tmp_path: Path) -> None:

@@ -225,6 +225,7 @@ def test_retrain_shows_confusion_matrix(browser: Any, srv: Any) -> None:
     page.get_by_role("button", name="Retrain from hand labels").click()
     page.locator(".js-plotly-plot").first.wait_for(timeout=60_000)
     page.get_by_text("predictions changed").first.wait_for(timeout=10_000)
+    page.get_by_text("the model before, on the same patches").first.wait_for(timeout=10_000)
     page.screenshot(path=str(SHOTS / "retrained.png"))
     assert srv.model is not None and srv.model_path is not None and srv.model_path.exists()
     page.close()
