@@ -100,6 +100,10 @@ class InspectorServer:
         work_dir: folder for uploads, copies of maps in read-only folders, and synthesised maps.
         upload_limit_bytes: larger uploads are refused.
         n_folds: spatial-block validation folds of a retrain.
+        prior: a retrain also learns from the bundled synthetic maps
+            (:data:`mapquality.pipeline.PRIOR_MAPS`; the Train tab's checkbox, on by default),
+            made and prepared in the background once the first map is shown. False: neither
+            (the box starts unticked, and they are made only if it is ticked).
     """
 
     def __init__(
@@ -113,6 +117,7 @@ class InspectorServer:
         upload_limit_bytes: int = UPLOAD_LIMIT_BYTES,
         n_folds: int = 3,
         sigma_m: float | None = None,
+        prior: bool = True,
     ) -> None:
         if sigma_m is not None and not (math.isfinite(sigma_m) and sigma_m > 0):
             raise ValueError(f"sigma must be a finite number of metres > 0, found {sigma_m!r}")
@@ -120,6 +125,9 @@ class InspectorServer:
         self.work_dir = Path(work_dir) if work_dir is not None else default_work_dir()
         self.upload_limit_bytes = int(upload_limit_bytes)
         self.n_folds = int(n_folds)
+        self.prior = bool(prior)
+        self._prior: dict[str, list[tuple[Any, np.ndarray]]] = {}  # prepared prior maps by settings
+        self._prior_lock = threading.Lock()  # one preparation however many ask at once
         self.session: MapSession | None = None
         self.model: Any = None
         self.model_path: Path | None = None
@@ -289,7 +297,29 @@ class InspectorServer:
         self.ready.set()
         # a retrain needs this map's features as a map without time would show them (for the
         # model's spatial-only stage 1); compute them now, while the user looks at the map
-        threading.Thread(target=_warm_untimed, args=(prepared,), daemon=True, name="warm-untimed").start()
+        threading.Thread(target=self._warm, args=(prepared,), daemon=True, name="warm-untimed").start()
+
+    def _warm(self, prepared: Any) -> None:
+        """Background work a retrain will need, done while the user looks at the map."""
+        _warm_untimed(prepared)
+        if self.prior:
+            try:
+                self.prior_training()
+            except Exception:  # a retrain makes them again (and reports what fails)
+                logger.debug("could not prepare the synthetic prior maps", exc_info=True)
+
+    def prior_training(self) -> list[tuple[Any, np.ndarray]]:
+        """The bundled synthetic maps prepared with the current settings, with their truth labels
+        (made once per settings, ~10 s; later calls return them at once)."""
+        from mapquality.pipeline import prior_config, prior_maps
+
+        cfg = self._config()
+        key = json.dumps(prior_config(cfg).to_dict(), sort_keys=True, default=str)
+        with self._prior_lock:
+            if key not in self._prior:
+                made = prior_maps(cfg)
+                self._prior[key] = [(pm, np.asarray(pm.pmap.labels, dtype=np.uint8)) for pm in made]
+            return self._prior[key]
 
     # ================================================================ status & broadcast
     def _set_status(self, text: str, percent: float) -> None:
@@ -383,6 +413,11 @@ class InspectorServer:
             h["reset"].on_click(lambda e: self._move_camera_home(self._ui(e.client)))
         with tabs.add_tab("Train", viser.Icon.BRAIN):
             h["extra"] = gui.add_text("Extra labelled maps", "", hint="comma-separated paths of maps with a label field or sidecar")
+            h["prior"] = gui.add_checkbox(
+                "Also learn from the synthetic maps (while you have fewer labels)", initial_value=self.prior,
+                hint="the bundled model's three small synthetic training maps, beside your labels: "
+                     "a retrain on a few labels of one map alone is unstable; beside these it keeps "
+                     "what they teach and your labels adjust it")
             h["retrain"] = gui.add_button("Retrain from hand labels", icon=viser.Icon.REFRESH, color="blue")
             h["retrain"].on_click(lambda e: self._on_retrain(e.client))
             h["revert"] = gui.add_button("Revert to previous model", icon=viser.Icon.ARROW_BACK_UP,
@@ -745,17 +780,19 @@ class InspectorServer:
         self.busy = "retrain"
         self._set_buttons_disabled(True)
         extra_text = str(ui.handles["extra"].value)
-        self._worker(self._retrain_job, ui, extra_text, name="retrain")
+        self._worker(self._retrain_job, ui, extra_text, bool(ui.handles["prior"].value), name="retrain")
 
-    def retrain_now(self, extra_text: str = "", ui: ClientUI | None = None) -> RetrainResult | None:
-        """Retrain synchronously (the button runs this in a worker thread). None if it failed."""
+    def retrain_now(self, extra_text: str = "", ui: ClientUI | None = None,
+                    prior: bool | None = None) -> RetrainResult | None:
+        """Retrain synchronously (the button runs this in a worker thread). None if it failed.
+        ``prior``: also learn from the synthetic maps (None = the server's ``prior``)."""
         self.busy = "retrain"
         try:
-            return self._retrain_job(ui, extra_text)
+            return self._retrain_job(ui, extra_text, self.prior if prior is None else prior)
         finally:
             self.busy = ""
 
-    def _retrain_job(self, ui: ClientUI | None, extra_text: str) -> RetrainResult | None:
+    def _retrain_job(self, ui: ClientUI | None, extra_text: str, prior: bool = False) -> RetrainResult | None:
         s = self.session
         path: Path | None = None
 
@@ -783,6 +820,26 @@ class InspectorServer:
                 raise MapQualityError("no map loaded")
             self._set_status("Retraining: reading extra maps…", 2)
             extra = self._extra_maps(extra_text)
+            synthetic: list[str] = []
+            prior_note = ""
+            if prior:
+                from mapquality.pipeline import PRIOR_MAPS
+
+                self._set_status("Retraining: preparing the synthetic maps (once, ~10 s)…", 2)
+                made = self.prior_training()
+                # they steady a retrain on few labels; once the user's labels outnumber theirs
+                # they would only dilute them (and slow every fold)
+                n_own = sum(int((pm.point_labels_to_patch(lab) > 0).sum())
+                            for pm, lab in [(s.prepared, s.store.labels), *extra])
+                n_prior = sum(int((pm.point_labels_to_patch(lab) > 0).sum()) for pm, lab in made)
+                if n_own < n_prior:
+                    extra = [*extra, *made]
+                    synthetic = [f"synth:{p}:{k}" for p, k in PRIOR_MAPS]
+                    prior_note = (f"learnt beside the {len(made)} synthetic maps ({n_prior:,} patches; "
+                                  f"your labelled patches: {n_own:,})")
+                else:
+                    prior_note = (f"the synthetic maps were left out: your {n_own:,} labelled patches "
+                                  f"outnumber their {n_prior:,}")
             version = 1 + max([self.model.version if self.model is not None else 0,
                                *[_version_of(p) for p in self._models_dir().glob("model_v*.json")]])
             names = {"fit": "fitting the new model", "predict": "predicting this map",
@@ -795,7 +852,8 @@ class InspectorServer:
             result = retrain(s.prepared, s.store.labels, old, extra=extra, config=self._config(),
                              n_folds=self.n_folds, progress=prog, on_fitted=apply,
                              provenance={"version": version, "trained_from": "inspector",
-                                         "label_maps": [str(s.map_path), *[e for e in extra_text.split(",") if e.strip()]]})
+                                         "label_maps": [str(s.map_path), *[e for e in extra_text.split(",") if e.strip()],
+                                                        *synthetic]})
         except (MapQualityError, OSError) as exc:
             self._set_status(f"Retrain failed: {exc}", 0)
             if ui is not None:
@@ -804,6 +862,8 @@ class InspectorServer:
         finally:
             self.busy = ""
             self._set_buttons_disabled(False)
+        if prior_note:
+            result.notices.insert(0, prior_note)
         with self._lock:
             self.last_retrain = result
         self.timings["last_retrain_s"] = result.seconds
@@ -994,10 +1054,12 @@ def run_server(
     block: bool = True,
     work_dir: Path | None = None,
     sigma_m: float | None = None,
+    prior: bool = True,
 ) -> InspectorServer:
     """Start the inspector; with ``block`` serve until Ctrl-C, else return the running server.
-    ``sigma_m``: the sensor's range noise (metres) for every map it loads, else estimated."""
-    srv = InspectorServer(map_path, model_path, host, port, work_dir=work_dir, sigma_m=sigma_m)
+    ``sigma_m``: the sensor's range noise (metres) for every map it loads, else estimated;
+    ``prior``: see :class:`InspectorServer`."""
+    srv = InspectorServer(map_path, model_path, host, port, work_dir=work_dir, sigma_m=sigma_m, prior=prior)
     logger.info("inspector at http://%s:%d", host, srv.port)
     if block:
         try:

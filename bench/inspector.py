@@ -8,8 +8,10 @@ everything a user waits for after ``mapquality serve MAP``: interpreter start, i
 segmentation, graph, features, both CRF stages, the label store. With Debian's chromium and playwright
 a headless page is connected, so a relabel's time includes computing and sending the colours to a
 real client (without a client there is nothing to send and the figure would flatter us). The retrain
-(paper map only) learns from the map's ground-truth labels as hand labels: the final fit, its
-prediction (when the new colours are applied), then 3 spatial-block validation folds.
+(paper map only) learns from the map's ground-truth labels as hand labels, beside the bundled
+synthetic maps (the Train tab's default; made in the background after loading, and waited for
+first: ``prior wait``): the final fit, its prediction (when the new colours are applied), then 3
+spatial-block validation folds.
 
 Prints one row per preset with the issue-5 targets beside the figures. Not a test: it never gates CI.
 """
@@ -97,6 +99,11 @@ def child(path: Path, t_launch: float, *, retrain: bool, browser: bool) -> dict[
                 raise SystemExit("the synthetic map has no ground-truth labels to train on")
             for code in (1, 2, 3):
                 s.store.set_labels(np.flatnonzero(truth == code), code, client="bench")
+            # the synthetic prior maps are made in the background after loading, while a user
+            # labels; wait for them (their time is printed), then time the retrain itself
+            t0 = time.perf_counter()
+            srv.prior_training()
+            out["prior_wait_s"] = time.perf_counter() - t0
             r = srv.retrain_now()
             if r is not None:
                 out.update(retrain_s=r.seconds, retrain_applied_s=r.fit_seconds,
@@ -159,6 +166,8 @@ def main() -> None:
           f"{TARGETS['relabel_ms']:10.0f} | {TARGETS['retrain_s']:9.0f}")
     for preset, r in rows:
         print(f"{preset} stage seconds: {r['timings']}")
+        if "prior_wait_s" in r:
+            print(f"{preset}: waited {r['prior_wait_s']:.1f} s for the synthetic prior maps before retraining")
 
 
 if __name__ == "__main__":

@@ -15,10 +15,14 @@ point of the patch, as the inspector's patch labelling does), chosen either
 * ``random``: patches drawn at random (``--draws`` fixed draws, each budget holding the smaller
   ones of its draw; their spread shows how much one map's labels vary);
 
-after each budget a model is fitted on those labels alone (what the inspector's retrain fits:
-this map's hand labels) and scored on unseen maps of the same scanner (``--test``): accuracy and
-balanced accuracy (three classes), stage-1 accuracy and balanced accuracy. For reference: the
-bundled model, and a model fitted on every patch of the map.
+after each budget a model is fitted on those labels alone, and one on those labels beside the
+bundled synthetic maps (``+ synthetic``: ``mapquality.pipeline.PRIOR_MAPS``, what the inspector's
+retrain fits by default), each scored on unseen maps of the same scanner (``--test``): accuracy
+and balanced accuracy (three classes), stage-1 accuracy and balanced accuracy. The *uncertain*
+picks follow the labels-alone model. For reference: the bundled model, a model fitted on the
+synthetic maps alone (they are of the same synthetic town as the test maps, unlike a user's
+scene: the part of ``+ synthetic`` that the labels add is the difference to this row), and
+models fitted on every patch of the map, alone and beside the synthetic maps.
 """
 
 from __future__ import annotations
@@ -35,7 +39,7 @@ from _common import table  # noqa: E402
 from sensors import VARIANTS, evaluate, variant_map  # noqa: E402
 
 from mapquality.errors import TrainingDataError  # noqa: E402
-from mapquality.pipeline import MapQualityModel, default_model_path, prepare  # noqa: E402
+from mapquality.pipeline import MapQualityModel, default_model_path, prepare, prior_maps  # noqa: E402
 
 
 def point_labels(pm, truth: np.ndarray, chosen: np.ndarray) -> np.ndarray:
@@ -73,6 +77,18 @@ def main() -> None:
     t0 = time.perf_counter()
     full = MapQualityModel(cfg).fit([pm], [pm.pmap.labels], spatial_stage=False)
     rows.append(["every patch", labelled.size, "-", *evaluate(full, test).values(), time.perf_counter() - t0])
+    prior = prior_maps(cfg)
+    n_prior = len(prior)
+
+    def with_prior(lab: np.ndarray) -> MapQualityModel:
+        return MapQualityModel(cfg).fit([*prior, pm], [None] * n_prior + [lab], spatial_stage=False)
+
+    t0 = time.perf_counter()
+    alone = MapQualityModel(cfg).fit(prior, spatial_stage=False)
+    rows.append(["synthetic maps alone", 0, "-", *evaluate(alone, test).values(), time.perf_counter() - t0])
+    t0 = time.perf_counter()
+    rows.append(["every patch + synthetic", labelled.size, "-", *evaluate(with_prior(pm.pmap.labels), test).values(),
+                 time.perf_counter() - t0])
 
     runs = [("uncertain", None)] + [(f"random {k + 1}", np.random.default_rng(k).permutation(labelled))
                                     for k in range(args.draws)]
@@ -99,6 +115,9 @@ def main() -> None:
             model = fitted
             rows.append([strategy, b, "/".join(map(str, counts)), *evaluate(model, test).values(),
                          time.perf_counter() - t0])
+            t0 = time.perf_counter()
+            rows.append([f"{strategy} + synthetic", b, "/".join(map(str, counts)),
+                         *evaluate(with_prior(lab), test).values(), time.perf_counter() - t0])
             print(f"{strategy} {b}: done", file=sys.stderr, flush=True)
     print(table(rows, ["labels", "patches", "1/2/3", "acc", "bal", "s1 acc", "s1 bal", "truly susp.",
                        "flagged", "s"]))

@@ -30,7 +30,7 @@ from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -998,6 +998,38 @@ def write_text_atomic(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_write(path) as fh:
         fh.write(text.encode("utf-8"))
+
+
+# ----------------------------------------------------------------------------- synthetic prior
+#: Synthetic maps a retrain on a user's own labels also learns from (the bundled model's three
+#: small training maps, ~150k points each, ~10 s to make and prepare). Labels of one small map
+#: alone move a model little and noisily; with these beside them, a model of the user's scanner
+#: keeps what the synthetic maps teach and learns what the labels add (``bench/labelling.py``).
+PRIOR_MAPS: tuple[tuple[Literal["small", "paper", "large"], int], ...] = (
+    ("small", 903), ("small", 904), ("small", 905))
+
+
+def prior_config(config: PipelineConfig | None = None) -> PipelineConfig:
+    """The settings :func:`prior_maps` prepares with: ``config`` (default settings if None) with
+    the noise sigma left to the estimate (a sigma given for the user's sensor is not theirs)."""
+    cfg = config or PipelineConfig()
+    if cfg.segmentation.sigma_m is None:
+        return cfg
+    return dataclasses.replace(cfg, segmentation=dataclasses.replace(cfg.segmentation, sigma_m=None))
+
+
+def prior_maps(config: PipelineConfig | None = None) -> list[PreparedMap]:
+    """The :data:`PRIOR_MAPS`, synthesized and prepared with :func:`prior_config` of ``config``.
+    Each carries its truth ``label`` field, which :meth:`MapQualityModel.fit` uses."""
+    from mapquality.synth import synthesize
+
+    cfg = prior_config(config)
+    out = []
+    for preset, seed in PRIOR_MAPS:
+        pmap = synthesize(preset=preset, seed=seed)
+        pmap.source = f"synth:{preset}:{seed}"
+        out.append(prepare(pmap, cfg))
+    return out
 
 
 # ----------------------------------------------------------------------------- whole-map helpers

@@ -43,12 +43,13 @@ def tiny_map(path: Path, seed: int = 0) -> Path:
 
 
 @contextlib.contextmanager
-def served(tmp_path: Path) -> Iterator[Any]:
-    """The inspector server on a tiny map, ready; stopped afterwards."""
+def served(tmp_path: Path, prior: bool = False) -> Iterator[Any]:
+    """The inspector server on a tiny map, ready; stopped afterwards (without the synthetic prior
+    maps unless asked: they take ~10 s to make)."""
     from app.server import run_server
 
     srv = run_server(tiny_map(tmp_path / "tiny.ply"), None, port=free_port(), block=False,
-                     work_dir=tmp_path / "work")
+                     work_dir=tmp_path / "work", prior=prior)
     try:
         assert srv.wait_ready(120), srv.status_text
         yield srv
@@ -130,7 +131,7 @@ def test_server_start_label_restart_stop(tmp_path: Path) -> None:
     from app.server import run_server
 
     path = tiny_map(tmp_path / "tiny.ply")
-    srv = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work")
+    srv = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", prior=False)
     try:
         assert srv.wait_ready(120), srv.status_text
         s = srv.session
@@ -147,7 +148,7 @@ def test_server_start_label_restart_stop(tmp_path: Path) -> None:
         assert data.startswith(b"ply") and b"property uchar label" in data and b"property int patch" in data
     finally:
         srv.stop()
-    srv2 = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work")
+    srv2 = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", prior=False)
     try:
         assert srv2.wait_ready(120)
         np.testing.assert_array_equal(srv2.session.store.labels, labels)
@@ -177,6 +178,37 @@ def test_next_suspicious_goes_largest_first_and_skips_labelled_and_visited(tmp_p
 
 
 @pytest.mark.slow
+def test_retrain_also_learns_from_the_synthetic_maps(tmp_path: Path) -> None:
+    with served(tmp_path, prior=True) as srv:
+        maps = srv.prior_training()  # made in the background after loading; waited for here
+        assert [pm.pmap.source for pm, _ in maps] == ["synth:small:903", "synth:small:904", "synth:small:905"]
+        assert srv.prior_training() is maps  # made once per settings
+        for pm, lab in maps:
+            assert lab.shape == (pm.pmap.n_points,) and set(np.unique(lab).tolist()) <= {1, 2, 3}
+            assert pm.patches.sigma_source != "config"  # their own noise, whatever --sigma says
+        s = srv.session
+        big = np.argsort(-s.prepared.patches.n_points)
+        srv.relabel([int(big[0])], 1, client="test")
+        srv.relabel([int(big[1])], 2, client="test")
+        with_prior = srv.retrain_now(prior=True)
+        assert with_prior is not None
+        prov = srv.model.provenance
+        assert prov["label_maps"][-3:] == ["synth:small:903", "synth:small:904", "synth:small:905"]
+        n_with = sum(prov["labelled_patches"].values())
+        assert with_prior.notices[0].startswith("learnt beside the 3 synthetic maps")
+        assert srv.retrain_now(prior=False) is not None
+        assert sum(srv.model.provenance["labelled_patches"].values()) == 2 < n_with
+        # once this map's labelled patches outnumber the synthetic maps', they are left out
+        one = np.zeros(s.prepared.pmap.n_points, dtype=np.uint8)
+        one[s.prepared.patches.indices(int(big[5]))] = 1
+        srv._prior = {k: [(s.prepared, one)] for k in srv._prior}  # a "prior" of one labelled patch
+        r = srv.retrain_now(prior=True)
+        assert r is not None and r.notices[0] == (
+            "the synthetic maps were left out: your 2 labelled patches outnumber their 1")
+        assert not any(str(m).startswith("synth:") for m in srv.model.provenance["label_maps"])
+
+
+@pytest.mark.slow
 def test_retrain_scores_the_model_before_on_the_same_patches(tmp_path: Path) -> None:
     from app.state import retrain
 
@@ -201,7 +233,8 @@ def test_server_tells_of_the_noise_floor_and_takes_a_given_sigma(tmp_path: Path)
 
     path = tiny_map(tmp_path / "tiny.ply")
     for sigma in (None, 0.005):
-        srv = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", sigma_m=sigma)
+        srv = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", sigma_m=sigma,
+                         prior=False)
         try:
             assert srv.wait_ready(120), srv.status_text
             ps = srv.session.prepared.patches
@@ -235,7 +268,8 @@ def test_unreadable_default_model_still_starts(tmp_path: Path, monkeypatch: pyte
     bad = tmp_path / "default_model.json"
     bad.write_text("{not json", encoding="utf-8")
     monkeypatch.setattr(mapquality.pipeline, "default_model_path", lambda: bad)
-    srv = run_server(tiny_map(tmp_path / "t.ply"), None, port=free_port(), block=False, work_dir=tmp_path / "w")
+    srv = run_server(tiny_map(tmp_path / "t.ply"), None, port=free_port(), block=False, work_dir=tmp_path / "w",
+                     prior=False)
     try:
         assert srv.wait_ready(120), srv.status_text
         assert srv.model is None and srv.session is not None and srv.session.prediction is None
