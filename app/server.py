@@ -8,6 +8,7 @@ retraining) runs in a worker thread with a progress bar and its button disabled.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -300,7 +301,10 @@ class InspectorServer:
         threading.Thread(target=self._warm, args=(prepared,), daemon=True, name="warm-untimed").start()
 
     def _warm(self, prepared: Any) -> None:
-        """Background work a retrain will need, done while the user looks at the map."""
+        """Background work a retrain will need, done while the user looks at the map, at the
+        lowest CPU priority (Linux: per thread) so that clicks and labels keep theirs."""
+        with contextlib.suppress(AttributeError, OSError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
         _warm_untimed(prepared)
         if self.prior:
             try:

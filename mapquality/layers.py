@@ -420,8 +420,11 @@ def second_layer_stats(
 #: cells, and in at least ``min_points`` of them ...
 SPARSE_LAYER_CELL_SHARE = 0.2
 #: ... and that offset holds at least this share of all the patch's second-layer points
-#: (foliage or a car in front of a wall scatters over every offset, a copy sits at one).
-SPARSE_LAYER_POINT_SHARE = 0.5
+#: (foliage or a car in front of a wall scatters over every offset, a copy sits at one; and the
+#: noise tail of a real scanner just past the offset floor puts about half of them on each side
+#: of the surface, a copy on one: with a half, three real Ouster frames showed "copies" in their
+#: tails, ``bench/realdata.py``).
+SPARSE_LAYER_POINT_SHARE = 2.0 / 3.0
 
 
 def _patch_wide_layer(
