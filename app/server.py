@@ -399,7 +399,8 @@ class InspectorServer:
             h["next"].on_click(lambda e: self._on_next(e.client))
             h["next_susp"] = gui.add_button(
                 "Next suspicious", icon=viser.Icon.ALERT_TRIANGLE,
-                hint="fly to the largest unvisited patch flagged suspicious, with no hand label")
+                hint="fly to the unvisited, unlabelled flagged patch with the most suspicious points "
+                     "(its points times its p(suspicious))")
             h["next_susp"].on_click(lambda e: self._on_next(e.client, suspicious=True))
             h["clear"] = gui.add_button("Clear selection", icon=viser.Icon.X)
             h["clear"].on_click(lambda e: self._select(e.client, [], "replace"))

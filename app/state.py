@@ -372,12 +372,13 @@ class MapSession:
         return p if p >= 0 and np.isfinite(conf[p]) else -1
 
     def most_suspicious(self, exclude: set[int]) -> int:
-        """The largest patch predicted suspicious (2 or 3) with no hand label, not in
-        ``exclude``; -1 if none. Largest first: a review of the flags starts where most of the
-        map is at stake."""
+        """The patch predicted suspicious (2 or 3), with no hand label and not in ``exclude``,
+        with the most suspicious points (its points times its p(suspicious)); -1 if none. A
+        review of the flags starts where most of the map is at stake (as ``classify`` lists
+        them)."""
         if self.prediction is None:
             return -1
-        size = self.prepared.patches.n_points.astype(np.float64)
+        size = self.prepared.patches.n_points * np.asarray(self.prediction.p_suspicious, dtype=np.float64)
         size[np.asarray(self.prediction.patch_pred) < 2] = -np.inf
         size[self.patch_hand_labels() > 0] = -np.inf
         if exclude:

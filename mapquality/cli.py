@@ -152,17 +152,42 @@ def cmd_classify(args: argparse.Namespace) -> int:
     pmap = _read(args.map, args)
     out, pred, pm = classify_map(pmap, model)
     write_map(args.out, out)
+    rep = report(pm, pred, model)
     if args.report is not None:
         from mapquality.pipeline import write_text_atomic
 
-        write_text_atomic(args.report, json.dumps(report(pm, pred, model), indent=1))
+        write_text_atomic(args.report, json.dumps(rep, indent=1))
     c = pred.counts()["patches"]
     print(
         f"wrote {args.out}: {pm.n_patches} patches: {c[1]} plausible, {c[2]} local error, {c[3]} loop closure"
     )
+    # the most suspicious points first: a patch's points times its p(suspicious)
+    flagged = sorted((r for r in rep["patches"] if r["pred"] > 1),
+                     key=lambda r: (-r["n_points"] * r["p_suspicious"], r["patch"]))
+    if flagged:
+        more = f"; all {len(flagged)} in --report" if len(flagged) > WORST_SHOWN else ""
+        print(f"suspicious patches, most suspicious points first (points x p(suspicious)){more}:")
+        for r in flagged[:WORST_SHOWN]:
+            print("  " + _patch_line(r))
     for notice in pred.notices:
         print(f"note: {notice}", file=sys.stderr)
     return 0
+
+
+#: Suspicious patches ``classify`` lists (most suspicious points first).
+WORST_SHOWN = 5
+
+
+def _patch_line(r: dict[str, Any]) -> str:
+    """One ``report`` row in words: where the patch is, what it is called, and the copy behind it."""
+    name = {2: "local error", 3: "loop closure"}.get(int(r["pred"]), "plausible")
+    x, y, z = r["centroid"]
+    text = f"patch {r['patch']}: {name} ({r['confidence']:.2f}), {r['n_points']:,} points at ({x:.1f}, {y:.1f}, {z:.1f})"
+    if r.get("copy_offset_m") is not None:
+        text += f"; a copy over {r['copy_share']:.0%} of it, {100 * r['copy_offset_m']:.0f} cm off"
+        if r.get("copy_gap_s") is not None:
+            text += f", built {r['copy_gap_s']:.3g} s apart"
+    return text
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:

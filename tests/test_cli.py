@@ -80,6 +80,16 @@ def test_every_sample_map_runs_through_every_command(sample, tmp_path):
     table = json.loads(rep.read_text())
     assert table["n_patches"] > 0
     assert {"copy_share", "copy_offset_m", "copy_gap_s"} <= set(table["patches"][0])
+    # the suspicious patches are listed, most suspicious points first, where and why
+    flagged = sorted((r for r in table["patches"] if r["pred"] > 1),
+                     key=lambda r: (-r["n_points"] * r["p_suspicious"], r["patch"]))
+    assert flagged, "the sample map has errors the bundled model finds"
+    lines = res.stdout.splitlines()
+    head = lines.index(next(ln for ln in lines if ln.startswith("suspicious patches, most suspicious points first")))
+    listed = [int(ln.split()[1].rstrip(":")) for ln in lines[head + 1:head + 6] if ln.startswith("  patch ")]
+    assert listed == [r["patch"] for r in flagged[:5]]
+    top = flagged[0]
+    assert f"{top['n_points']:,} points at" in lines[head + 1]
     res = run("evaluate", sample, "--json")
     assert res.returncode == 0, res.stderr
     ev = json.loads(res.stdout)

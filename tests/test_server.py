@@ -157,7 +157,7 @@ def test_server_start_label_restart_stop(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_next_suspicious_goes_largest_first_and_skips_labelled_and_visited(tmp_path: Path) -> None:
+def test_next_suspicious_goes_most_suspicious_points_first_and_skips_labelled_and_visited(tmp_path: Path) -> None:
     import dataclasses
 
     with served(tmp_path) as srv:
@@ -168,8 +168,11 @@ def test_next_suspicious_goes_largest_first_and_skips_labelled_and_visited(tmp_p
         sizes = s.prepared.patches.n_points
         flagged = np.argsort(-sizes)[[4, 1, 7]]  # three patches, not the three largest
         pred[flagged] = [2, 3, 2]
-        s.prediction = dataclasses.replace(s.prediction, patch_pred=pred)
-        by_size = sorted((int(p) for p in flagged), key=lambda p: (-sizes[p], p))  # ties: lower id
+        p_susp = np.full(len(pred), 0.1)
+        p_susp[flagged] = [0.9, 0.2, 0.6]  # the second largest is flagged at the margin
+        s.prediction = dataclasses.replace(s.prediction, patch_pred=pred, p_suspicious=p_susp)
+        weight = sizes * p_susp  # most suspicious points first; ties: lower id
+        by_size = sorted((int(p) for p in flagged), key=lambda p: (-weight[p], p))
         assert s.most_suspicious(set()) == by_size[0]
         assert s.most_suspicious({by_size[0]}) == by_size[1]
         srv.relabel([by_size[1]], 1, client="test")  # a hand label takes it out of the queue
