@@ -376,15 +376,15 @@ class MapSession:
         with the most suspicious points (its points times its p(suspicious)); -1 if none. A
         review of the flags starts where most of the map is at stake (as ``classify`` lists
         them)."""
+        from mapquality.pipeline import rank_suspicious
+
         if self.prediction is None:
             return -1
-        size = self.prepared.patches.n_points * np.asarray(self.prediction.p_suspicious, dtype=np.float64)
-        size[np.asarray(self.prediction.patch_pred) < 2] = -np.inf
-        size[self.patch_hand_labels() > 0] = -np.inf
-        if exclude:
-            size[np.fromiter(exclude, dtype=np.int64)] = -np.inf
-        p = int(np.argmax(size)) if size.size else -1
-        return p if p >= 0 and np.isfinite(size[p]) else -1
+        hand = self.patch_hand_labels()
+        for p in rank_suspicious(self.prediction, self.prepared.patches):
+            if hand[p] == 0 and int(p) not in exclude:
+                return int(p)
+        return -1
 
     def patch_info(self, p: int) -> dict[str, Any]:
         """Everything the patch panel shows about patch ``p``."""

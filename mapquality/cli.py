@@ -146,7 +146,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_classify(args: argparse.Namespace) -> int:
     from mapquality.io import write_map
-    from mapquality.pipeline import classify_map, report
+    from mapquality.pipeline import classify_map, rank_suspicious, report
 
     model = _with_overrides(_load_model(args.model), args)
     pmap = _read(args.map, args)
@@ -161,9 +161,7 @@ def cmd_classify(args: argparse.Namespace) -> int:
     print(
         f"wrote {args.out}: {pm.n_patches} patches: {c[1]} plausible, {c[2]} local error, {c[3]} loop closure"
     )
-    # the most suspicious points first: a patch's points times its p(suspicious)
-    flagged = sorted((r for r in rep["patches"] if r["pred"] > 1),
-                     key=lambda r: (-r["n_points"] * r["p_suspicious"], r["patch"]))
+    flagged = [rep["patches"][p] for p in rank_suspicious(pred, pm.patches)]
     if flagged:
         more = f"; all {len(flagged)} in --report" if len(flagged) > WORST_SHOWN else ""
         print(f"suspicious patches, most suspicious points first (points x p(suspicious)){more}:")

@@ -1055,6 +1055,16 @@ def classify_map(
     return out, pred, pm
 
 
+def rank_suspicious(pred: Prediction, patches: PatchSet) -> np.ndarray:
+    """Ids of the patches predicted suspicious (2 or 3), the most suspicious points first: a
+    patch's points times its p(suspicious), so a large patch flagged at the margin and a small
+    one flagged for certain weigh by what is at stake (ties: the lower id). What ``classify``
+    lists and the inspector's *Next suspicious* follows."""
+    flagged = np.flatnonzero(np.asarray(pred.patch_pred) >= 2)
+    weight = patches.n_points[flagged] * np.asarray(pred.p_suspicious, dtype=np.float64)[flagged]
+    return flagged[np.lexsort((flagged, -weight))]
+
+
 def report(pm: PreparedMap, pred: Prediction, model: MapQualityModel) -> dict[str, Any]:
     """A JSON-serialisable summary of a classification, with a per-patch table."""
     counts = pred.counts()

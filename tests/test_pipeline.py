@@ -242,6 +242,27 @@ def test_report_gives_the_copy_behind_each_patch(model, prepared):
     json.dumps(rows, allow_nan=False)  # plain JSON: no NaN, no numpy types
 
 
+def test_rank_suspicious_puts_the_most_suspicious_points_first(model, prepared):
+    import dataclasses
+
+    from mapquality.pipeline import rank_suspicious
+
+    pm = prepared[2]
+    pred = model.predict(pm)
+    n = pm.patches.n_points
+    big, mid, small = (int(p) for p in np.argsort(-n, kind="stable")[[0, 10, 20]])
+    labels = np.ones(pm.n_patches, dtype=np.uint8)
+    labels[[big, mid, small]] = [2, 3, 2]
+    p_susp = np.zeros(pm.n_patches)
+    p_susp[[big, mid, small]] = [0.01, 0.9, 1.0]  # the biggest is flagged at the margin
+    ranked = rank_suspicious(dataclasses.replace(pred, patch_pred=labels, p_suspicious=p_susp), pm.patches)
+    weight = {p: n[p] * p_susp[p] for p in (big, mid, small)}
+    assert ranked.tolist() == sorted(weight, key=lambda p: (-weight[p], p))
+    assert set(ranked.tolist()) == {big, mid, small}  # plausible patches are not ranked
+    none = dataclasses.replace(pred, patch_pred=np.ones(pm.n_patches, dtype=np.uint8))
+    assert rank_suspicious(none, pm.patches).size == 0
+
+
 def test_stage1_weights_keep_their_physical_sign(model):
     """With ``CrfConfig.stage1_signs`` (the default) every stage-1 weight of a feature in
     STAGE1_SIGNS, its steps included, is on that feature's side, in both stage-1 models; a
