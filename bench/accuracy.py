@@ -29,7 +29,6 @@ everything runs as above against the smoothed labels.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from pathlib import Path

@@ -722,8 +722,8 @@ def test_las_coordinate_unit_is_read_and_a_foot_map_is_told(tmp_path: Path) -> N
     """A LAS file whose coordinate system is in US survey feet (WKT): the unit is recorded, `info`
     shows it, and classifying it says that mapquality's distances are metres."""
     laspy = pytest.importorskip("laspy")
-    from mapquality.io.las import linear_unit
     from mapquality.config import PipelineConfig
+    from mapquality.io.las import linear_unit
     from mapquality.pipeline import _unit_notices
 
     wkt = ('PROJCS["NAD83 / Oregon GIC Lambert (ft)",GEOGCS["NAD83",UNIT["degree",0.0174532925199433]],'

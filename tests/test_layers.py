@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-
 from conftest import sample_plane
+
 from mapquality.layers import second_layer_stats
 from mapquality.patches import build_patches
 

@@ -12,6 +12,7 @@ from mapquality.errors import ModelFormatError, NotFittedError, TrainingDataErro
 from mapquality.evaluation import scores
 from mapquality.pipeline import MapQualityModel, classify_map, evaluate_map, prepare
 
+
 @pytest.fixture(scope="module")
 def maps():
     from mapquality.synth import synthesize

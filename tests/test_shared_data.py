@@ -94,7 +94,7 @@ def test_kitti_poses_parse() -> None:
     assert tr.t_min_s == pytest.approx(0.1)
 
 
-def _ouster_frames(middle_shift_m: float) -> "object":
+def _ouster_frames(middle_shift_m: float) -> object:
     """The three real Ouster frames placed with their poses, the middle one shifted along y."""
     from mapquality.pointmap import PointMap
 
