@@ -298,7 +298,7 @@ class InspectorServer:
         self.ready.set()
         # a retrain needs this map's features as a map without time would show them (for the
         # model's spatial-only stage 1); compute them now, while the user looks at the map
-        threading.Thread(target=self._warm, args=(prepared,), daemon=True, name="warm-untimed").start()
+        threading.Thread(target=self._warm, args=(prepared,), daemon=True, name="warm").start()
 
     def _warm(self, prepared: Any) -> None:
         """Background work a retrain will need, done while the user looks at the map, at the
@@ -834,8 +834,8 @@ class InspectorServer:
                 made = self.prior_training()
                 # they steady a retrain on few labels; once the user's labels outnumber theirs
                 # they would only dilute them (and slow every fold)
-                n_own = sum(int((pm.point_labels_to_patch(lab) > 0).sum())
-                            for pm, lab in [(s.prepared, s.store.labels), *extra])
+                n_own = int((s.patch_hand_labels() > 0).sum()) + sum(
+                    int((pm.point_labels_to_patch(lab) > 0).sum()) for pm, lab in extra)
                 n_prior = sum(int((pm.point_labels_to_patch(lab) > 0).sum()) for pm, lab in made)
                 if n_own < n_prior:
                     extra = [*extra, *made]

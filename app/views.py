@@ -15,6 +15,7 @@ from typing import Any, Literal
 import numpy as np
 
 from mapquality.labels import LABEL_COLORS, LABEL_SHORT_NAMES
+from mapquality.layers import MAX_OFFSET_M, NEAR_OFFSET_M
 
 ColorMode = Literal["predicted", "hand label", "time", "patch id", "confidence"]
 COLOR_MODES: tuple[str, ...] = ("predicted", "hand label", "time", "patch id", "confidence")
@@ -149,13 +150,13 @@ def evidence_sentence(ev: dict[str, float]) -> str:
         text = (f"copy: {share:.0%} of its points have a second layer of points "
                 f"{ev['offset_m'] * 100:.0f} cm in front of or behind them (median)")
         if near < share:
-            text += f", {near:.0%} within 1 m"
+            text += f", {near:.0%} within {NEAR_OFFSET_M:g} m"
         if math.isfinite(ev["gap_s"]):
             text += f", built {_fmt(ev['gap_s'])} s apart (median)"
         return text
     if loose > 0:
-        return f"no copy; {loose:.0%} of its points have stray points off the surface within 2.5 m"
-    return "no copy: nothing off the surface within 2.5 m"
+        return f"no copy; {loose:.0%} of its points have stray points off the surface within {MAX_OFFSET_M:g} m"
+    return f"no copy: nothing off the surface within {MAX_OFFSET_M:g} m"
 
 
 def patch_panel_markdown(info: dict[str, Any]) -> str:

@@ -8,10 +8,10 @@ everything a user waits for after ``mapquality serve MAP``: interpreter start, i
 segmentation, graph, features, both CRF stages, the label store. With Debian's chromium and playwright
 a headless page is connected, so a relabel's time includes computing and sending the colours to a
 real client (without a client there is nothing to send and the figure would flatter us). The retrain
-(paper map only) learns from the map's ground-truth labels as hand labels, beside the bundled
-synthetic maps (the Train tab's default; made in the background after loading, and waited for
-first: ``prior wait``): the final fit, its prediction (when the new colours are applied), then 3
-spatial-block validation folds.
+(paper map only) learns from the map's ground-truth labels as hand labels (every patch: more
+than the bundled synthetic maps hold, so the Train tab's default leaves those out; they are made
+in the background after loading all the same, and waited for first: ``prior wait``): the final
+fit, its prediction (when the new colours are applied), then 3 spatial-block validation folds.
 
 Prints one row per preset with the issue-5 targets beside the figures. Not a test: it never gates CI.
 """

@@ -99,7 +99,7 @@ def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, dou
     flagged = point > 1
     # a flag whose copy lies 20 cm or more away: more likely structure at a distance (a wall
     # behind a fence, a room seen through a window) than a registration residual
-    far_patch = (pred > 1) & (pm.layers.doubled_offset_m >= 0.2)
+    far_patch = (pred > 1) & (pm.layers.doubled_offset_m * unit_m >= 0.2)
     far = np.where(a >= 0, far_patch[np.maximum(a, 0)], False)
     return {
         "flagged": f"{int((pred > 1).sum())} / {pm.n_patches}",

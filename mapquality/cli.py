@@ -178,7 +178,9 @@ WORST_SHOWN = 5
 
 def _patch_line(r: dict[str, Any]) -> str:
     """One ``report`` row in words: where the patch is, what it is called, and the copy behind it."""
-    name = {2: "local error", 3: "loop closure"}.get(int(r["pred"]), "plausible")
+    from mapquality.labels import LABEL_SHORT_NAMES
+
+    name = LABEL_SHORT_NAMES[int(r["pred"])]
     x, y, z = r["centroid"]
     text = f"patch {r['patch']}: {name} ({r['confidence']:.2f}), {r['n_points']:,} points at ({x:.1f}, {y:.1f}, {z:.1f})"
     if r.get("copy_offset_m") is not None:

@@ -79,6 +79,11 @@ logger = logging.getLogger(__name__)
 #: a ground ring at grazing incidence) would otherwise turn into "second layers".
 MIN_OFFSET_M = 0.03
 
+#: Default reach of the second layer (metres): a copy up to MAX_OFFSET_M in front of or behind a
+#: surface counts, and ``doubled_share_near`` counts those within NEAR_OFFSET_M.
+MAX_OFFSET_M = 2.5
+NEAR_OFFSET_M = 1.0
+
 VOXEL_M = 0.5  # voxel of the candidate index
 PROBE_STEP_M = 0.5  # the slab over a cell is probed every PROBE_STEP_M along the normal
 
@@ -193,8 +198,8 @@ def second_layer_stats(
     times_s: np.ndarray | None,
     *,
     sigma_m: float,
-    max_offset_m: float = 2.5,
-    near_offset_m: float = 1.0,
+    max_offset_m: float = MAX_OFFSET_M,
+    near_offset_m: float = NEAR_OFFSET_M,
     cell_m: float = 0.25,
     max_angle_deg: float = 25.0,
     min_points: int = 3,
@@ -379,10 +384,10 @@ def second_layer_stats(
         lb = np.floor(d / lay).astype(np.int64)
         lb -= lb.min()
         nb = int(lb.max()) + 2
-        _, inv, lcnt = np.unique(ci * nb + lb, return_inverse=True, return_counts=True)
+        cell_bins, inv, lcnt = np.unique(ci * nb + lb, return_inverse=True, return_counts=True)
         in_layer = lcnt[inv.reshape(-1)] >= min_points
         if sparse_layers:
-            in_layer |= _patch_wide_layer(pp, ci, lb, nb, cell_patch, n_cells_of, min_points)
+            in_layer |= _patch_wide_layer(pp, lb, nb, cell_bins, cell_patch, n_cells_of, min_points)
         layered[ci[in_layer]] = True
         layered_near[ci[in_layer & (off <= near_offset_m)]] = True
         hits_patch.append(pp[in_layer])
@@ -428,19 +433,19 @@ SPARSE_LAYER_POINT_SHARE = 2.0 / 3.0
 
 
 def _patch_wide_layer(
-    pp: np.ndarray, ci: np.ndarray, lb: np.ndarray, nb: int, cell_patch: np.ndarray,
+    pp: np.ndarray, lb: np.ndarray, nb: int, cell_bins: np.ndarray, cell_patch: np.ndarray,
     n_cells_of: np.ndarray, min_points: int,
 ) -> np.ndarray:
-    """(M,) bool: second-layer points (patch ``pp``, cell ``ci``, offset bin ``lb`` < ``nb - 1``)
-    whose offset is a layer over the patch: in the window of two bins holding the point's bin
+    """(M,) bool: second-layer points (patch ``pp``, offset bin ``lb`` < ``nb - 1``; their distinct
+    ``cell * nb + bin`` keys, sorted, are ``cell_bins``) whose offset is a layer over the patch: in the window of two bins holding the point's bin
     (with the one below or the one above: a copy at a bin edge splits over two), the distinct
     cells number at least ``min_points`` and SPARSE_LAYER_CELL_SHARE of the patch's occupied
     cells (``n_cells_of``), and the points at least SPARSE_LAYER_POINT_SHARE of the patch's
     second-layer points. Chunks hold whole patches, so these counts are the patch's."""
     if pp.size == 0:
         return np.zeros(0, dtype=bool)
-    cb = np.unique(ci * nb + lb)  # distinct (cell, bin): a cell counts once per bin
-    pb_cells = cell_patch[cb // nb] * nb + cb % nb
+    # a cell counts once per bin
+    pb_cells = cell_patch[cell_bins // nb] * nb + cell_bins % nb
     k_cells, n_cells = np.unique(pb_cells, return_counts=True)
     k_pts, n_pts = np.unique(pp * nb + lb, return_counts=True)
 

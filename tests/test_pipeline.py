@@ -259,6 +259,7 @@ def test_rank_suspicious_puts_the_most_suspicious_points_first(model, prepared):
     ranked = rank_suspicious(dataclasses.replace(pred, patch_pred=labels, p_suspicious=p_susp), pm.patches)
     weight = {p: n[p] * p_susp[p] for p in (big, mid, small)}
     assert ranked.tolist() == sorted(weight, key=lambda p: (-weight[p], p))
+    assert ranked[-1] == big  # the biggest, flagged at the margin, weighs least here
     assert set(ranked.tolist()) == {big, mid, small}  # plausible patches are not ranked
     none = dataclasses.replace(pred, patch_pred=np.ones(pm.n_patches, dtype=np.uint8))
     assert rank_suspicious(none, pm.patches).size == 0
