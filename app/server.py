@@ -119,10 +119,16 @@ class InspectorServer:
         n_folds: int = 3,
         sigma_m: float | None = None,
         prior: bool = True,
+        units: str = "auto",
     ) -> None:
         if sigma_m is not None and not (math.isfinite(sigma_m) and sigma_m > 0):
             raise ValueError(f"sigma must be a finite number of metres > 0, found {sigma_m!r}")
+        from mapquality.io import LENGTH_UNITS
+
+        if units != "auto" and units not in LENGTH_UNITS:
+            raise ValueError(f"units must be auto, {', '.join(LENGTH_UNITS)}; found {units!r}")
         self.sigma_m = sigma_m  # the sensor's range noise, when the user gave it (--sigma)
+        self.units = units  # the coordinate unit of every map it reads (--units; read_map's)
         self.work_dir = Path(work_dir) if work_dir is not None else default_work_dir()
         self.upload_limit_bytes = int(upload_limit_bytes)
         self.n_folds = int(n_folds)
@@ -244,7 +250,7 @@ class InspectorServer:
         try:
             self._set_status(f"Loading {path.name}…", 2)
             if pmap is None:
-                pmap = read_map(path)
+                pmap = read_map(path, units=self.units)
             stage_base = {"segment": 10, "graph": 45, "features": 60, "stage1": 80, "stage2": 90}
             names = {"segment": "Segmenting into plane patches", "graph": "Building the patch graph",
                      "features": "Computing features", "stage1": "Stage 1: plausible vs suspicious",
@@ -265,7 +271,7 @@ class InspectorServer:
                     logger.warning("model v%s cannot classify %s: %s", self.model.version, path.name, exc)
                     model_notice = (f"Model v{self.model.version} cannot classify this map ({exc}). "
                                     "The map is shown unclassified; label patches of every class and retrain.")
-            store = LabelStore.for_map(path, pmap.points_xyz, pmap.origin_xyz)
+            store = LabelStore.for_map(path, pmap.file_local_xyz(), pmap.origin_xyz)
             session = MapSession(path, prepared, prediction, store)
         except Exception as exc:  # any failure: tell the user, keep the current map and labels
             logger.warning("could not load %s", path, exc_info=not isinstance(exc, MapQualityError))
@@ -768,8 +774,8 @@ class InspectorServer:
 
         out = []
         for part in [p.strip() for p in text.split(",") if p.strip()]:
-            pm = read_map(Path(part))
-            lab = load_labels(Path(part), pm.points_xyz, pm.origin_xyz)
+            pm = read_map(Path(part), units=self.units)
+            lab = load_labels(Path(part), pm.file_local_xyz(), pm.origin_xyz)
             if lab is None:
                 lab = pm.labels
             if lab is None:
@@ -930,7 +936,7 @@ class InspectorServer:
         with os.fdopen(fd, "wb") as fh:
             fh.write(content)
         try:
-            pmap = read_map(Path(tmp))
+            pmap = read_map(Path(tmp), units=self.units)
         except Exception as exc:  # any unreadable file: tell the user, keep the current map
             os.unlink(tmp)
             msg = str(exc) if isinstance(exc, MapQualityError) else f"{type(exc).__name__}: {exc}"
@@ -1060,11 +1066,14 @@ def run_server(
     work_dir: Path | None = None,
     sigma_m: float | None = None,
     prior: bool = True,
+    units: str = "auto",
 ) -> InspectorServer:
     """Start the inspector; with ``block`` serve until Ctrl-C, else return the running server.
     ``sigma_m``: the sensor's range noise (metres) for every map it loads, else estimated;
-    ``prior``: see :class:`InspectorServer`."""
-    srv = InspectorServer(map_path, model_path, host, port, work_dir=work_dir, sigma_m=sigma_m, prior=prior)
+    ``prior``: see :class:`InspectorServer`; ``units``: the maps' coordinate unit (``auto``, ``m``,
+    ``ft``, ``us-ft``: :func:`mapquality.io.read_map`)."""
+    srv = InspectorServer(map_path, model_path, host, port, work_dir=work_dir, sigma_m=sigma_m, prior=prior,
+                          units=units)
     logger.info("inspector at http://%s:%d", host, srv.port)
     if block:
         try:

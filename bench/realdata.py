@@ -15,7 +15,8 @@ data, and compared with the registration as given:
   spoilt (a failed scan match of one frame: 10 cm along y, or 1 degree of yaw), then all in the
   sensor frame (no poses: the sensor moved 25 cm per frame).
 * **sample_c** (airborne, 4 flight lines over 287 s, per-point GPS time): as given, then with its
-  largest line raised by 0.3 and 1 ft (a strip misaligned in height).
+  largest line raised by 0.3 and 1 ft (a strip misaligned in height); read as metres (what the
+  file says nothing against) and in feet (``--units ft``: analysed in metres).
 
 What a wrong registration *visibly* doubles (the truth each map is scored against): a point whose
 displacement from its right place differs, **along its surface normal**, by at least
@@ -49,7 +50,7 @@ from scipy.spatial.transform import Rotation
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import table  # noqa: E402
 
-from mapquality.io import read_map  # noqa: E402
+from mapquality.io import in_metres, read_map  # noqa: E402
 from mapquality.pipeline import MapQualityModel, default_model_path, prepare  # noqa: E402
 from mapquality.pointmap import PointMap  # noqa: E402
 
@@ -89,10 +90,15 @@ def visibly_doubled(right: np.ndarray, placed: np.ndarray, scan: np.ndarray, nrm
 
 
 def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, doubled: np.ndarray,
-          unit_m: float = 1.0) -> dict:
-    """The printed row; ``unit_m`` is the map's length unit in metres (lengths printed in cm)."""
+          unit_m: float = 1.0, units: str | None = None) -> dict:
+    """The printed row; ``unit_m`` is the map's length unit in metres (lengths printed in cm);
+    ``units`` (``"ft"``) reads the map in that unit as ``--units`` does (analysed in metres)."""
     t0 = time.perf_counter()
-    pm = prepare(PointMap(xyz, times), model.config)
+    pmap = PointMap(xyz, times)
+    if units is not None:
+        pmap = in_metres(pmap, units)
+        unit_m = 1.0  # every length of the analysis is in metres then
+    pm = prepare(pmap, model.config)
     pred = np.asarray(model.predict(pm).patch_pred)
     a = pm.patches.assignment
     point = np.where(a >= 0, pred[np.maximum(a, 0)], 0)
@@ -197,12 +203,14 @@ def aerial_rows(data: Path, model: MapQualityModel, near_m: float, visible_m: fl
     spacing = float(np.median(cKDTree(right).query(right, k=2)[0][:, 1]))
     near, visible = max(near_m / FOOT_M, 2.0 * spacing), visible_m / FOOT_M
     rows = []
-    for dz in (0.0, 0.3, 1.0):
-        placed = right.copy()
-        placed[big, 2] += dz
-        doubled = visibly_doubled(right, placed, line, nrm, near, visible)
-        r = score(model, placed, m.times_s, doubled, unit_m=FOOT_M)
-        rows.append(["sample_c", "as given" if dz == 0 else f"largest line raised {dz:g} ft", "per point", *r.values()])
+    for units in (None, "ft"):
+        for dz in (0.0, 0.3, 1.0):
+            placed = right.copy()
+            placed[big, 2] += dz
+            doubled = visibly_doubled(right, placed, line, nrm, near, visible)
+            r = score(model, placed, m.times_s, doubled, unit_m=FOOT_M, units=units)
+            what = "as given" if dz == 0 else f"largest line raised {dz:g} ft"
+            rows.append(["sample_c" if units is None else "sample_c --units ft", what, "per point", *r.values()])
     return rows
 
 

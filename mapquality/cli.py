@@ -32,7 +32,14 @@ def _metres(text: str) -> float:
     return value
 
 
+def _add_units_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--units", default="auto", choices=("auto", "m", "ft", "us-ft"),
+                   help="unit of the map's coordinates (default: what the file declares, else metres); "
+                        "a map in feet is analysed in metres and written back in feet")
+
+
 def _add_map_options(p: argparse.ArgumentParser) -> None:
+    _add_units_option(p)
     p.add_argument("--time-field", default=None, help="name of the per-point time field (default: auto)")
     p.add_argument("--time-unit", default="auto", choices=TIME_UNITS, help="unit of the time field")
     p.add_argument("--trajectory", type=Path, default=None, help="TUM or KITTI trajectory (supplies t_min)")
@@ -51,7 +58,7 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
 def _read(path: Path, args: argparse.Namespace) -> Any:
     from mapquality.io import read_map, read_trajectory
 
-    pmap = read_map(path, time_field=args.time_field, time_unit=args.time_unit)
+    pmap = read_map(path, time_field=args.time_field, time_unit=args.time_unit, units=args.units)
     if getattr(args, "trajectory", None) is not None:
         pmap.trajectory = read_trajectory(args.trajectory, times_path=args.trajectory_times)
     return pmap
@@ -100,10 +107,13 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 
 def cmd_segment(args: argparse.Namespace) -> int:
-    from mapquality.io import write_map
+    from mapquality.io import conversion_notice, write_map
     from mapquality.segmentation import floor_notice, segment_map  # not pipeline's: no scipy on this path
 
     pmap = _read(args.map, args)
+    converted = conversion_notice(pmap)
+    if converted:
+        print(f"note: {converted}", file=sys.stderr)
     out, res = segment_map(pmap, _config(args).segmentation)
     write_map(args.out, out)
     print(
@@ -127,7 +137,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         pmap = _read(path, args)
         # hand labels from the sidecar take precedence, point by point, over the file's `label`
         lab = pmap.labels
-        hand = load_labels(path, pmap.points_xyz, pmap.origin_xyz)
+        hand = load_labels(path, pmap.file_local_xyz(), pmap.origin_xyz)
         if hand is not None:
             lab = hand if lab is None else np.where(hand > 0, hand, lab).astype(np.uint8)
         maps.append(pmap)
@@ -228,7 +238,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             "'mapquality.apps' (install the mapquality package with its app/ folder)"
         )
     run_server = found[0].load()
-    run_server(args.map, args.model, host=args.host, port=args.port, sigma_m=args.sigma)
+    run_server(args.map, args.model, host=args.host, port=args.port, sigma_m=args.sigma, units=args.units)
     return 0
 
 
@@ -290,6 +300,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8080)
     _add_sigma_option(p)
+    _add_units_option(p)
     p.set_defaults(func=cmd_serve)
     return parser
 

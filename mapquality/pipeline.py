@@ -52,6 +52,7 @@ from mapquality.features import (
 )
 from mapquality.graph import GraphCache, PatchGraph, build_graph
 from mapquality.io.atomic import atomic_write
+from mapquality.io.maps import conversion_notice
 from mapquality.layers import LayerStats, VoxelIndex, same_instant_sigma, second_layer_stats
 from mapquality.patches import PatchSet, compute_hulls
 from mapquality.pointmap import PointMap
@@ -287,8 +288,13 @@ def prepare(
 
 
 def _unit_notices(pmap: PointMap, cfg: PipelineConfig) -> list[str]:
-    """A notice when the map's file says its coordinates are not in metres (a LAS coordinate
-    system in feet): every distance setting (tiles, neighbourhood, noise floor) is in metres."""
+    """What the user should know about the map's coordinate unit: every distance setting (tiles,
+    neighbourhood, noise floor) is in metres. A map converted from feet says so (it is written
+    back in feet); a map whose file declares feet but was read as metres (``--units m``) is
+    warned about."""
+    converted = conversion_notice(pmap)
+    if converted is not None:
+        return [converted]
     factor = pmap.metadata.get("metres_per_unit")
     if not isinstance(factor, (int, float)) or abs(float(factor) - 1.0) <= 0.01:
         return []
@@ -296,9 +302,9 @@ def _unit_notices(pmap: PointMap, cfg: PipelineConfig) -> list[str]:
     seg = cfg.segmentation
     tiles = "" if seg.tile_size_m is None else f"{seg.tile_size_m:g} m tiles, "
     return [f"the map's coordinate unit is the {unit} ({float(factor):.6g} m, as its file says), but "
-            f"mapquality's distances ({tiles}{cfg.graph.radius_m:g} m neighbourhood, the "
-            f"{seg.sigma_floor_m * 100:g} cm noise floor) are metres: "
-            f"scale the map to metres (x {float(factor):.6g}) for them to mean what they say"]
+            f"it was read as metres, so mapquality's distances ({tiles}{cfg.graph.radius_m:g} m "
+            f"neighbourhood, the {seg.sigma_floor_m * 100:g} cm noise floor) are in its unit: "
+            f"leave out --units m to have it converted"]
 
 
 def _no_patch_notice(points_xyz: np.ndarray, cfg: PipelineConfig) -> str:
@@ -1075,11 +1081,12 @@ def report(pm: PreparedMap, pred: Prediction, model: MapQualityModel) -> dict[st
         return round(float(v), nd) if np.isfinite(v) else None
 
     table = []
+    world_centroids = pm.pmap.to_world(patches.centroids)  # the file's frame and unit
     for p in range(pm.n_patches):
         row: dict[str, Any] = {
             "patch": p,
             "n_points": int(patches.n_points[p]),
-            "centroid": [round(float(v), 4) for v in (patches.centroids[p] + pm.pmap.origin_xyz)],
+            "centroid": [round(float(v), 4) for v in world_centroids[p]],
             "pred": int(pred.patch_pred[p]),
             "confidence": round(float(pred.patch_confidence[p]), 4),
             "p_suspicious": round(float(pred.p_suspicious[p]), 4),

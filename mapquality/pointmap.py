@@ -3,6 +3,13 @@
 Coordinates are held in a *local* frame: ``world = points_xyz + origin_xyz``. Readers shift large
 coordinates (UTM, Lambert-93: 6e6 m) to a local origin so that nothing is lost when points are sent
 to the browser or to open3d as float32; writers shift them back (DESIGN.md, "Files").
+
+A map whose coordinates are not in metres (a survey in feet) is held in metres all the same:
+``points_xyz`` are ``(world - origin) * unit_m`` with ``unit_m`` the metres per file unit, so every
+distance setting means what it says, and the file's own local coordinates are kept beside them
+(``file_local_xyz``: a float64 product and quotient do not give back every value bit for bit), so
+a map read in feet is written in feet exactly as it came (:meth:`PointMap.world_xyz`;
+:func:`mapquality.io.read_map`'s ``units``).
 """
 
 from __future__ import annotations
@@ -66,7 +73,7 @@ class PointMap:
     """A point-cloud map.
 
     Attributes:
-        points_xyz: (N, 3) float64, metres (or the file's unit), local frame.
+        points_xyz: (N, 3) float64 metres, local frame.
         times_s: (N,) float64 seconds, or None when the map carries no time.
         fields: extra per-point arrays of length N, by name (``label``, ``surface``, ``intensity`` ...).
             Names never include x, y, z or the time field.
@@ -76,6 +83,11 @@ class PointMap:
         time_unit: unit the source time was in (``s``, ``ms``, ``us``, ``ns``), if any.
         trajectory: optional sensor trajectory (supplies t_min for eq. 8).
         metadata: free-form, JSON-serialisable information (reader notes, synth parameters ...).
+        unit_m: metres per unit of the file's coordinates (1.0 for metres, 0.3048 for feet);
+            ``world = points_xyz / unit_m + origin_xyz``, in file units. The origin is in file units.
+        file_xyz: (N, 3) float64 the file's own local coordinates (world - origin, file units)
+            when ``unit_m`` is not 1; None for a metric map (they are ``points_xyz`` then) or
+            for a map made in memory (then ``points_xyz / unit_m``).
     """
 
     points_xyz: np.ndarray
@@ -87,6 +99,8 @@ class PointMap:
     time_unit: str | None = None
     trajectory: Trajectory | None = None
     metadata: dict[str, Any] = field(default_factory=dict)
+    unit_m: float = 1.0
+    file_xyz: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         pts = np.asarray(self.points_xyz, dtype=np.float64)
@@ -113,6 +127,14 @@ class PointMap:
                 raise MapFormatError(f"field '{name}' has {a.shape[0]} values for {n} points")
             self.fields[name] = a
         self.origin_xyz = np.asarray(self.origin_xyz, dtype=np.float64).reshape(3)
+        self.unit_m = float(self.unit_m)
+        if not (np.isfinite(self.unit_m) and self.unit_m > 0):
+            raise MapFormatError(f"unit_m (metres per coordinate unit) must be a number > 0, found {self.unit_m}")
+        if self.file_xyz is not None:
+            fx = np.asarray(self.file_xyz, dtype=np.float64)
+            if fx.shape != pts.shape:
+                raise MapFormatError(f"file_xyz has shape {fx.shape} for {n} points")
+            self.file_xyz = fx
 
     # ------------------------------------------------------------------ views
     @property
@@ -124,8 +146,22 @@ class PointMap:
         return self.times_s is not None
 
     def world_xyz(self) -> np.ndarray:
-        """(N, 3) float64 world coordinates (local + origin)."""
-        return self.points_xyz + self.origin_xyz
+        """(N, 3) float64 world coordinates in the file's unit (the file's local + origin)."""
+        return self.file_local_xyz() + self.origin_xyz
+
+    def to_world(self, local_xyz: np.ndarray) -> np.ndarray:
+        """Local coordinates (metres, this map's frame; (..., 3)) as world coordinates in the
+        file's unit: a centroid for a report, a point for the user to find in their own tools."""
+        x = np.asarray(local_xyz, dtype=np.float64)
+        return (x if self.unit_m == 1.0 else x / self.unit_m) + self.origin_xyz
+
+    def file_local_xyz(self) -> np.ndarray:
+        """(N, 3) float64 local coordinates in the file's unit (world - origin): what identifies
+        the map's points whatever unit it is analysed in (the label sidecar's key), and what
+        writers write."""
+        if self.file_xyz is not None:
+            return self.file_xyz
+        return self.points_xyz if self.unit_m == 1.0 else self.points_xyz / self.unit_m
 
     @property
     def labels(self) -> np.ndarray | None:
@@ -138,6 +174,7 @@ class PointMap:
         idx = np.asarray(index)
         return PointMap(
             points_xyz=self.points_xyz[idx],
+            file_xyz=None if self.file_xyz is None else self.file_xyz[idx],
             times_s=None if self.times_s is None else self.times_s[idx],
             fields={k: v[idx] for k, v in self.fields.items()},
             origin_xyz=self.origin_xyz.copy(),
@@ -146,6 +183,7 @@ class PointMap:
             time_unit=self.time_unit,
             trajectory=self.trajectory,
             metadata=dict(self.metadata),
+            unit_m=self.unit_m,
         )
 
     def with_fields(self, **new_fields: np.ndarray) -> PointMap:
@@ -166,4 +204,6 @@ class PointMap:
             time_unit=self.time_unit,
             trajectory=self.trajectory,
             metadata=dict(self.metadata),
+            unit_m=self.unit_m,
+            file_xyz=self.file_xyz,
         )

@@ -38,12 +38,20 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
         ``{"source", "format", "n_points", "fields": {name: dtype}, "extent": {"min", "max",
         "size"} (world coordinates, file units), "origin", "time": None | {"field", "unit",
         "min_s", "max_s", "span_s"}, "labels": None | {code: {"name", "count"}}, "pred": same,
-        "dropped_non_finite"}``, and ``unit`` ({name, metres}) when the file says its coordinate
-        unit. Time values are seconds; ``pred`` counts appear when the map carries the
+        "dropped_non_finite"}``, and ``unit`` ({name, metres, converted}) when the file says its
+        coordinate unit or the map was read in another unit than metres (``converted``: analysed
+        in metres, written back in that unit). Time values are seconds; ``pred`` counts appear when the map carries the
         classifier's ``pred`` field.
     """
-    lo = pmap.points_xyz.min(axis=0) + pmap.origin_xyz
-    hi = pmap.points_xyz.max(axis=0) + pmap.origin_xyz
+    local = pmap.file_local_xyz()
+    lo = local.min(axis=0) + pmap.origin_xyz
+    hi = local.max(axis=0) + pmap.origin_xyz
+    unit: dict[str, Any] | None = None
+    if pmap.unit_m != 1.0:
+        unit = {"name": pmap.metadata.get("coordinate_unit", "unit"), "metres": pmap.unit_m, "converted": True}
+    elif "linear_unit" in pmap.metadata:
+        unit = {"name": pmap.metadata["linear_unit"], "metres": pmap.metadata.get("metres_per_unit"),
+                "converted": False}
     time: dict[str, Any] | None = None
     if pmap.times_s is not None:
         t0 = float(pmap.times_s.min())
@@ -56,8 +64,7 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
         "fields": {name: str(np.asarray(a).dtype) for name, a in pmap.fields.items()},
         "extent": {"min": lo.tolist(), "max": hi.tolist(), "size": (hi - lo).tolist()},
         "origin": pmap.origin_xyz.tolist(),
-        "unit": None if "linear_unit" not in pmap.metadata else {
-            "name": pmap.metadata["linear_unit"], "metres": pmap.metadata.get("metres_per_unit")},
+        "unit": unit,
         "time": time,
         "labels": _code_counts(pmap.fields["label"]) if "label" in pmap.fields else None,
         "pred": _code_counts(pmap.fields["pred"]) if "pred" in pmap.fields else None,
@@ -98,7 +105,14 @@ def format_summary(d: dict[str, Any]) -> str:
         lines.append("local origin: " + " ".join(f"{v:.0f}" for v in d["origin"]))
     if d.get("unit"):
         u = d["unit"]
-        lines.append(f"unit: {u['name']} ({u['metres']:.6g} m; mapquality's distances are metres)")
+        if u.get("converted"):
+            lines.append(f"unit: {u['name']} ({u['metres']:.6g} m; analysed in metres, written back in "
+                         f"{u['name']} units)")
+        elif u["metres"] is not None and abs(float(u["metres"]) - 1.0) > 0.01:
+            lines.append(f"unit: {u['name']} ({u['metres']:.6g} m), read as metres (--units m): "
+                         "mapquality's distances are then in its unit")
+        else:
+            lines.append(f"unit: {u['name']}")
     t = d["time"]
     if t is None:
         lines.append("time: none (stage 2 needs per-point time)")

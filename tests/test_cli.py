@@ -132,3 +132,28 @@ def test_serve_finds_the_inspector_through_its_entry_point():
     found = [ep for ep in entry_points(group="mapquality.apps") if ep.name == "inspector"]
     assert len(found) == 1 and found[0].load() is run_server
     assert run("serve", "--help").returncode == 0
+
+
+def test_segment_in_feet_tiles_in_metres_and_writes_feet_back(tmp_path):
+    """A 30 x 2 strip of ground in feet is 9.1 m long: `--units ft` cuts it into three tiles of
+    at most 3 m (read as metres, 30 m: ten), says so, and the output holds the input's coordinates
+    exactly."""
+    from mapquality.io import read_map, write_map
+    from mapquality.pointmap import PointMap
+
+    rng = np.random.default_rng(3)
+    g = np.stack(np.meshgrid(np.arange(0.0, 30.0, 0.05), np.arange(0.0, 2.0, 0.05), indexing="ij"), -1).reshape(-1, 2)
+    x = np.column_stack([g + rng.uniform(-0.01, 0.01, g.shape), rng.normal(0.0, 0.004, len(g))])
+    write_map(tmp_path / "strip.ply", PointMap(x))
+    counts = {}
+    for units in ("ft", "m"):
+        res = run("segment", tmp_path / "strip.ply", "-o", tmp_path / f"out_{units}.ply", "--units", units)
+        assert res.returncode == 0, res.stderr
+        out = read_map(tmp_path / f"out_{units}.ply")
+        np.testing.assert_array_equal(out.points_xyz, x)
+        patch = out.fields["patch"]
+        assert (patch >= 0).mean() > 0.99
+        counts[units] = len(np.unique(patch[patch >= 0]))
+        assert ("analysed in metres (x 0.3048)" in res.stderr) == (units == "ft")
+    assert counts == {"ft": 3, "m": 10}
+    assert run("segment", tmp_path / "strip.ply", "-o", tmp_path / "o.ply", "--units", "yd").returncode == 2

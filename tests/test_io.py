@@ -718,32 +718,84 @@ def test_a_corrupt_e57_is_one_clear_error(tmp_path: Path) -> None:
         read_map(bad)
 
 
-def test_las_coordinate_unit_is_read_and_a_foot_map_is_told(tmp_path: Path) -> None:
-    """A LAS file whose coordinate system is in US survey feet (WKT): the unit is recorded, `info`
-    shows it, and classifying it says that mapquality's distances are metres."""
-    laspy = pytest.importorskip("laspy")
-    from mapquality.config import PipelineConfig
-    from mapquality.io.las import linear_unit
-    from mapquality.pipeline import _unit_notices
+def _foot_las(path: Path, x: np.ndarray) -> None:
+    """A LAS file of points ``x`` (file units) whose coordinate system is in US survey feet (WKT)."""
+    import laspy
 
     wkt = ('PROJCS["NAD83 / Oregon GIC Lambert (ft)",GEOGCS["NAD83",UNIT["degree",0.0174532925199433]],'
            'PROJECTION["Lambert_Conformal_Conic_2SP"],UNIT["US survey foot",0.304800609601219]]')
     hdr = laspy.LasHeader(point_format=3, version="1.2")
+    hdr.scales = np.array([0.01, 0.01, 0.01])
+    hdr.offsets = np.zeros(3)
     hdr.vlrs.append(laspy.vlrs.known.WktCoordinateSystemVlr(wkt))
     las = laspy.LasData(hdr)
-    las.x, las.y, las.z = np.arange(5.0), np.arange(5.0), np.zeros(5)
-    las.write(str(tmp_path / "ft.las"))
+    las.x, las.y, las.z = x[:, 0], x[:, 1], x[:, 2]
+    las.write(str(path))
+
+
+def test_a_foot_las_is_analysed_in_metres_and_written_back_in_feet(tmp_path: Path) -> None:
+    """A LAS file whose coordinate system is in US survey feet: read in metres (every distance
+    setting means what it says), `info` and the notices say so, and a written copy holds the
+    file's own coordinates bit for bit."""
+    pytest.importorskip("laspy")
+    from mapquality.config import PipelineConfig
+    from mapquality.io.las import linear_unit
+    from mapquality.pipeline import _unit_notices
+
+    ft = 1200 / 3937
+    x = np.column_stack([np.arange(7.0) * 1.37, np.arange(7.0) * 0.29, np.full(7, 3.33)])
+    _foot_las(tmp_path / "ft.las", x)
     m = read_map(tmp_path / "ft.las")
     assert m.metadata["linear_unit"] == "US survey foot"
-    assert m.metadata["metres_per_unit"] == pytest.approx(1200 / 3937)
-    assert "unit: US survey foot (0.304801 m" in format_summary(describe_map(m))
+    assert m.metadata["metres_per_unit"] == pytest.approx(ft)
+    assert m.unit_m == pytest.approx(ft) and m.metadata["unit_source"] == "file"
+    np.testing.assert_allclose(m.points_xyz, x * ft, atol=1e-12)  # metres
+    np.testing.assert_allclose(m.world_xyz(), x, atol=1e-12)  # the file's unit
+    np.testing.assert_allclose(m.to_world(m.points_xyz[:2]), x[:2], atol=1e-12)
+    assert "unit: US survey foot (0.304801 m; analysed in metres, written back" in format_summary(describe_map(m))
     note = _unit_notices(m, PipelineConfig())
-    assert len(note) == 1 and "distances (3 m tiles" in note[0] and "x 0.3048" in note[0]
+    assert len(note) == 1 and "analysed in metres (x 0.304801)" in note[0] and "as its file says" in note[0]
+    # written back: the very coordinates the file has (a product and a quotient would not give
+    # back every one of them)
+    write_map(tmp_path / "back.ply", m.subset(np.arange(7)[::-1]))
+    back = read_map(tmp_path / "back.ply")
+    np.testing.assert_array_equal(back.points_xyz, read_map(tmp_path / "ft.las", units="m").points_xyz[::-1])
+    assert back.unit_m == 1.0  # a PLY says nothing of its unit
+    # read as metres on purpose: no conversion, and a warning that the distances are then feet
+    raw = read_map(tmp_path / "ft.las", units="m")
+    assert raw.unit_m == 1.0 and raw.metadata["unit_source"] == "given"
+    np.testing.assert_array_equal(raw.points_xyz, m.file_local_xyz())
+    note = _unit_notices(raw, PipelineConfig())
+    assert len(note) == 1 and "distances (3 m tiles" in note[0] and "read as metres" in note[0]
+    assert "read as metres (--units m)" in format_summary(describe_map(raw))
     # a metre map, or one that says nothing, gets no notice
     metre = PointMap(np.zeros((2, 3)), metadata={"linear_unit": "metre", "metres_per_unit": 1.0})
     assert _unit_notices(metre, PipelineConfig()) == []
     assert _unit_notices(PointMap(np.zeros((2, 3))), PipelineConfig()) == []
     assert linear_unit([]) is None
+
+
+def test_units_given_for_a_file_that_says_nothing(tmp_path: Path) -> None:
+    """`units="ft"` on a PLY (which has no unit): metres inside, the file's feet in every copy
+    written, and the label sidecar's key is the file's points whatever the unit they are read in."""
+    from mapquality.labelstore import map_key
+
+    rng = np.random.default_rng(5)
+    x = rng.uniform(-300.0, 300.0, (500, 3))
+    write_map(tmp_path / "f.ply", PointMap(x, fields={"intensity": np.arange(500, dtype=np.uint16)}))
+    m = read_map(tmp_path / "f.ply", units="ft")
+    assert m.unit_m == 0.3048 and m.metadata["unit_source"] == "given" and m.metadata["coordinate_unit"] == "foot"
+    np.testing.assert_array_equal(m.points_xyz, x * 0.3048)
+    assert np.any(m.points_xyz / 0.3048 != x)  # why the file's own coordinates are kept
+    write_map(tmp_path / "g.ply", m.with_fields(label=np.ones(500, dtype=np.uint8)))
+    g = read_map(tmp_path / "g.ply")
+    np.testing.assert_array_equal(g.points_xyz, x)
+    np.testing.assert_array_equal(g.fields["intensity"], np.arange(500))
+    assert map_key(m.file_local_xyz(), m.origin_xyz) == map_key(read_map(tmp_path / "f.ply").points_xyz)
+    sub = m.subset(np.arange(10))
+    np.testing.assert_array_equal(sub.world_xyz(), x[:10])
+    with pytest.raises(MapFormatError, match="units must be auto, m, ft, us-ft; found 'yards'"):
+        read_map(tmp_path / "f.ply", units="yards")
 
 
 def test_e57_points_marked_invalid_are_not_in_the_map(tmp_path: Path) -> None:

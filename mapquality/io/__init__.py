@@ -6,8 +6,11 @@ from mapquality.io.assemble import assemble_map as assemble_map
 from mapquality.io.assemble import choose_origin as choose_origin
 from mapquality.io.las import read_las as read_las
 from mapquality.io.lzf import lzf_decompress as lzf_decompress
+from mapquality.io.maps import LENGTH_UNITS as LENGTH_UNITS
 from mapquality.io.maps import READ_EXTENSIONS as READ_EXTENSIONS
 from mapquality.io.maps import WRITE_EXTENSIONS as WRITE_EXTENSIONS
+from mapquality.io.maps import conversion_notice as conversion_notice
+from mapquality.io.maps import in_metres as in_metres
 from mapquality.io.maps import read_map as read_map
 from mapquality.io.maps import write_map as write_map
 from mapquality.io.npz import read_npz as read_npz
@@ -24,6 +27,9 @@ from mapquality.io.trajectory import rotation_to_quat_xyzw as rotation_to_quat_x
 from mapquality.io.trajectory import write_trajectory as write_trajectory
 
 __all__ = [
+    "LENGTH_UNITS",
+    "conversion_notice",
+    "in_metres",
     "READ_EXTENSIONS",
     "SHIFT_THRESHOLD_M",
     "TIME_FIELD_CANDIDATES",

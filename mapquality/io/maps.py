@@ -37,6 +37,7 @@ def read_map(
     time_field: str | None = None,
     time_unit: TimeUnitArg = "auto",
     shift_origin: bool | None = None,
+    units: str = "auto",
 ) -> PointMap:
     """Read a point-cloud map (PLY, PCD, LAS, LAZ, NPZ or E57, by extension).
 
@@ -48,6 +49,11 @@ def read_map(
             (:mod:`mapquality.io.times`). Times are converted to float64 seconds.
         shift_origin: shift coordinates to a whole-number local origin: True / False, or None to
             shift when any |coordinate| > 1e4 (:mod:`mapquality.io.assemble`).
+        units: the unit of the file's coordinates, one of :data:`LENGTH_UNITS` (``m``, ``ft``,
+            ``us-ft``), or ``auto``: the unit the file's coordinate system declares (a LAS
+            GeoKey or WKT in feet), else metres. A map not in metres is converted to metres
+            (``points_xyz``; ``unit_m`` records the factor, ``metadata["unit_source"]`` whether
+            the file or the caller said so) and written back in its own unit.
 
     Returns:
         The map: ``points_xyz`` (N, 3) float64 local, ``origin_xyz``, ``times_s`` (N,) float64 s or
@@ -61,6 +67,8 @@ def read_map(
         EmptyMapError: no points, or none finite.
     """
     p = Path(path)
+    if units != "auto" and units not in LENGTH_UNITS:
+        raise MapFormatError(f"units must be auto, {', '.join(LENGTH_UNITS)}; found '{units}'")
     if time_unit not in ("auto", *UNIT_SCALE):
         raise MapFormatError(f"time unit must be auto, s, ms, us or ns; found '{time_unit}'")
     ext = p.suffix.lower()
@@ -74,11 +82,60 @@ def read_map(
     if p.is_dir():
         raise MapFormatError(f"map path is a folder, expected a file: {p}")
     try:
-        return _READERS[ext](p, time_field=time_field, time_unit=time_unit, shift_origin=shift_origin)
+        pmap = _READERS[ext](p, time_field=time_field, time_unit=time_unit, shift_origin=shift_origin)
     except PermissionError as exc:
         raise MapFormatError(f"{p}: cannot read the file ({exc.strerror})") from None
     except MemoryError:
         raise MapFormatError(f"{p}: the file's header asks for more memory than there is") from None
+    return in_metres(pmap, units)
+
+
+#: Coordinate units ``read_map`` converts from: name, (metres per unit, what a message calls it).
+LENGTH_UNITS: dict[str, tuple[float, str]] = {
+    "m": (1.0, "metre"),
+    "ft": (0.3048, "foot"),
+    "us-ft": (1200.0 / 3937.0, "US survey foot"),
+}
+
+
+def conversion_notice(pmap: PointMap) -> str | None:
+    """The sentence telling the user that ``pmap`` was converted to metres, or None."""
+    if pmap.unit_m == 1.0:
+        return None
+    name = pmap.metadata.get("coordinate_unit", f"{pmap.unit_m:g} m unit")
+    said = "as its file says" if pmap.metadata.get("unit_source") == "file" else "as given"
+    return (f"the map's coordinates are in {name} units ({said}): analysed in metres "
+            f"(x {pmap.unit_m:.6g}) and written back in {name} units; distances reported are metres")
+
+
+def in_metres(pmap: PointMap, units: str = "auto") -> PointMap:
+    """``pmap`` with its coordinates in metres (see :func:`read_map`'s ``units``).
+
+    The file's local coordinates are kept (``file_xyz``) so that writers give them back bit for
+    bit; a trajectory read with the map is the caller's to convert (its positions are not used
+    by the analysis, only its times).
+    """
+    if units == "auto":
+        declared = pmap.metadata.get("metres_per_unit")
+        if not isinstance(declared, (int, float)) or abs(float(declared) - 1.0) <= 1e-9:
+            return pmap
+        factor, name, source = float(declared), str(pmap.metadata.get("linear_unit", "unit")), "file"
+    else:
+        factor, name = LENGTH_UNITS[units]
+        source = "given"
+    if factor == pmap.unit_m:
+        pmap.metadata.update(unit_source=source, coordinate_unit=name)
+        return pmap
+    if pmap.unit_m != 1.0:
+        raise MapFormatError(f"{pmap.source}: the map is already converted from {pmap.unit_m:g} m units")
+    file_xyz = pmap.points_xyz
+    meta = dict(pmap.metadata, unit_source=source, coordinate_unit=name)
+    return PointMap(
+        points_xyz=file_xyz * factor, times_s=pmap.times_s, fields=pmap.fields,
+        origin_xyz=pmap.origin_xyz, source=pmap.source, time_field=pmap.time_field,
+        time_unit=pmap.time_unit, trajectory=pmap.trajectory, metadata=meta,
+        unit_m=factor, file_xyz=None if factor == 1.0 else file_xyz,
+    )
 
 
 def write_map(path: str | os.PathLike[str], pmap: PointMap) -> None:

@@ -290,8 +290,8 @@ def ply_columns_for(pmap: PointMap) -> list[tuple[str, np.ndarray]]:
         MapFormatError: a field name that is not a single PLY token, a name used twice, or a field of
             a non-numeric dtype.
     """
-    # world = local + origin; no (N, 3) copy for the common unshifted map
-    world = pmap.world_xyz() if np.any(pmap.origin_xyz) else pmap.points_xyz
+    # world = the file's local + origin (file units); no (N, 3) copy for the common unshifted map
+    world = pmap.world_xyz() if np.any(pmap.origin_xyz) else pmap.file_local_xyz()
     cols: list[tuple[str, np.ndarray]] = [("x", world[:, 0]), ("y", world[:, 1]), ("z", world[:, 2])]
     if pmap.times_s is not None:
         cols.append(("time", np.asarray(pmap.times_s, dtype=np.float64)))
