@@ -482,7 +482,7 @@ def _median_cell_count(local: np.ndarray, size: float) -> float:
     span = col_max(ijk) + 1
     key = np.sort((ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2])
     first = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
-    cnt = np.diff(np.append(first, key.shape[0]))
+    cnt: np.ndarray = np.diff(np.append(first, key.shape[0])).astype(np.int64)
     return float(np.median(np.repeat(cnt, cnt)))  # each point counts its cell's size
 
 

@@ -57,6 +57,18 @@ def served(tmp_path: Path, prior: bool = False) -> Iterator[Any]:
         srv.stop()
 
 
+def assert_reopened_with(path: Path, tmp_path: Path, labels: np.ndarray) -> None:
+    """A new inspector on ``path`` (no ``--units``) shows exactly ``labels``."""
+    from app.server import run_server
+
+    srv = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", prior=False)
+    try:
+        assert srv.wait_ready(120)
+        np.testing.assert_array_equal(srv.session.store.labels, labels)
+    finally:
+        srv.stop()
+
+
 def test_spatial_block_folds_exact() -> None:
     c = np.array([[0.0, 0], [10, 0], [0, 10], [10, 10], [5, 5], [2.4, 0]])
     # grid 4 over [0, 10]: cells 0..3; (0,0)->0, (3,0)->3, (0,3)->3, (3,3)->6, (2,2)->4, (0,0)->0
@@ -148,12 +160,7 @@ def test_server_start_label_restart_stop(tmp_path: Path) -> None:
         assert data.startswith(b"ply") and b"property uchar label" in data and b"property int patch" in data
     finally:
         srv.stop()
-    srv2 = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", prior=False)
-    try:
-        assert srv2.wait_ready(120)
-        np.testing.assert_array_equal(srv2.session.store.labels, labels)
-    finally:
-        srv2.stop()
+    assert_reopened_with(path, tmp_path, labels)
 
 
 @pytest.mark.slow
@@ -304,3 +311,32 @@ def test_estimate_spacing_grid() -> None:
     assert estimate_spacing(pts, sample=90_000) == pytest.approx(0.05)
     assert estimate_spacing(pts) == pytest.approx(0.05, rel=0.1)  # subsampled (Poisson) estimate
     assert estimate_spacing(pts[:1]) == 1.0
+
+
+def test_a_map_read_in_feet_keeps_its_labels_and_its_coordinates(tmp_path: Path) -> None:
+    """``serve --units ft``: the map is analysed in metres (the 10 ft room is 3.05 m), the notices
+    say so, the labelled map downloaded holds the file's own coordinates, and the labels made are
+    the same file's labels when it is opened again without ``--units``."""
+    pytest.importorskip("mapquality.pipeline", reason="needs the library pipeline (mapquality.pipeline)")
+    from app.server import run_server
+    from mapquality.io import read_map, read_ply
+
+    path = tiny_map(tmp_path / "tiny.ply")
+    srv = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", prior=False, units="ft")
+    try:
+        assert srv.wait_ready(120), srv.status_text
+        s = srv.session
+        assert s.prepared.pmap.points_xyz.max() == pytest.approx(3.048, abs=0.01)
+        assert any("analysed in metres (x 0.3048)" in n for n in srv.map_notices), srv.map_notices
+        srv.relabel([0], 3, client="test")
+        labels = s.store.labels.copy()
+        assert (labels == 3).sum() > 0
+        (tmp_path / "down.ply").write_bytes(srv.labelled_map_bytes())
+        down = read_ply(tmp_path / "down.ply")
+        np.testing.assert_array_equal(down.points_xyz, read_map(path).points_xyz)
+        np.testing.assert_array_equal(down.fields["label"], labels)
+    finally:
+        srv.stop()
+    assert_reopened_with(path, tmp_path, labels)
+    with pytest.raises(ValueError, match="units must be auto, m, ft, us-ft"):
+        run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", units="yd")
