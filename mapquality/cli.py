@@ -108,7 +108,10 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 def cmd_segment(args: argparse.Namespace) -> int:
     from mapquality.io import conversion_notice, write_map
-    from mapquality.segmentation import floor_notice, segment_map  # not pipeline's: no scipy on this path
+    from mapquality.segmentation import (  # not pipeline's: no scipy on this path
+        floor_notice,
+        segment_map,
+    )
 
     pmap = _read(args.map, args)
     converted = conversion_notice(pmap)

@@ -28,8 +28,6 @@ from mapquality.io.trajectory import write_trajectory as write_trajectory
 
 __all__ = [
     "LENGTH_UNITS",
-    "conversion_notice",
-    "in_metres",
     "READ_EXTENSIONS",
     "SHIFT_THRESHOLD_M",
     "TIME_FIELD_CANDIDATES",
@@ -37,8 +35,10 @@ __all__ = [
     "DroppedPointsWarning",
     "assemble_map",
     "choose_origin",
+    "conversion_notice",
     "detect_time_unit",
     "find_time_field",
+    "in_metres",
     "lzf_decompress",
     "read_las",
     "read_map",
