@@ -190,9 +190,9 @@ class InspectorServer:
 
     # ================================================================ model & map loading
     def _load_model(self, model_path: Path | None) -> None:
-        from mapquality.pipeline import MapQualityModel, default_model_path
+        from mapquality.pipeline import MapQualityModel, model_path as resolve
 
-        path = Path(model_path) if model_path is not None else default_model_path()
+        path = resolve(model_path)  # a file, or a bundled model's name (default, aerial)
         try:
             self.model = MapQualityModel.load(path)
             self.model_path = path

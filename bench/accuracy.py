@@ -16,6 +16,8 @@ patch's points) and prints, for each method, accuracy, balanced accuracy, the co
     patch-level classifier would get there (the points of a mixed patch disagree with it).
 (f) bundled: the model shipped with the package (``mapquality/models/default_model.json``, trained on
     seeds 901-905), on the same unseen maps: what a user gets without ``--model``.
+(g) bundled aerial: the airborne model shipped with it (``--model aerial``; aerial seeds 906-908),
+    the one to compare with on ``--preset aerial``.
 
 For (a) and (f) it also prints how well the probabilities are calibrated (expected calibration
 error over 10 bins): stage-1 p(suspicious) against the truth, calibrated and as the class-weighted
@@ -41,7 +43,7 @@ from _common import Timer, fmt_cm, synth_map, table  # noqa: E402
 
 from mapquality.config import CrfConfig, PipelineConfig  # noqa: E402
 from mapquality.evaluation import scores  # noqa: E402
-from mapquality.pipeline import MapQualityModel, default_model_path, prepare  # noqa: E402
+from mapquality.pipeline import MapQualityModel, default_model_path, model_path, prepare  # noqa: E402
 
 
 def stage1_scores(truth: np.ndarray, pred: np.ndarray) -> dict:
@@ -173,6 +175,9 @@ def main() -> None:
     # scripts/train_default_model.py), on the same unseen maps
     bundled = MapQualityModel.load(default_model_path())
     evaluate("(f) bundled", bundled, prepared_cache["ours"][1], 0.0, 0.0)
+    # (g) the bundled airborne model (scripts/train_aerial_model.py: seeds 906-908 of the aerial
+    # preset), for an airborne preset; on street-level maps, what the wrong model gives
+    evaluate("(g) bundled aerial", MapQualityModel.load(model_path("aerial")), prepared_cache["ours"][1], 0.0, 0.0)
 
     # (d) thickness threshold (no reference, stage 1 only)
     ptrain, ptest = prepared_cache["ours"]

@@ -16,7 +16,12 @@ data, and compared with the registration as given:
   sensor frame (no poses: the sensor moved 25 cm per frame).
 * **sample_c** (airborne, 4 flight lines over 287 s, per-point GPS time): as given, then with its
   largest line raised by 0.3 and 1 ft (a strip misaligned in height); read as metres (what the
-  file says nothing against) and in feet (``--units ft``: analysed in metres).
+  file says nothing against) and in feet (``--units ft``: analysed in metres); and again with the
+  bundled airborne model (``--model aerial``, :mod:`mapquality.synth.aerial`).
+* **the other surveys** (autzen_trim, one line, in feet by its file; autzen-thin, 9 lines
+  thinned to 10k points, no unit declared; warsaw_small, 2 lines; a Lambert-93 tile, one line):
+  as published, by both models; no error is known in them, so a flag is a false alarm or an
+  error nobody has pointed out.
 
 What a wrong registration *visibly* doubles (the truth each map is scored against): a point whose
 displacement from its right place differs, **along its surface normal**, by at least
@@ -51,7 +56,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import table  # noqa: E402
 
 from mapquality.io import in_metres, read_map  # noqa: E402
-from mapquality.pipeline import MapQualityModel, default_model_path, prepare  # noqa: E402
+from mapquality.pipeline import MapQualityModel, model_path, prepare  # noqa: E402
 from mapquality.pointmap import PointMap  # noqa: E402
 
 FAST_GICP = ("mobile/fast_gicp_251370668.pcd", "mobile/fast_gicp_251371071.pcd", "mobile/fast_gicp_relative.txt")
@@ -187,7 +192,8 @@ def ouster_rows(data: Path, model: MapQualityModel, near_m: float, visible_m: fl
     return rows
 
 
-def aerial_rows(data: Path, model: MapQualityModel, near_m: float, visible_m: float) -> list[list]:
+def aerial_rows(data: Path, model: MapQualityModel, near_m: float, visible_m: float,
+                tag: str = "", units_list: tuple[str | None, ...] = (None, "ft")) -> list[list]:
     """An airborne survey's flight lines (``point_source_id``), as given and with its largest
     line raised (a strip misaligned in height, the typical airborne error). sample_c's units are
     probably feet (the file does not say; the reader keeps them), so the raises are in feet (0.3 ft
@@ -203,14 +209,34 @@ def aerial_rows(data: Path, model: MapQualityModel, near_m: float, visible_m: fl
     spacing = float(np.median(cKDTree(right).query(right, k=2)[0][:, 1]))
     near, visible = max(near_m / FOOT_M, 2.0 * spacing), visible_m / FOOT_M
     rows = []
-    for units in (None, "ft"):
+    for units in units_list:
         for dz in (0.0, 0.3, 1.0):
             placed = right.copy()
             placed[big, 2] += dz
             doubled = visibly_doubled(right, placed, line, nrm, near, visible)
             r = score(model, placed, m.times_s, doubled, unit_m=FOOT_M, units=units)
             what = "as given" if dz == 0 else f"largest line raised {dz:g} ft"
-            rows.append(["sample_c" if units is None else "sample_c --units ft", what, "per point", *r.values()])
+            rows.append([("sample_c" if units is None else "sample_c --units ft") + tag, what, "per point", *r.values()])
+    return rows
+
+
+#: The other real airborne surveys, as published (no error known in them): flags on them are
+#: false alarms, or errors nobody has pointed out.
+SURVEYS = ("aerial/autzen_trim.laz", "aerial/autzen-thin.las", "aerial/warsaw_small.las",
+           "aerial/las_with_several_extra_byte_bloc.laz")
+
+
+def survey_rows(data: Path, models: dict[str, MapQualityModel]) -> list[list]:
+    """Each survey as given (read in the unit its file declares), by each model."""
+    rows = []
+    for name in SURVEYS:
+        m = read_map(data / name)
+        ps = m.fields.get("point_source_id")
+        n_lines = 1 if ps is None else int(np.unique(ps).size)
+        for tag, model in models.items():
+            r = score(model, m.points_xyz, m.times_s, np.zeros(m.n_points, dtype=bool))
+            rows.append([Path(name).name + tag, f"as given ({n_lines} line{'s' if n_lines > 1 else ''})",
+                         "per point", *r.values()])
     return rows
 
 
@@ -239,7 +265,9 @@ def icp_check(data: Path) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
-    ap.add_argument("--model", type=Path, default=None, help="model JSON (default: the bundled model)")
+    ap.add_argument("--model", default=None,
+                    help="model JSON or bundled model name (default: the default model; the airborne "
+                         "survey is also run with the aerial model)")
     ap.add_argument("--near-m", type=float, default=0.15)
     ap.add_argument("--visible-m", type=float, default=0.03)
     ap.add_argument("--sigma-floor-m", type=float, default=None,
@@ -251,7 +279,7 @@ def main() -> None:
     args = ap.parse_args()
     if not (args.data / FAST_GICP[0]).exists():
         sys.exit(f"error: the shared real data was not found under {args.data} (give --data)")
-    model = MapQualityModel.load(args.model or default_model_path())
+    model = MapQualityModel.load(model_path(args.model))
     if args.sigma_floor_m is not None:
         seg = dataclasses.replace(model.config.segmentation, sigma_floor_m=args.sigma_floor_m)
         model.config = dataclasses.replace(model.config, segmentation=seg)
@@ -263,7 +291,13 @@ def main() -> None:
     rows = fast_gicp_rows(args.data, model, args.near_m, args.visible_m)
     rows += ouster_rows(args.data, model, args.near_m, args.visible_m)
     rows += aerial_rows(args.data, model, args.near_m, args.visible_m)
-    print(f"model: {args.model or default_model_path()}; visibly doubled = normal offset >= "
+    models = {"": model}
+    if model_path(args.model) != model_path("aerial"):
+        # the bundled airborne model beside it, on the airborne surveys
+        models[", aerial model"] = MapQualityModel.load(model_path("aerial"))
+        rows += aerial_rows(args.data, models[", aerial model"], args.near_m, args.visible_m, tag=", aerial model")
+    rows += survey_rows(args.data, models)
+    print(f"model: {model_path(args.model)}; visibly doubled = normal offset >= "
           f"{args.visible_m * 100:g} cm to another scan's point within {args.near_m * 100:g} cm\n")
     print(table(rows, ["data", "registration", "time", "flagged patches", "local / loop", "doubled pts",
                        "recall", "false alarms", "of them far", "copy offset cm", "sigma cm", "estimate cm", "s"]))

@@ -51,7 +51,9 @@ def _add_sigma_option(p: argparse.ArgumentParser) -> None:
 
 
 def _add_model_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", type=Path, default=None, help="model JSON (default: the bundled model)")
+    p.add_argument("--model", type=Path, default=None,
+                   help="model JSON, or a bundled model: default (street-level SLAM maps) or aerial "
+                        "(airborne surveys); default: default")
     _add_sigma_option(p)
 
 
@@ -71,9 +73,9 @@ def _config(args: argparse.Namespace) -> Any:
 
 
 def _load_model(path: Path | None) -> Any:
-    from mapquality.pipeline import MapQualityModel, default_model_path
+    from mapquality.pipeline import MapQualityModel, model_path
 
-    return MapQualityModel.load(path if path is not None else default_model_path())
+    return MapQualityModel.load(model_path(path))
 
 
 def _with_overrides(model: Any, args: argparse.Namespace) -> Any:
@@ -263,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("synth", help="write a synthetic urban map with known errors and truth labels")
     p.add_argument("out", type=Path)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--preset", choices=("small", "paper", "large"), default="small")
+    p.add_argument("--preset", choices=("small", "paper", "large", "aerial"), default="small")  # synth.PRESETS
     p.add_argument("--points", type=int, default=None, help="approximate number of points")
     p.set_defaults(func=cmd_synth)
 
@@ -299,7 +301,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("serve", help="the web inspector (viser)")
     p.add_argument("map", type=Path, nargs="?", default=None, help="map to open (default: a bundled sample)")
-    p.add_argument("--model", type=Path, default=None, help="model JSON (default: the bundled model)")
+    p.add_argument("--model", type=Path, default=None,
+                   help="model JSON, or a bundled model: default or aerial (default: default)")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8080)
     _add_sigma_option(p)

@@ -49,6 +49,11 @@ class CrfConfig:
             other, which holds on maps like the training maps but not on another sensor's.
             Not used by the paper flavour. Model files written before the setting load with
             False (what they were trained with).
+        stage1_unused: names of stage-1 node features whose weights are held at 0 (steps
+            included): evidence that does not hold for the data a model is made for. The
+            airborne model (``scripts/train_aerial_model.py``) leaves out a patch's own
+            roughness, which from above is texture (gravel, grass, tiles, crops), not a mapping
+            error. Not used by the paper flavour.
     """
 
     l2: float = 1.0
@@ -59,6 +64,7 @@ class CrfConfig:
     pairwise: Literal["agreement", "ising"] = "agreement"
     stage1_steps: int = 6
     stage1_signs: bool = True
+    stage1_unused: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.pairwise not in ("agreement", "ising"):
@@ -126,7 +132,8 @@ class PipelineConfig:
             raise ValueError(f"PipelineConfig.flavour must be 'ours' or 'paper', got {self.flavour!r}")
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """JSON types only (tuples as lists), so a saved model reads back equal."""
+        return _json_types(dataclasses.asdict(self))
 
     def with_sigma(self, sigma_m: float | None) -> PipelineConfig:
         """These settings with the sensor's range noise ``sigma_m`` (metres) given to the
@@ -151,6 +158,14 @@ class PipelineConfig:
             )
         except (TypeError, ValueError) as exc:
             raise ModelFormatError(f"model config is invalid: {exc}") from exc
+
+
+def _json_types(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {k: _json_types(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_types(x) for x in v]
+    return v
 
 
 def _build(cls: type, data: dict[str, Any]) -> Any:

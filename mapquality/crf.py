@@ -77,7 +77,11 @@ __all__ = [
 ]
 
 #: L-BFGS-B bounds of a node weight by its sign constraint (``BinaryCRF(node_signs=...)``).
-_SIGN_BOUNDS: dict[int, tuple[float | None, float | None]] = {1: (0.0, None), -1: (None, 0.0), 0: (None, None)}
+#: ``UNUSED`` holds the weight at 0: the feature is not used.
+UNUSED = 2
+_SIGN_BOUNDS: dict[int, tuple[float | None, float | None]] = {
+    1: (0.0, None), -1: (None, 0.0), 0: (None, None), UNUSED: (0.0, 0.0),
+}
 
 GraphSample = tuple[np.ndarray, np.ndarray, np.ndarray]
 """``(node_features (N, F) float64, edges (E, 2) int64, edge_features (E, G) float64 in [0, 1])``."""
@@ -432,7 +436,8 @@ class BinaryCRF:
         node_signs: None, or one of -1, 0, +1 per node feature: +1 keeps that feature's weight
             >= 0 (more of it can only speak for label +1), -1 keeps it <= 0, 0 leaves it free (a
             physical prior the caller knows, such as "a doubled surface is never evidence of a
-            plausible one"; the bias is always free).
+            plausible one"; the bias is always free); ``UNUSED`` (2) holds it at 0 (a feature
+            that is no evidence on this kind of data).
 
     Attributes:
         node_weights_: (F + 1,) float64 ``w``; the last entry is the bias.
@@ -492,8 +497,8 @@ class BinaryCRF:
         if not (isinstance(self.tol, (int, float)) and self.tol > 0):
             raise ValueError(f"tol: expected a number > 0, found {self.tol!r}")
         _class_weights(np.array([1.0, -1.0]), self.class_weight)
-        if self.node_signs is not None and any(v not in (-1, 0, 1) for v in self.node_signs):
-            raise ValueError(f"node_signs: expected -1, 0 or +1 per node feature, found {self.node_signs!r}")
+        if self.node_signs is not None and any(v not in _SIGN_BOUNDS for v in self.node_signs):
+            raise ValueError(f"node_signs: expected -1, 0, +1 or {UNUSED} per node feature, found {self.node_signs!r}")
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "node_weights_"):

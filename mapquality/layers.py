@@ -493,7 +493,9 @@ def slot_evidence(
     rest of the data built. So per time slot (``slot_s``) the share of its points that are
     second-layer points of some patch (``off``) is a score of that slot; its *burst* is the score
     minus its running median over ``burst_slots`` slots (a failed match stands out from the
-    seconds around it, a long revisit does not). Per patch:
+    seconds around it, a long revisit does not; slots without points, the gaps between the flight
+    lines of an airborne survey, are no seconds to stand out from and are left out of the median:
+    a line flown alone in its minute is no burst). Per patch:
 
     * ``slot_own``: the mean slot score of the patch's own points (the patch *is* bad data);
     * ``slot_copy``: over the patch's occupancy cells, point-weighted, the highest slot score
@@ -510,8 +512,6 @@ def slot_evidence(
     Returns:
         ``(slot_own, slot_copy, burst_own, burst_copy)``, (P,) float64 each.
     """
-    from scipy.ndimage import median_filter
-
     P = counts.shape[0]
     C = cell_patch.shape[0]
     rel = times_s - times_s.min()
@@ -520,7 +520,7 @@ def slot_evidence(
     slot = np.floor(rel / slot_s).astype(np.int64)
     n_slot = np.bincount(slot)
     score = np.bincount(slot, weights=off, minlength=n_slot.size) / np.maximum(n_slot, 1)
-    burst = score - median_filter(score, size=burst_slots, mode="nearest")
+    burst = score - _occupied_running_median(score, n_slot > 0, burst_slots)
     n = np.maximum(counts, 1).astype(np.float64)
     out = []
     for sc in (score, burst):
@@ -532,6 +532,25 @@ def slot_evidence(
         copy = np.bincount(cell_patch, weights=cell_count * top, minlength=P) / n
         out += [mine, copy]
     return out[0], out[1], out[2], out[3]
+
+
+def _occupied_running_median(score: np.ndarray, occupied: np.ndarray, size: int) -> np.ndarray:
+    """Running median of ``score`` over windows of ``size`` slots, taking only the ``occupied``
+    slots of each window (the edges repeat the first / last slot, as scipy's ``mode="nearest"``):
+    where every slot is occupied this is ``scipy.ndimage.median_filter(score, size,
+    mode="nearest")``. Unoccupied slots get their own score (0 there: they hold no points)."""
+    n = score.shape[0]
+    out = score.astype(np.float64).copy()
+    rows = np.flatnonzero(occupied)
+    half = size // 2
+    offs = np.arange(-half, size - half)
+    vals = np.where(occupied, score, np.nan)
+    step = max(1, 4_000_000 // max(size, 1))
+    for a in range(0, rows.size, step):
+        r = rows[a:a + step]
+        win = vals[np.clip(r[:, None] + offs[None, :], 0, n - 1)]
+        out[r] = np.nanmedian(win, axis=1)  # every row holds its own occupied slot
+    return out
 
 
 _PROBES_PER_CHUNK = 250000

@@ -36,7 +36,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from mapquality.config import PipelineConfig
-from mapquality.crf import BinaryCRF
+from mapquality.crf import UNUSED, BinaryCRF
 from mapquality.errors import (
     MissingTimeError,
     ModelFormatError,
@@ -77,6 +77,24 @@ def _noop(stage: str, fraction: float) -> None:
 def default_model_path() -> Path:
     """The model shipped with the package (trained on synthetic maps; see README)."""
     return Path(__file__).resolve().parent / "models" / "default_model.json"
+
+
+#: The models shipped with the package, by the name ``--model`` takes for them.
+BUNDLED_MODELS: dict[str, str] = {
+    "default": "default_model.json",  # street-level SLAM maps (a spinning scanner on a vehicle)
+    "aerial": "aerial_model.json",  # airborne surveys (flight lines of a nadir scanner)
+}
+
+
+def model_path(name_or_path: str | os.PathLike[str] | None) -> Path:
+    """The model file for ``--model``: a path, or the name of a bundled model (``default``,
+    ``aerial``) when no file of that name exists here; None = the default model."""
+    if name_or_path is None:
+        return default_model_path()
+    p = Path(name_or_path)
+    if not p.exists() and str(name_or_path) in BUNDLED_MODELS:
+        return default_model_path().parent / BUNDLED_MODELS[str(name_or_path)]
+    return p
 
 
 # ----------------------------------------------------------------------------- preparation
@@ -677,8 +695,11 @@ class MapQualityModel:
         ]
         names = prepared[0].node_feature_names[:n_cols]
         signs = None
-        if self.config.crf.stage1_signs and self.config.flavour == "ours":
-            by_name = np.array([STAGE1_SIGNS.get(n, 0) for n in names], dtype=np.int64)
+        crf_cfg = self.config.crf
+        if self.config.flavour == "ours" and (crf_cfg.stage1_signs or crf_cfg.stage1_unused):
+            by_name = np.array([UNUSED if n in crf_cfg.stage1_unused
+                                else STAGE1_SIGNS.get(n, 0) if crf_cfg.stage1_signs else 0
+                                for n in names], dtype=np.int64)
             signs = by_name[transform.column_parents()].tolist()
         crf, info[key] = self._fit_stage(samples, y1, signs)
         return _Stage(transform, crf, names, prepared[0].edge_feature_names)

@@ -428,8 +428,14 @@ def test_node_signs_hold_a_weight_on_its_side() -> None:
     assert back.get_params()["node_signs"] == (0, -1)
     with pytest.raises(ValueError, match="one sign per node feature"):
         BinaryCRF(node_signs=[1]).fit(graph, y)
-    with pytest.raises(ValueError, match="-1, 0 or"):
-        BinaryCRF(node_signs=[2, 0]).fit(graph, y)
+    with pytest.raises(ValueError, match="-1, 0, \\+1 or 2"):
+        BinaryCRF(node_signs=[3, 0]).fit(graph, y)
+    # UNUSED holds a weight at 0 whichever way the data points: the fit without that feature
+    from mapquality.crf import UNUSED
+
+    unused = BinaryCRF(l2=0.5, node_signs=[0, UNUSED]).fit(graph, y)
+    assert unused.node_weights_[1] == 0.0
+    np.testing.assert_allclose(unused.node_weights_, without.node_weights_, atol=1e-4)
 
 
 def test_fit_shape_and_tied_and_ising_weights() -> None:

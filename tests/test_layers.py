@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from conftest import sample_plane
 
 from mapquality.layers import second_layer_stats
@@ -255,3 +256,31 @@ def test_feature_sigma_is_floored_unless_given(rng):
     assert abs(same_instant_sigma(patches, pts, t) - 0.003) < 0.0005  # the scan's own noise
     assert _feature_sigma(patches, pts, t, cfg) == cfg.segmentation.sigma_floor_m
     assert _feature_sigma(patches, pts, t, cfg.with_sigma(0.004)) == 0.004
+
+
+def test_the_burst_median_leaves_out_seconds_without_points():
+    """Where every second has points the running median is scipy's median filter; seconds without
+    points (the gaps between an airborne survey's flight lines) are not zeros to stand out from:
+    a line flown alone in its minute is no burst."""
+    from scipy.ndimage import median_filter
+
+    from mapquality.layers import _occupied_running_median
+
+    rng = np.random.default_rng(4)
+    score = rng.random(200)
+    full = np.ones(200, dtype=bool)
+    np.testing.assert_allclose(_occupied_running_median(score, full, 61),
+                               median_filter(score, size=61, mode="nearest"))
+    # four one-second lines a minute or more apart; the second is bad (score 0.9)
+    s = np.zeros(300)
+    occ = np.zeros(300, dtype=bool)
+    occ[[10, 90, 170, 260]] = True
+    s[[10, 90, 170, 260]] = [0.02, 0.9, 0.01, 0.03]
+    med = _occupied_running_median(s, occ, 61)
+    np.testing.assert_allclose((s - med)[occ], 0.0)
+    # two lines 20 s apart: the bad one stands out from the other by half their difference
+    occ2 = np.zeros(100, dtype=bool)
+    occ2[[30, 50]] = True
+    s2 = np.where(occ2, 0.0, 0.0)
+    s2[50] = 0.8
+    assert (s2 - _occupied_running_median(s2, occ2, 61))[50] == pytest.approx(0.4)

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from mapquality.config import PipelineConfig
+from mapquality.config import CrfConfig, PipelineConfig
 from mapquality.errors import ModelFormatError, NotFittedError, TrainingDataError
 from mapquality.evaluation import scores
 from mapquality.pipeline import MapQualityModel, classify_map, evaluate_map, prepare
@@ -281,6 +282,38 @@ def test_stage1_weights_keep_their_physical_sign(model):
     del legacy["crf"]["stage1_signs"]
     assert PipelineConfig.from_dict(legacy).crf.stage1_signs is False
     assert PipelineConfig.from_dict(PipelineConfig().to_dict()).crf.stage1_signs is True
+
+
+def test_stage1_unused_features_get_no_weight_and_are_kept_in_the_model_file(prepared, tmp_path):
+    """``CrfConfig.stage1_unused``: those features' stage-1 weights, steps included, are exactly 0
+    in both stage-1 models (the others still learnt), and the setting survives the model file."""
+    import dataclasses
+
+    unused = ("doubled_share", "local_thickness")
+    cfg = dataclasses.replace(PipelineConfig(), crf=dataclasses.replace(CrfConfig(), stage1_unused=unused))
+    m = MapQualityModel(cfg).fit(prepared[:2])
+    for st in (m.stage1_, m.stage1_spatial_):
+        held = np.isin(np.array(st.node_names)[st.transform.column_parents()], unused)
+        w = st.crf.node_weights_[:-1]
+        assert held.sum() >= 2 and np.all(w[held] == 0.0) and np.count_nonzero(w[~held]) > 20
+    m.save(tmp_path / "m.json")
+    assert MapQualityModel.load(tmp_path / "m.json").config.crf.stage1_unused == unused
+
+
+def test_bundled_models_by_name(tmp_path, monkeypatch):
+    """``--model default`` / ``--model aerial`` name the shipped models unless a file of that
+    name is here; both load, and the airborne one leaves out the roughness features."""
+    from mapquality.pipeline import BUNDLED_MODELS, default_model_path, model_path
+
+    assert model_path(None) == default_model_path() == model_path("default")
+    aerial = model_path("aerial")
+    assert aerial.name == BUNDLED_MODELS["aerial"] and aerial.parent == default_model_path().parent
+    assert "local_thickness" in MapQualityModel.load(aerial).config.crf.stage1_unused
+    assert MapQualityModel.load(default_model_path()).config.crf.stage1_unused == ()
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "aerial").write_text("{}")
+    assert model_path("aerial") == Path("aerial")  # a file of that name wins
+    assert model_path(tmp_path / "x.json") == tmp_path / "x.json"
 
 
 def test_model_files_keep_the_same_pose_window_they_were_trained_with(maps, monkeypatch):

@@ -242,7 +242,7 @@ def test_bad_config_raises_config_error(kwargs, match):
 
 
 def test_bad_preset_and_seed():
-    with pytest.raises(ConfigError, match="preset must be one of small, paper, large, found 'huge'"):
+    with pytest.raises(ConfigError, match="preset must be one of small, paper, large, aerial, found .huge."):
         synthesize(preset="huge")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="seed"):
         synthesize(config=TINY, seed=-1)
@@ -290,3 +290,65 @@ def test_voxel_pick_keeps_one_point_per_occupied_voxel():
     np.testing.assert_array_equal(np.unique(np.round(pts[idx, :2]), axis=0), centres[:, :2][
         np.lexsort((centres[:, 1], centres[:, 0]))])
     assert voxel_pick(pts[:50], 100, rng).shape == (50,)  # fewer points than the budget: all
+
+
+# ------------------------------------------------------------------------------------- airborne
+#: A small airborne survey of one block: no drift in the lines, one line raised 0.5 m.
+AERIAL = replace(preset_config("aerial"), blocks_x=1, blocks_y=1, n_points=20_000, n_cars=1,
+                 trees_per_block=1, n_local_errors=0, line_offset_m=(0.0, 0.0, 0.0), line_yaw_deg=0.0,
+                 surface_roughness_m=(0.0, 0.0))
+
+
+def test_flight_lines_overlap_as_planned():
+    """Over a 100 m square from 100 m up with a +-30 deg swath (115.5 m wide) and half overlap,
+    the lines are 57.7 m apart: three along x, flown back and forth, then three cross lines along
+    y, each run in and out by half a swath."""
+    from mapquality.synth.aerial import flight_lines
+
+    cfg = replace(AERIAL, altitude_m=100.0, swath_deg=30.0, line_overlap=0.5, passes=2)
+    lines = flight_lines(cfg, np.array([0.0, 0.0]), np.array([100.0, 100.0]))
+    w = 200.0 * np.tan(np.radians(30.0))
+    run_in, gap = 0.5 * w, 0.5 * w
+    assert len(lines) == 6
+    ends = np.array([[*s, *e] for s, e in lines])
+    np.testing.assert_allclose(ends[:3, 1], [50 - gap, 50, 50 + gap])  # along x at these y
+    np.testing.assert_allclose(ends[0, [0, 2]], [-run_in, 100 + run_in])
+    np.testing.assert_allclose(ends[1, [0, 2]], [100 + run_in, -run_in])  # back the other way
+    np.testing.assert_allclose(ends[3:, 0], [50 - gap, 50, 50 + gap])  # the cross lines along y
+    assert len(flight_lines(replace(cfg, passes=1), np.zeros(2), np.full(2, 100.0))) == 3
+
+
+def test_aerial_survey_lines_a_raised_line_and_its_truth():
+    """Points come only from the flight lines (minutes apart); a line raised 0.5 m is a rigid
+    copy of the truth 0.5 m up and, where it overlaps the other lines, a missed loop closure; the
+    lines without error agree with the truth exactly."""
+    cfg = replace(AERIAL, line_offset_m=(0.0, 0.0, 1.0), line_error_share=1.0)
+    run = simulate(cfg, seed=3)
+    lines = run.errors.info["lines"]
+    t = run.returns.times_s
+    win = np.array([[ln["t0_s"], ln["t1_s"]] for ln in lines])
+    on_line = np.zeros(t.shape[0], dtype=int) - 1
+    for k, (a, b) in enumerate(win):
+        on_line[(t >= a - 0.01) & (t <= b + 0.01)] = k
+    assert (on_line >= 0).all()  # nothing is cast during the turns
+    assert np.all(np.diff(win[:, 0]) > cfg.turn_s)  # lines a minute or more apart
+    assert lines[0]["offset_m"] == [0.0, 0.0, 0.0]
+    d = run.map_xyz - run.returns.xyz
+    for k, ln in enumerate(lines):
+        m = on_line == k
+        np.testing.assert_allclose(d[m], np.broadcast_to(ln["offset_m"], d[m].shape), atol=2e-3)
+    labels = run.labels
+    moved = np.array([abs(ln["offset_m"][2]) > 0.2 for ln in lines])[on_line]
+    assert (labels == 3).any() and not (labels == 2).any()
+    assert labels[moved].mean() > 1.5  # mostly flagged, as loop closures (lines minutes apart)
+
+
+def test_aerial_preset_and_bad_settings():
+    m = synthesize(config=replace(AERIAL, line_offset_m=(0.05, 0.05, 0.08)), seed=1)
+    assert m.metadata["flight"]["lines"] and m.metadata["config"]["platform"] == "aerial"
+    assert np.ptp(m.points_xyz[:, 2]) < 30.0  # the town, not the aircraft
+    for kwargs, match in (({"platform": "boat"}, "platform"), ({"line_overlap": 0.95}, "line_overlap"),
+                          ({"swath_deg": 80.0}, "swath_deg"), ({"passes": 3}, "passes"),
+                          ({"surface_roughness_m": (0.1, 0.0)}, "surface_roughness_m")):
+        with pytest.raises(ConfigError, match=match):
+            SynthConfig(**kwargs)

@@ -14,7 +14,7 @@ from typing import Literal
 from mapquality.errors import ConfigError
 
 Preset = Literal["small", "paper", "large"]
-PRESETS: tuple[str, ...] = ("small", "paper", "large")
+PRESETS: tuple[str, ...] = ("small", "paper", "large", "aerial")
 
 
 def _range(name: str, lo_hi: tuple[float, float], *, positive: bool = True) -> None:
@@ -50,6 +50,8 @@ class SynthConfig:
         max_range_m, min_range_m: returns outside this range are dropped, metres.
         max_incidence_deg: returns hitting a surface more obliquely than this are dropped.
         noise_sigma_m: Gaussian range noise (1 sigma), metres.
+        surface_roughness_m: (low, high) range of each surface's texture (1 sigma along the beam,
+            on top of the range noise: gravel, grass, roof tiles), metres; (0, 0) = none.
         n_points: point budget of the map (exact unless the scene yields fewer returns).
         oversample: raw returns cast per kept point; the raw map is voxel-filtered in the MAP frame
             down to ``n_points`` (as SLAM maps are), so every copy of a surface is equally dense.
@@ -58,6 +60,23 @@ class SynthConfig:
         revisit_edges: streets of region A driven again at the end (the missed loop closure).
         region_a_laps: times the route covers region A (where loop closures succeed) before it
             leaves for region B (see :mod:`mapquality.synth.route`).
+
+    Airborne survey (``platform="aerial"``; see :mod:`mapquality.synth.aerial`; the spinning
+    scanner's ``n_beams``, ``fov_deg``, ``sensor_height_m`` and the route's ``lane_offset_m``,
+    ``revisit_edges``, ``region_a_laps`` and drift rates are not used then):
+        platform: ``"car"`` (a spinning scanner driven through the streets) or ``"aerial"`` (a
+            nadir scanner flown in overlapping flight lines).
+        altitude_m: flying height above the ground, metres.
+        swath_deg: half the across-track scan angle, degrees from nadir.
+        line_overlap: share of a swath the next line's swath overlaps, in [0, 0.9].
+        passes: 1 = parallel lines, 2 = then cross lines at right angles.
+        turn_s: time between the end of a line and the start of the next, seconds.
+        line_offset_m: (x, y, z) standard deviation of the constant offset of each flight line
+            (the first line is the reference), metres.
+        line_yaw_deg: standard deviation of each line's heading error, degrees.
+        line_error_share: share of the lines with the full offset; the others get a fifth.
+        local_tilt_deg: standard deviation of the roll and pitch of a local error, degrees
+            (both platforms).
 
     Errors (see :mod:`mapquality.synth.errors_model`):
         drift_yaw_deg_per_min: heading drift rate of the estimated trajectory, deg/min.
@@ -112,6 +131,7 @@ class SynthConfig:
     min_range_m: float = 1.5
     max_incidence_deg: float = 86.0
     noise_sigma_m: float = 0.02
+    surface_roughness_m: tuple[float, float] = (0.0, 0.0)
     n_points: int = 150_000
     oversample: float = 3.0
     lane_offset_m: float = 2.0
@@ -127,6 +147,17 @@ class SynthConfig:
     local_duration_s: tuple[float, float] = (2.0, 6.0)
     local_translation_m: tuple[float, float] = (0.2, 1.0)
     local_rotation_deg: tuple[float, float] = (1.0, 4.0)
+    local_tilt_deg: float = 0.3
+    # airborne
+    platform: str = "car"
+    altitude_m: float = 120.0
+    swath_deg: float = 30.0
+    line_overlap: float = 0.5
+    passes: int = 2
+    turn_s: float = 60.0
+    line_offset_m: tuple[float, float, float] = (0.05, 0.05, 0.08)
+    line_yaw_deg: float = 0.005
+    line_error_share: float = 0.5
     # truth
     truth_radius_m: float | None = None
     truth_offset_m: float | None = None
@@ -189,6 +220,8 @@ class SynthConfig:
         _range("fov_deg", self.fov_deg, positive=False)
         if not (-90.0 < self.fov_deg[0] and self.fov_deg[1] < 90.0):
             raise ConfigError(f"fov_deg must lie inside (-90, 90), found {self.fov_deg}")
+        if len(self.surface_roughness_m) != 2 or not (0.0 <= self.surface_roughness_m[0] <= self.surface_roughness_m[1]):
+            raise ConfigError(f"surface_roughness_m must be (low, high) with 0 <= low <= high, found {self.surface_roughness_m}")
         _range("local_duration_s", self.local_duration_s)
         _range("local_translation_m", self.local_translation_m)
         _range("local_rotation_deg", self.local_rotation_deg)
@@ -197,6 +230,26 @@ class SynthConfig:
                 f"truth_min_points must be >= 1 and truth_min_fraction in [0, 1), found "
                 f"{self.truth_min_points}, {self.truth_min_fraction}"
             )
+        if self.platform not in ("car", "aerial"):
+            raise ConfigError(f"platform must be 'car' or 'aerial', found {self.platform!r}")
+        for name in ("altitude_m", "turn_s"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"{name} must be a finite number > 0, found {getattr(self, name)}")
+        if not (0.0 < self.swath_deg < 75.0):
+            raise ConfigError(f"swath_deg must be in (0, 75), found {self.swath_deg}")
+        if not (0.0 <= self.line_overlap <= 0.9):
+            raise ConfigError(f"line_overlap must be in [0, 0.9], found {self.line_overlap}")
+        if not (0.0 <= self.line_error_share <= 1.0):
+            raise ConfigError(f"line_error_share must be in [0, 1], found {self.line_error_share}")
+        if self.passes not in (1, 2):
+            raise ConfigError(f"passes must be 1 or 2, found {self.passes}")
+        if len(self.line_offset_m) != 3 or not all(math.isfinite(v) and v >= 0 for v in self.line_offset_m):
+            raise ConfigError(f"line_offset_m must be three numbers >= 0, found {self.line_offset_m}")
+        for name in ("line_yaw_deg", "local_tilt_deg"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"{name} must be a finite number >= 0, found {v}")
         for name in ("truth_radius_m", "truth_offset_m"):
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v > 0):
@@ -239,7 +292,11 @@ def preset_config(preset: str, *, n_points: int | None = None) -> SynthConfig:
         preset: ``"small"`` (150k points, 2 x 2 compact blocks of 24 m), ``"paper"`` (1.3M points, 2 x 2 blocks,
             region A driven 3 times; like the paper's 1.3M-point map, ~3,200 patches with the
             current segmenter where the paper has ~1,400) or ``"large"``
-            (5M points, 3 x 3 blocks, 32 beams, ~2.5 min).
+            (5M points, 3 x 3 blocks, 32 beams, ~2.5 min), or ``"aerial"`` (400k points: the
+            ``paper`` town surveyed from 120 m in 2 x 2 overlapping flight lines and 2 cross
+            lines, a 50 Hz mirror over +-30 deg, 3 cm range noise, per-line offsets of 5 / 5 / 8
+            cm (x / y / z; half the lines a fifth of that) and four GNSS/INS glitches of 10-40 cm
+            for 0.5-1.5 s; :mod:`mapquality.synth.aerial`).
         n_points: overrides the preset's point budget.
 
     Raises:
@@ -263,6 +320,14 @@ def preset_config(preset: str, *, n_points: int | None = None) -> SynthConfig:
             blocks_x=3, blocks_y=3, n_points=5_000_000, max_range_m=60.0, oversample=2.0, n_beams=32,
             n_cars=14, n_people=30, trees_per_block=5, n_local_errors=14, revisit_edges=2,
             region_a_laps=3,
+        )
+    elif preset == "aerial":
+        cfg = SynthConfig(
+            platform="aerial", blocks_x=2, blocks_y=2, n_points=400_000, oversample=2.0, n_cars=8,
+            n_people=0, trees_per_block=5, speed_mps=50.0, scan_rate_hz=50.0, altitude_m=120.0,
+            swath_deg=30.0, max_range_m=400.0, min_range_m=20.0, noise_sigma_m=0.03, n_local_errors=4,
+            surface_roughness_m=(0.0, 0.04),
+            local_duration_s=(0.5, 1.5), local_translation_m=(0.1, 0.4),
         )
     else:
         raise ConfigError(f"preset must be one of {', '.join(PRESETS)}, found {preset!r}")

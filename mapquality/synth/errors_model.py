@@ -24,7 +24,7 @@ where ``p(t)`` is the true sensor position and
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -64,6 +64,8 @@ class PoseErrors:
         grid_t: (G,) float64 seconds; yaw_err: (G,) radians; delta: (G, 3) metres.
         local: the local error windows, sorted by start time.
         drift_start_s: when the drift starts (the last successful loop closure), seconds.
+        info: JSON-serialisable description of what was drawn beyond the above (the airborne
+            flight lines' offsets and glitches), for the map's metadata.
     """
 
     grid_t: np.ndarray
@@ -71,6 +73,7 @@ class PoseErrors:
     delta: np.ndarray
     local: list[LocalError]
     drift_start_s: float = 0.0
+    info: dict[str, object] = field(default_factory=dict)
 
     def drift_at(self, times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Heading error (N,) radians and position error (N, 3) metres at the given times."""
@@ -186,7 +189,7 @@ def build_errors(cfg: SynthConfig, route: Route, rng: np.random.Generator) -> Po
             trans = direction / np.linalg.norm(direction) * rng.uniform(*cfg.local_translation_m)
         if kind in (1, 2):
             yaw = np.radians(rng.uniform(*cfg.local_rotation_deg)) * rng.choice([-1.0, 1.0])
-            roll, pitch = np.radians(rng.normal(scale=0.3, size=2))
+            roll, pitch = np.radians(rng.normal(scale=cfg.local_tilt_deg, size=2))
             rot = Rotation.from_euler("xyz", [roll, pitch, yaw]).as_matrix()
         ps, _ = route.pose_at(np.array([t0]))
         yaw0, d0 = np.interp(t0, t, yaw_err), np.array([np.interp(t0, t, delta[:, k]) for k in range(3)])

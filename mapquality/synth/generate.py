@@ -19,6 +19,7 @@ from scipy.spatial import cKDTree
 
 from mapquality.errors import ConfigError
 from mapquality.pointmap import PointMap, Trajectory
+from mapquality.synth.aerial import AerialScanner, build_flight_route, build_line_errors
 from mapquality.synth.config import SynthConfig, preset_config
 from mapquality.synth.errors_model import PoseErrors, build_errors
 from mapquality.synth.route import Route, build_route
@@ -116,12 +117,20 @@ def simulate(config: SynthConfig, seed: int = 0) -> SynthRun:
     sec: dict[str, float] = {}
     t0 = time.perf_counter()
     mesh, movers = build_scene(config, rng)
-    route = build_route(config, mesh.street_x, mesh.street_y, rng)
-    errors = build_errors(config, route, rng)
-    sec["scene"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    scanner = Scanner(mesh, movers, route, config)
+    scanner: Scanner
+    if config.platform == "aerial":
+        lo, hi = mesh.vertices[:, :2].min(axis=0), mesh.vertices[:, :2].max(axis=0)
+        route, windows = build_flight_route(config, lo, hi)
+        errors = build_line_errors(config, route, windows, rng)
+        sec["scene"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        scanner = AerialScanner(mesh, movers, route, config, windows)
+    else:
+        route = build_route(config, mesh.street_x, mesh.street_y, rng)
+        errors = build_errors(config, route, rng)
+        sec["scene"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        scanner = Scanner(mesh, movers, route, config)
     pilot = scanner.cast(_PILOT_RAYS, rng)
     keep_frac = max(pilot.xyz.shape[0] / max(pilot.rays_cast, 1), 0.02)
     n_rays = int(np.ceil(config.n_points * config.oversample / keep_frac * 1.06))
@@ -213,6 +222,7 @@ def _metadata(run: SynthRun, preset: str | None) -> dict[str, Any]:
         "n_triangles": int(run.mesh.triangles.shape[0]),
         "points_by_kind": kinds,
         "local_errors": [w.to_dict() for w in run.errors.local],
+        **({"flight": run.errors.info} if run.errors.info else {}),
         "drift_start_s": round(run.errors.drift_start_s, 3),
         "drift_at_end": {"yaw_deg": round(float(np.degrees(yaw_end[0])), 5),
                          "translation_m": [round(float(v), 4) for v in d_end[0]]},
@@ -225,7 +235,7 @@ def _metadata(run: SynthRun, preset: str | None) -> dict[str, Any]:
 
 def synthesize(
     *,
-    preset: Literal["small", "paper", "large"] = "small",
+    preset: Literal["small", "paper", "large", "aerial"] = "small",
     seed: int = 0,
     n_points: int | None = None,
     config: SynthConfig | None = None,
@@ -234,7 +244,8 @@ def synthesize(
 
     Args:
         preset: ``"small"`` (~150k points, a few seconds), ``"paper"`` (~1.3M points, like the
-            paper's map) or ``"large"`` (~5M points). Ignored when ``config`` is given.
+            paper's map), ``"large"`` (~5M points) or ``"aerial"`` (~400k points, an airborne
+            survey of the town: :mod:`mapquality.synth.aerial`). Ignored when ``config`` is given.
         seed: seed of the only random generator; same seed, same map.
         n_points: overrides the point budget of the preset or config.
         config: a full configuration instead of a preset.

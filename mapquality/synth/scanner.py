@@ -128,6 +128,12 @@ class Scanner:
                 best[idx] = np.minimum(best[idx], cand)
         return best
 
+    def _roughness(self, rng: np.random.Generator, lo: float, hi: float) -> np.ndarray:
+        """(S,) float64 the texture sigma of every surface, drawn once per scanner."""
+        if getattr(self, "_rough", None) is None:
+            self._rough = rng.uniform(lo, hi, size=max(int(self.mesh.tri_surface.max(initial=-1)) + 1, 1))
+        return self._rough
+
     def cast(self, n_rays: int, rng: np.random.Generator) -> Returns:
         """Cast about ``n_rays`` rays, spread evenly over all scans, and keep the valid returns."""
         cfg = self.cfg
@@ -142,10 +148,15 @@ class Scanner:
         if cfg.noise_sigma_m > 0:
             rng_noise = np.asarray(rng.normal(scale=cfg.noise_sigma_m, size=t_hit.shape[0]))
         idx = np.flatnonzero(ok)
-        r = t_hit[idx] + rng_noise[idx]
-        xyz = origin[idx] + r[:, None] * direction[idx]
         tri = np.where(moving[idx], -1, prim[idx])
         surface = np.where(tri >= 0, self.mesh.tri_surface[np.maximum(tri, 0)], -1).astype(np.int32)
+        r = t_hit[idx] + rng_noise[idx]
+        lo_r, hi_r = cfg.surface_roughness_m
+        if hi_r > 0 and surface.size:
+            # texture (gravel, grass, tiles): each surface its own roughness, along the beam
+            rough = self._roughness(rng, lo_r, hi_r)
+            r = r + rng.normal(size=r.shape[0]) * np.where(surface >= 0, rough[np.maximum(surface, 0)], 0.0)
+        xyz = origin[idx] + r[:, None] * direction[idx]
         kind = np.where(tri >= 0, self.mesh.tri_kind[np.maximum(tri, 0)], KIND_MOVING).astype(np.uint8)
         order = np.argsort(t[idx], kind="stable")
         return Returns(

@@ -1,0 +1,68 @@
+"""Train the bundled airborne model (mapquality/models/aerial_model.json) on synthetic surveys.
+
+    .venv/bin/python scripts/train_aerial_model.py [--out mapquality/models/aerial_model.json]
+
+Stage 1 (plausible vs suspicious, with its spatial-only twin for maps without time) is learnt
+from three synthetic airborne surveys of the town (``mapquality.synth`` preset ``aerial``, seeds
+906-908, disjoint from every seed the tests and benchmarks use). Stage 2 (the cause) is the
+street-level default model's, and stage 1 leaves out what is no evidence from the air (``UNUSED_FEATURES``). A nadir scanner sees a spot once per flight line, so the synthetic
+surveys have no local error that the truth rule can see (a glitch within a line shows only
+against other lines, minutes later) and stage 2 has nothing to tell apart there; it is learnt
+where both causes occur. Run ``scripts/train_default_model.py`` first when that model changes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import time
+from pathlib import Path
+
+from mapquality.pipeline import MapQualityModel, default_model_path, prepare
+from mapquality.synth import synthesize
+
+TRAINING = (("aerial", 906), ("aerial", 907), ("aerial", 908))
+#: What the airborne model does not use: a patch's own roughness, which seen from above is
+#: texture (gravel, grass, tiles, crops, a canopy) far more often than a mapping error; and what
+#: the patch is rather than whether it disagrees with itself: its orientation, shape and density
+#: (in a survey, density says where flight lines overlap, which is where they *can* disagree,
+#: and the synthetic town's roofs are flat where real ones are pitched). What it uses is a second
+#: layer of points built at another time, the loose second-layer points, how the patch sits
+#: with its neighbours, and time. (With the roughness, on the real single-line surveys of
+#: ../shared/data, which have no copy anywhere, 3-40% of the patches were flagged; without it but
+#: with orientation and density, 3-15%; each over no second layer.)
+UNUSED_FEATURES = (
+    "x1_inv_mse", "x3_volume_per_xy_area", "thickness_over_sigma", "residual_kurtosis", "outlier_share",
+    "flatness", "local_thickness", "thick_cell_share", "cell_offset_spread", "nbr_mean_local_thickness",
+    "nbr_mean_thick_cell_share", "x2_inv_z_dot_n", "abs_normal_z", "elongation", "log_rel_density", "degree",
+)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "mapquality" / "models" / "aerial_model.json")
+    args = ap.parse_args()
+    t0 = time.perf_counter()
+    street = MapQualityModel.load(default_model_path())
+    prepared = []
+    for preset, seed in TRAINING:
+        pmap = synthesize(preset=preset, seed=seed)
+        pmap.source = f"synth:{preset}:{seed}"
+        prepared.append(prepare(pmap, street.config))
+        print(f"prepared {pmap.source}: {prepared[-1].n_patches} patches ({time.perf_counter() - t0:.0f} s)")
+    config = dataclasses.replace(street.config, crf=dataclasses.replace(street.config.crf, stage1_unused=UNUSED_FEATURES))
+    model = MapQualityModel(config).fit(
+        prepared, provenance={
+            "command": "scripts/train_aerial_model.py",
+            "training_maps": [f"{p}:{s}" for p, s in TRAINING],
+            "stage2_from": f"the default model ({', '.join(street.provenance_.get('training_maps', []))})",
+        },
+    )
+    model.stage2_ = copy.deepcopy(street.stage2_)
+    model.save(args.out)
+    print(f"wrote {args.out} ({time.perf_counter() - t0:.0f} s): {model.provenance_['labelled_patches']}")
+
+
+if __name__ == "__main__":
+    main()
