@@ -318,16 +318,25 @@ class InspectorServer:
             except Exception:  # a retrain makes them again (and reports what fails)
                 logger.debug("could not prepare the synthetic prior maps", exc_info=True)
 
+    def prior_names(self) -> list[str]:
+        """The synthetic maps a retrain of the current model learns beside (``synth:preset:seed``):
+        street-level ones, or airborne surveys for the airborne model."""
+        from mapquality.pipeline import prior_maps_for
+
+        return [f"synth:{p}:{k}" for p, k in prior_maps_for(self.model)]
+
     def prior_training(self) -> list[tuple[Any, np.ndarray]]:
-        """The bundled synthetic maps prepared with the current settings, with their truth labels
-        (made once per settings, ~10 s; later calls return them at once)."""
-        from mapquality.pipeline import prior_config, prior_maps
+        """The bundled synthetic maps for the current model (:meth:`prior_names`) prepared with
+        its settings, with their truth labels (made once per settings, ~10-25 s; later calls
+        return them at once)."""
+        from mapquality.pipeline import prior_config, prior_maps, prior_maps_for
 
         cfg = self._config()
-        key = json.dumps(prior_config(cfg).to_dict(), sort_keys=True, default=str)
+        maps = prior_maps_for(self.model)
+        key = json.dumps([maps, prior_config(cfg).to_dict()], sort_keys=True, default=str)
         with self._prior_lock:
             if key not in self._prior:
-                made = prior_maps(cfg)
+                made = prior_maps(cfg, maps)
                 self._prior[key] = [(pm, np.asarray(pm.pmap.labels, dtype=np.uint8)) for pm in made]
             return self._prior[key]
 
@@ -834,8 +843,6 @@ class InspectorServer:
             synthetic: list[str] = []
             prior_note = ""
             if prior:
-                from mapquality.pipeline import PRIOR_MAPS
-
                 self._set_status("Retraining: preparing the synthetic maps (once, ~10 s)…", 2)
                 made = self.prior_training()
                 # they steady a retrain on few labels; once the user's labels outnumber theirs
@@ -845,7 +852,7 @@ class InspectorServer:
                 n_prior = sum(int((pm.point_labels_to_patch(lab) > 0).sum()) for pm, lab in made)
                 if n_own < n_prior:
                     extra = [*extra, *made]
-                    synthetic = [f"synth:{p}:{k}" for p, k in PRIOR_MAPS]
+                    synthetic = self.prior_names()
                     prior_note = (f"learnt beside the {len(made)} synthetic maps ({n_prior:,} patches; "
                                   f"your labelled patches: {n_own:,})")
                 else:
@@ -861,7 +868,7 @@ class InspectorServer:
 
             old = s.prediction.patch_pred if s.prediction is not None else None
             result = retrain(s.prepared, s.store.labels, old, extra=extra, config=self._config(),
-                             n_folds=self.n_folds, progress=prog, on_fitted=apply,
+                             n_folds=self.n_folds, progress=prog, on_fitted=apply, keep_stage2_of=self.model,
                              provenance={"version": version, "trained_from": "inspector",
                                          "label_maps": [str(s.map_path), *[e for e in extra_text.split(",") if e.strip()],
                                                         *synthetic]})

@@ -6,6 +6,7 @@ spatial-block validation. The server (app/server.py) only wires these to the bro
 
 from __future__ import annotations
 
+import copy
 import logging
 import threading
 import time
@@ -119,6 +120,14 @@ class RetrainResult:
     before: dict[str, Any] | None = None
 
 
+def _keep_stage2(model: Any, previous: Any) -> bool:
+    """Give ``model`` the ``previous`` model's stage 2 when it has none of its own; True if so."""
+    if model.stage2_ is not None or previous is None or getattr(previous, "stage2_", None) is None:
+        return False
+    model.stage2_ = copy.deepcopy(previous.stage2_)
+    return True
+
+
 def retrain(
     prepared: Any,
     point_labels: np.ndarray,
@@ -130,6 +139,7 @@ def retrain(
     progress: Progress | None = None,
     provenance: dict[str, Any] | None = None,
     on_fitted: Callable[[Any, Any], None] | None = None,
+    keep_stage2_of: Any = None,
 ) -> RetrainResult:
     """Learn a model from hand labels; validate it on spatial blocks of this map.
 
@@ -151,6 +161,10 @@ def retrain(
             fraction is of the whole retrain, in [0, 1].
         provenance: extra provenance fields for the model (e.g. ``version``).
         on_fitted: called with (model, prediction) as soon as the final model exists.
+        keep_stage2_of: the current model: when the labels cannot train stage 2 (they hold one
+            cause only, or the synthetic airborne surveys, which have no local errors), the new
+            model (and every fold's) keeps this model's stage 2 instead of having none, and a
+            notice says so.
 
     Raises:
         TrainingDataError: too few labels (from the model's ``fit``).
@@ -179,6 +193,10 @@ def retrain(
             [prepared, *extra_maps], [labels, *extra_labels], provenance=provenance
         )
         notices.extend(getattr(model, "notices_", []))
+        if _keep_stage2(model, keep_stage2_of):
+            notices = [n for n in notices if not n.startswith("stage 2 was not trained")]
+            notices.append(f"stage 2 (the cause) is the previous model's (v{keep_stage2_of.version}): these "
+                           "labels hold patches of one cause only, so the cause was not learnt anew")
         prog("predict", 0.7 / steps)
         pred = model.predict(prepared)
         fit_seconds = time.perf_counter() - t0
@@ -201,6 +219,7 @@ def retrain(
             except TrainingDataError as exc:
                 notices.append(f"validation fold {k + 1} skipped: {exc}")
                 continue
+            _keep_stage2(m, keep_stage2_of)
             held_pred[test] = m.predict(prepared).patch_pred[test]
     validated = (truth > 0) & (held_pred > 0)
     evaluation = evaluate_patches(truth[validated], held_pred[validated])

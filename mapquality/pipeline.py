@@ -1045,15 +1045,30 @@ def prior_config(config: PipelineConfig | None = None) -> PipelineConfig:
     return dataclasses.replace(cfg, segmentation=dataclasses.replace(cfg.segmentation, sigma_m=None))
 
 
-def prior_maps(config: PipelineConfig | None = None) -> list[PreparedMap]:
-    """The :data:`PRIOR_MAPS`, synthesized and prepared with :func:`prior_config` of ``config``.
-    Each carries its truth ``label`` field, which :meth:`MapQualityModel.fit` uses."""
+#: The prior maps of a retrain of the airborne model: two of its three training surveys.
+AERIAL_PRIOR_MAPS: tuple[tuple[Literal["aerial"], int], ...] = (("aerial", 906), ("aerial", 907))
+
+
+def prior_maps_for(model: MapQualityModel | None) -> tuple[tuple[str, int], ...]:
+    """Which synthetic maps steady a retrain of ``model``: airborne surveys for a model trained
+    on them (``scripts/train_aerial_model.py``), else :data:`PRIOR_MAPS`."""
+    trained = [] if model is None else (getattr(model, "provenance_", {}) or {}).get("training_maps", [])
+    if any(str(m).startswith("aerial:") for m in trained):
+        return AERIAL_PRIOR_MAPS
+    return PRIOR_MAPS
+
+
+def prior_maps(config: PipelineConfig | None = None,
+               maps: Sequence[tuple[str, int]] = PRIOR_MAPS) -> list[PreparedMap]:
+    """The synthetic ``maps`` (``(preset, seed)``; :data:`PRIOR_MAPS` by default), synthesized and
+    prepared with :func:`prior_config` of ``config``. Each carries its truth ``label`` field,
+    which :meth:`MapQualityModel.fit` uses."""
     from mapquality.synth import synthesize
 
     cfg = prior_config(config)
     out = []
-    for preset, seed in PRIOR_MAPS:
-        pmap = synthesize(preset=preset, seed=seed)
+    for preset, seed in maps:
+        pmap = synthesize(preset=preset, seed=seed)  # type: ignore[arg-type]
         pmap.source = f"synth:{preset}:{seed}"
         out.append(prepare(pmap, cfg))
     return out

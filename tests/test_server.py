@@ -233,6 +233,23 @@ def test_retrain_scores_the_model_before_on_the_same_patches(tmp_path: Path) -> 
         r = retrain(pm, labels, perfect, n_folds=2)
         assert r.n_validated > 0 and r.before is not None and r.before["accuracy"] == 1.0
         assert retrain(pm, labels, None, n_folds=2).before is None
+        # labels of one cause only (local errors): stage 2 cannot be learnt, so the new model
+        # keeps the current one's (which has one: the bundled model), and says so
+        r2 = retrain(pm, labels, None, n_folds=2, keep_stage2_of=srv.model)
+        assert srv.model.stage2_ is not None
+        assert r2.model.stage2_ is not None and r2.model.stage2_ is not srv.model.stage2_
+        assert r2.model.stage2_.to_dict() == srv.model.stage2_.to_dict()
+        assert any("stage 2 (the cause) is the previous model's" in n for n in r2.notices), r2.notices
+        assert not any(n.startswith("stage 2 was not trained") for n in r2.notices)
+        assert retrain(pm, labels, None, n_folds=2).model.stage2_ is None  # without: none
+
+
+def test_the_airborne_model_retrains_beside_airborne_surveys() -> None:
+    from mapquality.pipeline import AERIAL_PRIOR_MAPS, PRIOR_MAPS, MapQualityModel, model_path, prior_maps_for
+
+    assert prior_maps_for(MapQualityModel.load(model_path("aerial"))) == AERIAL_PRIOR_MAPS
+    assert prior_maps_for(MapQualityModel.load(model_path("default"))) == PRIOR_MAPS
+    assert prior_maps_for(None) == PRIOR_MAPS
 
 
 def test_server_tells_of_the_noise_floor_and_takes_a_given_sigma(tmp_path: Path) -> None:
