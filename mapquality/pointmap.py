@@ -1,8 +1,9 @@
 """The in-memory map: points, per-point time and extra per-point fields.
 
-Coordinates are held in a *local* frame: ``world = points_xyz + origin_xyz``. Readers shift large
-coordinates (UTM, Lambert-93: 6e6 m) to a local origin so that nothing is lost when points are sent
-to the browser or to open3d as float32; writers shift them back (DESIGN.md, "Files").
+Coordinates are held in a *local* frame: ``world = points_xyz + origin_xyz`` (a metric map).
+Readers shift large coordinates (UTM, Lambert-93: 6e6 m) to a local origin so that nothing is lost
+when points are sent to the browser or to open3d as float32; writers shift them back (DESIGN.md,
+"Files").
 
 A map whose coordinates are not in metres (a survey in feet) is held in metres all the same:
 ``points_xyz`` are ``(world - origin) * unit_m`` with ``unit_m`` the metres per file unit, so every

@@ -23,9 +23,13 @@ same town from above, and goes wrong differently. Here (``SynthConfig.platform =
   offset, the others a fifth of it (a survey whose lines are partly well tied). A few short
   **GNSS/INS glitches** within a line (``n_local_errors`` of ``local_duration_s``, a translation
   of ``local_translation_m``) are part of the drift too: a nadir scanner sees a spot once per
-  line, so a glitch shows against other lines (a missed loop closure by the time rule) and, at
-  its start and end, as a step against the same line's data a moment before or after (a local
-  error). ``local_rotation_deg`` and ``local_tilt_deg`` are not used here.
+  line, so a glitch shows against other lines (a missed loop closure by the time rule). Its start
+  and end are steps within one line, which the rule would call local errors where data a moment
+  before and after co-observe a spot; consecutive sweeps barely do, so in practice these surveys
+  hold no local error (0.0% of the points of seeds 1 and 2). ``local_rotation_deg`` and
+  ``local_tilt_deg`` are not used here.
+* **Texture**: roofs, ground and walls are not perfect planes seen from above (gravel, grass,
+  tiles): each surface gets its own roughness, up to ``surface_roughness_m``, along the beam.
 
 The truth rule, point budget, voxel filter and fields are those of the street-level maps
 (:mod:`mapquality.synth.generate`).
