@@ -871,13 +871,22 @@ class MapQualityModel:
         if not hasattr(self, "stage1_"):
             raise NotFittedError("the model is not fitted: call fit() or load a model file first")
 
+    def _model_choice_notices(self, pmap: PointMap) -> list[str]:
+        """A hint when a LAS/LAZ file (the airborne survey format) is classified with a
+        street-level model: the bundled airborne model is made for those."""
+        fmt = str(pmap.metadata.get("format", ""))
+        if not fmt.startswith(("las", "laz")) or prior_maps_for(self) == AERIAL_PRIOR_MAPS:
+            return []
+        return ["a LAS/LAZ file: if it is an airborne survey, --model aerial is made for those (the "
+                "model used was trained on street-level SLAM maps)"]
+
     def predict(self, m: PointMap | PreparedMap, *, progress: Progress | None = None) -> Prediction:
         """Label every patch (steps 4-9) and project the labels back to the points."""
         self._check()
         prog = progress or _noop
         pm = m if isinstance(m, PreparedMap) else prepare(m, self.config, progress=progress)
         timings: dict[str, float] = {}
-        notices: list[str] = list(pm.notices)
+        notices: list[str] = list(pm.notices) + self._model_choice_notices(pm.pmap)
         P = pm.n_patches
 
         prog("stage1", 0.0)

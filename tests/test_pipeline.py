@@ -310,6 +310,14 @@ def test_bundled_models_by_name(tmp_path, monkeypatch):
     assert aerial.name == BUNDLED_MODELS["aerial"] and aerial.parent == default_model_path().parent
     assert "local_thickness" in MapQualityModel.load(aerial).config.crf.stage1_unused
     assert MapQualityModel.load(default_model_path()).config.crf.stage1_unused == ()
+    # a LAS file classified with the street-level model gets a hint; not with the airborne one
+    from mapquality.pointmap import PointMap
+
+    las = PointMap(np.zeros((2, 3)), metadata={"format": "las/1.4/pf6"})
+    (hint,) = MapQualityModel.load(default_model_path())._model_choice_notices(las)
+    assert "--model aerial" in hint
+    assert MapQualityModel.load(aerial)._model_choice_notices(las) == []
+    assert MapQualityModel.load(default_model_path())._model_choice_notices(PointMap(np.zeros((2, 3)))) == []
     monkeypatch.chdir(tmp_path)
     (tmp_path / "aerial").write_text("{}")
     assert model_path("aerial") == Path("aerial")  # a file of that name wins
