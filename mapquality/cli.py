@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -317,6 +318,12 @@ def main(argv: list[str] | None = None) -> int:
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     logging.captureWarnings(True)
+    if args.command != "serve" and "numpy" not in sys.modules:
+        # A command is a short-lived process that touches most of its memory once: numpy's
+        # transparent-huge-page advice makes each first touch of a fresh array fault in (and
+        # zero) 2 MB at a time, ~0.2 s of a 2 s `segment` here (bench/segmentation.py's cli
+        # row). The long-lived inspector keeps numpy's default. A value the user set wins.
+        os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
     from mapquality.errors import MapQualityError
 
     try:
