@@ -858,6 +858,8 @@ class InspectorServer:
                 else:
                     prior_note = (f"the synthetic maps were left out: your {n_own:,} labelled patches "
                                   f"outnumber their {n_prior:,}")
+            from mapquality.pipeline import trained_on_aerial
+
             version = 1 + max([self.model.version if self.model is not None else 0,
                                *[_version_of(p) for p in self._models_dir().glob("model_v*.json")]])
             names = {"fit": "fitting the new model", "predict": "predicting this map",
@@ -870,6 +872,7 @@ class InspectorServer:
             result = retrain(s.prepared, s.store.labels, old, extra=extra, config=self._config(),
                              n_folds=self.n_folds, progress=prog, on_fitted=apply, keep_stage2_of=self.model,
                              provenance={"version": version, "trained_from": "inspector",
+                                         **({"platform": "aerial"} if trained_on_aerial(self.model) else {}),
                                          "label_maps": [str(s.map_path), *[e for e in extra_text.split(",") if e.strip()],
                                                         *synthetic]})
         except (MapQualityError, OSError) as exc:

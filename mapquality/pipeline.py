@@ -875,7 +875,7 @@ class MapQualityModel:
         """A hint when a LAS/LAZ file (the airborne survey format) is classified with a
         street-level model: the bundled airborne model is made for those."""
         fmt = str(pmap.metadata.get("format", ""))
-        if not fmt.startswith(("las", "laz")) or prior_maps_for(self) == AERIAL_PRIOR_MAPS:
+        if not fmt.startswith(("las", "laz")) or trained_on_aerial(self):
             return []
         return ["a LAS/LAZ file: if it is an airborne survey, --model aerial is made for those (the "
                 "model used was trained on street-level SLAM maps)"]
@@ -1058,13 +1058,18 @@ def prior_config(config: PipelineConfig | None = None) -> PipelineConfig:
 AERIAL_PRIOR_MAPS: tuple[tuple[Literal["aerial"], int], ...] = (("aerial", 906), ("aerial", 907))
 
 
+def trained_on_aerial(model: MapQualityModel | None) -> bool:
+    """Whether ``model`` is an airborne model: its provenance says ``"platform": "aerial"`` (the
+    bundled airborne model, ``scripts/train_aerial_model.py``, and every inspector retrain of
+    it, which carries the field on)."""
+    prov = {} if model is None else (getattr(model, "provenance_", {}) or {})
+    return prov.get("platform") == "aerial"
+
+
 def prior_maps_for(model: MapQualityModel | None) -> tuple[tuple[str, int], ...]:
     """Which synthetic maps steady a retrain of ``model``: airborne surveys for a model trained
-    on them (``scripts/train_aerial_model.py``), else :data:`PRIOR_MAPS`."""
-    trained = [] if model is None else (getattr(model, "provenance_", {}) or {}).get("training_maps", [])
-    if any(str(m).startswith("aerial:") for m in trained):
-        return AERIAL_PRIOR_MAPS
-    return PRIOR_MAPS
+    on them (:func:`trained_on_aerial`), else :data:`PRIOR_MAPS`."""
+    return AERIAL_PRIOR_MAPS if trained_on_aerial(model) else PRIOR_MAPS
 
 
 def prior_maps(config: PipelineConfig | None = None,

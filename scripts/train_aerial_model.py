@@ -55,6 +55,7 @@ def main() -> None:
     model = MapQualityModel(config).fit(
         prepared, provenance={
             "command": "scripts/train_aerial_model.py",
+            "platform": "aerial",  # pipeline.trained_on_aerial
             "training_maps": [f"{p}:{s}" for p, s in TRAINING],
             "stage2_from": f"the default model ({', '.join(street.provenance_.get('training_maps', []))})",
         },

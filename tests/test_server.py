@@ -244,12 +244,39 @@ def test_retrain_scores_the_model_before_on_the_same_patches(tmp_path: Path) -> 
         assert retrain(pm, labels, None, n_folds=2).model.stage2_ is None  # without: none
 
 
-def test_the_airborne_model_retrains_beside_airborne_surveys() -> None:
-    from mapquality.pipeline import AERIAL_PRIOR_MAPS, PRIOR_MAPS, MapQualityModel, model_path, prior_maps_for
+def test_the_airborne_model_retrains_as_an_airborne_model(tmp_path: Path) -> None:
+    """``serve --model aerial``: a retrain keeps the airborne settings (the features it leaves
+    out), says it is an airborne model (so the next retrain, too, learns beside airborne
+    surveys), and keeps the model's stage 2 when the labels hold one cause."""
+    from app.server import run_server
+    from mapquality.pipeline import (
+        AERIAL_PRIOR_MAPS,
+        PRIOR_MAPS,
+        MapQualityModel,
+        model_path,
+        prior_maps_for,
+        trained_on_aerial,
+    )
 
-    assert prior_maps_for(MapQualityModel.load(model_path("aerial"))) == AERIAL_PRIOR_MAPS
+    aerial = MapQualityModel.load(model_path("aerial"))
+    assert trained_on_aerial(aerial) and prior_maps_for(aerial) == AERIAL_PRIOR_MAPS
     assert prior_maps_for(MapQualityModel.load(model_path("default"))) == PRIOR_MAPS
     assert prior_maps_for(None) == PRIOR_MAPS
+    srv = run_server(tiny_map(tmp_path / "tiny.ply"), "aerial", port=free_port(), block=False,
+                     work_dir=tmp_path / "work", prior=False)
+    try:
+        assert srv.wait_ready(120), srv.status_text
+        pm = srv.session.prepared
+        big = np.argsort(-pm.patches.n_points)
+        srv.relabel([int(p) for p in big[:3]], 1, client="test")
+        srv.relabel([int(p) for p in big[3:6]], 2, client="test")
+        r = srv.retrain_now()
+        assert r is not None, srv.status_text
+        assert trained_on_aerial(r.model) and srv.prior_names() == [f"synth:{p}:{k}" for p, k in AERIAL_PRIOR_MAPS]
+        assert r.model.config.crf.stage1_unused == aerial.config.crf.stage1_unused
+        assert r.model.stage2_.to_dict() == aerial.stage2_.to_dict()
+    finally:
+        srv.stop()
 
 
 def test_server_tells_of_the_noise_floor_and_takes_a_given_sigma(tmp_path: Path) -> None:
