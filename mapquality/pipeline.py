@@ -314,6 +314,11 @@ def _unit_notices(pmap: PointMap, cfg: PipelineConfig) -> list[str]:
     if converted is not None:
         return [converted]
     factor = pmap.metadata.get("metres_per_unit")
+    if factor is None and str(pmap.metadata.get("format", "")).startswith(("las", "laz")) \
+            and pmap.metadata.get("unit_source") != "given":
+        # surveys in feet are common, and a LAS file need not say (bench/realdata.py's sample_c)
+        return ["the LAS file declares no coordinate unit, so it was read as metres; if it is in "
+                "feet, give --units ft (or us-ft): every distance setting is in metres"]
     if not isinstance(factor, (int, float)) or abs(float(factor) - 1.0) <= 0.01:
         return []
     unit = pmap.metadata.get("linear_unit", "its unit")

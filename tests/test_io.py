@@ -768,6 +768,12 @@ def test_a_foot_las_is_analysed_in_metres_and_written_back_in_feet(tmp_path: Pat
     note = _unit_notices(raw, PipelineConfig())
     assert len(note) == 1 and "distances (3 m tiles" in note[0] and "read as metres" in note[0]
     assert "read as metres (--units m)" in format_summary(describe_map(raw))
+    # a LAS file that declares no unit is read as metres, with a hint; unless the unit was given
+    bare = PointMap(np.zeros((2, 3)), metadata={"format": "las/1.2/pf3"})
+    (hint,) = _unit_notices(bare, PipelineConfig())
+    assert "declares no coordinate unit" in hint and "--units ft" in hint
+    given = PointMap(np.zeros((2, 3)), metadata={"format": "las/1.2/pf3", "unit_source": "given"})
+    assert _unit_notices(given, PipelineConfig()) == []
     # a metre map, or one that says nothing, gets no notice
     metre = PointMap(np.zeros((2, 3)), metadata={"linear_unit": "metre", "metres_per_unit": 1.0})
     assert _unit_notices(metre, PipelineConfig()) == []

@@ -147,3 +147,30 @@ def test_a_raised_airborne_flight_line_is_flagged_and_the_survey_as_given_is_not
         flagged.append(float((np.where(a >= 0, pred[np.maximum(a, 0)], 1) > 1).mean()))
     assert flagged[0] < 0.01
     assert flagged[1] > 0.1
+
+
+@pytest.mark.slow
+def test_the_airborne_model_finds_a_raised_line_in_feet_and_flags_no_published_survey() -> None:
+    """``--model aerial --units ft`` on sample_c: its largest line raised 0.3 ft is flagged on
+    most of its points, as loop closures (lines minutes apart); the surveys as published, of
+    one to nine lines, get no flag at all."""
+    from mapquality.io import in_metres
+    from mapquality.pipeline import MapQualityModel, model_path, prepare
+    from mapquality.pointmap import PointMap
+
+    model = MapQualityModel.load(model_path("aerial"))
+    m = read_map(DATA / "aerial/sample_c.las")
+    line = np.asarray(m.fields["point_source_id"])
+    ids, counts = np.unique(line, return_counts=True)
+    big = line == ids[np.argmax(counts)]
+    xyz = m.points_xyz.copy()
+    xyz[big, 2] += 0.3
+    pm = prepare(in_metres(PointMap(xyz, m.times_s), "ft"), model.config)
+    pred = np.asarray(model.predict(pm).patch_pred)
+    a = pm.patches.assignment
+    point = np.where(a >= 0, pred[np.maximum(a, 0)], 0)
+    assert (point[big] > 1).mean() > 0.5 and set(np.unique(pred[pred > 1])) == {3}
+    for name in ("aerial/sample_c.las", "aerial/autzen_trim.laz", "aerial/autzen-thin.las",
+                 "aerial/warsaw_small.las", "aerial/las_with_several_extra_byte_bloc.laz"):
+        pred = model.predict(prepare(read_map(DATA / name), model.config)).patch_pred
+        assert int((np.asarray(pred) > 1).sum()) == 0, name
