@@ -29,9 +29,12 @@ TRAINING = (("aerial", 906), ("aerial", 907), ("aerial", 908))
 #: (in a survey, density says where flight lines overlap, which is where they *can* disagree,
 #: and the synthetic town's roofs are flat where real ones are pitched). What it uses is a second
 #: layer of points built at another time, the loose second-layer points, how the patch sits
-#: with its neighbours, and time. (With the roughness, on the real single-line surveys of
-#: ../shared/data, which have no copy anywhere, 3-40% of the patches were flagged; without it but
-#: with orientation and density, 3-15%; each over no second layer.)
+#: with its neighbours, and time. (Measured on the real surveys of ../shared/data as published,
+#: autzen_trim and the Lambert-93 tile, one line each, where there is no copy to find: with every
+#: feature, models of this recipe flagged 0.3-43% of their patches over the synthetic texture
+#: tried (none, up to 4 cm, up to 8 cm); without the roughness but with orientation and density,
+#: 3.5-15% (and 17-23% of the small warsaw and autzen-thin tiles); without both, none. Every
+#: such flag was over no second layer.)
 UNUSED_FEATURES = (
     "x1_inv_mse", "x3_volume_per_xy_area", "thickness_over_sigma", "residual_kurtosis", "outlier_share",
     "flatness", "local_thickness", "thick_cell_share", "cell_offset_spread", "nbr_mean_local_thickness",
