@@ -337,10 +337,11 @@ def _no_patch_notice(points_xyz: np.ndarray, cfg: PipelineConfig) -> str:
     if n >= 2:
         idx = np.random.default_rng(0).choice(n, size=min(n, 5000), replace=False)
         d, _ = cKDTree(points_xyz).query(points_xyz[idx], k=2)
-        spacing = f" (median point spacing {float(np.median(d[:, 1])):.3g} in the map's unit)"
+        spacing = f" (median point spacing {float(np.median(d[:, 1])):.3g} m)"
     return (f"no plane patch was found in {n:,} points{spacing}: the method needs planar surfaces "
             f"(ground, walls) of at least {cfg.segmentation.min_patch_points} points, in metres; a map "
-            "in millimetres or feet, a very sparse one, or one without planes gives none")
+            "in millimetres (scale it to metres) or in feet (give --units ft), a very sparse one, or "
+            "one without planes gives none")
 
 
 def _without_constant_time(pmap: PointMap) -> tuple[PointMap, list[str]]:
