@@ -38,7 +38,7 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
         ``{"source", "format", "n_points", "fields": {name: dtype}, "extent": {"min", "max",
         "size"} (world coordinates, file units), "origin", "time": None | {"field", "unit",
         "min_s", "max_s", "span_s"}, "labels": None | {code: {"name", "count"}}, "pred": same,
-        "dropped_non_finite"}``, and ``unit`` ({name, metres, converted}) when the file says its
+        "dropped_non_finite", "flight_lines": None | {"count", "gap_s"}}``, and ``unit`` ({name, metres, converted}) when the file says its
         coordinate unit or the map was read in another unit than metres (``converted``: analysed
         in metres, written back in that unit). Time values are seconds; ``pred`` counts appear when the map carries the
         classifier's ``pred`` field.
@@ -52,6 +52,8 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
     elif "linear_unit" in pmap.metadata:
         unit = {"name": pmap.metadata["linear_unit"], "metres": pmap.metadata.get("metres_per_unit"),
                 "converted": False}
+    elif pmap.metadata.get("unit_source") == "given":  # --units m
+        unit = {"name": pmap.metadata.get("coordinate_unit", "metre"), "metres": 1.0, "converted": False}
     time: dict[str, Any] | None = None
     if pmap.times_s is not None:
         t0 = float(pmap.times_s.min())
@@ -69,7 +71,28 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
         "labels": _code_counts(pmap.fields["label"]) if "label" in pmap.fields else None,
         "pred": _code_counts(pmap.fields["pred"]) if "pred" in pmap.fields else None,
         "dropped_non_finite": int(pmap.metadata.get("dropped_non_finite", 0)),
+        "flight_lines": _flight_lines(pmap),
     }
+
+
+def _flight_lines(pmap: PointMap) -> dict[str, Any] | None:
+    """A LAS file's point sources (``point_source_id``: the flight lines of an airborne survey):
+    how many, and the median time between their starts, or None without that field."""
+    ids = pmap.fields.get("point_source_id")
+    if ids is None:
+        return None
+    ids = np.asarray(ids)
+    uniq, inv = np.unique(ids, return_inverse=True)
+    out: dict[str, Any] = {"count": int(uniq.size)}
+    if pmap.times_s is not None and uniq.size <= 1000:
+        inv = inv.reshape(-1)
+        t0 = np.full(uniq.size, np.inf)
+        t1 = np.full(uniq.size, -np.inf)
+        np.minimum.at(t0, inv, pmap.times_s)
+        np.maximum.at(t1, inv, pmap.times_s)
+        starts = np.sort(t0)
+        out["gap_s"] = None if uniq.size < 2 else float(np.median(np.diff(starts)))
+    return out
 
 
 def _fmt_duration(s: float) -> str:
@@ -103,6 +126,8 @@ def format_summary(d: dict[str, Any]) -> str:
     )
     if any(d["origin"]):
         lines.append("local origin: " + " ".join(f"{v:.0f}" for v in d["origin"]))
+    if not d.get("unit") and str(d.get("format") or "").startswith(("las", "laz")):
+        lines.append("unit: none declared: read as metres (give --units ft if it is in feet)")
     if d.get("unit"):
         u = d["unit"]
         if u.get("converted"):
@@ -122,6 +147,11 @@ def format_summary(d: dict[str, Any]) -> str:
             f"time: field '{t['field']}' in {t['unit']}, {t['min_s']:.6f} .. {t['max_s']:.6f} s "
             f"(span {_fmt_duration(t['span_s'])}{clock})"
         )
+    fl = d.get("flight_lines")
+    if fl:
+        gap = f", starting {_fmt_duration(fl['gap_s'])} apart (median)" if fl.get("gap_s") is not None else ""
+        lines.append(f"point sources (point_source_id; the flight lines of an airborne survey): "
+                     f"{fl['count']}{gap}")
     if d.get("labels") is not None:
         lines.append("labels: " + _fmt_counts(d["labels"], n))
     if d.get("pred") is not None:

@@ -781,6 +781,23 @@ def test_a_foot_las_is_analysed_in_metres_and_written_back_in_feet(tmp_path: Pat
     assert linear_unit([]) is None
 
 
+def test_info_tells_the_point_sources_and_an_undeclared_las_unit() -> None:
+    """`info` on a LAS-format map: its point sources (flight lines) and the median time between
+    their starts; a unit the file does not declare is said to be read as metres."""
+    m = PointMap(np.zeros((5, 3)), np.array([0.0, 1.0, 100.0, 101.0, 250.0]),
+                 fields={"point_source_id": np.array([7, 7, 3, 3, 9], dtype=np.uint16)},
+                 metadata={"format": "las/1.4/pf6"})
+    d = describe_map(m)
+    assert d["flight_lines"] == {"count": 3, "gap_s": 125.0}
+    text = format_summary(d)
+    assert "point sources (point_source_id; the flight lines of an airborne survey): 3, starting 2.08 min apart" in text
+    assert "unit: none declared: read as metres (give --units ft" in text
+    assert describe_map(PointMap(np.zeros((2, 3))))["flight_lines"] is None
+    given = PointMap(np.zeros((2, 3)), metadata={"format": "las/1.4/pf6", "unit_source": "given",
+                                                  "coordinate_unit": "metre"})
+    assert "unit: metre" in format_summary(describe_map(given))
+
+
 def test_units_given_for_a_file_that_says_nothing(tmp_path: Path) -> None:
     """`units="ft"` on a PLY (which has no unit): metres inside, the file's feet in every copy
     written, and the label sidecar's key is the file's points whatever the unit they are read in."""
