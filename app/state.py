@@ -171,7 +171,7 @@ def retrain(
     """
     from mapquality.crf import single_threaded_blas
     from mapquality.evaluation import evaluate_patches
-    from mapquality.pipeline import MapQualityModel
+    from mapquality.pipeline import STAGE2_NOT_TRAINED, MapQualityModel
 
     prog = progress or _noop
     t0 = time.perf_counter()
@@ -194,7 +194,7 @@ def retrain(
         )
         notices.extend(getattr(model, "notices_", []))
         if _keep_stage2(model, keep_stage2_of):
-            notices = [n for n in notices if not n.startswith("stage 2 was not trained")]
+            notices = [n for n in notices if n != STAGE2_NOT_TRAINED]
             notices.append(f"stage 2 (the cause) is the previous model's (v{keep_stage2_of.version}): these "
                            "labels hold patches of one cause only, so the cause was not learnt anew")
         prog("predict", 0.7 / steps)

@@ -322,7 +322,7 @@ def main(argv: list[str] | None = None) -> int:
         # A command is a short-lived process that touches most of its memory once: numpy's
         # transparent-huge-page advice makes each first touch of a fresh array fault in (and
         # zero) 2 MB at a time, about a tenth of `segment` on the paper map here (0.25 s of
-        # 2.5 s, medians of six alternating runs; bench/segmentation.py's cli row). The
+        # 2.5 s, medians of six alternating runs of each setting, timed by hand). The
         # long-lived inspector keeps numpy's default. A value the user set wins.
         os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
     from mapquality.errors import MapQualityError

@@ -540,7 +540,7 @@ def _occupied_running_median(score: np.ndarray, occupied: np.ndarray, size: int)
     where every slot is occupied this is ``scipy.ndimage.median_filter(score, size,
     mode="nearest")``. Unoccupied slots get their own score (0 there: they hold no points)."""
     n = score.shape[0]
-    out = score.astype(np.float64).copy()
+    out = score.astype(np.float64)  # a copy
     rows = np.flatnonzero(occupied)
     half = size // 2
     offs = np.arange(-half, size - half)

@@ -79,6 +79,10 @@ def default_model_path() -> Path:
     return Path(__file__).resolve().parent / "models" / "default_model.json"
 
 
+#: What :meth:`MapQualityModel.fit` says when its labels cannot train stage 2.
+STAGE2_NOT_TRAINED = ("stage 2 was not trained: it needs maps with per-point time and labelled patches of "
+                      "both causes (2 = local error, 3 = loop closure)")
+
 #: The models shipped with the package, by the name ``--model`` takes for them.
 BUNDLED_MODELS: dict[str, str] = {
     "default": "default_model.json",  # street-level SLAM maps (a spinning scanner on a vehicle)
@@ -848,10 +852,7 @@ class MapQualityModel:
             stage_info["stage2"] = info2
             stage2 = _Stage(transform2, crf2, list(names2[0]), list(names2[1]))
         else:
-            self.notices_.append(
-                "stage 2 was not trained: it needs maps with per-point time and labelled patches of "
-                "both causes (2 = local error, 3 = loop closure)"
-            )
+            self.notices_.append(STAGE2_NOT_TRAINED)
         prog("stage2", 1.0)
 
         self.stage1_ = stage1

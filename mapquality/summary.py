@@ -87,9 +87,7 @@ def _flight_lines(pmap: PointMap) -> dict[str, Any] | None:
     if pmap.times_s is not None and uniq.size <= 1000:
         inv = inv.reshape(-1)
         t0 = np.full(uniq.size, np.inf)
-        t1 = np.full(uniq.size, -np.inf)
         np.minimum.at(t0, inv, pmap.times_s)
-        np.maximum.at(t1, inv, pmap.times_s)
         starts = np.sort(t0)
         out["gap_s"] = None if uniq.size < 2 else float(np.median(np.diff(starts)))
     return out

@@ -66,6 +66,7 @@ class Scanner:
             o3d.core.Tensor.from_numpy(np.ascontiguousarray(mesh.triangles, dtype=np.uint32)),
         )
         self.n_scans = max(1, int(np.floor(route.duration_s * cfg.scan_rate_hz)))
+        self._rough: np.ndarray | None = None  # each surface's texture sigma, drawn at the first cast
         lo, hi = cfg.fov_deg
         self._elev = np.radians(np.linspace(lo, hi, cfg.n_beams) if cfg.n_beams > 1 else [0.5 * (lo + hi)])
 
@@ -130,8 +131,8 @@ class Scanner:
 
     def _roughness(self, rng: np.random.Generator, lo: float, hi: float) -> np.ndarray:
         """(S,) float64 the texture sigma of every surface, drawn once per scanner."""
-        if getattr(self, "_rough", None) is None:
-            self._rough = rng.uniform(lo, hi, size=max(int(self.mesh.tri_surface.max(initial=-1)) + 1, 1))
+        if self._rough is None:
+            self._rough = rng.uniform(lo, hi, size=max(self.mesh.n_surfaces, 1))
         return self._rough
 
     def cast(self, n_rays: int, rng: np.random.Generator) -> Returns:
