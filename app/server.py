@@ -123,10 +123,9 @@ class InspectorServer:
     ) -> None:
         if sigma_m is not None and not (math.isfinite(sigma_m) and sigma_m > 0):
             raise ValueError(f"sigma must be a finite number of metres > 0, found {sigma_m!r}")
-        from mapquality.io import LENGTH_UNITS
+        from mapquality.io import check_units
 
-        if units != "auto" and units not in LENGTH_UNITS:
-            raise ValueError(f"units must be auto, {', '.join(LENGTH_UNITS)}; found {units!r}")
+        check_units(units)
         self.sigma_m = sigma_m  # the sensor's range noise, when the user gave it (--sigma)
         self.units = units  # the coordinate unit of every map it reads (--units; read_map's)
         self.work_dir = Path(work_dir) if work_dir is not None else default_work_dir()

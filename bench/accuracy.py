@@ -18,6 +18,13 @@ patch's points) and prints, for each method, accuracy, balanced accuracy, the co
     seeds 901-905), on the same unseen maps: what a user gets without ``--model``.
 (g) bundled aerial: the airborne model shipped with it (``--model aerial``; aerial seeds 906-908),
     the one to compare with on ``--preset aerial``.
+(h) boosted trees (stage 1 only; needs scikit-learn, skipped without it): gradient-boosted trees
+    on the same stage-1 node features, scikit-learn's defaults, balanced class weights and the
+    physical signs as monotone constraints, no edges. Not a product method: it asks whether the
+    limit is the CRF's linear node potential or the evidence itself.
+
+For (a), (c) and (h) it also prints where the stage-1 errors are, by the share of a patch's
+points that are suspicious (a patch 45% or 55% suspicious is decided by a few points).
 
 For (a) and (f) it also prints how well the probabilities are calibrated (expected calibration
 error over 10 bins): stage-1 p(suspicious) against the truth, calibrated and as the class-weighted
@@ -43,7 +50,7 @@ from _common import Timer, fmt_cm, synth_map, table  # noqa: E402
 
 from mapquality.config import CrfConfig, PipelineConfig  # noqa: E402
 from mapquality.evaluation import scores  # noqa: E402
-from mapquality.pipeline import MapQualityModel, default_model_path, model_path, prepare  # noqa: E402
+from mapquality.pipeline import STAGE1_SIGNS, MapQualityModel, default_model_path, model_path, prepare  # noqa: E402
 
 
 def stage1_scores(truth: np.ndarray, pred: np.ndarray) -> dict:
@@ -61,6 +68,35 @@ def point_scores(maps: list, patch_preds: list[np.ndarray]) -> dict:
         t.append(pm.pmap.labels[inside])
         p.append(np.asarray(pred)[a[inside]])
     return scores(np.concatenate(t), np.concatenate(p))
+
+
+#: bins of a patch's suspicious share (of its labelled points) for :func:`errors_by_mixedness`
+MIX_BINS = (0.0, 0.2, 0.35, 0.5, 0.65, 0.8, 1.0 + 1e-9)
+
+
+def errors_by_mixedness(maps: list, patch_preds: list[np.ndarray]) -> list[str]:
+    """Where the stage-1 errors are: patches binned by the share of their labelled points that
+    are suspicious (the truth is the majority, so a patch 45% or 55% suspicious is decided by a
+    few points), with the patches and stage-1 errors per bin, and what stage-1 accuracy would be
+    with every patch outside 35-65% right."""
+    share, wrong = [], []
+    for pm, pred in zip(maps, patch_preds):
+        a, lab = pm.patches.assignment, pm.pmap.labels
+        inside = (a >= 0) & (lab > 0)
+        n = np.bincount(a[inside], minlength=pm.n_patches)
+        sus = np.bincount(a[inside], weights=(lab[inside] >= 2), minlength=pm.n_patches)
+        k = n > 0
+        t = pm.point_labels_to_patch(lab)
+        share.append(sus[k] / n[k])
+        wrong.append(((t >= 2) != (np.asarray(pred) >= 2))[k])
+    sh, w = np.concatenate(share), np.concatenate(wrong)
+    b = np.digitize(sh, MIX_BINS) - 1
+    cells = [f"{MIX_BINS[i]:.0%}-{min(MIX_BINS[i + 1], 1.0):.0%}: {int((w & (b == i)).sum())} of "
+             f"{int((b == i).sum())}" for i in range(len(MIX_BINS) - 1)]
+    mixed = (sh >= 0.35) & (sh < 0.65)
+    return [f"stage-1 errors by the patch's suspicious share (errors of patches): " + ", ".join(cells),
+            f"  {int((w & mixed).sum())} of the {int(w.sum())} stage-1 errors are in the {int(mixed.sum())} patches "
+            f"35-65% suspicious; right everywhere else, stage-1 accuracy would be {1.0 - (w & mixed).sum() / w.size:.3f}"]
 
 
 def smoothed_truth(pmap, cube_m: float, threshold: float | None):
@@ -143,6 +179,8 @@ def main() -> None:
                      sp["accuracy"], sp["balanced_accuracy"], prepare_s, train_s, ti.seconds / len(ptest)])
         details.append(f"{name:14s} confusion {fmt_cm(s['confusion'])}  paper-form rows inferred: "
                        + " / ".join(" ".join(f"{v:.2f}" for v in r) for r in s["confusion_paper"]))
+        if name in ("(a) ours", "(c) node-only"):
+            details.extend(f"{name:14s} {line}" for line in errors_by_mixedness(ptest, pred))
         if model.config.flavour == "ours" and model.config.crf.use_edges:
             # are the probabilities what they say? p(suspicious) against the truth, and the
             # confidence against being right; "uncalibrated" = the class-weighted fit's own BP
@@ -197,6 +235,31 @@ def main() -> None:
     rows.append(["(d) thickness", s["accuracy"], s["balanced_accuracy"], s1["accuracy"], s1["balanced_accuracy"],
                  sp["accuracy"], sp["balanced_accuracy"], 0.0, tf.seconds, ti.seconds / len(ptest)])
     details.append(f"{'(d) thickness':14s} confusion {fmt_cm(s['confusion'])}  (rms threshold {best_thr:.4f} m)")
+    # (h) a flexible stage-1 classifier on the same node features (gradient-boosted trees with
+    # scikit-learn's defaults, balanced class weights and the physical signs as monotone
+    # constraints; no edges): is the limit the CRF's linear form or the evidence? Not a product
+    # method; skipped without scikit-learn.
+    try:
+        from sklearn.ensemble import HistGradientBoostingClassifier
+    except ImportError:
+        details.append("(h) boosted trees: skipped (pip install scikit-learn to run it)")
+    else:
+        names = ptrain[0].node_feature_names
+        y_tr = np.concatenate([pm.point_labels_to_patch(pm.pmap.labels) for pm in ptrain])
+        x_tr = np.concatenate([pm.node_features for pm in ptrain])
+        with Timer() as tf:
+            gbt = HistGradientBoostingClassifier(
+                class_weight="balanced", random_state=0,
+                monotonic_cst=[-STAGE1_SIGNS.get(n, 0) for n in names],  # the class is "suspicious"
+            ).fit(x_tr[y_tr > 0], (y_tr[y_tr > 0] >= 2).astype(int))
+        with Timer() as ti:
+            ph = [np.where(gbt.predict(pm.node_features) == 1, 2, 1) for pm in ptest]
+        s1 = stage1_scores(t, np.concatenate(ph))
+        rows.append(["(h) boosted trees, stage 1", "-", "-", s1["accuracy"], s1["balanced_accuracy"],
+                     "-", "-", 0.0, tf.seconds, ti.seconds / len(ptest)])
+        details.append(f"{'(h) boosted trees':14s} stage-1 confusion {fmt_cm(np.asarray(s1['confusion'])[:2, :2])} "
+                       "(rows truth plausible / suspicious)")
+        details.extend(f"{'(h) boosted trees':14s} {line}" for line in errors_by_mixedness(ptest, ph))
     # (e) the patch truth itself: a perfect patch classifier, scored at point level (its ceiling)
     oracle = [pm.point_labels_to_patch(pm.pmap.labels) for pm in ptest]
     so, so1, spo = scores(t, np.concatenate(oracle)), stage1_scores(t, np.concatenate(oracle)), point_scores(ptest, oracle)

@@ -17,7 +17,10 @@ from typing import Any
 
 logger = logging.getLogger("mapquality")
 
+# written out, not imported, so that ``--help`` does not load numpy; tests/test_cli.py checks
+# they are mapquality.io's (UNITS_CHOICES, and "auto" with the keys of UNIT_SCALE)
 TIME_UNITS = ("auto", "s", "ms", "us", "ns")
+UNITS = ("auto", "m", "ft", "us-ft")
 
 
 def _metres(text: str) -> float:
@@ -34,7 +37,7 @@ def _metres(text: str) -> float:
 
 
 def _add_units_option(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--units", default="auto", choices=("auto", "m", "ft", "us-ft"),
+    p.add_argument("--units", default="auto", choices=UNITS,
                    help="unit of the map's coordinates (default: what the file declares, else metres); "
                         "a map in feet is analysed in metres and written back in feet")
 

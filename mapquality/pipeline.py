@@ -52,7 +52,7 @@ from mapquality.features import (
 )
 from mapquality.graph import GraphCache, PatchGraph, build_graph
 from mapquality.io.atomic import atomic_write
-from mapquality.io.maps import conversion_notice
+from mapquality.io.maps import conversion_notice, unit_undeclared
 from mapquality.layers import LayerStats, VoxelIndex, same_instant_sigma, second_layer_stats
 from mapquality.patches import PatchSet, compute_hulls
 from mapquality.pointmap import PointMap
@@ -317,12 +317,10 @@ def _unit_notices(pmap: PointMap, cfg: PipelineConfig) -> list[str]:
     converted = conversion_notice(pmap)
     if converted is not None:
         return [converted]
-    factor = pmap.metadata.get("metres_per_unit")
-    if factor is None and str(pmap.metadata.get("format", "")).startswith(("las", "laz")) \
-            and pmap.metadata.get("unit_source") != "given":
-        # surveys in feet are common, and a LAS file need not say (bench/realdata.py's sample_c)
+    if unit_undeclared(pmap):
         return ["the LAS file declares no coordinate unit, so it was read as metres; if it is in "
                 "feet, give --units ft (or us-ft): every distance setting is in metres"]
+    factor = pmap.metadata.get("metres_per_unit")
     if not isinstance(factor, (int, float)) or abs(float(factor) - 1.0) <= 0.01:
         return []
     unit = pmap.metadata.get("linear_unit", "its unit")

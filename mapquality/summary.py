@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 
+from mapquality.io.maps import unit_undeclared
 from mapquality.labels import LABEL_NAMES
 from mapquality.pointmap import PointMap
 
@@ -67,6 +68,7 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
         "extent": {"min": lo.tolist(), "max": hi.tolist(), "size": (hi - lo).tolist()},
         "origin": pmap.origin_xyz.tolist(),
         "unit": unit,
+        "unit_undeclared": unit_undeclared(pmap),
         "time": time,
         "labels": _code_counts(pmap.fields["label"]) if "label" in pmap.fields else None,
         "pred": _code_counts(pmap.fields["pred"]) if "pred" in pmap.fields else None,
@@ -124,7 +126,7 @@ def format_summary(d: dict[str, Any]) -> str:
     )
     if any(d["origin"]):
         lines.append("local origin: " + " ".join(f"{v:.0f}" for v in d["origin"]))
-    if not d.get("unit") and str(d.get("format") or "").startswith(("las", "laz")):
+    if d.get("unit_undeclared"):
         lines.append("unit: none declared: read as metres (give --units ft if it is in feet)")
     if d.get("unit"):
         u = d["unit"]

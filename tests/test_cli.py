@@ -27,6 +27,17 @@ def assert_one_line_error(res: subprocess.CompletedProcess) -> None:
     assert "Traceback" not in res.stderr
 
 
+def test_the_unit_choices_are_the_readers():
+    """The CLI writes its --units and --time-unit choices out (so --help loads no numpy): they
+    must be what read_map accepts, no more and no fewer."""
+    from mapquality import cli
+    from mapquality.io import UNITS_CHOICES
+    from mapquality.io.times import UNIT_SCALE
+
+    assert cli.UNITS == UNITS_CHOICES
+    assert cli.TIME_UNITS == ("auto", *UNIT_SCALE)
+
+
 def test_help_and_usage_errors():
     assert run("--help").returncode == 0
     assert run().returncode == 2

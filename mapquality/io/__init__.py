@@ -8,10 +8,13 @@ from mapquality.io.las import read_las as read_las
 from mapquality.io.lzf import lzf_decompress as lzf_decompress
 from mapquality.io.maps import LENGTH_UNITS as LENGTH_UNITS
 from mapquality.io.maps import READ_EXTENSIONS as READ_EXTENSIONS
+from mapquality.io.maps import UNITS_CHOICES as UNITS_CHOICES
 from mapquality.io.maps import WRITE_EXTENSIONS as WRITE_EXTENSIONS
+from mapquality.io.maps import check_units as check_units
 from mapquality.io.maps import conversion_notice as conversion_notice
 from mapquality.io.maps import in_metres as in_metres
 from mapquality.io.maps import read_map as read_map
+from mapquality.io.maps import unit_undeclared as unit_undeclared
 from mapquality.io.maps import write_map as write_map
 from mapquality.io.npz import read_npz as read_npz
 from mapquality.io.npz import write_npz as write_npz
@@ -31,9 +34,11 @@ __all__ = [
     "READ_EXTENSIONS",
     "SHIFT_THRESHOLD_M",
     "TIME_FIELD_CANDIDATES",
+    "UNITS_CHOICES",
     "WRITE_EXTENSIONS",
     "DroppedPointsWarning",
     "assemble_map",
+    "check_units",
     "choose_origin",
     "conversion_notice",
     "detect_time_unit",
@@ -48,6 +53,7 @@ __all__ = [
     "read_trajectory",
     "rotation_to_quat_xyzw",
     "to_seconds",
+    "unit_undeclared",
     "write_map",
     "write_npz",
     "write_ply",

@@ -67,8 +67,7 @@ def read_map(
         EmptyMapError: no points, or none finite.
     """
     p = Path(path)
-    if units != "auto" and units not in LENGTH_UNITS:
-        raise MapFormatError(f"units must be auto, {', '.join(LENGTH_UNITS)}; found '{units}'")
+    check_units(units)
     if time_unit not in ("auto", *UNIT_SCALE):
         raise MapFormatError(f"time unit must be auto, s, ms, us or ns; found '{time_unit}'")
     ext = p.suffix.lower()
@@ -96,6 +95,30 @@ LENGTH_UNITS: dict[str, tuple[float, str]] = {
     "ft": (0.3048, "foot"),
     "us-ft": (1200.0 / 3937.0, "US survey foot"),
 }
+
+
+#: what ``units`` may be: ``auto`` (what the file declares, else metres) or a :data:`LENGTH_UNITS` key
+UNITS_CHOICES: tuple[str, ...] = ("auto", *LENGTH_UNITS)
+
+
+def check_units(units: str) -> str:
+    """``units`` if it is one of :data:`UNITS_CHOICES`.
+
+    Raises:
+        MapFormatError: anything else, naming what is expected.
+    """
+    if units not in UNITS_CHOICES:
+        raise MapFormatError(f"units must be {', '.join(UNITS_CHOICES)}; found {units!r}")
+    return units
+
+
+def unit_undeclared(pmap: PointMap) -> bool:
+    """Whether ``pmap`` is a LAS/LAZ survey whose file declares no coordinate unit and that was
+    read without ``units`` (so as metres): surveys in feet are common, and a LAS file need not
+    say (``bench/realdata.py``'s sample_c)."""
+    return (str(pmap.metadata.get("format", "")).startswith(("las", "laz"))
+            and pmap.metadata.get("metres_per_unit") is None
+            and pmap.metadata.get("unit_source") != "given")
 
 
 def conversion_notice(pmap: PointMap) -> str | None:
