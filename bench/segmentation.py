@@ -24,7 +24,10 @@ same points placed with the true poses: the difference to ``ours`` / ``open3d`` 
 map's own errors cost. ``ours-sensor`` runs the assignment with ``sigma`` given as the simulated
 sensor's range noise (2 cm; ``--sigma`` on the command line) instead of estimated.
 
-Run: ``.venv/bin/python bench/segmentation.py [--sizes 300000 1000000 3000000] [--no-open3d]``.
+Run: ``.venv/bin/python bench/segmentation.py [--sizes 300000 1000000 3000000] [--no-open3d]
+[--paired K]``; ``--paired K`` then times Open3D and the ``segment`` process K more times each,
+alternating, and prints each pair's ratio and their median (one run of each is at the mercy of the
+machine's drift: Open3D's time has ranged 12.7-25 s on the 1.3M map here).
 """
 
 from __future__ import annotations
@@ -282,6 +285,18 @@ def _run_cli(path: Path, n: int) -> dict | None:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def _paired_runs(path: Path, n: int, k: int) -> list[tuple[float, float]]:
+    """``k`` (Open3D seconds, ``mapquality segment`` process seconds) pairs, run one after the
+    other, so that both of a pair see the machine in about the same state."""
+    pairs = []
+    for _ in range(k):
+        o3 = _run_sub("open3d", path)
+        c = _run_cli(path, n)
+        if "seconds" in o3 and c is not None and "seconds" in c:
+            pairs.append((float(o3["seconds"]), float(c["seconds"])))
+    return pairs
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[300_000, 1_300_000, 3_000_000])
@@ -290,12 +305,18 @@ def main() -> None:
     ap.add_argument(
         "--open3d-max", type=int, default=1_500_000, help="skip Open3D above this many points"
     )
+    ap.add_argument(
+        "--paired", type=int, default=0, metavar="K",
+        help="then run Open3D and the `mapquality segment` process K more times each, alternating, "
+             "and print every pair's ratio and the median (this machine's timings drift)",
+    )
     ap.add_argument("--worker", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
         print(json.dumps(_worker(*args.worker)))
         return
     rows = []
+    paired: list[tuple[int, list[tuple[float, float]]]] = []
     for n in args.sizes:
         path, gen = load_scene(n, args.seed)
         methods = ["ours", "ours-assign", "ours-notile"]
@@ -315,6 +336,8 @@ def main() -> None:
         if c is not None:
             c["n"] = n
             rows.append(c)
+        if args.paired and c is not None and "open3d" in methods:
+            paired.append((n, _paired_runs(path, n, args.paired)))
     hdr = [
         "n",
         "method",
@@ -352,6 +375,16 @@ def main() -> None:
                         f"n={n}: {base} / {name}: wall {o3['seconds'] / r['seconds']:.1f}x, "
                         f"cpu {o3['cpu_s'] / r['cpu_s']:.1f}x"
                     )
+    for n, pairs in paired:
+        if not pairs:
+            print(f"n={n}: paired runs failed")
+            continue
+        o3, cl = np.array(pairs).T
+        ratio = o3 / cl
+        print(f"n={n}: {len(pairs)} paired runs, open3d / cli: "
+              + " ".join(f"{v:.1f}x" for v in ratio)
+              + f"; median {np.median(ratio):.1f}x (open3d {o3.min():.1f}-{o3.max():.1f} s, "
+              f"cli {cl.min():.2f}-{cl.max():.2f} s)")
     ours = [
         (r["n"], r["seconds"], r["cpu_s"]) for r in rows if r["method"] == "ours" and "seconds" in r
     ]
