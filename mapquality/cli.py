@@ -183,7 +183,9 @@ def cmd_classify(args: argparse.Namespace) -> int:
     flagged = [rep["patches"][p] for p in rank_suspicious(pred, pm.patches)]
     if flagged:
         more = f"; all {len(flagged)} in --report" if len(flagged) > WORST_SHOWN else ""
-        print(f"suspicious patches, most suspicious points first (points x p(suspicious)){more}:")
+        given = ("; p(loop closure) is stage 2's, given suspicious"
+                 if any(r.get("p_loop") is not None for r in flagged) else "")
+        print(f"suspicious patches, most suspicious points first (points x p(suspicious){given}){more}:")
         for r in flagged[:WORST_SHOWN]:
             print("  " + _patch_line(r))
     for notice in pred.notices:
@@ -201,7 +203,12 @@ def _patch_line(r: dict[str, Any]) -> str:
 
     name = LABEL_SHORT_NAMES[int(r["pred"])]
     x, y, z = r["centroid"]
-    text = f"patch {r['patch']}: {name} ({r['confidence']:.2f}), {r['n_points']:,} points at ({x:.1f}, {y:.1f}, {z:.1f})"
+    # p(suspicious), what the list is ranked by; a flag can sit below 0.5 (the labels are decided
+    # with balanced class weights and the neighbours' edges, the probability is calibrated to the
+    # training maps' frequencies: README, "Confidence")
+    cause = "" if r.get("p_loop") is None or int(r["pred"]) == 1 else f", p(loop closure) {r['p_loop']:.2f}"
+    text = (f"patch {r['patch']}: {name} (p(suspicious) {r['p_suspicious']:.2f}{cause}), {r['n_points']:,} points "
+            f"at ({x:.1f}, {y:.1f}, {z:.1f})")
     if r.get("copy_offset_m") is not None:
         text += f"; a copy over {r['copy_share']:.0%} of it, {100 * r['copy_offset_m']:.0f} cm off"
         if r.get("copy_gap_s") is not None:

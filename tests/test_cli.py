@@ -101,6 +101,8 @@ def test_every_sample_map_runs_through_every_command(sample, tmp_path):
     assert listed == [r["patch"] for r in flagged[:5]]
     top = flagged[0]
     assert f"{top['n_points']:,} points at" in lines[head + 1]
+    # what it is ranked by, and stage 2's say on the cause (the sample maps have time)
+    assert f"(p(suspicious) {top['p_suspicious']:.2f}, p(loop closure) {top['p_loop']:.2f})" in lines[head + 1]
     res = run("evaluate", sample, "--json")
     assert res.returncode == 0, res.stderr
     ev = json.loads(res.stdout)
