@@ -39,6 +39,8 @@ NotificationColor = Literal["blue", "red", "green", "yellow", "gray", "orange"]
 
 UPLOAD_LIMIT_BYTES = 512 * 1024 * 1024
 PICK_TOLERANCE_PX = 8.0
+#: the When dropdown's first entry (no window picked)
+NO_WINDOW = "(pick a time window)"
 MAP_SUFFIXES = READ_EXTENSIONS  # every format read_map reads
 
 
@@ -125,7 +127,10 @@ class InspectorServer:
             raise ValueError(f"sigma must be a finite number of metres > 0, found {sigma_m!r}")
         from mapquality.io import check_units
 
-        check_units(units)
+        try:
+            check_units(units)
+        except MapQualityError as exc:  # a bad argument, as a bad sigma is
+            raise ValueError(str(exc)) from None
         self.sigma_m = sigma_m  # the sensor's range noise, when the user gave it (--sigma)
         self.units = units  # the coordinate unit of every map it reads (--units; read_map's)
         self.work_dir = Path(work_dir) if work_dir is not None else default_work_dir()
@@ -416,6 +421,12 @@ class InspectorServer:
                 hint="fly to the unvisited, unlabelled flagged patch with the most suspicious points "
                      "(its points times its p(suspicious))")
             h["next_susp"].on_click(lambda e: self._on_next(e.client, suspicious=True))
+            h["when"] = gui.add_dropdown(
+                "When", (NO_WINDOW,), initial_value=NO_WINDOW,
+                hint="the stretches of the recording whose data is flagged (a local error: a failed "
+                     "scan match then; a loop closure: a revisit); pick one to select the flagged "
+                     "patches built in it and fly there")
+            h["when"].on_update(lambda e: self._on_window(e.client))
             h["clear"] = gui.add_button("Clear selection", icon=viser.Icon.X)
             h["clear"].on_click(lambda e: self._select(e.client, [], "replace"))
             h["panel"] = gui.add_markdown(views.patch_panel_markdown({}))
@@ -542,6 +553,7 @@ class InspectorServer:
         ui.handles["legend"].content = views.legend_markdown(
             None if s.prediction is None else s.prediction.patch_pred, s.patch_hand_labels(), ui.mode,
             n_points=s.prepared.pmap.n_points, n_patches=s.n_patches)
+        self._update_windows(ui)
 
     def _recolour_all(self) -> None:
         """Send new colours (only colours) to every client, and refresh legends and panels."""
@@ -716,6 +728,48 @@ class InspectorServer:
         centre = ps.centroids[p]
         size = float(np.max(ps.bbox_max[p] - ps.bbox_min[p])) or 1.0
         dist = max(3.0 * size, 2.0)
+        with client.atomic():
+            client.camera.position = centre + np.array([-0.5, -0.7, 0.5]) * dist
+            client.camera.look_at = centre
+
+    def _window_options(self) -> tuple[str, ...]:
+        s = self.session
+        if s is None:
+            return (NO_WINDOW,)
+        # short (the dropdown is narrow): "1. local error 27.6-33.1 s (61% of 8,120)", seconds
+        # from the start of the recording
+        return (NO_WINDOW, *(f"{k + 1}. {w['name']} {w['from_start_s'][0]:.1f}-{w['from_start_s'][1]:.1f} s "
+                             f"({w['share']:.0%} of {w['n_points']:,})" for k, w in enumerate(s.time_windows())))
+
+    def _update_windows(self, ui: ClientUI) -> None:
+        """The When dropdown lists the current prediction's windows (left as it is if unchanged)."""
+        h = ui.handles.get("when")
+        if h is None:
+            return
+        opts = self._window_options()
+        if tuple(h.options) != opts:
+            h.options = opts  # viser falls back to the first option when the value is gone
+
+    def _on_window(self, client: viser.ClientHandle) -> None:
+        ui = self._ui(client)
+        s = self.session
+        value = str(ui.handles["when"].value)
+        if s is None or value == NO_WINDOW:
+            return
+        windows = s.time_windows()
+        k = int(value.split(".", 1)[0]) - 1
+        if not 0 <= k < len(windows):
+            return
+        ids = s.patches_built_in(windows[k])
+        if ids.size == 0:
+            self._notify(ui, "Nothing to select", "No flagged patch was mostly built in that window: its "
+                         "points are spread over patches built at other times too.", color="yellow")
+            return
+        self._select(client, ids.tolist(), "replace")
+        ps = s.prepared.patches
+        lo, hi = ps.bbox_min[ids].min(axis=0), ps.bbox_max[ids].max(axis=0)
+        centre = (lo + hi) / 2.0
+        dist = max(1.5 * float(np.max(hi - lo)), 4.0)
         with client.atomic():
             client.camera.position = centre + np.array([-0.5, -0.7, 0.5]) * dist
             client.camera.look_at = centre

@@ -405,6 +405,35 @@ class MapSession:
                 return int(p)
         return -1
 
+    def time_windows(self) -> list[dict[str, Any]]:
+        """When the flagged data was built (``classify``'s report rows, by start), for the current
+        prediction; [] without time or prediction. Computed once per prediction."""
+        from mapquality.pipeline import time_windows
+
+        pred = self.prediction
+        cached = getattr(self, "_windows", None)
+        if cached is not None and cached[0] is pred:
+            return cached[1]
+        rows = [] if pred is None else (time_windows(self.prepared, pred) or [])
+        self._windows = (pred, rows)
+        return rows
+
+    def patches_built_in(self, window: dict[str, Any], *, min_share: float = 0.5) -> np.ndarray:
+        """(K,) ids of the patches predicted with ``window``'s label that were mostly (``min_share``
+        of their points) built within it: the data a failed scan match or a revisit put there,
+        without the surfaces it lies on (built at other times), by decreasing size."""
+        pm = self.prepared
+        t = pm.pmap.times_s
+        if t is None or self.prediction is None:
+            return np.zeros(0, dtype=np.int64)
+        a = pm.patches.assignment
+        inside = (a >= 0) & (t >= window["start_s"]) & (t <= window["end_s"])
+        built = np.bincount(a[inside], minlength=pm.n_patches)
+        n = np.maximum(pm.patches.n_points, 1)
+        pred = np.asarray(self.prediction.patch_pred)
+        ids = np.flatnonzero((pred == window["label"]) & (built >= min_share * n))
+        return ids[np.argsort(-pm.patches.n_points[ids], kind="stable")]
+
     def patch_info(self, p: int) -> dict[str, Any]:
         """Everything the patch panel shows about patch ``p``."""
         pm = self.prepared

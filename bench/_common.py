@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import resource
 import time
@@ -23,7 +24,20 @@ def synth_map(preset: str, seed: int, n_points: int | None = None):
         return read_map(path)
     pmap = synthesize(preset=preset, seed=seed, n_points=n_points)
     write_map(path, pmap)
+    path.with_suffix(".json").write_text(json.dumps(pmap.metadata))
     return read_map(path)
+
+
+def synth_metadata(preset: str, seed: int, n_points: int | None = None) -> dict:
+    """The generator's metadata of ``synth_map(preset, seed)`` (its error windows, drift...): the
+    NPZ keeps no metadata, so it is cached beside it (made again if missing)."""
+    from mapquality.synth import synthesize
+
+    path = CACHE / f"{preset}_{seed}_{n_points or 'default'}.json"
+    if not path.exists():
+        CACHE.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(synthesize(preset=preset, seed=seed, n_points=n_points).metadata))
+    return json.loads(path.read_text())
 
 
 def peak_rss_mb() -> float:

@@ -188,6 +188,18 @@ def cmd_classify(args: argparse.Namespace) -> int:
         print(f"suspicious patches, most suspicious points first (points x p(suspicious){given}){more}:")
         for r in flagged[:WORST_SHOWN]:
             print("  " + _patch_line(r))
+    windows = rep.get("time_windows") or []
+    if windows:
+        from mapquality.timeline import describe
+
+        # the windows with the most flagged points, in the order of the recording
+        shown = sorted(sorted(windows, key=lambda w: -w["share"] * w["n_points"])[:WORST_SHOWN],
+                       key=lambda w: w["start_s"])
+        more = f"; all {len(windows)} in --report" if len(windows) > WORST_SHOWN else ""
+        print(f"when the flagged data was built (a local error: a failed scan match then; a loop "
+              f"closure: a revisit){more}:")
+        for w in shown:
+            print("  " + describe(w, float(pmap.times_s.min()) if pmap.times_s is not None else 0.0))
     for notice in pred.notices:
         print(f"note: {notice}", file=sys.stderr)
     return 0

@@ -58,6 +58,7 @@ from mapquality.patches import PatchSet, compute_hulls
 from mapquality.pointmap import PointMap
 from mapquality.segmentation import SegmentResult, floor_notice, segment
 from mapquality.segmentation import segment_map as _segment_map
+from mapquality.timeline import error_windows
 
 logger = logging.getLogger(__name__)
 
@@ -1168,8 +1169,19 @@ def report(pm: PreparedMap, pred: Prediction, model: MapQualityModel) -> dict[st
         "point_counts": {str(k): v for k, v in counts["points"].items()},
         "notices": pred.notices,
         "timings_s": {**pm.timings_s, **pred.timings_s},
+        "time_windows": time_windows(pm, pred),
         "patches": table,
     }
+
+
+def time_windows(pm: PreparedMap, pred: Prediction) -> list[dict[str, Any]] | None:
+    """When the flagged data was built (:mod:`mapquality.timeline`), JSON-ready, by start time;
+    None for a map without time."""
+    t = pm.pmap.times_s
+    if t is None:
+        return None
+    t0 = float(t.min())
+    return [w.to_dict(t0) for w in error_windows(t, pred.point_pred)]
 
 
 def evaluate_map(

@@ -187,6 +187,35 @@ def test_next_suspicious_goes_most_suspicious_points_first_and_skips_labelled_an
         assert s.most_suspicious({by_size[0], by_size[2]}) == -1
 
 
+def test_the_when_list_says_when_flagged_data_was_built_and_selects_it(tmp_path: Path) -> None:
+    import dataclasses
+
+    from app.server import NO_WINDOW
+
+    with served(tmp_path) as srv:
+        s = srv.session
+        pm = s.prepared
+        a = pm.patches.assignment
+        t = pm.pmap.times_s.copy()
+        table = np.unique(a[(t >= 300) & (a >= 0)])  # the table top, built last
+        on_table = np.isin(a, table)
+        # built in 5 s (120 points a second) from 300 s, as a failed scan match would
+        t[on_table] = 300.0 + 5.0 * np.argsort(np.argsort(t[on_table])) / on_table.sum()
+        pm.pmap.times_s = t
+        pred = np.ones(pm.n_patches, dtype=np.uint8)
+        pred[table] = 2
+        point_pred = np.where(a >= 0, pred[np.maximum(a, 0)], 0).astype(np.uint8)
+        s.prediction = dataclasses.replace(s.prediction, patch_pred=pred, point_pred=point_pred)
+        (w,) = s.time_windows()
+        assert w["label"] == 2 and w["start_s"] == 300.0 and 304.9 < w["end_s"] < 305.0
+        assert w["share"] == 1.0 and w["n_points"] == on_table.sum()
+        assert sorted(s.patches_built_in(w).tolist()) == sorted(table.tolist())
+        opts = srv._window_options()
+        assert opts[0] == NO_WINDOW and opts[1] == f"1. local error 300.0-305.0 s (100% of {on_table.sum():,})"
+        # the floor, built at 0-50 s, holds none of the window's data
+        assert not np.isin(s.patches_built_in({**w, "start_s": 0.0, "end_s": 50.0}), table).any()
+
+
 @pytest.mark.slow
 def test_retrain_also_learns_from_the_synthetic_maps(tmp_path: Path) -> None:
     with served(tmp_path, prior=True) as srv:

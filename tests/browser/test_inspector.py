@@ -215,6 +215,36 @@ def test_next_suspicious_flies_to_a_flagged_patch(browser: Any, srv: Any) -> Non
         s.prediction = before
 
 
+def test_the_when_list_selects_the_data_of_a_window_and_flies_there(browser: Any, srv: Any) -> None:
+    import dataclasses
+
+    s = srv.session
+    pm = s.prepared
+    before, times = s.prediction, pm.pmap.times_s
+    a = pm.patches.assignment
+    table = np.unique(a[(times >= 300) & (a >= 0)])  # the table top, built last
+    on_table = np.isin(a, table)
+    t = times.copy()
+    t[on_table] = 300.0 + 5.0 * np.argsort(np.argsort(t[on_table])) / on_table.sum()  # in 5 s
+    pred = np.ones(pm.n_patches, dtype=np.uint8)
+    pred[table] = 2
+    point_pred = np.where(a >= 0, pred[np.maximum(a, 0)], 0).astype(np.uint8)
+    pm.pmap.times_s = t
+    s.prediction = dataclasses.replace(before, patch_pred=pred, point_pred=point_pred)
+    try:
+        page, ui = open_page(browser, srv)
+        cam0 = np.array(ui.client.camera.position)
+        page.locator("input[value='(pick a time window)']").first.click()
+        page.get_by_role("option", name="1. local error 300.0-305.0 s").first.click()
+        wait_for(lambda: sorted(ui.selection) == sorted(table.tolist()), 15, "the window's patches to be selected")
+        wait_for(lambda: np.linalg.norm(np.array(ui.client.camera.position) - cam0) > 1e-3, 10, "the camera to fly")
+        page.screenshot(path=str(SHOTS / "when.png"))
+        page.close()
+    finally:
+        pm.pmap.times_s = times
+        s.prediction = before
+
+
 def test_retrain_shows_confusion_matrix(browser: Any, srv: Any) -> None:
     page, ui = open_page(browser, srv)
     s = srv.session

@@ -1,0 +1,139 @@
+"""When the map went wrong: the stretches of the recording whose data the classifier flags.
+
+A failed scan match moves everything the sensor saw while it lasted, so the points built in those
+seconds land in patches flagged as local mapping errors; a revisit after a missed loop closure
+builds, for as long as it lasts, patches flagged as loop closures. So per slot of the recording
+(``slot_s``, 1 s) this takes the points built then that are in a patch and the share of them that
+carry each suspicious label; slots where a label's share reaches ``min_share`` join into windows
+(gaps of up to ``merge_gap_s`` bridged). A SLAM engineer can then look at the log, the poses or
+the scan matcher at those times, where a map alone shows only *where*.
+
+The times are the map's own clock (seconds; a ROS or GPS time stays one), so a window can be
+found in the recording it came from. ``bench/timeline.py`` measures how many of the synthetic
+maps' failed scan matches the windows find, and how many windows find none.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mapquality.labels import LABEL_SHORT_NAMES
+
+#: slot of the recording, seconds: a few sweeps of a spinning lidar (10-20 Hz)
+SLOT_S = 1.0
+#: a label's share of a slot's points (those in a patch) that makes the slot part of a window.
+#: Chosen on the training seeds of ``bench/timeline.py`` (1-3), measured on others.
+MIN_SHARE = 0.3
+#: slots with fewer points in patches are not judged (a few stray points make no share)
+MIN_SLOT_POINTS = 50
+#: windows of one label this close (seconds between them) are one window
+MERGE_GAP_S = 2.0
+#: a recording of weeks (or a time field that is no clock) would need too many slots
+MAX_SLOTS = 1_000_000
+
+
+@dataclass(frozen=True)
+class TimeWindow:
+    """A stretch of the recording whose data is flagged.
+
+    Attributes:
+        label: 2 (local mapping error) or 3 (missed loop closure).
+        start_s, end_s: the first and last time of a point with that label in it (the map's
+            clock, seconds).
+        n_points: points built in the window's slots that are in a patch.
+        share: of them, the share labelled ``label``.
+    """
+
+    label: int
+    start_s: float
+    end_s: float
+    n_points: int
+    share: float
+
+    def to_dict(self, t0_s: float) -> dict[str, Any]:
+        """JSON-ready, with the start and end also as seconds from ``t0_s`` (the recording's start)."""
+        return {
+            "label": self.label,
+            "name": LABEL_SHORT_NAMES[self.label],
+            "start_s": self.start_s,
+            "end_s": self.end_s,
+            "from_start_s": [round(self.start_s - t0_s, 3), round(self.end_s - t0_s, 3)],
+            "n_points": self.n_points,
+            "share": round(self.share, 4),
+        }
+
+
+def describe(window: dict[str, Any], t0_s: float) -> str:
+    """One :meth:`TimeWindow.to_dict` row in words, e.g. ``local error: 27.6-33.1 s from the
+    start, 61% of the 8,120 points built then`` (with the map's clock when it does not start
+    near 0: a ROS or GPS time to look up in the recording)."""
+    a, b = window["from_start_s"]
+    clock = "" if abs(t0_s) < 1.0 else f" (the map's clock: {window['start_s']:.3f}-{window['end_s']:.3f})"
+    return (f"{window['name']}: {a:.1f}-{b:.1f} s from the start{clock}, {window['share']:.0%} of the "
+            f"{window['n_points']:,} points built then")
+
+
+def error_windows(
+    times_s: np.ndarray,
+    point_pred: np.ndarray,
+    *,
+    slot_s: float = SLOT_S,
+    min_share: float = MIN_SHARE,
+    min_slot_points: int = MIN_SLOT_POINTS,
+    merge_gap_s: float = MERGE_GAP_S,
+) -> list[TimeWindow]:
+    """The windows of the module docstring, by start time (local-error and loop-closure windows
+    are found separately and may overlap).
+
+    Args:
+        times_s: (N,) float64 seconds per point.
+        point_pred: (N,) integer label per point, 0 = in no patch (not counted), 1 plausible,
+            2 local mapping error, 3 missed loop closure.
+        slot_s: slot length, seconds (> 0; raised so that the recording has at most
+            :data:`MAX_SLOTS` slots).
+        min_share: a label's share of a slot's points in patches that puts the slot in a window.
+        min_slot_points: slots with fewer points in patches are left out.
+        merge_gap_s: windows of one label at most this far apart (seconds) are merged.
+
+    Raises:
+        ValueError: arrays of different lengths or a non-positive ``slot_s``.
+    """
+    t = np.asarray(times_s, dtype=np.float64).reshape(-1)
+    pred = np.asarray(point_pred).reshape(-1)
+    if t.shape != pred.shape:
+        raise ValueError(f"{t.shape[0]} times for {pred.shape[0]} labels")
+    if not (np.isfinite(slot_s) and slot_s > 0):
+        raise ValueError(f"slot_s must be a number of seconds > 0, found {slot_s!r}")
+    inside = pred > 0
+    if not inside.any():
+        return []
+    t, pred = t[inside], pred[inside]
+    t0 = float(t.min())
+    slot_s = max(float(slot_s), float(t.max() - t0) / MAX_SLOTS)
+    slot = np.floor((t - t0) / slot_s).astype(np.int64)
+    n = np.bincount(slot)
+    gap_slots = int(np.floor(merge_gap_s / slot_s + 1e-9))
+    out: list[TimeWindow] = []
+    for label in (2, 3):
+        mine = pred == label
+        k = np.bincount(slot[mine], minlength=n.size)
+        hot = np.flatnonzero((n >= min_slot_points) & (k >= min_share * np.maximum(n, 1)) & (k > 0))
+        if hot.size == 0:
+            continue
+        # runs of hot slots, joined across gaps of up to gap_slots slots
+        breaks = np.flatnonzero(np.diff(hot) > gap_slots + 1)
+        starts = np.concatenate([[0], breaks + 1])
+        ends = np.concatenate([breaks, [hot.size - 1]])
+        first_t = np.full(n.size, np.inf)
+        last_t = np.full(n.size, -np.inf)
+        np.minimum.at(first_t, slot[mine], t[mine])
+        np.maximum.at(last_t, slot[mine], t[mine])
+        for a, b in zip(hot[starts], hot[ends]):
+            span = slice(int(a), int(b) + 1)
+            pts, lab = int(n[span].sum()), int(k[span].sum())
+            out.append(TimeWindow(label, float(first_t[span].min()), float(last_t[span].max()), pts, lab / pts))
+    out.sort(key=lambda w: (w.start_s, w.label))
+    return out

@@ -1,0 +1,80 @@
+"""The recording times of flagged data (mapquality.timeline): exact answers on hand-made labels."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mapquality.timeline import TimeWindow, error_windows
+
+
+def recording(seconds: int = 12, per_second: int = 100) -> tuple[np.ndarray, np.ndarray]:
+    """Times spread evenly over ``seconds`` 1 s slots from 0 s (slots are counted from the first
+    point's time), every point plausible and in a patch."""
+    t = np.arange(seconds * per_second) / per_second
+    return t, np.ones(t.size, dtype=np.int64)
+
+
+def mark(t: np.ndarray, pred: np.ndarray, second: int, share: float, label: int) -> None:
+    """Label the first ``share`` of the points of ``second`` with ``label``."""
+    idx = np.flatnonzero(np.floor(t) == second)
+    pred[idx[: round(share * idx.size)]] = label
+
+
+def test_a_failed_match_of_two_seconds_is_one_window_with_its_exact_times():
+    t, pred = recording()
+    mark(t, pred, 3, 0.3, 2)
+    mark(t, pred, 4, 0.5, 2)
+    mark(t, pred, 8, 0.2, 2)  # below the 0.3 share (MIN_SHARE): no window
+    (w,) = error_windows(t, pred)
+    assert w == TimeWindow(label=2, start_s=3.0, end_s=4.49, n_points=200, share=0.4)
+    d = w.to_dict(t0_s=float(t.min()))
+    assert d["name"] == "local error" and d["from_start_s"] == [3.0, 4.49]
+
+
+def test_gaps_of_up_to_two_seconds_are_bridged_and_longer_ones_are_not():
+    t, pred = recording(20)
+    for s in (2, 5, 9):  # 2 and 5: two empty seconds between (bridged); 5 and 9: three (not)
+        mark(t, pred, s, 0.5, 2)
+    wins = error_windows(t, pred)
+    assert [(round(w.start_s, 3), round(w.end_s, 3), w.n_points) for w in wins] == [
+        (2.0, 5.49, 400), (9.0, 9.49, 100)]
+    assert wins[0].share == pytest.approx(100 / 400)
+
+
+def test_loop_closure_and_local_windows_are_found_apart_and_sorted_by_start():
+    t, pred = recording()
+    mark(t, pred, 6, 0.35, 3)
+    mark(t, pred, 1, 0.35, 2)
+    idx = np.flatnonzero(np.floor(t) == 6)
+    pred[idx[50:80]] = 2  # the same second is also 30% local error
+    wins = error_windows(t, pred)
+    assert [(w.label, round(w.start_s, 3)) for w in wins] == [(2, 1.0), (3, 6.0), (2, 6.5)]
+
+
+def test_points_in_no_patch_and_thin_seconds_are_not_judged():
+    t, pred = recording()
+    idx = np.flatnonzero(np.floor(t) == 5)
+    pred[idx[:60]] = 0  # in no patch: 40 points of that second are left, below MIN_SLOT_POINTS
+    pred[idx[60:]] = 2
+    assert error_windows(t, pred) == []
+    assert error_windows(t, pred, min_slot_points=40)[0].share == 1.0
+    assert error_windows(t, np.zeros_like(pred)) == []
+
+
+def test_a_recording_longer_than_the_slot_budget_gets_longer_slots(monkeypatch):
+    import mapquality.timeline as tl
+
+    monkeypatch.setattr(tl, "MAX_SLOTS", 4)  # 12 s over at most 4 slots: 3 s each
+    t, pred = recording()
+    mark(t, pred, 4, 0.9, 2)  # 90 of the 300 points of slot 3-6 s
+    (w,) = tl.error_windows(t, pred)
+    assert w.n_points == 300 and w.share == pytest.approx(0.3)
+
+
+def test_bad_arguments_say_what_was_expected():
+    t, pred = recording()
+    with pytest.raises(ValueError, match="1200 times for 3 labels"):
+        error_windows(t, pred[:3])
+    with pytest.raises(ValueError, match="slot_s must be a number of seconds > 0"):
+        error_windows(t, pred, slot_s=0.0)
