@@ -56,7 +56,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import table  # noqa: E402
 
 from mapquality.io import in_metres, read_map  # noqa: E402
-from mapquality.pipeline import MapQualityModel, model_path, prepare  # noqa: E402
+from mapquality.pipeline import MapQualityModel, model_path, prepare, time_windows  # noqa: E402
 from mapquality.pointmap import PointMap  # noqa: E402
 
 FAST_GICP = ("mobile/fast_gicp_251370668.pcd", "mobile/fast_gicp_251371071.pcd", "mobile/fast_gicp_relative.txt")
@@ -104,7 +104,12 @@ def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, dou
         pmap = in_metres(pmap, units)
         unit_m = 1.0  # every length of the analysis is in metres then
     pm = prepare(pmap, model.config)
-    pred = np.asarray(model.predict(pm).patch_pred)
+    prediction = model.predict(pm)
+    pred = np.asarray(prediction.patch_pred)
+    # when the flagged data was built (classify's time windows), seconds from the start
+    windows = time_windows(pm, prediction) or []
+    when = "; ".join(f"{'local' if w['label'] == 2 else 'loop'} {w['from_start_s'][0]:.0f}-"
+                     f"{w['from_start_s'][1]:.0f} s {w['share']:.0%}" for w in windows) or "-"
     a = pm.patches.assignment
     point = np.where(a >= 0, pred[np.maximum(a, 0)], 0)
     flagged = point > 1
@@ -122,6 +127,7 @@ def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, dou
         "copy offset cm": 100.0 * unit_m * float(np.median(pm.layers.doubled_offset_m[pred > 1])) if (pred > 1).any() else float("nan"),
         "sigma cm": 100.0 * unit_m * float(pm.patches.sigma_m or float("nan")),
         "estimate cm": 100.0 * unit_m * float(pm.patches.info.get("sigma_estimate_m", float("nan"))),
+        "when": when,
         "s": time.perf_counter() - t0,
     }
 
@@ -300,7 +306,7 @@ def main() -> None:
     print(f"model: {model_path(args.model)}; visibly doubled = normal offset >= "
           f"{args.visible_m * 100:g} cm to another scan's point within {args.near_m * 100:g} cm\n")
     print(table(rows, ["data", "registration", "time", "flagged patches", "local / loop", "doubled pts",
-                       "recall", "false alarms", "of them far", "copy offset cm", "sigma cm", "estimate cm", "s"]))
+                       "recall", "false alarms", "of them far", "copy offset cm", "sigma cm", "estimate cm", "when (from the start)", "s"]))
 
 
 if __name__ == "__main__":
