@@ -95,9 +95,11 @@ def visibly_doubled(right: np.ndarray, placed: np.ndarray, scan: np.ndarray, nrm
 
 
 def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, doubled: np.ndarray,
-          unit_m: float = 1.0, units: str | None = None) -> dict:
+          unit_m: float = 1.0, units: str | None = None, moved: np.ndarray | None = None) -> dict:
     """The printed row; ``unit_m`` is the map's length unit in metres (lengths printed in cm);
-    ``units`` (``"ft"``) reads the map in that unit as ``--units`` does (analysed in metres)."""
+    ``units`` (``"ft"``) reads the map in that unit as ``--units`` does (analysed in metres);
+    ``moved`` (N,) bool marks the scan, frame or line the case moves: the false alarms are also
+    split into those on its points and those on the others'."""
     t0 = time.perf_counter()
     pmap = PointMap(xyz, times)
     if units is not None:
@@ -124,6 +126,10 @@ def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, dou
         "recall": float(flagged[doubled].mean()) if doubled.any() else float("nan"),
         "false alarms": float(flagged[~doubled].mean()),
         "of them far": float(far[~doubled].mean()),
+        # false alarms on the moved data's points / on the rest (a flag on the moved scan's
+        # points where no other scan doubles them is flagging the right data)
+        "FA moved / rest": "-" if moved is None or not (pred > 1).any() else
+        f"{flagged[~doubled & moved].mean():.3f} / {flagged[~doubled & ~moved].mean():.3f}",
         "copy offset cm": 100.0 * unit_m * float(np.median(pm.layers.doubled_offset_m[pred > 1])) if (pred > 1).any() else float("nan"),
         "sigma cm": 100.0 * unit_m * float(pm.patches.sigma_m or float("nan")),
         "estimate cm": 100.0 * unit_m * float(pm.patches.info.get("sigma_estimate_m", float("nan"))),
@@ -161,7 +167,7 @@ def fast_gicp_rows(data: Path, model: MapQualityModel, near_m: float, visible_m:
         placed = place(M)
         doubled = visibly_doubled(right, placed, scan, nrm, near_m, visible_m)
         for times, tname in ((None, "none"), (scan.astype(float), "1 s per scan")):
-            r = score(model, placed, times, doubled)
+            r = score(model, placed, times, doubled, moved=None if name == "as registered" else scan == 1)
             rows.append(["fast_gicp", name, tname, *r.values()])
     return rows
 
@@ -193,7 +199,8 @@ def ouster_rows(data: Path, model: MapQualityModel, near_m: float, visible_m: fl
     for name, P in cases:
         placed = place(P)
         doubled = visibly_doubled(right, placed, frame, nrm, near_m, visible_m)
-        r = score(model, placed, t, doubled)
+        # the spoilt cases move the middle frame; without poses every frame is off
+        r = score(model, placed, t, doubled, moved=frame == 1 if name.startswith("middle") else None)
         rows.append(["Ouster", name, "per point", *r.values()])
     return rows
 
@@ -220,7 +227,7 @@ def aerial_rows(data: Path, model: MapQualityModel, near_m: float, visible_m: fl
             placed = right.copy()
             placed[big, 2] += dz
             doubled = visibly_doubled(right, placed, line, nrm, near, visible)
-            r = score(model, placed, m.times_s, doubled, unit_m=FOOT_M, units=units)
+            r = score(model, placed, m.times_s, doubled, unit_m=FOOT_M, units=units, moved=big if dz else None)
             what = "as given" if dz == 0 else f"largest line raised {dz:g} ft"
             rows.append([("sample_c" if units is None else "sample_c --units ft") + tag, what, "per point", *r.values()])
     return rows
@@ -306,7 +313,7 @@ def main() -> None:
     print(f"model: {model_path(args.model)}; visibly doubled = normal offset >= "
           f"{args.visible_m * 100:g} cm to another scan's point within {args.near_m * 100:g} cm\n")
     print(table(rows, ["data", "registration", "time", "flagged patches", "local / loop", "doubled pts",
-                       "recall", "false alarms", "of them far", "copy offset cm", "sigma cm", "estimate cm", "when (from the start)", "s"]))
+                       "recall", "false alarms", "of them far", "FA moved / rest", "copy offset cm", "sigma cm", "estimate cm", "when (from the start)", "s"]))
 
 
 if __name__ == "__main__":
