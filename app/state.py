@@ -280,6 +280,7 @@ class MapSession:
         self.display_xyz = pmap.points_xyz[self.display_idx].astype(np.float32)
         self.point_spacing_m = estimate_spacing(self.display_xyz)
         self._hand_patch = np.zeros(prepared.n_patches, dtype=np.uint8)
+        self._windows: tuple[Any, list[dict[str, Any]]] | None = None  # (prediction, its time windows)
         self._hand_version = -1
         self.display_patch = prepared.patches.assignment[self.display_idx]
         # neighbours per patch from the stage-1 graph
@@ -411,7 +412,7 @@ class MapSession:
         from mapquality.pipeline import time_windows
 
         pred = self.prediction
-        cached = getattr(self, "_windows", None)
+        cached = self._windows
         if cached is not None and cached[0] is pred:
             return cached[1]
         rows = [] if pred is None else (time_windows(self.prepared, pred) or [])

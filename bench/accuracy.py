@@ -254,7 +254,8 @@ def main() -> None:
             ).fit(x_tr[y_tr > 0], (y_tr[y_tr > 0] >= 2).astype(int))
         with Timer() as ti:
             ph = [np.where(gbt.predict(pm.node_features) == 1, 2, 1) for pm in ptest]
-        s1 = stage1_scores(t, np.concatenate(ph))
+        t_test = np.concatenate([pm.point_labels_to_patch(pm.pmap.labels) for pm in ptest])
+        s1 = stage1_scores(t_test, np.concatenate(ph))
         rows.append(["(h) boosted trees, stage 1", "-", "-", s1["accuracy"], s1["balanced_accuracy"],
                      "-", "-", 0.0, tf.seconds, ti.seconds / len(ptest)])
         details.append(f"{'(h) boosted trees':14s} stage-1 confusion {fmt_cm(np.asarray(s1['confusion'])[:2, :2])} "

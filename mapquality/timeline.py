@@ -8,6 +8,11 @@ carry each suspicious label; slots where a label's share reaches ``min_share`` j
 (gaps of up to ``merge_gap_s`` bridged). A SLAM engineer can then look at the log, the poses or
 the scan matcher at those times, where a map alone shows only *where*.
 
+A disagreement has two sides, and both are flagged (the copy and the surface it lies on), so the
+windows say when the data that disagrees was built, not which side of it is wrong: a flight line
+raised in a real survey gives a window at its own time and at the times of the lines under it
+(``bench/realdata.py``'s last column).
+
 The times are the map's own clock (seconds; a ROS or GPS time stays one), so a window can be
 found in the recording it came from. ``bench/timeline.py`` measures how many of the synthetic
 maps' failed scan matches the windows find, and how many windows find none.
