@@ -422,7 +422,7 @@ class InspectorServer:
                      "(its points times its p(suspicious))")
             h["next_susp"].on_click(lambda e: self._on_next(e.client, suspicious=True))
             h["when"] = gui.add_dropdown(
-                "When", (NO_WINDOW,), initial_value=NO_WINDOW,
+                "When", (NO_WINDOW,), initial_value=NO_WINDOW, visible=False,
                 hint="the stretches of the recording whose data is flagged (a local error: a failed "
                      "scan match then; a loop closure: a revisit); pick one to select the flagged "
                      "patches built in it and fly there")
@@ -749,6 +749,9 @@ class InspectorServer:
         opts = self._window_options()
         if tuple(h.options) != opts:
             h.options = opts  # viser falls back to the first option when the value is gone
+        visible = len(opts) > 1  # hidden for a map without time, or nothing flagged
+        if h.visible != visible:
+            h.visible = visible
 
     def _on_window(self, client: viser.ClientHandle) -> None:
         ui = self._ui(client)
