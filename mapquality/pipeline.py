@@ -1181,7 +1181,7 @@ def time_windows(pm: PreparedMap, pred: Prediction) -> list[dict[str, Any]] | No
     if t is None:
         return None
     t0 = float(t.min())
-    return [w.to_dict(t0) for w in error_windows(t, pred.point_pred)]
+    return [w.to_dict(t0) for w in error_windows(t, pred.point_pred, patch_of_points=pm.patches.assignment)]
 
 
 def evaluate_map(
