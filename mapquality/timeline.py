@@ -142,6 +142,9 @@ def error_windows(
     slot_s = max(float(slot_s), float(t.max() - t0) / MAX_SLOTS)
     slot = np.floor((t - t0) / slot_s).astype(np.int64)
     n = np.bincount(slot)
+    if patch is not None:
+        by_slot = np.argsort(slot, kind="stable")
+        slot_start = np.searchsorted(slot[by_slot], np.arange(n.size + 1))
     gap_slots = int(np.floor(merge_gap_s / slot_s + 1e-9))
     out: list[TimeWindow] = []
     for label in (2, 3):
@@ -164,11 +167,13 @@ def error_windows(
             t_a, t_b = float(first_t[span].min()), float(last_t[span].max())
             own = None
             if patch is not None:
-                within = (slot >= a) & (slot <= b) & (patch >= 0)
-                built = np.bincount(patch[within], minlength=patch_size.size)
-                is_own = built >= OWN_PATCH_SHARE * np.maximum(patch_size, 1)
-                mine_here = within & mine
-                own = float(is_own[patch[mine_here]].mean()) if mine_here.any() else 0.0
+                # the window's points: a run of the slot order (no pass over the whole map)
+                idx = by_slot[slot_start[a]:slot_start[b + 1]]
+                idx = idx[patch[idx] >= 0]
+                ids, built = np.unique(patch[idx], return_counts=True)
+                own_ids = ids[built >= OWN_PATCH_SHARE * patch_size[ids]]
+                ours = idx[pred[idx] == label]
+                own = float(np.isin(patch[ours], own_ids).mean()) if ours.size else 0.0
             out.append(TimeWindow(label, t_a, t_b, pts, lab / pts, own))
     out.sort(key=lambda w: (w.start_s, w.label))
     return out
