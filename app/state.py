@@ -468,6 +468,8 @@ class MapSession:
                 "loose_share": float(lay.loose_share[p]),
                 "offset_m": float(lay.doubled_offset_m[p]),
                 "gap_s": float(lay.doubled_gap_median_s[p]),
+                "odd_share": float("nan") if lay.odd_share is None else float(lay.odd_share[p]),
+                "confirmed_share": float("nan") if lay.confirmed_share is None else float(lay.confirmed_share[p]),
             }
         if pred is not None and pred.stage2_features is not None and np.isfinite(pred.stage2_features[p]).any():
             names = [f"t{k + 1}" for k in range(pred.stage2_features.shape[1])]

@@ -153,6 +153,11 @@ def evidence_sentence(ev: dict[str, float]) -> str:
             text += f", {near:.0%} within {NEAR_OFFSET_M:g} m"
         if math.isfinite(ev["gap_s"]):
             text += f", built {_fmt(ev['gap_s'])} s apart (median)"
+        odd, conf = ev.get("odd_share", math.nan), ev.get("confirmed_share", math.nan)
+        if math.isfinite(odd) and math.isfinite(conf) and (odd > 0 or conf > 0):
+            # which side more of the recording agrees on (mapquality.layers.distinct_slots)
+            text += (f"; the odd one out over {odd:.0%} of its points (built in fewer seconds than "
+                     f"the copy), confirmed over {conf:.0%}")
         return text
     if loose > 0:
         return f"no copy; {loose:.0%} of its points have stray points off the surface within {MAX_OFFSET_M:g} m"

@@ -111,7 +111,7 @@ def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, dou
     # when the flagged data was built (classify's time windows), seconds from the start
     windows = time_windows(pm, prediction) or []
     when = "; ".join(f"{'local' if w['label'] == 2 else 'loop'} {w['from_start_s'][0]:.0f}-"
-                     f"{w['from_start_s'][1]:.0f} s {w['share']:.0%} (own {w['own_share']:.2f})"
+                     f"{w['from_start_s'][1]:.0f} s {w['share']:.0%} (odd {w['odd_share']:.2f})"
                      for w in windows) or "-"
     a = pm.patches.assignment
     point = np.where(a >= 0, pred[np.maximum(a, 0)], 0)

@@ -18,6 +18,12 @@ learning. ``min_share`` (and the baseline's threshold) are chosen on the trainin
 minus false, fewest false on ties) and then read off the test seeds, which are not looked at to
 choose. Loop-closure windows have no single true time (a revisit after drift is wrong all along):
 for them it prints how many there are and the share of their points the truth calls loop closures.
+
+It also asks which side of a disagreement the odd-one-out evidence (``LayerStats.odd_share`` above
+``confirmed_share``: a patch's own layer built in fewer seconds than the copy over it) marks: of
+the flagged points the truth calls failed-match data, those built during a failed match (the
+wrong side) against those built outside it (the surface the ghost lies on); of those it calls
+loop-closure data, those built after the drift began against those built before.
 """
 
 from __future__ import annotations
@@ -71,7 +77,7 @@ def main() -> None:
     args = ap.parse_args()
     model = MapQualityModel.load(default_model_path())
     sets: dict[str, list[dict]] = {}
-    loop_rows = []
+    loop_rows, side_rows = [], []
     for name, seeds in (("train", args.train), ("test", args.test)):
         sets[name] = []
         for seed in seeds:
@@ -89,6 +95,21 @@ def main() -> None:
                 "truth": [(w["t0_s"], w["t1_s"]) for w in meta["local_errors"]],
             })
             if name == "test":
+                # which side is the odd one out: flagged points truly of a failed match, built
+                # during one (the wrong side) or outside (the side it lies on); flagged points
+                # truly of a missed loop closure, built before the drift starts (right) or after
+                L = pm.layers
+                odd_patch = L.odd_share > L.confirmed_share
+                odd = np.where(a >= 0, odd_patch[np.maximum(a, 0)], False)
+                flagged = np.asarray(pred.point_pred) >= 2
+                during = np.zeros(a.size, dtype=bool)
+                for w0, w1 in sets[name][-1]["truth"]:
+                    during |= (pmap.times_s >= w0) & (pmap.times_s < w1)
+                lab_ = pmap.labels
+                drifted = pmap.times_s >= meta["drift_start_s"]
+                side_rows.append([seed, *(f"{odd[m].mean():.2f} ({int(m.sum()):,})" for m in (
+                    flagged & (lab_ == 2) & during, flagged & (lab_ == 2) & ~during,
+                    flagged & (lab_ == 3) & drifted, flagged & (lab_ == 3) & ~drifted))])
                 wins = [w for w in error_windows(pmap.times_s, pred.point_pred) if w.label == 3]
                 lab = pmap.labels
                 t = pmap.times_s
@@ -130,6 +151,11 @@ def main() -> None:
             rows.append([label + mark, a[0], f"{a[1]} / {a[2]}", a[3], f"{b[1]} / {b[2]}", b[3], round(b[4], 2)])
     print(table(rows, header))
     print(f"\nmapquality.timeline.MIN_SHARE = {MIN_SHARE} (the training seeds choose {pick_ours})\n")
+    print("which side is the odd one out (mapquality.layers' odd_share above confirmed_share), share of the "
+          "flagged points so marked (points):")
+    print(table(side_rows, ["seed", "failed match: built during it (wrong side)", "built outside (the side under it)",
+                            "loop closure: built after the drift began (wrong)", "built before (right)"]))
+    print()
     print("loop-closure windows on the test seeds (no single true time; share of their points the truth "
           "calls loop closures, against the map's share):")
     print(table(loop_rows, ["seed", "windows", "seconds", "truth loop share in them", "map's loop share"]))

@@ -51,7 +51,11 @@ between a layered point and the mean time of the patch's own layer in its cell (
 or without a layer). The gap is the temporal cue of stage 2 in its most direct form: a copy built
 seconds apart points to a failed scan match, one built minutes apart to a missed loop closure.
 
-With time, :func:`slot_evidence` also scores the seconds of the recording: a failed scan match
+With time, each doubled cell also says which of its two layers more of the recording agrees on
+(``odd_share`` / ``confirmed_share``: the patch's own layer built in fewer / more distinct
+seconds than the copy over it, :func:`distinct_slots`): the odd one out is the likelier wrong
+side (``bench/timeline.py`` measures how much likelier). :func:`slot_evidence` also scores the
+seconds of the recording: a failed scan match
 moves everything the sensor saw in them, so the share of a second's points that lie off the other
 surfaces marks it, and a sparse ghost of one or two points per cell still comes from a second
 that is bad everywhere (stage 2 uses it: a failed match is a burst, a revisit a long stretch).
@@ -128,6 +132,10 @@ class LayerStats:
         cell_m: the occupancy cell it was computed with (metres).
         slot_own, slot_copy, burst_own, burst_copy: (P,) float64, the time-slot evidence of
             :func:`slot_evidence` (None without time).
+        odd_share, confirmed_share: (P,) float64 in [0, 1], the share of the patch's points in
+            doubled cells where its own layer was built in fewer (odd) or more (confirmed)
+            seconds of the recording than the copy over it (:func:`consensus`; None without
+            time).
     """
 
     doubled_share: np.ndarray
@@ -141,6 +149,8 @@ class LayerStats:
     slot_copy: np.ndarray | None = None
     burst_own: np.ndarray | None = None
     burst_copy: np.ndarray | None = None
+    odd_share: np.ndarray | None = None
+    confirmed_share: np.ndarray | None = None
 
 
 def same_instant_sigma(
@@ -315,6 +325,7 @@ def second_layer_stats(
     layered = np.zeros(C, dtype=bool)
     layered_near = np.zeros(C, dtype=bool)
     hits_patch, hits_off, hits_gap = [], [], []
+    layer_cells, layer_times = [], []  # the copies' points per cell, for the consensus
     loose_hits: list[tuple[np.ndarray, np.ndarray]] = []
     cells_per_chunk = max(1, _PROBES_PER_CHUNK // steps.size)
     c0 = 0
@@ -390,6 +401,9 @@ def second_layer_stats(
             in_layer |= _patch_wide_layer(pp, lb, nb, cell_bins, cell_patch, n_cells_of, min_points)
         layered[ci[in_layer]] = True
         layered_near[ci[in_layer & (off <= near_offset_m)]] = True
+        if t_all is not None:
+            layer_cells.append(ci[in_layer])
+            layer_times.append(t_all[cand[in_layer]])
         hits_patch.append(pp[in_layer])
         hits_off.append(off[in_layer])
         if t_all is not None:
@@ -408,8 +422,13 @@ def second_layer_stats(
         g = np.concatenate(hits_gap) if hits_gap else np.zeros(0)
         gap = _grouped_quantile(hp, g, P, gap_quantile)
         gap_med = _grouped_quantile(hp, g, P, 0.5)
-    slot_own = slot_copy = burst_own = burst_copy = None
+    slot_own = slot_copy = burst_own = burst_copy = odd = confirmed = None
     if t_all is not None:
+        n_own = distinct_slots(own_inv[primary], t_all[own[primary]], C, t0=float(t_all.min()))
+        n_copy = distinct_slots(np.concatenate(layer_cells) if layer_cells else np.zeros(0, np.int64),
+                                np.concatenate(layer_times) if layer_times else np.zeros(0), C,
+                                t0=float(t_all.min()))
+        odd, confirmed = share(layered & (n_copy > n_own)), share(layered & (n_own > n_copy))
         hc = np.concatenate([h[0] for h in loose_hits]) if loose_hits else np.zeros(0, dtype=np.int32)
         hi = np.concatenate([h[1] for h in loose_hits]) if loose_hits else np.zeros(0, dtype=np.int32)
         off_pt = np.zeros(pts.shape[0], dtype=bool)  # a second-layer point of some patch's cell
@@ -417,7 +436,27 @@ def second_layer_stats(
         slot_own, slot_copy, burst_own, burst_copy = slot_evidence(
             t_all, off_pt, own, pid, counts, hc, hi, cell_patch, ccount)
     return LayerStats(share(layered), share(layered_near), share(loose), offset, gap, gap_med, float(cell_m),
-                      slot_own, slot_copy, burst_own, burst_copy)
+                      slot_own, slot_copy, burst_own, burst_copy, odd, confirmed)
+
+
+def distinct_slots(cell: np.ndarray, times_s: np.ndarray, n_cells: int, *, t0: float = 0.0,
+                   slot_s: float | None = None) -> np.ndarray:
+    """(n_cells,) int64: in how many distinct ``slot_s`` slots of the recording (from ``t0``) each
+    cell's points were built (0 for a cell without points); ``slot_s`` None = :data:`SLOT_S`.
+
+    The consensus of a doubled spot (:class:`LayerStats`' ``odd_share``): of two layers that
+    disagree, the one more of the recording agrees on is the likelier right -- a flight line
+    raised over two others that agree, a failed scan match of two seconds over the surface the
+    drive saw for ten. Slots, not passes, so that a failed match inside one pass still counts as
+    the few seconds it lasted.
+    """
+    c = np.asarray(cell, dtype=np.int64).reshape(-1)
+    if c.size == 0:
+        return np.zeros(n_cells, dtype=np.int64)
+    slot_s = SLOT_S if slot_s is None else float(slot_s)
+    slot = np.floor((np.asarray(times_s, dtype=np.float64).reshape(-1) - t0) / slot_s).astype(np.int64)
+    keys = unique_sorted(c * (int(slot.max()) + 1) + slot)
+    return np.bincount(keys // (int(slot.max()) + 1), minlength=n_cells).astype(np.int64)
 
 
 #: A sparse copy (one or two points per cell) counts as a layer when its points lie at one

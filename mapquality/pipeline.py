@@ -1154,6 +1154,11 @@ def report(pm: PreparedMap, pred: Prediction, model: MapQualityModel) -> dict[st
             row["copy_share"] = round(float(lay.doubled_share[p]), 4)
             row["copy_offset_m"] = num(lay.doubled_offset_m[p], 4) if lay.doubled_share[p] > 0 else None
             row["copy_gap_s"] = num(lay.doubled_gap_median_s[p], 3)
+            if lay.odd_share is not None and lay.confirmed_share is not None:
+                # of its points in doubled spots: where it is the odd one out (built in fewer
+                # seconds of the recording than the copy over it) and where it is confirmed
+                row["odd_share"] = round(float(lay.odd_share[p]), 4)
+                row["confirmed_share"] = round(float(lay.confirmed_share[p]), 4)
         table.append(row)
     return {
         "map": pm.pmap.source,
@@ -1181,7 +1186,14 @@ def time_windows(pm: PreparedMap, pred: Prediction) -> list[dict[str, Any]] | No
     if t is None:
         return None
     t0 = float(t.min())
-    return [w.to_dict(t0) for w in error_windows(t, pred.point_pred, patch_of_points=pm.patches.assignment)]
+    odd = None
+    L = pm.layers
+    if L is not None and L.odd_share is not None and L.confirmed_share is not None:
+        # a point whose patch is more often the odd one out than confirmed where it is doubled
+        a = pm.patches.assignment
+        odd_patch = L.odd_share > L.confirmed_share
+        odd = np.where(a >= 0, odd_patch[np.maximum(a, 0)], False)
+    return [w.to_dict(t0) for w in error_windows(t, pred.point_pred, odd_points=odd)]
 
 
 def evaluate_map(

@@ -11,13 +11,13 @@ the scan matcher at those times, where a map alone shows only *where*.
 A disagreement has two sides, and both are flagged (the copy and the surface it lies on), so the
 windows say when the data that disagrees was built, not which side of it is wrong: a flight line
 raised in a real survey gives a window at its own time and at the times of the lines under it
-(``bench/realdata.py``'s last column). What can tell them apart is how much of a window's flagged
-data lies on surfaces of its own: a window's ``own_share`` is the share of its flagged points in
-patches built (``OWN_PATCH_SHARE`` of their points) within it. Data that agrees with data of
-other times is merged with it into shared patches; data that no other time confirms makes
-patches of its own (the raised line: 1.0, the two lines under it 0.46 and 0.0). It is a
-description, not a verdict: a failed scan match's ghost merged into the surface it lies on has a
-low one too.
+(``bench/realdata.py``'s last column). What tells them apart is which side more of the recording
+agrees on: a window's ``odd_share`` is the share of its flagged points in patches that are the
+odd one out where they are doubled -- their own layer built in fewer seconds of the recording
+than the copy over it (:class:`mapquality.layers.LayerStats`' ``odd_share`` above its
+``confirmed_share``). A flight line raised over two that agree, a failed scan match of two seconds
+over the surface the drive saw for ten, are the odd ones out; the data they disagree with is
+not. It is a likelihood, not a proof: data seen briefly (a revisit's glance) can be right.
 
 The times are the map's own clock (seconds; a ROS or GPS time stays one), so a window can be
 found in the recording it came from. ``bench/timeline.py`` measures how many of the synthetic
@@ -44,8 +44,6 @@ MIN_SLOT_POINTS = 50
 MERGE_GAP_S = 2.0
 #: a recording of weeks (or a time field that is no clock) would need too many slots
 MAX_SLOTS = 1_000_000
-#: a patch is a window's own when this share of its points was built within the window
-OWN_PATCH_SHARE = 0.8
 
 
 @dataclass(frozen=True)
@@ -58,8 +56,8 @@ class TimeWindow:
             clock, seconds).
         n_points: points built in the window's slots that are in a patch.
         share: of them, the share labelled ``label``.
-        own_share: of those labelled ``label``, the share in patches built within the window
-            (module docstring); None when the patches were not given.
+        odd_share: of those labelled ``label``, the share in patches that are the odd one out
+            where they are doubled (module docstring); None when that was not given.
     """
 
     label: int
@@ -67,7 +65,7 @@ class TimeWindow:
     end_s: float
     n_points: int
     share: float
-    own_share: float | None = None
+    odd_share: float | None = None
 
     def to_dict(self, t0_s: float) -> dict[str, Any]:
         """JSON-ready, with the start and end also as seconds from ``t0_s`` (the recording's start)."""
@@ -79,7 +77,7 @@ class TimeWindow:
             "from_start_s": [round(self.start_s - t0_s, 3), round(self.end_s - t0_s, 3)],
             "n_points": self.n_points,
             "share": round(self.share, 4),
-            "own_share": None if self.own_share is None else round(self.own_share, 4),
+            "odd_share": None if self.odd_share is None else round(self.odd_share, 4),
         }
 
 
@@ -89,8 +87,8 @@ def describe(window: dict[str, Any], t0_s: float) -> str:
     near 0: a ROS or GPS time to look up in the recording)."""
     a, b = window["from_start_s"]
     clock = "" if abs(t0_s) < 1.0 else f" (the map's clock: {window['start_s']:.3f}-{window['end_s']:.3f})"
-    own = "" if window.get("own_share") is None else \
-        f"; {window['own_share']:.0%} of them on surfaces built only then"
+    own = "" if window.get("odd_share") is None else \
+        f"; {window['odd_share']:.0%} of them the odd one out (built in fewer seconds than what they disagree with)"
     return (f"{window['name']}: {a:.1f}-{b:.1f} s from the start{clock}, {window['share']:.0%} of the "
             f"{window['n_points']:,} points built then{own}")
 
@@ -103,7 +101,7 @@ def error_windows(
     min_share: float = MIN_SHARE,
     min_slot_points: int = MIN_SLOT_POINTS,
     merge_gap_s: float = MERGE_GAP_S,
-    patch_of_points: np.ndarray | None = None,
+    odd_points: np.ndarray | None = None,
 ) -> list[TimeWindow]:
     """The windows of the module docstring, by start time (local-error and loop-closure windows
     are found separately and may overlap).
@@ -117,7 +115,8 @@ def error_windows(
         min_share: a label's share of a slot's points in patches that puts the slot in a window.
         min_slot_points: slots with fewer points in patches are left out.
         merge_gap_s: windows of one label at most this far apart (seconds) are merged.
-        patch_of_points: (N,) patch id per point (-1 = none): gives each window's ``own_share``.
+        odd_points: (N,) bool, the point's patch is the odd one out where it is doubled: gives
+            each window's ``odd_share``.
 
     Raises:
         ValueError: arrays of different lengths or a non-positive ``slot_s``.
@@ -126,25 +125,21 @@ def error_windows(
     pred = np.asarray(point_pred).reshape(-1)
     if t.shape != pred.shape:
         raise ValueError(f"{t.shape[0]} times for {pred.shape[0]} labels")
-    patch = None if patch_of_points is None else np.asarray(patch_of_points, dtype=np.int64).reshape(-1)
-    if patch is not None and patch.shape != t.shape:
-        raise ValueError(f"{patch.shape[0]} patch ids for {t.shape[0]} times")
+    odd = None if odd_points is None else np.asarray(odd_points, dtype=bool).reshape(-1)
+    if odd is not None and odd.shape != t.shape:
+        raise ValueError(f"{odd.shape[0]} odd-one-out flags for {t.shape[0]} times")
     if not (np.isfinite(slot_s) and slot_s > 0):
         raise ValueError(f"slot_s must be a number of seconds > 0, found {slot_s!r}")
     inside = pred > 0
     if not inside.any():
         return []
     t, pred = t[inside], pred[inside]
-    if patch is not None:
-        patch = patch[inside]
-        patch_size = np.bincount(patch[patch >= 0]) if (patch >= 0).any() else np.zeros(0, dtype=np.int64)
+    if odd is not None:
+        odd = odd[inside]
     t0 = float(t.min())
     slot_s = max(float(slot_s), float(t.max() - t0) / MAX_SLOTS)
     slot = np.floor((t - t0) / slot_s).astype(np.int64)
     n = np.bincount(slot)
-    if patch is not None:
-        by_slot = np.argsort(slot, kind="stable")
-        slot_start = np.searchsorted(slot[by_slot], np.arange(n.size + 1))
     gap_slots = int(np.floor(merge_gap_s / slot_s + 1e-9))
     out: list[TimeWindow] = []
     for label in (2, 3):
@@ -161,19 +156,12 @@ def error_windows(
         last_t = np.full(n.size, -np.inf)
         np.minimum.at(first_t, slot[mine], t[mine])
         np.maximum.at(last_t, slot[mine], t[mine])
+        k_odd = None if odd is None else np.bincount(slot[mine & odd], minlength=n.size)
         for a, b in zip(hot[starts], hot[ends]):
             span = slice(int(a), int(b) + 1)
             pts, lab = int(n[span].sum()), int(k[span].sum())
             t_a, t_b = float(first_t[span].min()), float(last_t[span].max())
-            own = None
-            if patch is not None:
-                # the window's points: a run of the slot order (no pass over the whole map)
-                idx = by_slot[slot_start[a]:slot_start[b + 1]]
-                idx = idx[patch[idx] >= 0]
-                ids, built = np.unique(patch[idx], return_counts=True)
-                own_ids = ids[built >= OWN_PATCH_SHARE * patch_size[ids]]
-                ours = idx[pred[idx] == label]
-                own = float(np.isin(patch[ours], own_ids).mean()) if ours.size else 0.0
-            out.append(TimeWindow(label, t_a, t_b, pts, lab / pts, own))
+            share_odd = None if k_odd is None else int(k_odd[span].sum()) / lab
+            out.append(TimeWindow(label, t_a, t_b, pts, lab / pts, share_odd))
     out.sort(key=lambda w: (w.start_s, w.label))
     return out

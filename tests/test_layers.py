@@ -284,3 +284,30 @@ def test_the_burst_median_leaves_out_seconds_without_points():
     s2 = np.where(occ2, 0.0, 0.0)
     s2[50] = 0.8
     assert (s2 - _occupied_running_median(s2, occ2, 61))[50] == pytest.approx(0.4)
+
+
+def test_the_copy_more_of_the_recording_agrees_on_is_confirmed_and_the_other_is_the_odd_one(rng):
+    """A wall built over ten seconds and a copy of it, 0.3 m off, built in two: where they overlap,
+    the wall is confirmed and the copy the odd one out; without time neither is said."""
+    wall = sample_plane(rng, [0, 0, 0], X, Z, 4, 3, spacing=0.05, sigma=0.003)
+    copy = sample_plane(rng, [0, 0.3, 0], X, Z, 4, 3, spacing=0.05, sigma=0.003)
+    pts = np.concatenate([wall, copy])
+    assign = np.r_[np.zeros(len(wall), int), np.ones(len(copy), int)]
+    t = np.r_[rng.uniform(0.0, 10.0, len(wall)), rng.uniform(100.0, 102.0, len(copy))]
+    patches = build_patches(pts, assign, t)
+    s = second_layer_stats(patches, pts, t, sigma_m=0.005)
+    assert s.doubled_share.min() > 0.95
+    assert s.confirmed_share[0] > 0.95 and s.odd_share[0] == 0.0
+    assert s.odd_share[1] > 0.95 and s.confirmed_share[1] == 0.0
+    untimed = second_layer_stats(patches, pts, None, sigma_m=0.005)
+    assert untimed.odd_share is None and untimed.confirmed_share is None
+
+
+def test_distinct_slots_counts_the_seconds_of_each_cell_exactly():
+    from mapquality.layers import distinct_slots
+
+    cell = np.array([0, 0, 0, 2, 2, 2, 2])
+    t = np.array([0.1, 0.9, 1.5, 3.0, 3.2, 7.9, 9.0])  # cell 0: seconds 0, 1; cell 2: 3, 7, 9
+    assert distinct_slots(cell, t, 4).tolist() == [2, 0, 3, 0]
+    assert distinct_slots(cell, t, 4, slot_s=5.0).tolist() == [1, 0, 2, 0]
+    assert distinct_slots(np.zeros(0, int), np.zeros(0), 3).tolist() == [0, 0, 0]

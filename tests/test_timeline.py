@@ -80,24 +80,25 @@ def test_bad_arguments_say_what_was_expected():
         error_windows(t, pred, slot_s=0.0)
 
 
-def test_own_share_tells_data_on_surfaces_of_its_own_from_data_merged_with_other_times():
-    """Seconds 2 and 8 are both flagged: second 2's points make a patch of their own (patch 1, all
-    built then), second 8's are merged into patch 0 with the rest of the recording."""
+def test_odd_share_is_the_share_of_a_windows_flagged_points_that_are_the_odd_one_out():
+    """Seconds 2 and 8 are flagged; 30 of second 2's 100 points are in patches that are the odd
+    one out where they are doubled, none of second 8's."""
     t, pred = recording()
-    patch = np.zeros(t.size, dtype=np.int64)
-    s2, s8 = np.floor(t) == 2, np.floor(t) == 8
-    patch[s2] = 1
+    odd = np.zeros(t.size, dtype=bool)
+    s2, s8 = np.flatnonzero(np.floor(t) == 2), np.floor(t) == 8
     pred[s2] = 2
     pred[s8] = 2
-    first, second = error_windows(t, pred, patch_of_points=patch)
-    assert (first.start_s, first.own_share) == (2.0, 1.0)
-    assert (second.start_s, second.own_share) == (8.0, 0.0)
-    assert error_windows(t, pred)[0].own_share is None  # without the patches: unknown
+    odd[s2[:30]] = True
+    odd[np.flatnonzero(np.floor(t) == 5)] = True  # odd but not flagged: not counted
+    first, second = error_windows(t, pred, odd_points=odd)
+    assert (first.start_s, first.odd_share) == (2.0, 0.3)
+    assert (second.start_s, second.odd_share) == (8.0, 0.0)
+    assert error_windows(t, pred)[0].odd_share is None  # without the flags: unknown
     d = first.to_dict(0.0)
-    assert d["own_share"] == 1.0
+    assert d["odd_share"] == 0.3
     from mapquality.timeline import describe
 
     assert describe(d, 0.0) == ("local error: 2.0-3.0 s from the start, 100% of the 100 points built then; "
-                                "100% of them on surfaces built only then")
-    with pytest.raises(ValueError, match="3 patch ids for 1200 times"):
-        error_windows(t, pred, patch_of_points=patch[:3])
+                                "30% of them the odd one out (built in fewer seconds than what they disagree with)")
+    with pytest.raises(ValueError, match="3 odd-one-out flags for 1200 times"):
+        error_windows(t, pred, odd_points=odd[:3])
