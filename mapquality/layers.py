@@ -134,8 +134,8 @@ class LayerStats:
             :func:`slot_evidence` (None without time).
         odd_share, confirmed_share: (P,) float64 in [0, 1], the share of the patch's points in
             doubled cells where its own layer was built in fewer (odd) or more (confirmed)
-            seconds of the recording than the copy over it (:func:`consensus`; None without
-            time).
+            seconds of the recording than the copy over it (:func:`distinct_slots`; None
+            without time).
     """
 
     doubled_share: np.ndarray

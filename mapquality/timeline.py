@@ -87,10 +87,10 @@ def describe(window: dict[str, Any], t0_s: float) -> str:
     near 0: a ROS or GPS time to look up in the recording)."""
     a, b = window["from_start_s"]
     clock = "" if abs(t0_s) < 1.0 else f" (the map's clock: {window['start_s']:.3f}-{window['end_s']:.3f})"
-    own = "" if window.get("odd_share") is None else \
+    odd = "" if window.get("odd_share") is None else \
         f"; {window['odd_share']:.0%} of them the odd one out (built in fewer seconds than what they disagree with)"
     return (f"{window['name']}: {a:.1f}-{b:.1f} s from the start{clock}, {window['share']:.0%} of the "
-            f"{window['n_points']:,} points built then{own}")
+            f"{window['n_points']:,} points built then{odd}")
 
 
 def error_windows(
