@@ -727,7 +727,12 @@ class InspectorServer:
         ps = s.prepared.patches
         centre = ps.centroids[p]
         size = float(np.max(ps.bbox_max[p] - ps.bbox_min[p])) or 1.0
-        dist = max(3.0 * size, 2.0)
+        self._fly_to(client, centre, max(3.0 * size, 2.0))
+
+    @staticmethod
+    def _fly_to(client: viser.ClientHandle, centre: np.ndarray, dist: float) -> None:
+        """Look at ``centre`` from ``dist`` metres away, obliquely from above (what the review
+        buttons and the When list do)."""
         with client.atomic():
             client.camera.position = centre + np.array([-0.5, -0.7, 0.5]) * dist
             client.camera.look_at = centre
@@ -771,11 +776,7 @@ class InspectorServer:
         self._select(client, ids.tolist(), "replace")
         ps = s.prepared.patches
         lo, hi = ps.bbox_min[ids].min(axis=0), ps.bbox_max[ids].max(axis=0)
-        centre = (lo + hi) / 2.0
-        dist = max(1.5 * float(np.max(hi - lo)), 4.0)
-        with client.atomic():
-            client.camera.position = centre + np.array([-0.5, -0.7, 0.5]) * dist
-            client.camera.look_at = centre
+        self._fly_to(client, (lo + hi) / 2.0, max(1.5 * float(np.max(hi - lo)), 4.0))
 
     # ================================================================ view
     def _on_view(self, client: viser.ClientHandle) -> None:

@@ -37,7 +37,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import synth_map, synth_metadata, table  # noqa: E402
 
-from mapquality.pipeline import MapQualityModel, default_model_path, prepare  # noqa: E402
+from mapquality.pipeline import MapQualityModel, default_model_path, odd_points, prepare  # noqa: E402
 from mapquality.timeline import MIN_SHARE, error_windows  # noqa: E402
 
 GRID = (0.1, 0.15, 0.2, 0.3, 0.4, 0.5)
@@ -98,9 +98,7 @@ def main() -> None:
                 # which side is the odd one out: flagged points truly of a failed match, built
                 # during one (the wrong side) or outside (the side it lies on); flagged points
                 # truly of a missed loop closure, built before the drift starts (right) or after
-                L = pm.layers
-                odd_patch = L.odd_share > L.confirmed_share
-                odd = np.where(a >= 0, odd_patch[np.maximum(a, 0)], False)
+                odd = odd_points(pm)
                 flagged = np.asarray(pred.point_pred) >= 2
                 during = np.zeros(a.size, dtype=bool)
                 for w0, w1 in sets[name][-1]["truth"]:

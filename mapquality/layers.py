@@ -455,8 +455,9 @@ def distinct_slots(cell: np.ndarray, times_s: np.ndarray, n_cells: int, *, t0: f
         return np.zeros(n_cells, dtype=np.int64)
     slot_s = SLOT_S if slot_s is None else float(slot_s)
     slot = np.floor((np.asarray(times_s, dtype=np.float64).reshape(-1) - t0) / slot_s).astype(np.int64)
-    keys = unique_sorted(c * (int(slot.max()) + 1) + slot)
-    return np.bincount(keys // (int(slot.max()) + 1), minlength=n_cells).astype(np.int64)
+    span = int(slot.max()) + 1
+    keys = unique_sorted(c * span + slot)
+    return np.bincount(keys // span, minlength=n_cells).astype(np.int64)
 
 
 #: A sparse copy (one or two points per cell) counts as a layer when its points lie at one

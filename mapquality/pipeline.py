@@ -1186,14 +1186,18 @@ def time_windows(pm: PreparedMap, pred: Prediction) -> list[dict[str, Any]] | No
     if t is None:
         return None
     t0 = float(t.min())
-    odd = None
+    return [w.to_dict(t0) for w in error_windows(t, pred.point_pred, odd_points=odd_points(pm))]
+
+
+def odd_points(pm: PreparedMap) -> np.ndarray | None:
+    """(N,) bool: the point's patch is more often the odd one out than confirmed where it is
+    doubled (:class:`mapquality.layers.LayerStats`); None without that evidence (no time)."""
     L = pm.layers
-    if L is not None and L.odd_share is not None and L.confirmed_share is not None:
-        # a point whose patch is more often the odd one out than confirmed where it is doubled
-        a = pm.patches.assignment
-        odd_patch = L.odd_share > L.confirmed_share
-        odd = np.where(a >= 0, odd_patch[np.maximum(a, 0)], False)
-    return [w.to_dict(t0) for w in error_windows(t, pred.point_pred, odd_points=odd)]
+    if L is None or L.odd_share is None or L.confirmed_share is None:
+        return None
+    a = pm.patches.assignment
+    odd_patch = L.odd_share > L.confirmed_share
+    return np.where(a >= 0, odd_patch[np.maximum(a, 0)], False)
 
 
 def evaluate_map(
