@@ -288,6 +288,9 @@ def main() -> None:
                     help="override the model's sigma_floor_m (ablation of the 1 cm floor)")
     ap.add_argument("--same-pose-s", type=float, default=None,
                     help="override the model's layers.same_pose_s (ablation of 0.05 s)")
+    ap.add_argument("--timed-stage1", action="store_true",
+                    help="give the short recordings (fast_gicp per scan, Ouster) the timed stage 1 too, as "
+                         "before pipeline.SHORT_RECORDING_SHARE (an ablation)")
     ap.add_argument("--icp", action="store_true",
                     help="also refine the fast_gicp transform by point-to-plane ICP (open3d) and print the change")
     args = ap.parse_args()
@@ -300,6 +303,8 @@ def main() -> None:
     if args.same_pose_s is not None:
         layers = dataclasses.replace(model.config.layers, same_pose_s=args.same_pose_s)
         model.config = dataclasses.replace(model.config, layers=layers)
+    if args.timed_stage1:
+        model.training_recording_s_ = None  # the model then does not know its recordings were long
     if args.icp:
         icp_check(args.data)
     rows = fast_gicp_rows(args.data, model, args.near_m, args.visible_m)

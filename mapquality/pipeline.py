@@ -68,6 +68,20 @@ MODEL_FORMAT_VERSION = 1
 #: Edge-strength scales tried when calibrating a stage for MAP inference (see ``_fit_stage``).
 EDGE_SCALES = (0.05, 0.1, 0.2, 0.35, 0.5)
 
+#: A recording shorter than this share of the shortest one a model was trained on is judged by
+#: stage 1 on its geometry alone (the spatial-only stage). Its time features -- how long a patch
+#: was seen, the time gap to the copy over it -- then lie below anything the model learnt from,
+#: and the model's output there is an extrapolation that differs from one training draw to the
+#: next: on the three real Ouster frames (0.3 s) with the middle one 10 cm off, four models
+#: trained by the default recipe on different synthetic seeds found 7-50% of the doubled points
+#: with time and 69-71% without it (``bench/realdata.py --model``). Every training map is a few
+#: minutes long, so real SLAM maps of a drive are far from the limit. Airborne models
+#: (:func:`trained_on_aerial`) keep their time features: a survey file of one flight line a few
+#: seconds long (a tile, a trim) is common, it has no second line to disagree with, and its time
+#: features say just that (one pass); the airborne spatial-only stage flagged 40% of the patches
+#: of such a real line (autzen_trim, 6.5 s) where the timed one flagged none.
+SHORT_RECORDING_SHARE = 0.1
+
 Progress = Callable[[str, float], None]
 
 
@@ -856,6 +870,9 @@ class MapQualityModel:
 
         self.stage1_ = stage1
         self.stage1_spatial_ = stage1_spatial
+        spans = [float(np.nanmax(pm.pmap.times_s) - np.nanmin(pm.pmap.times_s))
+                 for pm in prepared if pm.pmap.times_s is not None and pm.pmap.times_s.size]
+        self.training_recording_s_ = round(min(spans), 3) if timed and spans else None
         self.stage2_ = stage2
         counts = np.bincount(np.concatenate(truths), minlength=4)
         self.version_ = int((provenance or {}).get("version", 1))
@@ -886,6 +903,21 @@ class MapQualityModel:
         return ["a LAS/LAZ file: if it is an airborne survey, --model aerial is made for those (the "
                 "model used was trained on street-level SLAM maps)"]
 
+    def _short_recording(self, pm: PreparedMap) -> str | None:
+        """The notice when ``pm``'s recording is too short for the time features of stage 1
+        (:data:`SHORT_RECORDING_SHARE`), else None (also for airborne models and for models
+        that do not record how long their training recordings were)."""
+        shortest = getattr(self, "training_recording_s_", None)
+        t = pm.pmap.times_s
+        if shortest is None or t is None or t.size == 0 or trained_on_aerial(self):
+            return None
+        span = float(np.nanmax(t) - np.nanmin(t))
+        if span >= SHORT_RECORDING_SHARE * shortest:
+            return None
+        return (f"the recording is {span:.3g} s long, under {SHORT_RECORDING_SHARE:.0%} of the shortest the model "
+                f"was trained on ({shortest:.0f} s): stage 1 judges it by geometry alone (time features of "
+                "so short a recording are outside what the model learnt); stage 2 still uses time")
+
     def predict(self, m: PointMap | PreparedMap, *, progress: Progress | None = None) -> Prediction:
         """Label every patch (steps 4-9) and project the labels back to the points."""
         self._check()
@@ -898,11 +930,17 @@ class MapQualityModel:
         prog("stage1", 0.0)
         t0 = time.perf_counter()
         st1 = self.stage1_
+        node1, edge1 = pm.node_features, pm.edge_features
         if pm.pmap.times_s is None and self.stage1_spatial_ is not None:
             st1 = self.stage1_spatial_  # the map has no time: the spatial-only stage 1
+        elif self.stage1_spatial_ is not None and (short := self._short_recording(pm)) is not None:
+            # the spatial-only stage reads the features as computed without time
+            st1 = self.stage1_spatial_
+            node1, edge1 = pm.untimed_features()
+            notices.append(short)
         _check_names("stage 1", st1.node_names, pm.node_feature_names)
-        phi1 = st1.transform.transform(pm.node_features[:, : st1.transform.mean_.shape[0]])
-        sample1 = self._sample(phi1, pm.graph.edges, pm.edge_features)
+        phi1 = st1.transform.transform(node1[:, : st1.transform.mean_.shape[0]])
+        sample1 = self._sample(phi1, pm.graph.edges, edge1)
         y1 = st1.crf.predict(sample1) if P else np.zeros(0, dtype=np.int64)
         p_plaus = st1.crf.calibrated_proba(sample1) if P else np.zeros(0)
         timings["stage1"] = time.perf_counter() - t0
@@ -981,6 +1019,7 @@ class MapQualityModel:
             "stage1": self.stage1_.to_dict(),
             "stage1_spatial": None if self.stage1_spatial_ is None else self.stage1_spatial_.to_dict(),
             "stage2": None if self.stage2_ is None else self.stage2_.to_dict(),
+            "training_recording_s": getattr(self, "training_recording_s_", None),
             "provenance": self.provenance_,
         }
 
@@ -1000,6 +1039,8 @@ class MapQualityModel:
             model.stage1_spatial_ = None if sp is None else _Stage.from_dict(sp)
             model.stage2_ = None if data.get("stage2") is None else _Stage.from_dict(data["stage2"])
             model.version_ = int(data.get("version", 1))
+            rec = data.get("training_recording_s")
+            model.training_recording_s_ = None if rec is None else float(rec)
             model.provenance_ = dict(data.get("provenance", {}))
             model.notices_ = []
         except ModelFormatError:

@@ -188,6 +188,39 @@ def test_map_without_time_runs_stage1_with_a_notice(model, maps):
     assert out.fields["pred"].dtype == np.uint8 and out.fields["patch"].dtype == np.int32
 
 
+def test_a_recording_far_shorter_than_the_training_ones_gets_the_spatial_stage_1(model, maps, tmp_path):
+    from mapquality.pipeline import SHORT_RECORDING_SHARE
+
+    spans = [float(m.times_s.max() - m.times_s.min()) for m in maps[:2]]
+    assert model.training_recording_s_ == round(min(spans), 3)
+    # kept in the model file
+    model.save(tmp_path / "m.json")
+    assert MapQualityModel.load(tmp_path / "m.json").training_recording_s_ == model.training_recording_s_
+    m = maps[2]
+    t0 = float(m.times_s.min())
+
+    def squeezed(span_s: float):
+        times = t0 + (m.times_s - t0) * (span_s / float(m.times_s.max() - t0))
+        return type(m)(points_xyz=m.points_xyz, times_s=times, fields=dict(m.fields), source="squeezed")
+
+    no_time = type(m)(points_xyz=m.points_xyz, fields=dict(m.fields), source="no-time")
+    limit = SHORT_RECORDING_SHARE * model.training_recording_s_
+    short = model.predict(squeezed(0.5 * limit))
+    assert any("geometry alone" in n for n in short.notices)
+    # stage 1 is exactly what the same map without time gets; stage 2 still runs (it has time)
+    bare = model.predict(no_time)
+    assert np.array_equal(short.p_suspicious, bare.p_suspicious)
+    assert np.array_equal(short.patch_pred >= 2, bare.patch_pred >= 2)
+    assert np.isfinite(short.p_loop[short.patch_pred >= 2]).all()
+    # at the limit the timed stage 1 runs, without the notice
+    longer = model.predict(squeezed(1.01 * limit))
+    assert not any("geometry alone" in n for n in longer.notices)
+    assert not np.array_equal(longer.p_suspicious, bare.p_suspicious)
+    # a model that does not know its training recordings (older files) keeps the timed stage
+    older = MapQualityModel.from_json({**model.to_json(), "training_recording_s": None})
+    assert not any("geometry alone" in n for n in older.predict(squeezed(0.5 * limit)).notices)
+
+
 def test_evaluate_map_has_design_keys(model, maps):
     res = evaluate_map(maps[2], model)
     for key in ("accuracy", "balanced_accuracy", "confusion", "confusion_paper", "n_patches", "point_accuracy"):
@@ -310,6 +343,20 @@ def test_bundled_models_by_name(tmp_path, monkeypatch):
     assert aerial.name == BUNDLED_MODELS["aerial"] and aerial.parent == default_model_path().parent
     assert "local_thickness" in MapQualityModel.load(aerial).config.crf.stage1_unused
     assert MapQualityModel.load(default_model_path()).config.crf.stage1_unused == ()
+    # both know how long their shortest training recording was (synthetic drives of minutes,
+    # flights of ten), so a recording of a few scans gets the spatial stage 1
+    assert 100.0 < MapQualityModel.load(default_model_path()).training_recording_s_ < 400.0
+    assert 400.0 < MapQualityModel.load(aerial).training_recording_s_ < 1000.0
+    # ... except airborne ones: a survey file of one short flight line keeps the timed stage
+    from mapquality.pipeline import PreparedMap
+    from mapquality.pointmap import PointMap
+
+    class _Short:  # what _short_recording reads of a prepared map
+        pmap = PointMap(np.zeros((2, 3)), np.array([0.0, 1.0]))
+
+    short: PreparedMap = _Short()  # type: ignore[assignment]
+    assert "geometry alone" in MapQualityModel.load(default_model_path())._short_recording(short)
+    assert MapQualityModel.load(aerial)._short_recording(short) is None
     # a LAS file classified with the street-level model gets a hint; not with the airborne one
     from mapquality.pointmap import PointMap
 
