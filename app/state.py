@@ -128,6 +128,19 @@ def _keep_stage2(model: Any, previous: Any) -> bool:
     return True
 
 
+def _keep_airborne_spatial_stage(model: Any, previous: Any) -> bool:
+    """An airborne ``previous`` model's spatial-only stage 1 (the street model's, see
+    ``scripts/train_aerial_model.py``: one learnt from the airborne surveys without their time
+    flooded real surveys) goes to ``model`` in place of the one it learnt; True if so."""
+    from mapquality.pipeline import trained_on_aerial
+
+    if (not trained_on_aerial(previous) or getattr(previous, "stage1_spatial_", None) is None
+            or model.stage1_spatial_ is None):
+        return False
+    model.stage1_spatial_ = copy.deepcopy(previous.stage1_spatial_)
+    return True
+
+
 def retrain(
     prepared: Any,
     point_labels: np.ndarray,
@@ -164,7 +177,8 @@ def retrain(
         keep_stage2_of: the current model: when the labels cannot train stage 2 (they hold one
             cause only, or the synthetic airborne surveys, which have no local errors), the new
             model (and every fold's) keeps this model's stage 2 instead of having none, and a
-            notice says so.
+            notice says so. An airborne one also gives the new model its spatial-only stage 1
+            (for surveys without time), as the bundled airborne model is made.
 
     Raises:
         TrainingDataError: too few labels (from the model's ``fit``).
@@ -193,6 +207,9 @@ def retrain(
             [prepared, *extra_maps], [labels, *extra_labels], provenance=provenance
         )
         notices.extend(getattr(model, "notices_", []))
+        if _keep_airborne_spatial_stage(model, keep_stage2_of):
+            notices.append(f"for surveys without time, stage 1 is the previous model's (v{keep_stage2_of.version}) "
+                           "spatial-only stage, as in the bundled airborne model")
         if _keep_stage2(model, keep_stage2_of):
             notices = [n for n in notices if n != STAGE2_NOT_TRAINED]
             notices.append(f"stage 2 (the cause) is the previous model's (v{keep_stage2_of.version}): these "

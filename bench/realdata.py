@@ -17,11 +17,12 @@ data, and compared with the registration as given:
 * **sample_c** (airborne, 4 flight lines over 287 s, per-point GPS time): as given, then with its
   largest line raised by 0.3 and 1 ft (a strip misaligned in height); read as metres (what the
   file says nothing against) and in feet (``--units ft``: analysed in metres); and again with the
-  bundled airborne model (``--model aerial``, :mod:`mapquality.synth.aerial`).
+  bundled airborne model (``--model aerial``, :mod:`mapquality.synth.aerial`); and in feet
+  without its GPS time (time "none": what a LAS file of point format 0 or 2 gives), by both.
 * **the other surveys** (autzen_trim, one line, in feet by its file; autzen-thin, 9 lines
   thinned to 10k points, no unit declared; warsaw_small, 2 lines; a Lambert-93 tile, one line):
-  as published, by both models; no error is known in them, so a flag is a false alarm or an
-  error nobody has pointed out.
+  as published, by both models, with and without their time; no error is known in them, so a
+  flag is a false alarm or an error nobody has pointed out.
 
 What a wrong registration *visibly* doubles (the truth each map is scored against): a point whose
 displacement from its right place differs, **along its surface normal**, by at least
@@ -207,7 +208,7 @@ def ouster_rows(data: Path, model: MapQualityModel, near_m: float, visible_m: fl
 
 
 def aerial_rows(data: Path, model: MapQualityModel, near_m: float, visible_m: float,
-                tag: str = "", units_list: tuple[str | None, ...] = (None, "ft")) -> list[list]:
+                tag: str = "", units_list: tuple[str | None, ...] = (None, "ft"), timed: bool = True) -> list[list]:
     """An airborne survey's flight lines (``point_source_id``), as given and with its largest
     line raised (a strip misaligned in height, the typical airborne error). sample_c's units are
     probably feet (the file does not say; the reader keeps them), so the raises are in feet (0.3 ft
@@ -228,9 +229,11 @@ def aerial_rows(data: Path, model: MapQualityModel, near_m: float, visible_m: fl
             placed = right.copy()
             placed[big, 2] += dz
             doubled = visibly_doubled(right, placed, line, nrm, near, visible)
-            r = score(model, placed, m.times_s, doubled, unit_m=FOOT_M, units=units, moved=big if dz else None)
+            r = score(model, placed, m.times_s if timed else None, doubled, unit_m=FOOT_M, units=units,
+                      moved=big if dz else None)
             what = "as given" if dz == 0 else f"largest line raised {dz:g} ft"
-            rows.append([("sample_c" if units is None else "sample_c --units ft") + tag, what, "per point", *r.values()])
+            rows.append([("sample_c" if units is None else "sample_c --units ft") + tag, what,
+                         "per point" if timed else "none", *r.values()])
     return rows
 
 
@@ -248,9 +251,10 @@ def survey_rows(data: Path, models: dict[str, MapQualityModel]) -> list[list]:
         ps = m.fields.get("point_source_id")
         n_lines = 1 if ps is None else int(np.unique(ps).size)
         for tag, model in models.items():
-            r = score(model, m.points_xyz, m.times_s, np.zeros(m.n_points, dtype=bool))
-            rows.append([Path(name).name + tag, f"as given ({n_lines} line{'s' if n_lines > 1 else ''})",
-                         "per point", *r.values()])
+            for times in (m.times_s, None):  # and as a file without GPS time (point formats 0, 2)
+                r = score(model, m.points_xyz, times, np.zeros(m.n_points, dtype=bool))
+                rows.append([Path(name).name + tag, f"as given ({n_lines} line{'s' if n_lines > 1 else ''})",
+                             "per point" if times is not None else "none", *r.values()])
     return rows
 
 
@@ -315,6 +319,9 @@ def main() -> None:
         # the bundled airborne model beside it, on the airborne surveys
         models[", aerial model"] = MapQualityModel.load(model_path("aerial"))
         rows += aerial_rows(args.data, models[", aerial model"], args.near_m, args.visible_m, tag=", aerial model")
+        # a survey without GPS time: stage 1 by geometry alone
+        for tag, mdl in models.items():
+            rows += aerial_rows(args.data, mdl, args.near_m, args.visible_m, tag=tag, units_list=("ft",), timed=False)
     rows += survey_rows(args.data, models)
     print(f"model: {model_path(args.model)}; visibly doubled = normal offset >= "
           f"{args.visible_m * 100:g} cm to another scan's point within {args.near_m * 100:g} cm\n")

@@ -75,11 +75,9 @@ EDGE_SCALES = (0.05, 0.1, 0.2, 0.35, 0.5)
 #: next: on the three real Ouster frames (0.3 s) with the middle one 10 cm off, four models
 #: trained by the default recipe on different synthetic seeds found 7-50% of the doubled points
 #: with time and 69-71% without it (``bench/realdata.py --model``). Every training map is a few
-#: minutes long, so real SLAM maps of a drive are far from the limit. Airborne models
-#: (:func:`trained_on_aerial`) keep their time features: a survey file of one flight line a few
-#: seconds long (a tile, a trim) is common, it has no second line to disagree with, and its time
-#: features say just that (one pass); the airborne spatial-only stage flagged 40% of the patches
-#: of such a real line (autzen_trim, 6.5 s) where the timed one flagged none.
+#: minutes long, so real SLAM maps of a drive are far from the limit. (An airborne survey file
+#: of one flight line a few seconds long, a tile or a trim, is short too: the real ones here
+#: get no flag either way.)
 SHORT_RECORDING_SHARE = 0.1
 
 Progress = Callable[[str, float], None]
@@ -905,11 +903,11 @@ class MapQualityModel:
 
     def _short_recording(self, pm: PreparedMap) -> str | None:
         """The notice when ``pm``'s recording is too short for the time features of stage 1
-        (:data:`SHORT_RECORDING_SHARE`), else None (also for airborne models and for models
-        that do not record how long their training recordings were)."""
+        (:data:`SHORT_RECORDING_SHARE`), else None (also for models that do not record how
+        long their training recordings were)."""
         shortest = getattr(self, "training_recording_s_", None)
         t = pm.pmap.times_s
-        if shortest is None or t is None or t.size == 0 or trained_on_aerial(self):
+        if shortest is None or t is None or t.size == 0:
             return None
         span = float(np.nanmax(t) - np.nanmin(t))
         if span >= SHORT_RECORDING_SHARE * shortest:

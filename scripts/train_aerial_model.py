@@ -4,11 +4,19 @@
 
 Stage 1 (plausible vs suspicious, with its spatial-only twin for maps without time) is learnt
 from three synthetic airborne surveys of the town (``mapquality.synth`` preset ``aerial``, seeds
-906-908, disjoint from every seed the tests and benchmarks use). Stage 2 (the cause) is the
-street-level default model's, and stage 1 leaves out what is no evidence from the air (``UNUSED_FEATURES``). A nadir scanner sees a spot once per flight line, so the synthetic
+906-908, disjoint from every seed the tests and benchmarks use). Stage 2 (the cause) and the
+spatial-only stage 1 (for surveys without GPS time) are the street-level default model's, and stage 1 leaves out what is no evidence from the air (``UNUSED_FEATURES``). A nadir scanner sees a spot once per flight line, so the synthetic
 surveys have no local error that the truth rule can see (a glitch within a line shows only
 against other lines, minutes later) and stage 2 has nothing to tell apart there; it is learnt
 where both causes occur. Run ``scripts/train_default_model.py`` first when that model changes.
+
+Why the spatial-only stage is the street model's: learnt from these surveys without their time,
+it separates little (balanced accuracy 0.70 on its own training maps) and on real surveys it
+flooded: without GPS time it flagged 40% of the patches of autzen_trim and 21% of the Lambert-93
+tile (one flight line each, nothing to disagree with), and all 96 patches of sample_c in feet
+with a line raised 1 ft. The street model's spatial stage flags none of those surveys and finds
+60% / 87% of the points a line raised 0.3 / 1 ft doubles (false alarms 0.07 / 0.10);
+``bench/realdata.py`` prints the surveys without time.
 """
 
 from __future__ import annotations
@@ -56,14 +64,16 @@ def main() -> None:
         print(f"prepared {pmap.source}: {prepared[-1].n_patches} patches ({time.perf_counter() - t0:.0f} s)")
     config = dataclasses.replace(street.config, crf=dataclasses.replace(street.config.crf, stage1_unused=UNUSED_FEATURES))
     model = MapQualityModel(config).fit(
-        prepared, provenance={
+        prepared, spatial_stage=False, provenance={
             "command": "scripts/train_aerial_model.py",
             "platform": "aerial",  # pipeline.trained_on_aerial
             "training_maps": [f"{p}:{s}" for p, s in TRAINING],
             "stage2_from": f"the default model ({', '.join(street.provenance_.get('training_maps', []))})",
+            "stage1_spatial_from": f"the default model ({', '.join(street.provenance_.get('training_maps', []))})",
         },
     )
     model.stage2_ = copy.deepcopy(street.stage2_)
+    model.stage1_spatial_ = copy.deepcopy(street.stage1_spatial_)
     model.save(args.out)
     print(f"wrote {args.out} ({time.perf_counter() - t0:.0f} s): {model.provenance_['labelled_patches']}")
 

@@ -347,16 +347,6 @@ def test_bundled_models_by_name(tmp_path, monkeypatch):
     # flights of ten), so a recording of a few scans gets the spatial stage 1
     assert 100.0 < MapQualityModel.load(default_model_path()).training_recording_s_ < 400.0
     assert 400.0 < MapQualityModel.load(aerial).training_recording_s_ < 1000.0
-    # ... except airborne ones: a survey file of one short flight line keeps the timed stage
-    from mapquality.pipeline import PreparedMap
-    from mapquality.pointmap import PointMap
-
-    class _Short:  # what _short_recording reads of a prepared map
-        pmap = PointMap(np.zeros((2, 3)), np.array([0.0, 1.0]))
-
-    short: PreparedMap = _Short()  # type: ignore[assignment]
-    assert "geometry alone" in MapQualityModel.load(default_model_path())._short_recording(short)
-    assert MapQualityModel.load(aerial)._short_recording(short) is None
     # a LAS file classified with the street-level model gets a hint; not with the airborne one
     from mapquality.pointmap import PointMap
 

@@ -282,7 +282,9 @@ def test_retrain_scores_the_model_before_on_the_same_patches(tmp_path: Path) -> 
 def test_the_airborne_model_retrains_as_an_airborne_model(tmp_path: Path) -> None:
     """``serve --model aerial``: a retrain keeps the airborne settings (the features it leaves
     out), says it is an airborne model (so the next retrain, too, learns beside airborne
-    surveys), and keeps the model's stage 2 when the labels hold one cause."""
+    surveys), keeps the model's stage 2 when the labels hold one cause, and its spatial-only
+    stage 1 (the street model's: the one learnt from airborne surveys without time flooded real
+    ones)."""
     from app.server import run_server
     from mapquality.pipeline import (
         AERIAL_PRIOR_MAPS,
@@ -310,6 +312,9 @@ def test_the_airborne_model_retrains_as_an_airborne_model(tmp_path: Path) -> Non
         assert trained_on_aerial(r.model) and srv.prior_names() == [f"synth:{p}:{k}" for p, k in AERIAL_PRIOR_MAPS]
         assert r.model.config.crf.stage1_unused == aerial.config.crf.stage1_unused
         assert r.model.stage2_.to_dict() == aerial.stage2_.to_dict()
+        assert r.model.stage1_spatial_.to_dict() == aerial.stage1_spatial_.to_dict()
+        assert r.model.stage1_.to_dict() != aerial.stage1_.to_dict()  # stage 1 itself is learnt anew
+        assert any("spatial-only stage" in n for n in r.notices)
     finally:
         srv.stop()
 
