@@ -156,7 +156,7 @@ def evidence_sentence(ev: dict[str, float]) -> str:
         odd, conf = ev.get("odd_share", math.nan), ev.get("confirmed_share", math.nan)
         if math.isfinite(odd) and math.isfinite(conf) and (odd > 0 or conf > 0):
             # which side more of the recording agrees on (mapquality.layers.distinct_slots)
-            text += (f"; the odd one out over {odd:.0%} of its points (built in fewer seconds than "
+            text += (f"; the odd one out over {odd:.0%} of its points (built in less of the recording than "
                      f"the copy), confirmed over {conf:.0%}")
         return text
     if loose > 0:

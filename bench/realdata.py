@@ -57,7 +57,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import table  # noqa: E402
 
 from mapquality.io import in_metres, read_map  # noqa: E402
-from mapquality.pipeline import MapQualityModel, model_path, prepare, time_windows  # noqa: E402
+from mapquality.pipeline import MapQualityModel, model_path, odd_points, prepare, time_windows  # noqa: E402
 from mapquality.pointmap import PointMap  # noqa: E402
 
 FAST_GICP = ("mobile/fast_gicp_251370668.pcd", "mobile/fast_gicp_251371071.pcd", "mobile/fast_gicp_relative.txt")
@@ -100,7 +100,8 @@ def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, dou
     """The printed row; ``unit_m`` is the map's length unit in metres (lengths printed in cm);
     ``units`` (``"ft"``) reads the map in that unit as ``--units`` does (analysed in metres);
     ``moved`` (N,) bool marks the scan, frame or line the case moves: the false alarms are also
-    split into those on its points and those on the others'."""
+    split into those on its points and those on the others', and so are the odd-one-out marks
+    of the flagged points (``pipeline.odd_points``)."""
     t0 = time.perf_counter()
     pmap = PointMap(xyz, times)
     if units is not None:
@@ -117,6 +118,7 @@ def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, dou
     a = pm.patches.assignment
     point = np.where(a >= 0, pred[np.maximum(a, 0)], 0)
     flagged = point > 1
+    odd = odd_points(pm)
     # a flag whose copy lies 20 cm or more away: more likely structure at a distance (a wall
     # behind a fence, a room seen through a window) than a registration residual
     far_patch = (pred > 1) & (pm.layers.doubled_offset_m * unit_m >= 0.2)
@@ -132,6 +134,11 @@ def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, dou
         # points where no other scan doubles them is flagging the right data)
         "FA moved / rest": "-" if moved is None or not (pred > 1).any() else
         f"{flagged[~doubled & moved].mean():.3f} / {flagged[~doubled & ~moved].mean():.3f}",
+        # which side is the odd one out (pipeline.odd_points): of the flagged points of the moved
+        # data / of the rest, the share whose patch is (the moved side should be)
+        "odd moved / rest": "-" if moved is None or odd is None or not (flagged & moved).any()
+        or not (flagged & ~moved).any() else
+        f"{odd[flagged & moved].mean():.2f} / {odd[flagged & ~moved].mean():.2f}",
         "copy offset cm": 100.0 * unit_m * float(np.median(pm.layers.doubled_offset_m[pred > 1])) if (pred > 1).any() else float("nan"),
         "sigma cm": 100.0 * unit_m * float(pm.patches.sigma_m or float("nan")),
         "estimate cm": 100.0 * unit_m * float(pm.patches.info.get("sigma_estimate_m", float("nan"))),
@@ -326,7 +333,7 @@ def main() -> None:
     print(f"model: {model_path(args.model)}; visibly doubled = normal offset >= "
           f"{args.visible_m * 100:g} cm to another scan's point within {args.near_m * 100:g} cm\n")
     print(table(rows, ["data", "registration", "time", "flagged patches", "local / loop", "doubled pts",
-                       "recall", "false alarms", "of them far", "FA moved / rest", "copy offset cm", "sigma cm", "estimate cm", "when (from the start)", "s"]))
+                       "recall", "false alarms", "of them far", "FA moved / rest", "odd moved / rest", "copy offset cm", "sigma cm", "estimate cm", "when (from the start)", "s"]))
 
 
 if __name__ == "__main__":

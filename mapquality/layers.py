@@ -424,10 +424,11 @@ def second_layer_stats(
         gap_med = _grouped_quantile(hp, g, P, 0.5)
     slot_own = slot_copy = burst_own = burst_copy = odd = confirmed = None
     if t_all is not None:
-        n_own = distinct_slots(own_inv[primary], t_all[own[primary]], C, t0=float(t_all.min()))
+        count_s = count_slot_s(t_all)
+        n_own = distinct_slots(own_inv[primary], t_all[own[primary]], C, t0=float(t_all.min()), slot_s=count_s)
         n_copy = distinct_slots(np.concatenate(layer_cells) if layer_cells else np.zeros(0, np.int64),
                                 np.concatenate(layer_times) if layer_times else np.zeros(0), C,
-                                t0=float(t_all.min()))
+                                t0=float(t_all.min()), slot_s=count_s)
         odd, confirmed = share(layered & (n_copy > n_own)), share(layered & (n_own > n_copy))
         hc = np.concatenate([h[0] for h in loose_hits]) if loose_hits else np.zeros(0, dtype=np.int32)
         hi = np.concatenate([h[1] for h in loose_hits]) if loose_hits else np.zeros(0, dtype=np.int32)
@@ -437,6 +438,27 @@ def second_layer_stats(
             t_all, off_pt, own, pid, counts, hc, hi, cell_patch, ccount)
     return LayerStats(share(layered), share(layered_near), share(loose), offset, gap, gap_med, float(cell_m),
                       slot_own, slot_copy, burst_own, burst_copy, odd, confirmed)
+
+
+#: A recording shorter than this many :data:`SLOT_S` slots is cut into this many slots instead
+#: (:func:`count_slot_s`).
+MIN_COUNT_SLOTS = 10
+
+
+def count_slot_s(times_s: np.ndarray | None) -> float:
+    """The slot for counting in how much of a recording something was built (:func:`distinct_slots`,
+    the time windows of :func:`mapquality.pipeline.time_windows`): :data:`SLOT_S`, or a
+    :data:`MIN_COUNT_SLOTS`-th of a recording shorter than that many slots (at least 1 ms). A
+    few frames of a spinning lidar (three 10 Hz frames: 0.3 s, 30 ms slots) are then told
+    apart: a spot two frames saw counts two, where at 1 s the whole recording is one slot and
+    no layer is the odd one out. Recordings of 10 s or more keep 1 s.
+    """
+    if times_s is None or np.size(times_s) == 0:
+        return SLOT_S
+    span = float(np.nanmax(times_s) - np.nanmin(times_s))
+    if not np.isfinite(span) or span >= MIN_COUNT_SLOTS * SLOT_S:
+        return SLOT_S
+    return max(span / MIN_COUNT_SLOTS, 1e-3)
 
 
 def distinct_slots(cell: np.ndarray, times_s: np.ndarray, n_cells: int, *, t0: float = 0.0,

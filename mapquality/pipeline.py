@@ -53,12 +53,12 @@ from mapquality.features import (
 from mapquality.graph import GraphCache, PatchGraph, build_graph
 from mapquality.io.atomic import atomic_write
 from mapquality.io.maps import conversion_notice, unit_undeclared
-from mapquality.layers import LayerStats, VoxelIndex, same_instant_sigma, second_layer_stats
+from mapquality.layers import LayerStats, VoxelIndex, count_slot_s, same_instant_sigma, second_layer_stats
 from mapquality.patches import PatchSet, compute_hulls
 from mapquality.pointmap import PointMap
 from mapquality.segmentation import SegmentResult, floor_notice, segment
 from mapquality.segmentation import segment_map as _segment_map
-from mapquality.timeline import error_windows
+from mapquality.timeline import MERGE_GAP_SLOTS, error_windows
 
 logger = logging.getLogger(__name__)
 
@@ -1225,7 +1225,9 @@ def time_windows(pm: PreparedMap, pred: Prediction) -> list[dict[str, Any]] | No
     if t is None:
         return None
     t0 = float(t.min())
-    return [w.to_dict(t0) for w in error_windows(t, pred.point_pred, odd_points=odd_points(pm))]
+    slot = count_slot_s(t)  # 1 s, finer for a recording of a few seconds
+    return [w.to_dict(t0) for w in error_windows(t, pred.point_pred, slot_s=slot, merge_gap_s=MERGE_GAP_SLOTS * slot,
+                                                 odd_points=odd_points(pm))]
 
 
 def odd_points(pm: PreparedMap) -> np.ndarray | None:

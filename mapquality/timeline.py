@@ -42,6 +42,9 @@ MIN_SHARE = 0.3
 MIN_SLOT_POINTS = 50
 #: windows of one label this close (seconds between them) are one window
 MERGE_GAP_S = 2.0
+#: the same gap in slots, for slots other than 1 s (a recording of a few seconds,
+#: :func:`mapquality.layers.count_slot_s`)
+MERGE_GAP_SLOTS = MERGE_GAP_S / SLOT_S
 #: a recording of weeks (or a time field that is no clock) would need too many slots
 MAX_SLOTS = 1_000_000
 
@@ -88,7 +91,7 @@ def describe(window: dict[str, Any], t0_s: float) -> str:
     a, b = window["from_start_s"]
     clock = "" if abs(t0_s) < 1.0 else f" (the map's clock: {window['start_s']:.3f}-{window['end_s']:.3f})"
     odd = "" if window.get("odd_share") is None else \
-        f"; {window['odd_share']:.0%} of them the odd one out (built in fewer seconds than what they disagree with)"
+        f"; {window['odd_share']:.0%} of them the odd one out (built in less of the recording than what they disagree with)"
     return (f"{window['name']}: {a:.1f}-{b:.1f} s from the start{clock}, {window['share']:.0%} of the "
             f"{window['n_points']:,} points built then{odd}")
 

@@ -286,6 +286,36 @@ def test_the_burst_median_leaves_out_seconds_without_points():
     assert (s2 - _occupied_running_median(s2, occ2, 61))[50] == pytest.approx(0.4)
 
 
+def test_a_recording_of_a_few_frames_is_counted_in_slots_finer_than_a_frame(rng):
+    """Three 10 Hz frames (0.3 s): a wall seen by the first and the last, a copy of it 0.3 m off
+    built by the middle one (a frame registered wrong). Counted in 30 ms slots the wall is seen
+    in two and the copy in one: the copy is the odd one out. In 1 s slots all of it would be one
+    slot and neither would be."""
+    from mapquality.layers import count_slot_s, distinct_slots
+
+    assert count_slot_s(np.array([5.0, 5.3])) == pytest.approx(0.03)
+    assert count_slot_s(np.array([0.0, 10.0])) == 1.0 and count_slot_s(np.array([0.0, 340.0])) == 1.0
+    assert count_slot_s(np.array([1.0, 1.0])) == 1e-3 and count_slot_s(None) == 1.0
+    wall = sample_plane(rng, [0, 0, 0], X, Z, 4, 3, spacing=0.05, sigma=0.003)
+    copy = sample_plane(rng, [0, 0.3, 0], X, Z, 4, 3, spacing=0.05, sigma=0.003)
+    far = sample_plane(rng, [50, 0, 0], X, Z, 2, 2, spacing=0.1, sigma=0.003)  # the rest of the frames
+    pts = np.concatenate([wall, copy, far])
+    assign = np.r_[np.zeros(len(wall), int), np.ones(len(copy), int), np.full(len(far), 2)]
+    # frames 0.1 s long; each sweeps past the wall within a fraction of a millisecond
+    first = rng.random(len(wall)) < 0.5
+    t = np.r_[np.where(first, 0.045, 0.245) + rng.uniform(0.0, 3e-4, len(wall)),
+              0.145 + rng.uniform(0.0, 3e-4, len(copy)), np.linspace(0.0, 0.3, len(far))]
+    patches = build_patches(pts, assign, t)
+    s = second_layer_stats(patches, pts, t, sigma_m=0.005)
+    assert s.doubled_share[:2].min() > 0.95
+    assert s.confirmed_share[0] > 0.9 and s.odd_share[1] > 0.9
+    assert s.odd_share[0] < 0.05 and s.confirmed_share[1] < 0.05
+    # the same counted in 1 s slots: one slot each, neither side
+    cells = np.arange(4) % 2
+    assert distinct_slots(cells, np.array([0.0, 0.1, 0.2, 0.25]), 2, slot_s=1.0).tolist() == [1, 1]
+    assert distinct_slots(cells, np.array([0.0, 0.1, 0.2, 0.25]), 2, slot_s=0.03).tolist() == [2, 2]
+
+
 def test_the_copy_more_of_the_recording_agrees_on_is_confirmed_and_the_other_is_the_odd_one(rng):
     """A wall built over ten seconds and a copy of it, 0.3 m off, built in two: where they overlap,
     the wall is confirmed and the copy the odd one out; without time neither is said."""

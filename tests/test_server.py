@@ -125,7 +125,7 @@ def test_patch_panel_says_where_the_copy_is() -> None:
     assert views.evidence_sentence(sided) == (
         "copy: 87% of its points have a second layer of points 123 cm in front of or behind them "
         "(median), 50% within 1 m, built 120 s apart (median); the odd one out over 60% of its points "
-        "(built in fewer seconds than the copy), confirmed over 20%")
+        "(built in less of the recording than the copy), confirmed over 20%")
     assert views.evidence_sentence(dict(ev, odd_share=0.0, confirmed_share=0.0)) == views.evidence_sentence(ev)
     assert views.evidence_sentence(dict(ev, doubled_share=0.0, loose_share=0.4)) == (
         "no copy; 40% of its points have stray points off the surface within 2.5 m")

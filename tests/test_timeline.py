@@ -99,6 +99,6 @@ def test_odd_share_is_the_share_of_a_windows_flagged_points_that_are_the_odd_one
     from mapquality.timeline import describe
 
     assert describe(d, 0.0) == ("local error: 2.0-3.0 s from the start, 100% of the 100 points built then; "
-                                "30% of them the odd one out (built in fewer seconds than what they disagree with)")
+                                "30% of them the odd one out (built in less of the recording than what they disagree with)")
     with pytest.raises(ValueError, match="3 odd-one-out flags for 1200 times"):
         error_windows(t, pred, odd_points=odd[:3])
