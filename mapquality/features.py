@@ -588,8 +588,10 @@ def temporal_edge_feature(patches: PatchSet, edges: np.ndarray, t_min_s: float) 
 def estimate_t_min(times_s: np.ndarray) -> float:
     """Estimate eq. 8's ``t_min`` (time between consecutive sensor poses) from point times alone.
 
-    * Per-scan stamps (fewer distinct times than half the points): the median gap between
-      consecutive distinct times, i.e. the scan period.
+    * Per-scan stamps (fewer distinct times than half the points, at least 1 ms apart): the
+      median gap between consecutive distinct times, i.e. the scan period. Stamps closer than
+      that are per column or per packet of a scan (an Ouster OS-1 stamps each of its 1,024
+      columns: 0.1 ms apart), not per scan, and are read as per-point stamps (below).
     * Per-point stamps with a blind interval per scan: gaps longer than 20 x the median step mark
       scan starts; when they are regular (at least 3, most of the intervals between scan starts
       within 20 % of their median, and together spanning at least half the recording), their
@@ -615,8 +617,8 @@ def estimate_t_min(times_s: np.ndarray) -> float:
         raise FeatureInputError(f"estimating t_min needs at least 2 distinct times, found {u.size}")
     d = np.diff(u)
     step = float(np.median(d))
-    if u.size <= t.size // 2:
-        return max(step, 1e-3)
+    if u.size <= t.size // 2 and step >= 1e-3:
+        return step
     big = np.flatnonzero(d > 20.0 * step)
     if big.size >= 3:
         iv = np.diff(u[big + 1])

@@ -267,6 +267,13 @@ def test_estimate_t_min_on_scan_times() -> None:
     assert estimate_t_min(tp) == pytest.approx(0.1, rel=1e-6)
     # continuous stamps without gaps: the scans are invisible; a 10 Hz scanner is assumed
     assert estimate_t_min(np.sort(rng.uniform(0, 10, 20_000))) == DEFAULT_SCAN_PERIOD_S == 0.1
+    # per-column stamps (an Ouster: 1,024 columns of 64 points per 0.1 s frame) are no scan
+    # period 0.1 ms long: read as per-point stamps, continuous here, so a 10 Hz scanner is assumed
+    cols = (0.1 * np.arange(3)[:, None] + np.arange(1024)[None, :] * (0.1 / 1024)).ravel()
+    assert estimate_t_min(np.repeat(cols, 64)) == DEFAULT_SCAN_PERIOD_S
+    # ... and with a blind stretch in each frame (columns over the first 80 ms), its period
+    cols = (0.1 * np.arange(20)[:, None] + np.arange(1024)[None, :] * (0.08 / 1024)).ravel()
+    assert estimate_t_min(np.repeat(cols, 64)) == pytest.approx(0.1, rel=1e-6)
     # a few irregular long gaps are not a scan period
     irregular = np.r_[np.linspace(0, 1, 1000), np.linspace(1.5, 2, 1000), np.linspace(4, 9, 1000)]
     assert estimate_t_min(irregular) == DEFAULT_SCAN_PERIOD_S
