@@ -131,11 +131,12 @@ def _keep_stage2(model: Any, previous: Any) -> bool:
 def _keep_airborne_spatial_stage(model: Any, previous: Any) -> bool:
     """An airborne ``previous`` model's spatial-only stage 1 (the street model's, see
     ``scripts/train_aerial_model.py``: one learnt from the airborne surveys without their time
-    flooded real surveys) goes to ``model`` in place of the one it learnt; True if so."""
+    flooded real surveys) goes to ``model``, learnt with time and without a spatial stage of its
+    own (:func:`retrain` does not learn one then); True if so."""
     from mapquality.pipeline import trained_on_aerial
 
     if (not trained_on_aerial(previous) or getattr(previous, "stage1_spatial_", None) is None
-            or model.stage1_spatial_ is None):
+            or getattr(model, "training_recording_s_", None) is None):  # learnt without time: none needed
         return False
     model.stage1_spatial_ = copy.deepcopy(previous.stage1_spatial_)
     return True
@@ -203,8 +204,12 @@ def retrain(
     steps = n_folds + 1
     with single_threaded_blas():
         prog("fit", 0.0)
+        from mapquality.pipeline import trained_on_aerial
+
+        # an airborne model's spatial-only stage is the previous one's (below): not learnt anew
         model = MapQualityModel(cfg).fit(
-            [prepared, *extra_maps], [labels, *extra_labels], provenance=provenance
+            [prepared, *extra_maps], [labels, *extra_labels], provenance=provenance,
+            spatial_stage=not trained_on_aerial(keep_stage2_of),
         )
         notices.extend(getattr(model, "notices_", []))
         if _keep_airborne_spatial_stage(model, keep_stage2_of):

@@ -909,8 +909,9 @@ class MapQualityModel:
         t = pm.pmap.times_s
         if shortest is None or t is None or t.size == 0:
             return None
-        span = float(np.nanmax(t) - np.nanmin(t))
-        if span >= SHORT_RECORDING_SHARE * shortest:
+        with np.errstate(invalid="ignore"):
+            span = float(np.nanmax(t) - np.nanmin(t)) if np.isfinite(t).any() else float("nan")
+        if not np.isfinite(span) or span >= SHORT_RECORDING_SHARE * shortest:
             return None
         return (f"the recording is {span:.3g} s long, under {SHORT_RECORDING_SHARE:.0%} of the shortest the model "
                 f"was trained on ({shortest:.0f} s): stage 1 judges it by geometry alone (time features of "
