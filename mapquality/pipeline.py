@@ -932,7 +932,7 @@ class MapQualityModel:
         node1, edge1 = pm.node_features, pm.edge_features
         if pm.pmap.times_s is None and self.stage1_spatial_ is not None:
             st1 = self.stage1_spatial_  # the map has no time: the spatial-only stage 1
-        elif self.stage1_spatial_ is not None and (short := self._short_recording(pm)) is not None:
+        elif P and self.stage1_spatial_ is not None and (short := self._short_recording(pm)) is not None:
             # the spatial-only stage reads the features as computed without time
             st1 = self.stage1_spatial_
             node1, edge1 = pm.untimed_features()
