@@ -777,6 +777,11 @@ class InspectorServer:
         ps = s.prepared.patches
         lo, hi = ps.bbox_min[ids].min(axis=0), ps.bbox_max[ids].max(axis=0)
         self._fly_to(client, (lo + hi) / 2.0, max(1.5 * float(np.max(hi - lo)), 4.0))
+        # the window in words: its share, which side is odd, a loop's other end
+        from mapquality.timeline import describe
+
+        times = s.prepared.pmap.times_s
+        self._notify(ui, f"Window {k + 1}", describe(windows[k], float(times.min()) if times is not None else 0.0))
 
     # ================================================================ view
     def _on_view(self, client: viser.ClientHandle) -> None:

@@ -112,9 +112,11 @@ def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, dou
     pred = np.asarray(prediction.patch_pred)
     # when the flagged data was built (classify's time windows), seconds from the start
     windows = time_windows(pm, prediction) or []
+    # and, for a loop-closure window, the other end of its loop ("with N s")
     when = "; ".join(f"{'local' if w['label'] == 2 else 'loop'} {w['from_start_s'][0]:.0f}-"
-                     f"{w['from_start_s'][1]:.0f} s {w['share']:.0%} (odd {w['odd_share']:.2f})"
-                     for w in windows) or "-"
+                     f"{w['from_start_s'][1]:.0f} s {w['share']:.0%} (odd {w['odd_share']:.2f}"
+                     + ("" if w.get("revisited_from_start_s") is None else f", with {w['revisited_from_start_s']:.0f} s")
+                     + ")" for w in windows) or "-"
     a = pm.patches.assignment
     point = np.where(a >= 0, pred[np.maximum(a, 0)], 0)
     flagged = point > 1

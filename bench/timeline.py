@@ -24,6 +24,15 @@ It also asks which side of a disagreement the odd-one-out evidence (``LayerStats
 the flagged points the truth calls failed-match data, those built during a failed match (the
 wrong side) against those built outside it (the surface the ghost lies on); of those it calls
 loop-closure data, those built after the drift began against those built before.
+
+``--other-end``: for the loop-closure windows, the time a window names as the other end of its
+loop (``TimeWindow.revisited_s``: when the copies from another pass over its patches were built)
+against the truth. Each test map is simulated again (``mapquality.synth.simulate``, for the true
+positions), and for the window's loop-flagged points that the truth calls loop closures, their
+true far co-observations (same true surface, within 0.3 m in the true frame, built 30 s or more
+apart: what the truth rule compared them with) are found; the printed *partner share* is the
+share of those points with such a co-observation built within 10 s of the named time, beside
+the same share at random times of the recording (20 draws, their mean).
 """
 
 from __future__ import annotations
@@ -69,12 +78,59 @@ def run(maps: list[dict], thresholds, method: str) -> list[tuple[float, int, int
     return rows
 
 
+def other_end(preset: str, seeds: list[int]) -> None:
+    """The ``--other-end`` measurement of the module docstring."""
+    from scipy.spatial import cKDTree
+
+    from mapquality.pipeline import time_windows
+    from mapquality.pointmap import PointMap
+    from mapquality.synth import preset_config, simulate
+
+    model = MapQualityModel.load(default_model_path())
+    rng = np.random.default_rng(0)
+    rows = []
+    for seed in seeds:
+        run = simulate(preset_config(preset), seed)
+        tx, t, surf, lab = run.returns.xyz, run.returns.times_s, run.returns.surface, run.labels
+        pm = prepare(PointMap(run.map_xyz, t))
+        pred = model.predict(pm)
+        tree = cKDTree(tx)
+        for w in time_windows(pm, pred) or []:
+            if w["label"] != 3:
+                continue
+            sel = np.flatnonzero((pred.point_pred == 3) & (lab == 3) & (t >= w["start_s"]) & (t <= w["end_s"]))
+            if w["revisited_s"] is None or sel.size < 20:
+                rows.append([seed, f"{w['from_start_s'][0]:.0f}-{w['from_start_s'][1]:.0f}", "-", "-", "-"])
+                continue
+            sel = rng.choice(sel, min(sel.size, 1500), replace=False)
+            partners = [t[nb[(surf[nb] == surf[i]) & (np.abs(t[nb] - t[i]) >= 30.0)]]
+                        for i, nb in zip(sel, (np.asarray(b) for b in tree.query_ball_point(tx[sel], 0.3)))]
+
+            def share(tc: float) -> float:
+                return float(np.mean([np.any(np.abs(pt - tc) <= 10.0) for pt in partners]))
+
+            rows.append([seed, f"{w['from_start_s'][0]:.0f}-{w['from_start_s'][1]:.0f}",
+                         f"{w['revisited_from_start_s']:.0f}", share(w["revisited_s"]),
+                         float(np.mean([share(rng.uniform(t.min(), t.max())) for _ in range(20)]))])
+    print(table(rows, ["seed", "loop window s", "other end s", "partner share", "at random times"]))
+    named = [r for r in rows if r[2] != "-"]
+    if named:
+        print(f"\n{len(named)} of {len(rows)} loop-closure windows name an other end; partner share median "
+              f"{np.median([r[3] for r in named]):.2f} against {np.median([r[4] for r in named]):.2f} at random times; "
+              f"better than random in {sum(r[3] > r[4] for r in named)}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--preset", default="paper")
     ap.add_argument("--train", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--test", type=int, nargs="+", default=[11, 12, 21, 22])
+    ap.add_argument("--other-end", action="store_true",
+                    help="only measure the loop windows' other end against the truth (simulates the test maps again)")
     args = ap.parse_args()
+    if args.other_end:
+        other_end(args.preset, args.test)
+        return
     model = MapQualityModel.load(default_model_path())
     sets: dict[str, list[dict]] = {}
     loop_rows, side_rows = [], []

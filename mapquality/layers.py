@@ -136,6 +136,11 @@ class LayerStats:
             doubled cells where its own layer was built in fewer (odd) or more (confirmed)
             seconds of the recording than the copy over it (:func:`distinct_slots`; None
             without time).
+        revisited_time_s: (P,) float64 seconds on the map's clock, the median time at which
+            the second-layer points over the patch that were built at least
+            :data:`REVISIT_GAP_S` apart from its own layer were built (NaN where there are
+            none; None without time): for a missed loop closure, when the data it disagrees
+            with -- the other end of the loop -- was built.
     """
 
     doubled_share: np.ndarray
@@ -151,6 +156,13 @@ class LayerStats:
     burst_copy: np.ndarray | None = None
     odd_share: np.ndarray | None = None
     confirmed_share: np.ndarray | None = None
+    revisited_time_s: np.ndarray | None = None
+
+
+#: A copy built this long (seconds) before or after the layer it lies over comes from another
+#: pass over the place -- the vehicle went elsewhere and came back -- not from the seconds of a
+#: failed scan match within one pass (the synthetic maps' truth draws the line at the same 30 s).
+REVISIT_GAP_S = 30.0
 
 
 def same_instant_sigma(
@@ -324,7 +336,7 @@ def second_layer_stats(
     loose = np.zeros(C, dtype=bool)
     layered = np.zeros(C, dtype=bool)
     layered_near = np.zeros(C, dtype=bool)
-    hits_patch, hits_off, hits_gap = [], [], []
+    hits_patch, hits_off, hits_gap, hits_time = [], [], [], []
     layer_cells, layer_times = [], []  # the copies' points per cell, for the consensus
     loose_hits: list[tuple[np.ndarray, np.ndarray]] = []
     cells_per_chunk = max(1, _PROBES_PER_CHUNK // steps.size)
@@ -408,6 +420,7 @@ def second_layer_stats(
         hits_off.append(off[in_layer])
         if t_all is not None:
             hits_gap.append(np.abs(t_all[cand[in_layer]] - own_t[ci[in_layer]]))
+            hits_time.append(t_all[cand[in_layer]])
 
     n_pts = np.maximum(counts, 1).astype(np.float64)
 
@@ -418,10 +431,14 @@ def second_layer_stats(
     offset = np.nan_to_num(_grouped_quantile(hp, np.concatenate(hits_off) if hits_off else np.zeros(0), P, 0.5))
     gap = np.full(P, np.nan)
     gap_med = np.full(P, np.nan)
+    revisited = None
     if t_all is not None:
         g = np.concatenate(hits_gap) if hits_gap else np.zeros(0)
         gap = _grouped_quantile(hp, g, P, gap_quantile)
         gap_med = _grouped_quantile(hp, g, P, 0.5)
+        far_hit = g >= REVISIT_GAP_S
+        ht = np.concatenate(hits_time) if hits_time else np.zeros(0)
+        revisited = _grouped_quantile(hp[far_hit], ht[far_hit], P, 0.5)
     slot_own = slot_copy = burst_own = burst_copy = odd = confirmed = None
     if t_all is not None:
         count_s = count_slot_s(t_all)
@@ -437,7 +454,7 @@ def second_layer_stats(
         slot_own, slot_copy, burst_own, burst_copy = slot_evidence(
             t_all, off_pt, own, pid, counts, hc, hi, cell_patch, ccount)
     return LayerStats(share(layered), share(layered_near), share(loose), offset, gap, gap_med, float(cell_m),
-                      slot_own, slot_copy, burst_own, burst_copy, odd, confirmed)
+                      slot_own, slot_copy, burst_own, burst_copy, odd, confirmed, revisited)
 
 
 #: A recording shorter than this many :data:`SLOT_S` slots is cut into this many slots instead

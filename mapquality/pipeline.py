@@ -1227,8 +1227,12 @@ def time_windows(pm: PreparedMap, pred: Prediction) -> list[dict[str, Any]] | No
         return None
     t0 = float(t.min())
     slot = count_slot_s(t)  # 1 s, finer for a recording of a few seconds
+    rv = None
+    if pm.layers is not None and pm.layers.revisited_time_s is not None:
+        a = pm.patches.assignment
+        rv = np.where(a >= 0, pm.layers.revisited_time_s[np.maximum(a, 0)], np.nan)
     return [w.to_dict(t0) for w in error_windows(t, pred.point_pred, slot_s=slot, merge_gap_s=MERGE_GAP_SLOTS * slot,
-                                                 odd_points=odd_points(pm))]
+                                                 odd_points=odd_points(pm), revisited_times=rv)]
 
 
 def odd_points(pm: PreparedMap) -> np.ndarray | None:

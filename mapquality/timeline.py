@@ -61,6 +61,12 @@ class TimeWindow:
         share: of them, the share labelled ``label``.
         odd_share: of those labelled ``label``, the share in patches that are the odd one out
             where they are doubled (module docstring); None when that was not given.
+        revisited_s: for a loop-closure window, when the data it disagrees with was built (the
+            map's clock, seconds): the median over its loop-flagged points of their patch's
+            :class:`mapquality.layers.LayerStats` ``revisited_time_s`` -- the other end of the
+            loop that should have closed (``bench/timeline.py --other-end`` measures it
+            against the truth). None for local-error windows, when not given, when no such
+            copy was found, or when that time falls inside the window itself.
     """
 
     label: int
@@ -69,6 +75,7 @@ class TimeWindow:
     n_points: int
     share: float
     odd_share: float | None = None
+    revisited_s: float | None = None
 
     def to_dict(self, t0_s: float) -> dict[str, Any]:
         """JSON-ready, with the start and end also as seconds from ``t0_s`` (the recording's start)."""
@@ -81,6 +88,8 @@ class TimeWindow:
             "n_points": self.n_points,
             "share": round(self.share, 4),
             "odd_share": None if self.odd_share is None else round(self.odd_share, 4),
+            "revisited_s": self.revisited_s,
+            "revisited_from_start_s": None if self.revisited_s is None else round(self.revisited_s - t0_s, 3),
         }
 
 
@@ -92,8 +101,10 @@ def describe(window: dict[str, Any], t0_s: float) -> str:
     clock = "" if abs(t0_s) < 1.0 else f" (the map's clock: {window['start_s']:.3f}-{window['end_s']:.3f})"
     odd = "" if window.get("odd_share") is None else \
         f"; {window['odd_share']:.0%} of them the odd one out (built in less of the recording than what they disagree with)"
+    other = "" if window.get("revisited_from_start_s") is None else \
+        f"; it disagrees with data built around {window['revisited_from_start_s']:.1f} s (the other end of the loop)"
     return (f"{window['name']}: {a:.1f}-{b:.1f} s from the start{clock}, {window['share']:.0%} of the "
-            f"{window['n_points']:,} points built then{odd}")
+            f"{window['n_points']:,} points built then{odd}{other}")
 
 
 def error_windows(
@@ -105,6 +116,7 @@ def error_windows(
     min_slot_points: int = MIN_SLOT_POINTS,
     merge_gap_s: float = MERGE_GAP_S,
     odd_points: np.ndarray | None = None,
+    revisited_times: np.ndarray | None = None,
 ) -> list[TimeWindow]:
     """The windows of the module docstring, by start time (local-error and loop-closure windows
     are found separately and may overlap).
@@ -120,6 +132,9 @@ def error_windows(
         merge_gap_s: windows of one label at most this far apart (seconds) are merged.
         odd_points: (N,) bool, the point's patch is the odd one out where it is doubled: gives
             each window's ``odd_share``.
+        revisited_times: (N,) float64 seconds, when the copy from another pass over the point's
+            patch was built (NaN where there is none): gives loop-closure windows their
+            ``revisited_s``.
 
     Raises:
         ValueError: arrays of different lengths or a non-positive ``slot_s``.
@@ -131,6 +146,9 @@ def error_windows(
     odd = None if odd_points is None else np.asarray(odd_points, dtype=bool).reshape(-1)
     if odd is not None and odd.shape != t.shape:
         raise ValueError(f"{odd.shape[0]} odd-one-out flags for {t.shape[0]} times")
+    rv = None if revisited_times is None else np.asarray(revisited_times, dtype=np.float64).reshape(-1)
+    if rv is not None and rv.shape != t.shape:
+        raise ValueError(f"{rv.shape[0]} revisit times for {t.shape[0]} times")
     if not (np.isfinite(slot_s) and slot_s > 0):
         raise ValueError(f"slot_s must be a number of seconds > 0, found {slot_s!r}")
     inside = pred > 0
@@ -139,6 +157,8 @@ def error_windows(
     t, pred = t[inside], pred[inside]
     if odd is not None:
         odd = odd[inside]
+    if rv is not None:
+        rv = rv[inside]
     t0 = float(t.min())
     slot_s = max(float(slot_s), float(t.max() - t0) / MAX_SLOTS)
     slot = np.floor((t - t0) / slot_s).astype(np.int64)
@@ -165,6 +185,13 @@ def error_windows(
             pts, lab = int(n[span].sum()), int(k[span].sum())
             t_a, t_b = float(first_t[span].min()), float(last_t[span].max())
             share_odd = None if k_odd is None else int(k_odd[span].sum()) / lab
-            out.append(TimeWindow(label, t_a, t_b, pts, lab / pts, share_odd))
+            other = None
+            if rv is not None and label == 3:
+                r = rv[mine & (slot >= a) & (slot <= b)]
+                r = r[np.isfinite(r)]
+                other = float(np.median(r)) if r.size else None
+                if other is not None and t_a <= other <= t_b:
+                    other = None  # the loop's other end cannot lie in the stretch that revisits it
+            out.append(TimeWindow(label, t_a, t_b, pts, lab / pts, share_odd, other))
     out.sort(key=lambda w: (w.start_s, w.label))
     return out

@@ -341,3 +341,24 @@ def test_distinct_slots_counts_the_seconds_of_each_cell_exactly():
     assert distinct_slots(cell, t, 4).tolist() == [2, 0, 3, 0]
     assert distinct_slots(cell, t, 4, slot_s=5.0).tolist() == [1, 0, 2, 0]
     assert distinct_slots(np.zeros(0, int), np.zeros(0), 3).tolist() == [0, 0, 0]
+
+
+def test_the_copy_from_another_pass_says_when_it_was_built(rng):
+    """A wall built over 0-10 s and its copy 0.3 m off built at 100-102 s: each names when the
+    other was built (the median time of the other's points over it); a copy built 5 s later is
+    the same pass (under REVISIT_GAP_S) and names none; without time there is nothing."""
+    from mapquality.layers import REVISIT_GAP_S
+
+    wall = sample_plane(rng, [0, 0, 0], X, Z, 4, 3, spacing=0.05, sigma=0.003)
+    copy = sample_plane(rng, [0, 0.3, 0], X, Z, 4, 3, spacing=0.05, sigma=0.003)
+    pts = np.concatenate([wall, copy])
+    assign = np.r_[np.zeros(len(wall), int), np.ones(len(copy), int)]
+    t = np.r_[rng.uniform(0.0, 10.0, len(wall)), rng.uniform(100.0, 102.0, len(copy))]
+    s = second_layer_stats(build_patches(pts, assign, t), pts, t, sigma_m=0.005)
+    assert s.revisited_time_s[0] == pytest.approx(101.0, abs=0.1)
+    assert s.revisited_time_s[1] == pytest.approx(5.0, abs=0.5)
+    assert REVISIT_GAP_S == 30.0
+    t_near = np.r_[t[: len(wall)], rng.uniform(12.0, 14.0, len(copy))]
+    near = second_layer_stats(build_patches(pts, assign, t_near), pts, t_near, sigma_m=0.005)
+    assert np.isnan(near.revisited_time_s).all()
+    assert second_layer_stats(build_patches(pts, assign, None), pts, None, sigma_m=0.005).revisited_time_s is None

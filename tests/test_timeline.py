@@ -102,3 +102,34 @@ def test_odd_share_is_the_share_of_a_windows_flagged_points_that_are_the_odd_one
                                 "30% of them the odd one out (built in less of the recording than what they disagree with)")
     with pytest.raises(ValueError, match="3 odd-one-out flags for 1200 times"):
         error_windows(t, pred, odd_points=odd[:3])
+
+
+def test_a_loop_closure_window_names_the_other_end_of_its_loop():
+    """Seconds 60-61 revisit data built at 5-10 s: their loop-flagged points' patches carry the
+    copy times 6, 7 and 9 s (NaN: no copy from another pass); the window names the median, 7 s.
+    A local-error window names none, nor does a window whose copies were built inside it."""
+    t, pred = recording(70)
+    rv = np.full(t.size, np.nan)
+    loop = np.flatnonzero((t >= 60) & (t < 62))
+    pred[loop] = 3
+    rv[loop[:50]], rv[loop[50:120]], rv[loop[120:150]] = 6.0, 7.0, 9.0
+    local = np.flatnonzero((t >= 30) & (t < 31))
+    pred[local] = 2
+    rv[local] = 8.0  # a local error's copies: not reported
+    inside = np.flatnonzero((t >= 40) & (t < 42))
+    pred[inside] = 3
+    rv[inside] = 41.0  # the other end inside the window itself: not reported
+    local_w, inside_w, loop_w = error_windows(t, pred, revisited_times=rv)
+    assert (local_w.label, local_w.revisited_s) == (2, None)
+    assert (inside_w.start_s, inside_w.revisited_s) == (40.0, None)
+    assert (loop_w.start_s, loop_w.revisited_s) == (60.0, 7.0)
+    assert error_windows(t, pred)[2].revisited_s is None  # without the copy times: unknown
+    d = loop_w.to_dict(t0_s=-100.0)
+    assert (d["revisited_s"], d["revisited_from_start_s"]) == (7.0, 107.0)
+    from mapquality.timeline import describe
+
+    assert describe(loop_w.to_dict(0.0), 0.0) == (
+        "loop closure: 60.0-62.0 s from the start, 100% of the 200 points built then; it disagrees with "
+        "data built around 7.0 s (the other end of the loop)")
+    with pytest.raises(ValueError, match="3 revisit times for 7000 times"):
+        error_windows(t, pred, revisited_times=rv[:3])
