@@ -186,7 +186,7 @@ def retrain(
     """
     from mapquality.crf import single_threaded_blas
     from mapquality.evaluation import evaluate_patches
-    from mapquality.pipeline import STAGE2_NOT_TRAINED, MapQualityModel
+    from mapquality.pipeline import STAGE2_NOT_TRAINED, MapQualityModel, trained_on_aerial
 
     prog = progress or _noop
     t0 = time.perf_counter()
@@ -204,8 +204,6 @@ def retrain(
     steps = n_folds + 1
     with single_threaded_blas():
         prog("fit", 0.0)
-        from mapquality.pipeline import trained_on_aerial
-
         # an airborne model's spatial-only stage is the previous one's (below): not learnt anew
         model = MapQualityModel(cfg).fit(
             [prepared, *extra_maps], [labels, *extra_labels], provenance=provenance,

@@ -462,6 +462,16 @@ def second_layer_stats(
 MIN_COUNT_SLOTS = 10
 
 
+def recording_span_s(times_s: np.ndarray | None) -> float:
+    """How long the recording lasts (seconds, its last time minus its first); NaN without time
+    or without a finite time."""
+    if times_s is None or np.size(times_s) == 0:
+        return float("nan")
+    t = np.asarray(times_s, dtype=np.float64)
+    fin = t[np.isfinite(t)]
+    return float(fin.max() - fin.min()) if fin.size else float("nan")
+
+
 def count_slot_s(times_s: np.ndarray | None) -> float:
     """The slot for counting in how much of a recording something was built (:func:`distinct_slots`,
     the time windows of :func:`mapquality.pipeline.time_windows`): :data:`SLOT_S`, or a
@@ -470,9 +480,7 @@ def count_slot_s(times_s: np.ndarray | None) -> float:
     apart: a spot two frames saw counts two, where at 1 s the whole recording is one slot and
     no layer is the odd one out. Recordings of 10 s or more keep 1 s.
     """
-    if times_s is None or np.size(times_s) == 0:
-        return SLOT_S
-    span = float(np.nanmax(times_s) - np.nanmin(times_s))
+    span = recording_span_s(times_s)
     if not np.isfinite(span) or span >= MIN_COUNT_SLOTS * SLOT_S:
         return SLOT_S
     return max(span / MIN_COUNT_SLOTS, 1e-3)

@@ -53,7 +53,14 @@ from mapquality.features import (
 from mapquality.graph import GraphCache, PatchGraph, build_graph
 from mapquality.io.atomic import atomic_write
 from mapquality.io.maps import conversion_notice, unit_undeclared
-from mapquality.layers import LayerStats, VoxelIndex, count_slot_s, same_instant_sigma, second_layer_stats
+from mapquality.layers import (
+    LayerStats,
+    VoxelIndex,
+    count_slot_s,
+    recording_span_s,
+    same_instant_sigma,
+    second_layer_stats,
+)
 from mapquality.patches import PatchSet, compute_hulls
 from mapquality.pointmap import PointMap
 from mapquality.segmentation import SegmentResult, floor_notice, segment
@@ -74,10 +81,10 @@ EDGE_SCALES = (0.05, 0.1, 0.2, 0.35, 0.5)
 #: and the model's output there is an extrapolation that differs from one training draw to the
 #: next: on the three real Ouster frames (0.3 s) with the middle one 10 cm off, four models
 #: trained by the default recipe on different synthetic seeds found 7-50% of the doubled points
-#: with time and 69-71% without it (``bench/realdata.py --model``). Every training map is a few
-#: minutes long, so real SLAM maps of a drive are far from the limit. (An airborne survey file
-#: of one flight line a few seconds long, a tile or a trim, is short too: the real ones here
-#: get no flag either way.)
+#: with time and 69-71% without it (``bench/realdata.py --timed-stage1 --model M``). Every
+#: training map is a few minutes long, so real SLAM maps of a drive are far from the limit. (An
+#: airborne survey file of one flight line a few seconds long, a tile or a trim, is short too:
+#: the real ones here get no flag either way.)
 SHORT_RECORDING_SHARE = 0.1
 
 Progress = Callable[[str, float], None]
@@ -868,9 +875,8 @@ class MapQualityModel:
 
         self.stage1_ = stage1
         self.stage1_spatial_ = stage1_spatial
-        spans = [float(np.nanmax(pm.pmap.times_s) - np.nanmin(pm.pmap.times_s))
-                 for pm in prepared if pm.pmap.times_s is not None and pm.pmap.times_s.size]
-        self.training_recording_s_ = round(min(spans), 3) if timed and spans else None
+        spans = [recording_span_s(pm.pmap.times_s) for pm in prepared]
+        self.training_recording_s_ = round(min(spans), 3) if timed and all(np.isfinite(spans)) else None
         self.stage2_ = stage2
         counts = np.bincount(np.concatenate(truths), minlength=4)
         self.version_ = int((provenance or {}).get("version", 1))
@@ -906,12 +912,8 @@ class MapQualityModel:
         (:data:`SHORT_RECORDING_SHARE`), else None (also for models that do not record how
         long their training recordings were)."""
         shortest = getattr(self, "training_recording_s_", None)
-        t = pm.pmap.times_s
-        if shortest is None or t is None or t.size == 0:
-            return None
-        with np.errstate(invalid="ignore"):
-            span = float(np.nanmax(t) - np.nanmin(t)) if np.isfinite(t).any() else float("nan")
-        if not np.isfinite(span) or span >= SHORT_RECORDING_SHARE * shortest:
+        span = recording_span_s(pm.pmap.times_s)
+        if shortest is None or not np.isfinite(span) or span >= SHORT_RECORDING_SHARE * shortest:
             return None
         return (f"the recording is {span:.3g} s long, under {SHORT_RECORDING_SHARE:.0%} of the shortest the model "
                 f"was trained on ({shortest:.0f} s): stage 1 judges it by geometry alone (time features of "

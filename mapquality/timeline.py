@@ -100,7 +100,8 @@ def describe(window: dict[str, Any], t0_s: float) -> str:
     a, b = window["from_start_s"]
     clock = "" if abs(t0_s) < 1.0 else f" (the map's clock: {window['start_s']:.3f}-{window['end_s']:.3f})"
     odd = "" if window.get("odd_share") is None else \
-        f"; {window['odd_share']:.0%} of them the odd one out (built in less of the recording than what they disagree with)"
+        (f"; {window['odd_share']:.0%} of them the odd one out (built in less of the recording than what "
+         "they disagree with)")
     other = "" if window.get("revisited_from_start_s") is None else \
         f"; it disagrees with data built around {window['revisited_from_start_s']:.1f} s (the other end of the loop)"
     return (f"{window['name']}: {a:.1f}-{b:.1f} s from the start{clock}, {window['share']:.0%} of the "
