@@ -3,10 +3,13 @@
 A failed scan match moves everything the sensor saw while it lasted, so the points built in those
 seconds land in patches flagged as local mapping errors; a revisit after a missed loop closure
 builds, for as long as it lasts, patches flagged as loop closures. So per slot of the recording
-(``slot_s``, 1 s) this takes the points built then that are in a patch and the share of them that
-carry each suspicious label; slots where a label's share reaches ``min_share`` join into windows
-(gaps of up to ``merge_gap_s`` bridged). A SLAM engineer can then look at the log, the poses or
-the scan matcher at those times, where a map alone shows only *where*.
+(``slot_s``, 1 s; :func:`mapquality.pipeline.time_windows` takes a tenth of a recording shorter
+than 10 s, :func:`mapquality.layers.count_slot_s`) this takes the points built then that are in a
+patch and the share of them that carry each suspicious label; slots where a label's share reaches
+``min_share`` join into windows (gaps of up to ``merge_gap_s`` bridged). A SLAM engineer can then
+look at the log, the poses or the scan matcher at those times, where a map alone shows only
+*where*. A loop-closure window also names the other end of its loop (``revisited_s``): when the
+copies from another pass over its patches were built, the data it should have been matched with.
 
 A disagreement has two sides, and both are flagged (the copy and the surface it lies on), so the
 windows say when the data that disagrees was built, not which side of it is wrong: a flight line
