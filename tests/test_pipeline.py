@@ -434,3 +434,25 @@ def test_maps_with_no_patch_graph_classify(model, kind):
         assert len(pm.graph.edges) == 0
         assert pm.edge_features.shape == (0, len(pm.edge_feature_names))
         assert set(np.unique(out.fields["pred"])) <= {0, 1}
+
+
+def test_a_loop_closure_window_names_an_other_end_built_where_its_data_is(prepared):
+    """On the small seed-4 map the bundled model flags a revisit: its loop-closure window names
+    the other end of the loop, a time outside the window, and the data built then lies where the
+    window's flagged data lies (the two stretches a loop closure should have matched)."""
+    from scipy.spatial import cKDTree
+
+    from mapquality.pipeline import default_model_path, time_windows
+
+    pm = prepared[1]
+    pred = MapQualityModel.load(default_model_path()).predict(pm)
+    loops = [w for w in time_windows(pm, pred) if w["label"] == 3 and w["revisited_s"] is not None]
+    assert loops, "expected a loop-closure window with its other end on this map"
+    x, t = pm.pmap.points_xyz, pm.pmap.times_s
+    for w in loops:
+        assert not (w["start_s"] <= w["revisited_s"] <= w["end_s"])
+        assert t.min() <= w["revisited_s"] <= t.max()
+        mine = (pred.point_pred == 3) & (t >= w["start_s"]) & (t <= w["end_s"])
+        then = np.abs(t - w["revisited_s"]) <= 5.0
+        d, _ = cKDTree(x[then]).query(x[mine], distance_upper_bound=1.0)
+        assert np.isfinite(d).mean() > 0.9  # 0.99 here; 0.00-0.03 at most other times of the map
