@@ -742,9 +742,11 @@ class InspectorServer:
         if s is None:
             return (NO_WINDOW,)
         # short (the dropdown is narrow): "1. local error 27.6-33.1 s (61% of 8,120)", seconds
-        # from the start of the recording
+        # from the start of the recording; a loop closure adds its other end ("↔ 212.0 s")
         return (NO_WINDOW, *(f"{k + 1}. {w['name']} {w['from_start_s'][0]:.1f}-{w['from_start_s'][1]:.1f} s "
-                             f"({w['share']:.0%} of {w['n_points']:,})" for k, w in enumerate(s.time_windows())))
+                             f"({w['share']:.0%} of {w['n_points']:,})"
+                             + ("" if w.get("revisited_from_start_s") is None else f" ↔ {w['revisited_from_start_s']:.1f} s")
+                             for k, w in enumerate(s.time_windows())))
 
     def _update_windows(self, ui: ClientUI) -> None:
         """The When dropdown lists the current prediction's windows (left as it is if unchanged)."""

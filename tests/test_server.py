@@ -220,6 +220,9 @@ def test_the_when_list_says_when_flagged_data_was_built_and_selects_it(tmp_path:
         assert opts[0] == NO_WINDOW and opts[1] == f"1. local error 300.0-305.0 s (100% of {on_table.sum():,})"
         # the floor, built at 0-50 s, holds none of the window's data
         assert not np.isin(s.patches_built_in({**w, "start_s": 0.0, "end_s": 50.0}), table).any()
+        # a loop-closure window also names the other end of its loop
+        s.time_windows = lambda: [{**w, "label": 3, "name": "loop closure", "revisited_from_start_s": 12.34}]
+        assert srv._window_options()[1] == f"1. loop closure 300.0-305.0 s (100% of {on_table.sum():,}) ↔ 12.3 s"
 
 
 @pytest.mark.slow
