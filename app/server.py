@@ -782,8 +782,7 @@ class InspectorServer:
         # the window in words: its share, which side is odd, a loop's other end
         from mapquality.timeline import describe
 
-        times = s.prepared.pmap.times_s
-        self._notify(ui, f"Window {k + 1}", describe(windows[k], float(times.min()) if times is not None else 0.0))
+        self._notify(ui, f"Window {k + 1}", describe(windows[k]))
 
     # ================================================================ view
     def _on_view(self, client: viser.ClientHandle) -> None:

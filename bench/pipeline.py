@@ -60,7 +60,7 @@ def main() -> None:
         (Path(test_ply).parent / "n_points").write_text(str(test.n_points))
         return
     mq = str(BIN / "mapquality")
-    rows = []
+    rows, ratios = [], []
     with tempfile.TemporaryDirectory() as tmp:
         tmpd = Path(tmp)
         for preset in args.presets:
@@ -74,12 +74,17 @@ def main() -> None:
             rows.append([preset, n_test, "mapquality train", t, m])
             t, m, out = run([mq, "classify", str(test_ply), "--model", str(model), "-o", str(tmpd / "out.ply")])
             rows.append([preset, n_test, "mapquality classify", t, m])
+            t_classify = t
             t, m, _ = run([mq, "info", str(test_ply)])
             rows.append([preset, n_test, "mapquality info", t, m])
             if not args.skip_open3d:
                 t, m, out = run([sys.executable, "-c", OPEN3D, str(test_ply)])
                 rows.append([preset, n_test, f"open3d detect_planar_patches ({out} planes)", t, m])
+                # the machine's speed drifts; the ratio to Open3D run alongside is steadier
+                ratios.append(f"{preset} {t_classify / t:.2f}")
     print(table(rows, ["preset", "points", "process", "wall_s", "peak_MB"]))
+    if ratios:
+        print("classify / Open3D plane detection (wall time): " + ", ".join(ratios))
     print(f"(synthetic maps cached in {CACHE})")
 
 

@@ -199,7 +199,7 @@ def cmd_classify(args: argparse.Namespace) -> int:
         print(f"when the flagged data was built (a local error: a failed scan match then; a loop "
               f"closure: a revisit){more}:")
         for w in shown:
-            print("  " + describe(w, float(pmap.times_s.min()) if pmap.times_s is not None else 0.0))
+            print("  " + describe(w))
     for notice in pred.notices:
         print(f"note: {notice}", file=sys.stderr)
     return 0

@@ -336,8 +336,9 @@ def second_layer_stats(
     loose = np.zeros(C, dtype=bool)
     layered = np.zeros(C, dtype=bool)
     layered_near = np.zeros(C, dtype=bool)
-    hits_patch, hits_off, hits_gap, hits_time = [], [], [], []
-    layer_cells, layer_times = [], []  # the copies' points per cell, for the consensus
+    hits_patch, hits_off, hits_gap = [], [], []
+    # the copies' points (with time): their cells, for the consensus, and their times
+    layer_cells, layer_times = [], []
     loose_hits: list[tuple[np.ndarray, np.ndarray]] = []
     cells_per_chunk = max(1, _PROBES_PER_CHUNK // steps.size)
     c0 = 0
@@ -413,14 +414,13 @@ def second_layer_stats(
             in_layer |= _patch_wide_layer(pp, lb, nb, cell_bins, cell_patch, n_cells_of, min_points)
         layered[ci[in_layer]] = True
         layered_near[ci[in_layer & (off <= near_offset_m)]] = True
-        if t_all is not None:
-            layer_cells.append(ci[in_layer])
-            layer_times.append(t_all[cand[in_layer]])
         hits_patch.append(pp[in_layer])
         hits_off.append(off[in_layer])
         if t_all is not None:
-            hits_gap.append(np.abs(t_all[cand[in_layer]] - own_t[ci[in_layer]]))
-            hits_time.append(t_all[cand[in_layer]])
+            copy_t = t_all[cand[in_layer]]
+            layer_cells.append(ci[in_layer])
+            layer_times.append(copy_t)
+            hits_gap.append(np.abs(copy_t - own_t[ci[in_layer]]))
 
     n_pts = np.maximum(counts, 1).astype(np.float64)
 
@@ -431,21 +431,18 @@ def second_layer_stats(
     offset = np.nan_to_num(_grouped_quantile(hp, np.concatenate(hits_off) if hits_off else np.zeros(0), P, 0.5))
     gap = np.full(P, np.nan)
     gap_med = np.full(P, np.nan)
-    revisited = None
+    slot_own = slot_copy = burst_own = burst_copy = odd = confirmed = revisited = None
     if t_all is not None:
         g = np.concatenate(hits_gap) if hits_gap else np.zeros(0)
+        lc = np.concatenate(layer_cells) if layer_cells else np.zeros(0, np.int64)
+        lt = np.concatenate(layer_times) if layer_times else np.zeros(0)
         gap = _grouped_quantile(hp, g, P, gap_quantile)
         gap_med = _grouped_quantile(hp, g, P, 0.5)
         far_hit = g >= REVISIT_GAP_S
-        ht = np.concatenate(hits_time) if hits_time else np.zeros(0)
-        revisited = _grouped_quantile(hp[far_hit], ht[far_hit], P, 0.5)
-    slot_own = slot_copy = burst_own = burst_copy = odd = confirmed = None
-    if t_all is not None:
+        revisited = _grouped_quantile(hp[far_hit], lt[far_hit], P, 0.5)
         count_s = count_slot_s(t_all)
         n_own = distinct_slots(own_inv[primary], t_all[own[primary]], C, t0=float(t_all.min()), slot_s=count_s)
-        n_copy = distinct_slots(np.concatenate(layer_cells) if layer_cells else np.zeros(0, np.int64),
-                                np.concatenate(layer_times) if layer_times else np.zeros(0), C,
-                                t0=float(t_all.min()), slot_s=count_s)
+        n_copy = distinct_slots(lc, lt, C, t0=float(t_all.min()), slot_s=count_s)
         odd, confirmed = share(layered & (n_copy > n_own)), share(layered & (n_own > n_copy))
         hc = np.concatenate([h[0] for h in loose_hits]) if loose_hits else np.zeros(0, dtype=np.int32)
         hi = np.concatenate([h[1] for h in loose_hits]) if loose_hits else np.zeros(0, dtype=np.int32)

@@ -1229,12 +1229,16 @@ def time_windows(pm: PreparedMap, pred: Prediction) -> list[dict[str, Any]] | No
         return None
     t0 = float(t.min())
     slot = count_slot_s(t)  # 1 s, finer for a recording of a few seconds
-    rv = None
-    if pm.layers is not None and pm.layers.revisited_time_s is not None:
-        a = pm.patches.assignment
-        rv = np.where(a >= 0, pm.layers.revisited_time_s[np.maximum(a, 0)], np.nan)
+    L = pm.layers
+    rv = None if L is None or L.revisited_time_s is None else _per_point(pm, L.revisited_time_s, np.nan)
     return [w.to_dict(t0) for w in error_windows(t, pred.point_pred, slot_s=slot, merge_gap_s=MERGE_GAP_SLOTS * slot,
                                                  odd_points=odd_points(pm), revisited_times=rv)]
+
+
+def _per_point(pm: PreparedMap, per_patch: np.ndarray, fill: Any) -> np.ndarray:
+    """(N,) each point's value of its patch in ``per_patch`` (P,), ``fill`` for points in no patch."""
+    a = pm.patches.assignment
+    return np.where(a >= 0, per_patch[np.maximum(a, 0)], fill)
 
 
 def odd_points(pm: PreparedMap) -> np.ndarray | None:
@@ -1243,9 +1247,7 @@ def odd_points(pm: PreparedMap) -> np.ndarray | None:
     L = pm.layers
     if L is None or L.odd_share is None or L.confirmed_share is None:
         return None
-    a = pm.patches.assignment
-    odd_patch = L.odd_share > L.confirmed_share
-    return np.where(a >= 0, odd_patch[np.maximum(a, 0)], False)
+    return _per_point(pm, L.odd_share > L.confirmed_share, False)
 
 
 def evaluate_map(

@@ -96,11 +96,12 @@ class TimeWindow:
         }
 
 
-def describe(window: dict[str, Any], t0_s: float) -> str:
+def describe(window: dict[str, Any]) -> str:
     """One :meth:`TimeWindow.to_dict` row in words, e.g. ``local error: 27.6-33.1 s from the
     start, 61% of the 8,120 points built then`` (with the map's clock when it does not start
     near 0: a ROS or GPS time to look up in the recording)."""
     a, b = window["from_start_s"]
+    t0_s = window["start_s"] - a  # the recording's start on the map's clock
     clock = "" if abs(t0_s) < 1.0 else f" (the map's clock: {window['start_s']:.3f}-{window['end_s']:.3f})"
     odd = "" if window.get("odd_share") is None else \
         (f"; {window['odd_share']:.0%} of them the odd one out (built in less of the recording than what "
@@ -184,6 +185,11 @@ def error_windows(
         np.minimum.at(first_t, slot[mine], t[mine])
         np.maximum.at(last_t, slot[mine], t[mine])
         k_odd = None if odd is None else np.bincount(slot[mine & odd], minlength=n.size)
+        if rv is not None and label == 3:
+            # the revisit times of the loop-flagged points, in slot order: a window's are a slice
+            with_rv = np.flatnonzero(mine & np.isfinite(rv))
+            by_slot = with_rv[np.argsort(slot[with_rv], kind="stable")]
+            rv_slot, rv_sorted = slot[by_slot], rv[by_slot]
         for a, b in zip(hot[starts], hot[ends]):
             span = slice(int(a), int(b) + 1)
             pts, lab = int(n[span].sum()), int(k[span].sum())
@@ -191,8 +197,7 @@ def error_windows(
             share_odd = None if k_odd is None else int(k_odd[span].sum()) / lab
             other = None
             if rv is not None and label == 3:
-                r = rv[mine & (slot >= a) & (slot <= b)]
-                r = r[np.isfinite(r)]
+                r = rv_sorted[np.searchsorted(rv_slot, a, "left"):np.searchsorted(rv_slot, b, "right")]
                 other = float(np.median(r)) if r.size else None
                 if other is not None and t_a <= other <= t_b:
                     other = None  # the loop's other end cannot lie in the stretch that revisits it

@@ -98,7 +98,7 @@ def test_odd_share_is_the_share_of_a_windows_flagged_points_that_are_the_odd_one
     assert d["odd_share"] == 0.3
     from mapquality.timeline import describe
 
-    assert describe(d, 0.0) == ("local error: 2.0-3.0 s from the start, 100% of the 100 points built then; "
+    assert describe(d) == ("local error: 2.0-3.0 s from the start, 100% of the 100 points built then; "
                                 "30% of them the odd one out (built in less of the recording than what they disagree with)")
     with pytest.raises(ValueError, match="3 odd-one-out flags for 1200 times"):
         error_windows(t, pred, odd_points=odd[:3])
@@ -128,7 +128,10 @@ def test_a_loop_closure_window_names_the_other_end_of_its_loop():
     assert (d["revisited_s"], d["revisited_from_start_s"]) == (7.0, 107.0)
     from mapquality.timeline import describe
 
-    assert describe(loop_w.to_dict(0.0), 0.0) == (
+    # a recording that does not start near 0 on its clock (a ROS or GPS time) gets that clock too
+    assert describe(d).startswith("loop closure: 160.0-162.0 s from the start (the map's clock: 60.000-61.990), ")
+
+    assert describe(loop_w.to_dict(0.0)) == (
         "loop closure: 60.0-62.0 s from the start, 100% of the 200 points built then; it disagrees with "
         "data built around 7.0 s (the other end of the loop)")
     with pytest.raises(ValueError, match="3 revisit times for 7000 times"):
