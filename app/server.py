@@ -289,7 +289,7 @@ class InspectorServer:
             self._set_buttons_disabled(False)
         with self._lock:
             self.session = session
-            self.map_notices = [*store.notices, *(prediction.notices if prediction is not None else []),
+            self.map_notices = [*store.notices, *(prediction.notices if prediction is not None else prepared.notices),
                                 *([model_notice] if model_notice else [])]
             uis = list(self._uis.values())
         for ui in uis:

@@ -12,6 +12,7 @@ import json
 import logging
 import os
 import sys
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -113,16 +114,16 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 
 def cmd_segment(args: argparse.Namespace) -> int:
-    from mapquality.io import conversion_notice, write_map
+    from mapquality.io import conversion_notice, dropped_notice, write_map
     from mapquality.segmentation import (  # not pipeline's: no scipy on this path
         floor_notice,
         segment_map,
     )
 
     pmap = _read(args.map, args)
-    converted = conversion_notice(pmap)
-    if converted:
-        print(f"note: {converted}", file=sys.stderr)
+    for note in (dropped_notice(pmap), conversion_notice(pmap)):
+        if note:
+            print(f"note: {note}", file=sys.stderr)
     out, res = segment_map(pmap, _config(args).segmentation)
     write_map(args.out, out)
     print(
@@ -348,6 +349,10 @@ def main(argv: list[str] | None = None) -> int:
         # long-lived inspector keeps numpy's default. A value the user set wins.
         os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
     from mapquality.errors import MapQualityError
+    from mapquality.io.assemble import DroppedPointsWarning
+
+    # said once as a note by every command (`info`'s "dropped:", the others' notices)
+    warnings.filterwarnings("ignore", category=DroppedPointsWarning)
 
     try:
         return int(args.func(args))

@@ -52,7 +52,7 @@ from mapquality.features import (
 )
 from mapquality.graph import GraphCache, PatchGraph, build_graph
 from mapquality.io.atomic import atomic_write
-from mapquality.io.maps import conversion_notice, unit_undeclared
+from mapquality.io.maps import conversion_notice, dropped_notice, unit_undeclared
 from mapquality.layers import (
     LayerStats,
     VoxelIndex,
@@ -247,7 +247,8 @@ def prepare(
     prog = progress or _noop
     timings: dict[str, float] = {}
     pmap, notices = _without_constant_time(pmap)
-    notices += _unit_notices(pmap, cfg)
+    dropped = dropped_notice(pmap)
+    notices += ([dropped] if dropped else []) + _unit_notices(pmap, cfg)
     pts, times = pmap.points_xyz, pmap.times_s
 
     with _workers(2) as pool:

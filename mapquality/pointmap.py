@@ -69,6 +69,40 @@ class Trajectory:
         return float(dt.min()) if dt.size else None
 
 
+#: What a written file holds in a tool field for a row that was never analysed (a dropped row), as
+#: for a point in no patch: in no patch, confidence 0 (``pred`` and ``label`` 0 by the default).
+_FILL: dict[str, float] = {"patch": -1, "confidence": 0.0}
+
+
+@dataclass
+class DroppedRows:
+    """The rows of a map's file that were not analysed (a non-finite coordinate or time), kept so
+    that a map written back has every row of its file, in the file's order.
+
+    Attributes:
+        index: (K,) int64 the rows' positions in the file, increasing.
+        n_file_rows: rows in the file (kept + dropped).
+        world_xyz: (K, 3) float64 their coordinates as read (file units, before any origin shift).
+        times_s: (K,) float64 their times in seconds as read (may be non-finite), or None.
+        fields: their values of the file's own fields, by name.
+    """
+
+    index: np.ndarray
+    n_file_rows: int
+    world_xyz: np.ndarray
+    times_s: np.ndarray | None = None
+    fields: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.index = np.asarray(self.index, dtype=np.int64).reshape(-1)
+        k = self.index.shape[0]
+        if not (k < self.n_file_rows and (k == 0 or (self.index[0] >= 0 and self.index[-1] < self.n_file_rows))):
+            raise MapFormatError(f"dropped rows: {k} positions that are not rows of a {self.n_file_rows}-row file")
+        if k > 1 and not bool(np.all(np.diff(self.index) > 0)):
+            raise MapFormatError("dropped rows: positions must be increasing")
+        self.world_xyz = np.asarray(self.world_xyz, dtype=np.float64).reshape(k, 3)
+
+
 @dataclass
 class PointMap:
     """A point-cloud map.
@@ -89,6 +123,9 @@ class PointMap:
         file_xyz: (N, 3) float64 the file's own local coordinates (world - origin, file units)
             when ``unit_m`` is not 1; None for a metric map (they are ``points_xyz`` then) or
             for a map made in memory (then ``points_xyz / unit_m``).
+        dropped: the file's rows a reader left out (non-finite coordinate or time), which
+            writers put back in place (:meth:`file_rows`); None when every row is a point.
+            A :meth:`subset` is no longer the file, so it has none.
     """
 
     points_xyz: np.ndarray
@@ -102,6 +139,7 @@ class PointMap:
     metadata: dict[str, Any] = field(default_factory=dict)
     unit_m: float = 1.0
     file_xyz: np.ndarray | None = None
+    dropped: DroppedRows | None = None
 
     def __post_init__(self) -> None:
         pts = np.asarray(self.points_xyz, dtype=np.float64)
@@ -136,6 +174,11 @@ class PointMap:
             if fx.shape != pts.shape:
                 raise MapFormatError(f"file_xyz has shape {fx.shape} for {n} points")
             self.file_xyz = fx
+        if self.dropped is not None and self.dropped.n_file_rows != n + self.dropped.index.shape[0]:
+            raise MapFormatError(
+                f"dropped rows: {self.dropped.index.shape[0]} dropped and {n} points do not make the "
+                f"file's {self.dropped.n_file_rows} rows"
+            )
 
     # ------------------------------------------------------------------ views
     @property
@@ -207,4 +250,44 @@ class PointMap:
             metadata=dict(self.metadata),
             unit_m=self.unit_m,
             file_xyz=self.file_xyz,
+            dropped=self.dropped,
         )
+
+    def file_rows(self) -> tuple[np.ndarray, np.ndarray | None, dict[str, np.ndarray]]:
+        """Every row of the map's file, in its order: what writers write.
+
+        Returns:
+            (M, 3) float64 world coordinates (file units), (M,) float64 times in seconds or None,
+            and the fields by name, M = points + dropped rows. A dropped row keeps what the file
+            had (its coordinates, time and own fields, non-finite values included); a field the
+            file did not have (one the tool added) is, in a dropped row, -1 for ``patch`` (in no
+            patch), NaN for other floating-point fields and 0 for the rest (``pred`` and
+            ``label`` 0: unclassified, unlabelled). Without dropped rows these are the map's own
+            arrays, not copies.
+        """
+        world = self.world_xyz() if np.any(self.origin_xyz) else self.file_local_xyz()
+        d = self.dropped
+        if d is None or d.index.shape[0] == 0:
+            return world, self.times_s, dict(self.fields)
+        m = d.n_file_rows
+        kept = np.ones(m, dtype=bool)
+        kept[d.index] = False
+
+        def spread(values: np.ndarray, dropped_values: np.ndarray | None, fill: float) -> np.ndarray:
+            out = np.empty((m, *values.shape[1:]), dtype=values.dtype)
+            out[kept] = values
+            if dropped_values is not None and dropped_values.shape[1:] == values.shape[1:]:
+                out[d.index] = dropped_values.astype(values.dtype, copy=False)
+            else:
+                out[d.index] = fill
+            return out
+
+        xyz = spread(world, d.world_xyz, np.nan)
+        times = None
+        if self.times_s is not None:
+            times = spread(self.times_s, d.times_s, np.nan)
+        fields: dict[str, np.ndarray] = {}
+        for name, arr in self.fields.items():
+            fill = _FILL.get(name, np.nan if arr.dtype.kind == "f" else 0)
+            fields[name] = spread(arr, d.fields.get(name), fill)
+        return xyz, times, fields

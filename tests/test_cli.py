@@ -147,6 +147,39 @@ def test_serve_finds_the_inspector_through_its_entry_point():
     assert run("serve", "--help").returncode == 0
 
 
+def test_points_with_no_finite_coordinate_stay_in_the_outputs_rows(tmp_path):
+    """A map with NaN rows (a driver's no-return points): `segment` and `classify` analyse the
+    rest, say so once as a note (no Python warning), and write every row back where it was, in no
+    patch, so the output lines up with the input row for row; the report's notices say it too."""
+    from mapquality.io import read_map, write_map
+    from mapquality.pointmap import PointMap
+
+    rng = np.random.default_rng(4)
+    g = np.stack(np.meshgrid(np.arange(0.0, 4.0, 0.05), np.arange(0.0, 4.0, 0.05), indexing="ij"), -1).reshape(-1, 2)
+    x = np.column_stack([g, rng.normal(0.0, 0.004, len(g))])
+    x[::10] = np.nan
+    write_map(tmp_path / "holes.ply", PointMap(np.nan_to_num(x), np.arange(len(x)) * 1e-3))
+    raw = (tmp_path / "holes.ply").read_bytes()
+    head = raw[: raw.index(b"end_header\n") + 11]
+    rec = np.frombuffer(raw[len(head):], dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("time", "<f8")]).copy()
+    for k, axis in enumerate("xyz"):
+        rec[axis] = x[:, k]
+    (tmp_path / "holes.ply").write_bytes(head + rec.tobytes())
+    note = f"{len(x[::10]):,} of the file's {len(x):,} points have a non-finite coordinate or time"
+    for cmd in (["segment"], ["classify", "--report", tmp_path / "r.json"]):
+        res = run(cmd[0], tmp_path / "holes.ply", "-o", tmp_path / "out.ply", *cmd[1:])
+        assert res.returncode == 0, res.stderr
+        assert res.stderr.count(note) == 1 and "Warning" not in res.stderr, res.stderr
+        with pytest.warns(UserWarning, match=f"dropped {len(x[::10])} of {len(x)} points"):
+            out = read_map(tmp_path / "out.ply")
+        world, times, fields = out.file_rows()
+        np.testing.assert_array_equal(world, x)
+        np.testing.assert_array_equal(times, np.arange(len(x)) * 1e-3)
+        patch = fields["patch"]
+        assert (patch[::10] == -1).all() and (np.delete(patch, np.s_[::10]) >= 0).mean() > 0.99
+    assert any(n.startswith(note) for n in json.loads((tmp_path / "r.json").read_text())["notices"])
+
+
 def test_segment_in_feet_tiles_in_metres_and_writes_feet_back(tmp_path):
     """A 30 x 2 strip of ground in feet is 9.1 m long: `--units ft` cuts it into three tiles of
     at most 3 m (read as metres, 30 m: ten), says so, and the output holds the input's coordinates

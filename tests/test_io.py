@@ -15,6 +15,7 @@ from mapquality.io import (
     DroppedPointsWarning,
     choose_origin,
     detect_time_unit,
+    dropped_notice,
     lzf_decompress,
     read_map,
     read_trajectory,
@@ -480,6 +481,45 @@ def test_non_finite_points_dropped_with_count(tmp_path: Path) -> None:
         warnings.simplefilter("error")
         with pytest.raises(EmptyMapError, match="all 3 points have a non-finite coordinate or time"):
             read_map(tmp_path / "all.ply")
+
+
+def test_dropped_rows_are_written_back_in_place(tmp_path: Path) -> None:
+    """An output has the input's rows one for one: rows dropped on reading (non-finite coordinate
+    or time) go back in their places as the file had them, with the tool fields of a point in no
+    patch, whatever the writer, and through a unit conversion."""
+    props = [("x", "double"), ("y", "double"), ("z", "double"), ("time", "double"), ("i", "uchar")]
+    rows = [(0.5, 0.25, 0.0, 1.0, 1), (float("nan"), 7.0, 0.0, 2.0, 2), (1.0, float("inf"), 0.0, 3.0, 3),
+            (2.0, 2.0, 2.0, float("nan"), 4), (3.0, 3.0, 3.0, 5.0, 5)]  # fmt: skip
+    want_xyz = np.array([r[:3] for r in rows])
+    (tmp_path / "n.ply").write_bytes(ply_bytes("binary_little_endian", props, rows))
+    for units in ("auto", "ft"):
+        with pytest.warns(DroppedPointsWarning):
+            m = read_map(tmp_path / "n.ply", units=units)
+        out = m.with_fields(patch=[7, 8], pred=[2, 3], confidence=[0.5, 0.75], label=[1, 0])
+        for ext in ("ply", "npz"):
+            dest = tmp_path / f"o_{units}.{ext}"
+            write_map(dest, out)
+            with pytest.warns(DroppedPointsWarning, match="dropped 3 of 5 points"):
+                back = read_map(dest)
+            world, times, fields = back.file_rows()
+            np.testing.assert_array_equal(world, want_xyz)  # NaN and inf where the file had them
+            np.testing.assert_array_equal(times, [1.0, 2.0, 3.0, np.nan, 5.0])
+            np.testing.assert_array_equal(fields["i"], [1, 2, 3, 4, 5])
+            np.testing.assert_array_equal(fields["patch"], [7, -1, -1, -1, 8])
+            np.testing.assert_array_equal(fields["pred"], [2, 0, 0, 0, 3])
+            np.testing.assert_array_equal(fields["confidence"], [0.5, 0, 0, 0, 0.75])
+            np.testing.assert_array_equal(fields["label"], [1, 0, 0, 0, 0])
+    # a subset is no longer the file: only its own points are written
+    sub = m.subset(np.array([1]))
+    assert sub.dropped is None
+    write_map(tmp_path / "sub.ply", sub)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        one = read_map(tmp_path / "sub.ply")
+    np.testing.assert_array_equal(one.world_xyz(), [[3.0, 3.0, 3.0]])
+    assert dropped_notice(m) == ("3 of the file's 5 points have a non-finite coordinate or time and were left "
+                                 "out of the analysis; files written keep them in place (patch -1, pred 0)")
+    assert dropped_notice(one) is None
 
 
 # ----------------------------------------------------------------------------- origin

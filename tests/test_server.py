@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import socket
 from collections.abc import Iterator
 from pathlib import Path
@@ -427,3 +428,45 @@ def test_a_map_read_in_feet_keeps_its_labels_and_its_coordinates(tmp_path: Path)
     assert_reopened_with(path, tmp_path, labels)
     with pytest.raises(ValueError, match="units must be auto, m, ft, us-ft"):
         run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", units="yd")
+
+
+@pytest.mark.filterwarnings("ignore:.*dropped .* non-finite")  # the server's reading: said in its notices
+def test_a_map_with_non_finite_rows_downloads_every_row(tmp_path: Path) -> None:
+    """Rows without a finite coordinate are left out of the analysis, the map's notices say so,
+    and the labelled map downloaded still has every row of the file, in place (in no patch,
+    unlabelled), with the labels made on the rest."""
+    pytest.importorskip("mapquality.pipeline", reason="needs the library pipeline (mapquality.pipeline)")
+    from app.server import run_server
+    from mapquality.io import read_map, read_ply, write_ply
+
+    path = tiny_map(tmp_path / "tiny.ply")
+    m = read_ply(path)
+    holes = m.world_xyz().copy()
+    holes[::50, 1] = np.nan
+    rec = dict(m.fields, hole=np.arange(m.n_points) % 50 == 0)
+    write_ply(path, dataclasses.replace(m, points_xyz=np.nan_to_num(holes), fields=rec))
+    raw = path.read_bytes()  # the NaNs themselves: a PointMap holds finite points only
+    head = raw[: raw.index(b"end_header\n") + 11]
+    cols = np.frombuffer(raw[len(head):], dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("time", "<f8"),
+                                                  ("hole", "u1")]).copy()  # fmt: skip
+    cols["y"] = holes[:, 1]
+    path.write_bytes(head + cols.tobytes())
+    srv = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", prior=False)
+    try:
+        assert srv.wait_ready(120), srv.status_text
+        n_holes = int((cols["hole"] == 1).sum())
+        assert any(n.startswith(f"{n_holes} of the file's {len(cols):,} points have a non-finite") for n in
+                   srv.map_notices), srv.map_notices  # fmt: skip
+        srv.relabel([0], 3, client="test")
+        labels = srv.session.store.labels.copy()
+        (tmp_path / "down.ply").write_bytes(srv.labelled_map_bytes())
+    finally:
+        srv.stop()
+    with pytest.warns(UserWarning, match=f"dropped {n_holes} of {len(cols)} points"):
+        down = read_map(tmp_path / "down.ply")
+    world, _, fields = down.file_rows()
+    np.testing.assert_array_equal(world, holes)
+    hole = fields["hole"] == 1
+    assert (fields["patch"][hole] == -1).all() and (fields["label"][hole] == 0).all()
+    np.testing.assert_array_equal(fields["label"][~hole], labels)
+    assert (labels == 3).sum() > 0

@@ -12,6 +12,7 @@ from mapquality.io.maps import UNITS_CHOICES as UNITS_CHOICES
 from mapquality.io.maps import WRITE_EXTENSIONS as WRITE_EXTENSIONS
 from mapquality.io.maps import check_units as check_units
 from mapquality.io.maps import conversion_notice as conversion_notice
+from mapquality.io.maps import dropped_notice as dropped_notice
 from mapquality.io.maps import in_metres as in_metres
 from mapquality.io.maps import read_map as read_map
 from mapquality.io.maps import unit_undeclared as unit_undeclared
@@ -42,6 +43,7 @@ __all__ = [
     "choose_origin",
     "conversion_notice",
     "detect_time_unit",
+    "dropped_notice",
     "find_time_field",
     "in_metres",
     "lzf_decompress",

@@ -1,7 +1,8 @@
 """From a reader's raw per-point columns to a :class:`~mapquality.pointmap.PointMap`.
 
 Every reader returns its columns by name; this module does what is common to all formats: pick the
-time field and its unit (:mod:`mapquality.io.times`), drop non-finite points with a warning, and shift
+time field and its unit (:mod:`mapquality.io.times`), drop non-finite points with a warning (kept
+aside for the writers, :class:`~mapquality.pointmap.DroppedRows`), and shift
 large coordinates to a local origin.
 
 Origin rule: with ``shift_origin=None`` a map is shifted when any |coordinate| exceeds
@@ -27,7 +28,7 @@ from mapquality.io.times import (
     find_time_field,
     to_seconds,
 )
-from mapquality.pointmap import PointMap
+from mapquality.pointmap import DroppedRows, PointMap
 
 logger = logging.getLogger(__name__)
 
@@ -162,9 +163,16 @@ def assemble_map(
     fields = {
         name: _native(columns[name]) for name in names if name not in xyz_names and name != tname
     }
+    dropped = None
     if n_bad:
         msg = f"{source}: dropped {n_bad} of {n} points with a non-finite coordinate or time"
         warnings.warn(msg, DroppedPointsWarning, stacklevel=3)
+        bad = ~finite
+        dropped = DroppedRows(
+            index=np.flatnonzero(bad), n_file_rows=n, world_xyz=world[bad],
+            times_s=None if times_s is None else times_s[bad],
+            fields={k: v[bad] for k, v in fields.items()},
+        )
         world = world[finite]
         times_s = None if times_s is None else times_s[finite]
         fields = {k: v[finite] for k, v in fields.items()}
@@ -187,4 +195,5 @@ def assemble_map(
         time_field=tname,
         time_unit=unit,
         metadata=meta,
+        dropped=dropped,
     )

@@ -59,7 +59,8 @@ def read_map(
         The map: ``points_xyz`` (N, 3) float64 local, ``origin_xyz``, ``times_s`` (N,) float64 s or
         None, every other per-point property in ``fields`` with its file dtype; ``time_field``,
         ``time_unit`` and ``metadata["format"]`` record what was found. Points with a non-finite
-        coordinate or time are dropped with a :class:`~mapquality.io.assemble.DroppedPointsWarning`.
+        coordinate or time are dropped with a :class:`~mapquality.io.assemble.DroppedPointsWarning`
+        and kept aside (``dropped``), so that :func:`write_map` writes every row of the file back.
 
     Raises:
         MapFormatError: a missing file, a folder, an unknown extension, or a file that is not of its
@@ -131,6 +132,17 @@ def conversion_notice(pmap: PointMap) -> str | None:
             f"(x {pmap.unit_m:.6g}) and written back in {name} units; distances reported are metres")
 
 
+def dropped_notice(pmap: PointMap) -> str | None:
+    """The sentence telling the user that rows of ``pmap``'s file were left out, or None."""
+    d = pmap.dropped
+    if d is None or d.index.shape[0] == 0:
+        return None
+    k = d.index.shape[0]
+    have, were = ("has", "was") if k == 1 else ("have", "were")
+    return (f"{k:,} of the file's {d.n_file_rows:,} points {have} a non-finite coordinate or time and {were} "
+            f"left out of the analysis; files written keep them in place (patch -1, pred 0)")
+
+
 def in_metres(pmap: PointMap, units: str = "auto") -> PointMap:
     """``pmap`` with its coordinates in metres (see :func:`read_map`'s ``units``).
 
@@ -157,14 +169,17 @@ def in_metres(pmap: PointMap, units: str = "auto") -> PointMap:
         points_xyz=file_xyz * factor, times_s=pmap.times_s, fields=pmap.fields,
         origin_xyz=pmap.origin_xyz, source=pmap.source, time_field=pmap.time_field,
         time_unit=pmap.time_unit, trajectory=pmap.trajectory, metadata=meta,
-        unit_m=factor, file_xyz=None if factor == 1.0 else file_xyz,
+        unit_m=factor, file_xyz=None if factor == 1.0 else file_xyz, dropped=pmap.dropped,
     )
 
 
 def write_map(path: str | os.PathLike[str], pmap: PointMap) -> None:
     """Write a map by extension: ``.ply`` (binary, :func:`write_ply`) or ``.npz`` (:func:`write_npz`).
 
-    World coordinates (local + origin) are written, in the map's point order, atomically.
+    World coordinates (local + origin) are written, in the map's point order, atomically; the rows
+    a reader dropped (a non-finite coordinate or time) are put back in their places, as the file
+    had them, with the tool's fields of a point in no patch (:meth:`PointMap.file_rows`), so an
+    output has the input's rows one for one.
 
     Raises:
         MapFormatError: an unknown extension, a missing destination folder, an unwritable field.

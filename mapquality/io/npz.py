@@ -105,10 +105,11 @@ def write_npz(path: str | os.PathLike[str], pmap: PointMap) -> None:
     Raises:
         MapFormatError: a field named ``xyz`` or ``time``; the destination folder is missing.
     """
-    arrays: dict[str, np.ndarray] = {"xyz": pmap.world_xyz()}
-    if pmap.times_s is not None:
-        arrays["time"] = np.asarray(pmap.times_s, dtype=np.float64)
-    for name, arr in pmap.fields.items():
+    world, times, fields = pmap.file_rows()  # every row of the file, in its order
+    arrays: dict[str, np.ndarray] = {"xyz": world}
+    if times is not None:
+        arrays["time"] = np.asarray(times, dtype=np.float64)
+    for name, arr in fields.items():
         if name in arrays:
             raise MapFormatError(f"cannot write NPZ: field name '{name}' clashes with the coordinates/time key")
         a = np.asarray(arr)

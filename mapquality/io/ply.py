@@ -290,12 +290,12 @@ def ply_columns_for(pmap: PointMap) -> list[tuple[str, np.ndarray]]:
         MapFormatError: a field name that is not a single PLY token, a name used twice, or a field of
             a non-numeric dtype.
     """
-    # world = the file's local + origin (file units); no (N, 3) copy for the common unshifted map
-    world = pmap.world_xyz() if np.any(pmap.origin_xyz) else pmap.file_local_xyz()
+    # every row of the file (world = local + origin, file units); no copy for the common map
+    world, times, fields = pmap.file_rows()
     cols: list[tuple[str, np.ndarray]] = [("x", world[:, 0]), ("y", world[:, 1]), ("z", world[:, 2])]
-    if pmap.times_s is not None:
-        cols.append(("time", np.asarray(pmap.times_s, dtype=np.float64)))
-    for name, arr in pmap.fields.items():
+    if times is not None:
+        cols.append(("time", np.asarray(times, dtype=np.float64)))
+    for name, arr in fields.items():
         a = np.asarray(arr)
         if name in TOOL_FIELDS:
             a = a.astype(TOOL_FIELDS[name], copy=False)
@@ -341,11 +341,12 @@ def write_ply(path: str | os.PathLike[str], pmap: PointMap, *, binary: bool = Tr
     cols = ply_columns_for(pmap)
     dt = np.dtype([(n, "<" + c.dtype.str[1:]) for n, c in cols])
     header = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0", "comment written by mapquality"]
-    header.append(f"element vertex {pmap.n_points}")
+    n_rows = cols[0][1].shape[0]
+    header.append(f"element vertex {n_rows}")
     header += [f"property {_WRITE_NAMES[dt[n].str[1:]]} {n}" for n, _ in cols]
     header.append("end_header")
     head = ("\n".join(header) + "\n").encode("ascii")
-    rec = np.empty(pmap.n_points, dt)
+    rec = np.empty(n_rows, dt)
     for n, c in cols:
         rec[n] = c
     with atomic_write(path) as fh:
