@@ -88,6 +88,7 @@ class ClientUI:
     cloud: Any = None
     colors: np.ndarray | None = None  # (D, 3) uint8 what this tab's map currently shows
     sel_cloud: Any = None
+    copy_cloud: Any = None
     mode: str = "predicted"
     show: str = "all"
     point_size: float = 0.0
@@ -439,6 +440,11 @@ class InspectorServer:
             h["show"].on_update(lambda e: self._on_view(e.client))
             h["size"] = gui.add_slider("Point size", min=0.2, max=4.0, step=0.1, initial_value=1.0)
             h["size"].on_update(lambda e: self._on_size(e.client))
+            h["show_copy"] = gui.add_checkbox(
+                "Show the copy", True,
+                hint="draw the second layer of the selected patches in magenta: the points in front "
+                     "of or behind them that their copy evidence counts")
+            h["show_copy"].on_update(lambda e: self._on_show_copy(e.client))
             h["reset"] = gui.add_button("Reset camera", icon=viser.Icon.HOME)
             h["reset"].on_click(lambda e: self._move_camera_home(self._ui(e.client)))
         with tabs.add_tab("Train", viser.Icon.BRAIN):
@@ -534,17 +540,28 @@ class InspectorServer:
         return min(f, 2 * np.arctan(np.tan(f / 2) * aspect)) if f > 0 and aspect > 0 else np.deg2rad(50.0)
 
     def _update_selection_cloud(self, ui: ClientUI) -> None:
+        """The selected patches drawn in the selection colour, and (``Show the copy``) their
+        second layer in the copy colour -- a copy merged into a selected patch too, so the
+        patch's own layer stays yellow and its copy magenta."""
         s = self.session
         if s is None:
             return
         mask = s.display_mask_of(np.array(ui.selection, dtype=np.int64))
-        pts = s.display_xyz[mask]
-        if pts.shape[0] == 0:
-            pts = np.zeros((1, 3), np.float32)
-        ui.sel_cloud = ui.client.scene.add_point_cloud(
-            "/selection", pts, np.array(views.SELECTION_COLOR, dtype=np.uint8),
-            point_size=1.6 * self._point_size(s, ui), precision="float32", point_shape="rounded",
-            point_shading="flat", visible=bool(mask.any()))
+        copy = np.zeros(mask.shape[0], dtype=bool)
+        if ui.selection and ("show_copy" not in ui.handles or bool(ui.handles["show_copy"].value)):
+            copy[s.display_positions_of(s.copy_points_of(ui.selection))] = True
+        size = self._point_size(s, ui)
+        for name, shown, color, factor in (("/selection", mask & ~copy, views.SELECTION_COLOR, 1.6),
+                                           ("/copy", copy, views.COPY_COLOR, 1.6)):
+            pts = s.display_xyz[shown]
+            handle = ui.client.scene.add_point_cloud(
+                name, pts if pts.shape[0] else np.zeros((1, 3), np.float32), np.array(color, dtype=np.uint8),
+                point_size=factor * size, precision="float32", point_shape="rounded",
+                point_shading="flat", visible=bool(shown.any()))
+            if name == "/selection":
+                ui.sel_cloud = handle
+            else:
+                ui.copy_cloud = handle
 
     def _update_legend(self, ui: ClientUI) -> None:
         s = self.session
@@ -656,6 +673,8 @@ class InspectorServer:
             return
         info = s.patch_info(ui.selection[-1])
         info["n_selected"] = n
+        if bool(ui.handles["show_copy"].value) if "show_copy" in ui.handles else True:
+            info["copy_shown"] = int(s.copy_points_of([ui.selection[-1]]).size)
         ui.handles["panel"].content = views.patch_panel_markdown(info)
 
     # ================================================================ labelling
@@ -800,8 +819,15 @@ class InspectorServer:
         s = self.session
         if s is not None and ui.cloud is not None:
             ui.cloud.point_size = self._point_size(s, ui)
-            if ui.sel_cloud is not None:
-                ui.sel_cloud.point_size = 1.6 * self._point_size(s, ui)
+            for handle in (ui.sel_cloud, ui.copy_cloud):
+                if handle is not None:
+                    handle.point_size = 1.6 * self._point_size(s, ui)
+
+    def _on_show_copy(self, client: viser.ClientHandle) -> None:
+        ui = self._ui(client)
+        with client.atomic():
+            self._update_selection_cloud(ui)
+        self._update_panel(ui)
 
     # ================================================================ models
     def _model_markdown(self) -> str:

@@ -374,6 +374,17 @@ class MapSession:
         sel[p[(p >= 0) & (p < self.n_patches)]] = True
         return sel[np.where(self.display_patch >= 0, self.display_patch, self.n_patches)]
 
+    def copy_points_of(self, patches: Sequence[int] | np.ndarray) -> np.ndarray:
+        """(K,) int64 increasing indices (full map) of the points that make the second layer of
+        any of ``patches`` (:meth:`mapquality.layers.LayerStats.copy_of`): the copy a flag rests
+        on, for the user to look at. Empty without second-layer evidence."""
+        lay = self.prepared.layers
+        if lay is None:
+            return np.zeros(0, dtype=np.int64)
+        parts = [lay.copy_of(int(p)) for p in np.asarray(patches, dtype=np.int64).reshape(-1)
+                 if 0 <= p < self.n_patches]
+        return np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
+
     def display_arrays(self, positions: np.ndarray | None = None) -> dict[str, Any]:
         """Per displayed point: pred, hand, patch, confidence, time (inputs of views.point_colors).
 

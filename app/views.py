@@ -23,6 +23,9 @@ COLOR_MODES: tuple[str, ...] = ("predicted", "hand label", "time", "patch id", "
 #: brightness of a prediction's colour where a hand label is shown at full strength (mode "predicted")
 PRED_DIM = 0.45
 SELECTION_COLOR = (255, 200, 0)
+#: The second layer of the selected patches (the copy their evidence counts): magenta, no class's
+#: colour nor the selection's.
+COPY_COLOR = (230, 40, 230)
 
 
 def _ramp(x: np.ndarray) -> np.ndarray:
@@ -174,7 +177,10 @@ def patch_panel_markdown(info: dict[str, Any]) -> str:
         f"p(suspicious) {_fmt_p(info['p_suspicious'])} · p(loop | susp.) {_fmt_p(info['p_loop'])}",
     ]
     if info.get("evidence") is not None:
-        head.append(evidence_sentence(info["evidence"]))
+        text = evidence_sentence(info["evidence"])
+        if info.get("copy_shown"):
+            text += f" — the copy's {info['copy_shown']:,} points drawn in magenta"
+        head.append(text)
     if info.get("time_span") is not None:
         t0, t1 = info["time_span"]
         head.append(f"time {_fmt(t0)} – {_fmt(t1)} s (span {_fmt(t1 - t0)} s)")

@@ -141,6 +141,11 @@ class LayerStats:
             :data:`REVISIT_GAP_S` apart from its own layer were built (NaN where there are
             none; None without time): for a missed loop closure, when the data it disagrees
             with -- the other end of the loop -- was built.
+        copy_starts, copy_points: the points that make each patch's second layer -- what its
+            ``doubled_share`` counts, a copy merged into the patch included -- as CSR arrays:
+            ``copy_points[copy_starts[p]:copy_starts[p + 1]]`` are patch ``p``'s, increasing
+            int64 indices into the map (:meth:`copy_of`; None where not computed). What a user
+            looks at to check a flag: the surface the patch's own is doubled by.
     """
 
     doubled_share: np.ndarray
@@ -157,6 +162,15 @@ class LayerStats:
     odd_share: np.ndarray | None = None
     confirmed_share: np.ndarray | None = None
     revisited_time_s: np.ndarray | None = None
+    copy_starts: np.ndarray | None = None
+    copy_points: np.ndarray | None = None
+
+    def copy_of(self, patch: int) -> np.ndarray:
+        """(K,) int64 indices of the map's points that form patch ``patch``'s second layer
+        (increasing; empty without a copy, or when the stats were made without them)."""
+        if self.copy_starts is None or self.copy_points is None:
+            return np.zeros(0, dtype=np.int64)
+        return self.copy_points[self.copy_starts[patch]:self.copy_starts[patch + 1]]
 
 
 #: A copy built this long (seconds) before or after the layer it lies over comes from another
@@ -336,7 +350,7 @@ def second_layer_stats(
     loose = np.zeros(C, dtype=bool)
     layered = np.zeros(C, dtype=bool)
     layered_near = np.zeros(C, dtype=bool)
-    hits_patch, hits_off, hits_gap = [], [], []
+    hits_patch, hits_off, hits_gap, hits_point = [], [], [], []
     # the copies' points (with time): their cells, for the consensus, and their times
     layer_cells, layer_times = [], []
     loose_hits: list[tuple[np.ndarray, np.ndarray]] = []
@@ -416,6 +430,7 @@ def second_layer_stats(
         layered_near[ci[in_layer & (off <= near_offset_m)]] = True
         hits_patch.append(pp[in_layer])
         hits_off.append(off[in_layer])
+        hits_point.append(cand[in_layer])
         if t_all is not None:
             copy_t = t_all[cand[in_layer]]
             layer_cells.append(ci[in_layer])
@@ -450,8 +465,13 @@ def second_layer_stats(
         off_pt[hc] = True
         slot_own, slot_copy, burst_own, burst_copy = slot_evidence(
             t_all, off_pt, own, pid, counts, hc, hi, cell_patch, ccount)
+    # each patch's copy points, once each (a point can be probed from two cells of a patch)
+    n = np.int64(pts.shape[0])
+    pair = unique_sorted(hp.astype(np.int64) * n + np.concatenate(hits_point)) if hits_point else np.zeros(0, np.int64)
+    copy_starts = np.searchsorted(pair // n, np.arange(P + 1)).astype(np.int64)
     return LayerStats(share(layered), share(layered_near), share(loose), offset, gap, gap_med, float(cell_m),
-                      slot_own, slot_copy, burst_own, burst_copy, odd, confirmed, revisited)
+                      slot_own, slot_copy, burst_own, burst_copy, odd, confirmed, revisited,
+                      copy_starts, pair % n)
 
 
 #: A recording shorter than this many :data:`SLOT_S` slots is cut into this many slots instead

@@ -362,3 +362,22 @@ def test_the_copy_from_another_pass_says_when_it_was_built(rng):
     near = second_layer_stats(build_patches(pts, assign, t_near), pts, t_near, sigma_m=0.005)
     assert np.isnan(near.revisited_time_s).all()
     assert second_layer_stats(build_patches(pts, assign, None), pts, None, sigma_m=0.005).revisited_time_s is None
+
+
+def test_the_copy_of_a_patch_is_the_points_of_its_second_layer(rng):
+    """A wall with a copy 30 cm behind half of it (in no patch) and a perpendicular wall beyond
+    its end: the wall's copy is exactly the copy's points, the other wall has none; a sparser
+    pass merged into one thick patch with a denser one is that patch's copy, exactly."""
+    wall = sample_plane(rng, [0, 0, 0], X, Z, 4, 3, spacing=0.05, sigma=0.003)
+    copy = sample_plane(rng, [0, 0.3, 0], X, Z, 2, 3, spacing=0.05, sigma=0.003)
+    side = sample_plane(rng, [5.0, 0.05, 0], Y, Z, 2, 3, spacing=0.05, sigma=0.003)
+    s, _ = _stats([(wall, 0), (copy, -1), (side, 1)], times=[10.0, 130.0, 10.0])
+    np.testing.assert_array_equal(s.copy_of(0), np.arange(len(wall), len(wall) + len(copy)))
+    assert s.copy_of(1).size == 0 and s.copy_of(1).dtype == np.int64
+    a = sample_plane(rng, [0, 0, 0], X, Z, 4, 3, spacing=0.05, sigma=0.003)
+    b = sample_plane(rng, [0, 0.08, 0], X, Z, 4, 3, spacing=0.07, sigma=0.003)
+    pts = np.concatenate([a, b])
+    t = np.concatenate([np.full(len(a), 10.0), np.full(len(b), 200.0)])
+    patches = build_patches(pts, np.zeros(len(pts), dtype=np.int64), t)
+    merged = second_layer_stats(patches, pts, t, sigma_m=0.003)
+    np.testing.assert_array_equal(merged.copy_of(0), np.arange(len(a), len(pts)))

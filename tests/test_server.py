@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import types
 import socket
 from collections.abc import Iterator
 from pathlib import Path
@@ -39,6 +40,25 @@ def tiny_map(path: Path, seed: int = 0) -> Path:
     parts.append(np.c_[u, v, 0.8 + rng.normal(0, 0.005, u.size)])  # table
     pts = np.concatenate(parts)
     t = np.concatenate([np.linspace(0, 50, len(p)) + 100 * k for k, p in enumerate(parts)])
+    write_ply(path, PointMap(pts, t, source=str(path)))
+    return path
+
+
+def copied_wall_map(path: Path, seed: int = 0) -> Path:
+    """A floor and a wall (y = 10) built at 0-50 s and 100-150 s, and a second copy of the wall's
+    left half 30 cm in front of it (y = 9.7), built at 300-310 s (a revisit), as PLY."""
+    from mapquality.io import write_ply
+    from mapquality.pointmap import PointMap
+
+    rng = np.random.default_rng(seed)
+    u, v = rng.uniform(0, 10, (2, 2500))
+    floor = np.c_[u, v, rng.normal(0, 0.005, u.size)]
+    u, v = rng.uniform(0, 10, 2000), rng.uniform(0.2, 3, 2000)
+    wall = np.c_[u, rng.normal(10, 0.005, u.size), v]
+    u, v = rng.uniform(0, 5, 1000), rng.uniform(0.2, 3, 1000)
+    copy = np.c_[u, rng.normal(9.7, 0.005, u.size), v]
+    pts = np.concatenate([floor, wall, copy])
+    t = np.concatenate([np.linspace(0, 50, len(floor)), np.linspace(100, 150, len(wall)), np.linspace(300, 310, len(copy))])
     write_ply(path, PointMap(pts, t, source=str(path)))
     return path
 
@@ -142,6 +162,8 @@ def test_patch_panel_says_where_the_copy_is() -> None:
     assert "p(suspicious) <0.01 · p(loop | susp.) –" in tiny and "(>0.99)" in tiny
     assert paragraphs[3].startswith("copy: 87%") and paragraphs[5] == "neighbours: 3, 9"
     assert paragraphs[6] == "| feature | raw | transformed |\n|---|---:|---:|\n| x1_inv_mse | 2 | 0.5 |"
+    shown = views.patch_panel_markdown(dict(info, copy_shown=4321)).split("\n\n")
+    assert shown[3] == views.evidence_sentence(ev) + " — the copy's 4,321 points drawn in magenta"
 
 
 @pytest.mark.slow
@@ -470,3 +492,55 @@ def test_a_map_with_non_finite_rows_downloads_every_row(tmp_path: Path) -> None:
     assert (fields["patch"][hole] == -1).all() and (fields["label"][hole] == 0).all()
     np.testing.assert_array_equal(fields["label"][~hole], labels)
     assert (labels == 3).sum() > 0
+
+
+class _Stub:
+    """What the inspector's scene code touches of a viser client: point clouds, atomic()."""
+
+    client_id = "stub"
+
+    def __init__(self) -> None:
+        self.clouds: dict[str, Any] = {}
+        self.scene = self
+
+    def add_point_cloud(self, name: str, points: np.ndarray, colors: np.ndarray, **kw: Any) -> Any:
+        self.clouds[name] = types.SimpleNamespace(points=points, colors=colors, **kw)
+        return self.clouds[name]
+
+    def atomic(self) -> contextlib.AbstractContextManager[None]:
+        return contextlib.nullcontext()
+
+
+def test_a_selected_patch_shows_its_copy_in_magenta(tmp_path: Path) -> None:
+    """Selecting the wall draws the copy in front of it -- exactly its second-layer points -- in
+    the copy colour, its own points in the selection colour; the panel says so; unticking *Show
+    the copy* draws the whole selection in the selection colour and nothing in magenta."""
+    from app.server import ClientUI, run_server
+
+    path = copied_wall_map(tmp_path / "copied.ply")
+    srv = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", prior=False)
+    try:
+        assert srv.wait_ready(120), srv.status_text
+        s = srv.session
+        a = s.prepared.patches.assignment
+        left = 2500 + np.flatnonzero(s.prepared.pmap.points_xyz[2500:4500, 0] < 2.0)  # the wall under the copy
+        wall = int(np.bincount(a[left][a[left] >= 0]).argmax())
+        copy = s.prepared.layers.copy_of(wall)
+        assert copy.size > 400 and (copy >= 4500).all()  # the copy, not the floor or the wall
+        ui = ClientUI(_Stub())
+        ui.handles = {k: types.SimpleNamespace(content="", value=True) for k in ("selinfo", "panel", "show_copy")}
+        srv._uis["stub"] = ui
+        srv._select(ui.client, [wall], "replace")
+        clouds = ui.client.clouds
+        assert clouds["/copy"].visible and len(clouds["/copy"].points) == copy.size
+        np.testing.assert_array_equal(clouds["/copy"].points, s.display_xyz[s.display_positions_of(copy)])
+        assert tuple(clouds["/copy"].colors) == views.COPY_COLOR
+        own = s.display_mask_of(np.array([wall]))
+        assert len(clouds["/selection"].points) == own.sum() - np.isin(s.display_idx[own], copy).sum()
+        assert f"the copy's {copy.size:,} points drawn in magenta" in ui.handles["panel"].content
+        ui.handles["show_copy"].value = False
+        srv._on_show_copy(ui.client)
+        assert not clouds["/copy"].visible and len(clouds["/selection"].points) == own.sum()
+        assert "magenta" not in ui.handles["panel"].content
+    finally:
+        srv.stop()

@@ -28,7 +28,7 @@ sync_api = pytest.importorskip("playwright.sync_api", reason="playwright (Python
 pytest.importorskip("mapquality.pipeline", reason="needs the library pipeline (mapquality.pipeline)")
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from test_server import free_port, tiny_map
+from test_server import copied_wall_map, free_port, tiny_map
 
 
 def wait_for(cond: Callable[[], Any], timeout: float = 20.0, what: str = "condition") -> Any:
@@ -260,3 +260,53 @@ def test_retrain_shows_confusion_matrix(browser: Any, srv: Any) -> None:
     assert srv.model is not None and srv.model_path is not None and srv.model_path.exists()
     page.close()
 
+
+
+def test_a_clicked_patch_shows_its_copy_and_the_view_tab_hides_it(browser: Any, tmp_path: Path) -> None:
+    """On a map with a wall built twice 30 cm apart, clicking the wall (or its copy, whichever the
+    click meets first) draws the other in magenta and says so in the panel; unticking *Show the
+    copy* in the View tab takes it away."""
+    from app.picking import project_points
+    from app.server import run_server
+
+    server = run_server(copied_wall_map(tmp_path / "copied.ply"), None, port=free_port(), block=False,
+                        work_dir=tmp_path / "work", prior=False)
+    try:
+        assert server.wait_ready(120), server.status_text
+        page, ui = open_page(browser, server)
+        s = server.session
+
+        def settled() -> bool:  # the camera's flight home is over
+            before = np.array(ui.client.camera.position)
+            time.sleep(0.5)
+            return bool(np.allclose(before, ui.client.camera.position))
+
+        wait_for(settled, 20, "the camera to settle")
+        doubled = np.flatnonzero(s.prepared.layers.doubled_share > 0.5)
+        uv, depth = project_points(s.display_xyz, server.camera_state(ui.client))
+        ok = np.isin(s.display_patch, doubled) & (depth > 0) & np.all((uv > 0.1) & (uv < 0.9), axis=1)
+        cand = np.flatnonzero(ok)
+        eye = np.asarray(ui.client.camera.position, dtype=float)
+        # the point nearest the view's centre whose ray the inspector picks a doubled patch on (the
+        # floor can lie in front of the wall)
+        k = next(int(c) for c in cand[np.argsort(np.linalg.norm(uv[cand] - 0.5, axis=1))]
+                 if server.pick(ui.client, eye, (s.display_xyz[c] - eye) / np.linalg.norm(s.display_xyz[c] - eye))
+                 in doubled)
+        box = page.locator("canvas").first.bounding_box()
+        page.mouse.click(box["x"] + uv[k, 0] * box["width"], box["y"] + uv[k, 1] * box["height"])
+        wait_for(lambda: len(ui.selection) == 1, 15, "a patch to be selected")
+        (p,) = ui.selection
+        copy = s.prepared.layers.copy_of(p)
+        assert copy.size > 100, (p, s.prepared.layers.doubled_share[p])
+        wait_for(lambda: ui.copy_cloud is not None and ui.copy_cloud.visible, 10, "the copy to be drawn")
+        assert len(ui.copy_cloud.points) == s.display_positions_of(copy).size
+        page.get_by_text("points drawn in magenta").first.wait_for(timeout=10_000)
+        SHOTS.mkdir(exist_ok=True)
+        page.screenshot(path=str(SHOTS / "copy.png"))
+        page.get_by_role("tab", name="View").click()
+        page.get_by_text("Show the copy").first.click()
+        wait_for(lambda: not ui.copy_cloud.visible, 10, "the copy to be hidden")
+        assert len(ui.sel_cloud.points) == s.display_mask_of(np.array([p])).sum()
+        page.close()
+    finally:
+        server.stop()
