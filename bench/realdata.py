@@ -13,7 +13,9 @@ data, and compared with the registration as given:
 * **Ouster**: three real OS-1-128 frames (per-point time, 0.3 s in all) in the sensor frame and
   their three poses. The frames are placed with their poses, then with the middle frame's pose
   spoilt (a failed scan match of one frame: 10 cm along y, or 1 degree of yaw), then all in the
-  sensor frame (no poses: the sensor moved 25 cm per frame).
+  sensor frame (no poses: the sensor moved 25 cm per frame); and as posed but deskewed, every
+  point placed with the pose at its own time (:func:`mapquality.io.assemble_scans`), with each
+  pose taken as of its frame's start, middle or end (the files do not say).
 * **sample_c** (airborne, 4 flight lines over 287 s, per-point GPS time): as given, then with its
   largest line raised by 0.3 and 1 ft (a strip misaligned in height); read as metres (what the
   file says nothing against) and in feet (``--units ft``: analysed in metres); and again with the
@@ -56,9 +58,9 @@ from scipy.spatial.transform import Rotation
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import table  # noqa: E402
 
-from mapquality.io import in_metres, read_map  # noqa: E402
+from mapquality.io import assemble_scans, in_metres, read_map, rotation_to_quat_xyzw  # noqa: E402
 from mapquality.pipeline import MapQualityModel, model_path, odd_points, prepare, time_windows  # noqa: E402
-from mapquality.pointmap import PointMap  # noqa: E402
+from mapquality.pointmap import PointMap, Trajectory  # noqa: E402
 
 FAST_GICP = ("mobile/fast_gicp_251370668.pcd", "mobile/fast_gicp_251371071.pcd", "mobile/fast_gicp_relative.txt")
 AERIAL = "aerial/sample_c.las"
@@ -213,6 +215,15 @@ def ouster_rows(data: Path, model: MapQualityModel, near_m: float, visible_m: fl
         # the spoilt cases move the middle frame; without poses every frame is off
         r = score(model, placed, t, doubled, moved=frame == 1 if name.startswith("middle") else None)
         rows.append(["Ouster", name, "per point", *r.values()])
+    # as posed, deskewed (`mapquality assemble --deskew`): each point with the pose at its own
+    # time; the files do not say which instant of its frame a pose is of, so all three
+    scans = [PointMap(x[frame == i], t[frame == i]) for i in range(K.shape[0])]  # times on the poses' clock
+    for stamp, at in (("start", 0.0), ("middle", 0.05), ("end", 0.1)):
+        traj = Trajectory(0.1 * np.arange(K.shape[0]) + at, K[:, :, 3], rotation_to_quat_xyzw(K[:, :, :3]))
+        m = assemble_scans(scans, traj, deskew=True)
+        assert m.metadata["scan_times"] == "own"
+        r = score(model, m.world_xyz(), m.times_s, np.zeros(m.n_points, dtype=bool))
+        rows.append(["Ouster", f"with its poses, deskewed (pose at frame {stamp})", "per point", *r.values()])
     return rows
 
 

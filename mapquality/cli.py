@@ -37,6 +37,19 @@ def _metres(text: str) -> float:
     return value
 
 
+def _seconds(text: str) -> float:
+    """argparse type of --period: a finite number of seconds > 0."""
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a number of seconds > 0 (e.g. 0.1), found {text!r}")
+    return value
+
+
 def _add_units_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--units", default="auto", choices=UNITS,
                    help="unit of the map's coordinates (default: what the file declares, else metres); "
@@ -110,6 +123,30 @@ def cmd_synth(args: argparse.Namespace) -> int:
         f"{name} {100.0 * float((lab == c).mean()):.1f}%" for c, name in ((1, "plausible"), (2, "local"), (3, "loop"))
     )
     print(f"wrote {args.out}: {pmap.n_points} points ({shares})")
+    return 0
+
+
+def cmd_assemble(args: argparse.Namespace) -> int:
+    from mapquality.io import read_scans, read_trajectory, write_map
+
+    traj = read_trajectory(args.trajectory, times_path=args.trajectory_times, period_s=args.period,
+                           time_unit=args.time_unit)
+    pmap = read_scans(args.scans, traj, deskew=args.deskew, pose_stamp=args.pose_stamp, time_field=args.time_field,
+                      time_unit=args.time_unit)
+    write_map(args.out, pmap)
+    meta = pmap.metadata
+    how = {"order": "one pose per scan, in order", "time": "poses at the scans' own times"}[meta["pose_match"]]
+    times = {"own": "their own per-point times", "offsets": "pose time + per-point offsets",
+             "pose": "their pose's time", "mixed": "per-point offsets where a scan has them, else its pose's time"}
+    t = pmap.times_s
+    span = 0.0 if t is None else float(t.max() - t.min())
+    print(f"wrote {args.out}: {pmap.n_points:,} points from {meta['scans']} scans ({how}; times: "
+          f"{times[meta['scan_times']]}, {span:.3f} s){'; deskewed' if meta['deskewed'] else ''}")
+    from mapquality.io import dropped_notice
+
+    note = dropped_notice(pmap)
+    if note:
+        print(f"note: {note}", file=sys.stderr)
     return 0
 
 
@@ -292,6 +329,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=("small", "paper", "large", "aerial"), default="small")  # synth.PRESETS
     p.add_argument("--points", type=int, default=None, help="approximate number of points")
     p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("assemble", help="one map with time from scans in the sensor frame and their poses")
+    p.add_argument("scans", type=Path, nargs="+", help="scan files in order, or one folder of them (natural order)")
+    p.add_argument("--trajectory", type=Path, required=True,
+                   help="the sensor's poses: TUM (t x y z qx qy qz qw) or KITTI (3x4) with --trajectory-times or --period")
+    p.add_argument("--trajectory-times", type=Path, default=None, help="times file for a KITTI trajectory")
+    p.add_argument("--period", type=_seconds, default=None, help="KITTI without a times file: seconds between poses")
+    p.add_argument("--deskew", action="store_true",
+                   help="place every point with the pose at its own time (scans as the driver recorded them)")
+    p.add_argument("--pose-stamp", choices=("start", "middle", "end"), default="start",
+                   help="for per-point times that are offsets within a scan: the instant of the scan its pose is of")
+    p.add_argument("-o", "--out", type=Path, required=True)
+    p.add_argument("--time-field", default=None, help="name of the scans' per-point time field (default: auto)")
+    p.add_argument("--time-unit", default="auto", choices=TIME_UNITS, help="unit of the scans' and trajectory's times")
+    p.set_defaults(func=cmd_assemble)
 
     p = sub.add_parser("segment", help="add a `patch` field (plane patches by region growing)")
     p.add_argument("map", type=Path)

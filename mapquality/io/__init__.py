@@ -22,6 +22,9 @@ from mapquality.io.npz import write_npz as write_npz
 from mapquality.io.pcd import read_pcd as read_pcd
 from mapquality.io.ply import read_ply as read_ply
 from mapquality.io.ply import write_ply as write_ply
+from mapquality.io.scans import assemble_scans as assemble_scans
+from mapquality.io.scans import read_scans as read_scans
+from mapquality.io.scans import scan_paths as scan_paths
 from mapquality.io.times import TIME_FIELD_CANDIDATES as TIME_FIELD_CANDIDATES
 from mapquality.io.times import detect_time_unit as detect_time_unit
 from mapquality.io.times import find_time_field as find_time_field
@@ -39,6 +42,7 @@ __all__ = [
     "WRITE_EXTENSIONS",
     "DroppedPointsWarning",
     "assemble_map",
+    "assemble_scans",
     "check_units",
     "choose_origin",
     "conversion_notice",
@@ -52,8 +56,10 @@ __all__ = [
     "read_npz",
     "read_pcd",
     "read_ply",
+    "read_scans",
     "read_trajectory",
     "rotation_to_quat_xyzw",
+    "scan_paths",
     "to_seconds",
     "unit_undeclared",
     "write_map",

@@ -1,0 +1,252 @@
+"""A map from scans in the sensor frame and the poses they were taken from.
+
+Many SLAM systems save their result as keyframes -- one point cloud per scan, in the sensor's own
+frame -- and a trajectory, rather than as one map with a time per point; a recorded drive is the
+same. :func:`assemble_scans` puts such scans together into the map the two stages judge: every
+point placed with its scan's pose (``world = R p + t``, the pose being the sensor's in the map,
+TUM's ``t x y z qx qy qz qw`` or KITTI's ``[R | t]``), and timed by it, so that stage 2 can tell
+a copy built seconds apart (a failed scan match) from one built minutes apart (a missed loop
+closure). The map gets a field ``scan`` (int32, the scan's index, in the order given), as an E57
+survey does (:mod:`mapquality.io.e57`).
+
+Which pose is whose:
+
+* one pose per scan: scan ``i`` gets pose ``i`` (the trajectory's poses in time order);
+* otherwise, when every scan carries per-point times on the trajectory's clock (within its
+  span, :data:`CLOCK_SLACK_S` of slack, and not all starting alike), each scan gets the
+  trajectory's pose at its first point's time (positions interpolated linearly, rotations along
+  the shortest arc); anything else is an error that says what was expected.
+
+A point's time is its scan's pose time; when the scan has per-point times, plus the point's
+offset from the scan's first point (the pose is taken as the scan's start, or its middle or end:
+``pose_stamp``; files seldom say which) -- or the point's own
+time when the scans' times are already on the trajectory's clock (one pose per scan: when the
+middle of every scan's times is within one pose interval of its pose's time and the scans do not
+all start alike, as offsets from each scan's start would, near 0).
+
+**Deskew** (``deskew=True``): a spinning LiDAR builds a scan over its revolution (0.1 s at
+10 Hz) while the vehicle moves, so a scan placed with one pose is smeared by the motion during
+it: a wall seen at the start and at the end of the sweep is built twice, a few centimetres
+apart, which the second-layer evidence rightly calls a copy. With per-point times, every point
+is placed with the pose interpolated at its own time instead (beyond the last pose, extrapolated
+with the last interval's motion, at most one interval: the constant-velocity model of LiDAR
+odometry). Use it for scans as the driver recorded them; scans a SLAM system has already
+deskewed (most keyframe outputs) must not be deskewed again.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from mapquality.errors import MapFormatError
+from mapquality.io.assemble import assemble_map
+from mapquality.io.times import TimeUnitArg
+from mapquality.pointmap import PointMap, Trajectory
+
+#: Which instant of a scan its pose is of, for per-point times that are offsets within the scan.
+PoseStamp = Literal["start", "middle", "end"]
+
+#: Per-point times within this many seconds outside the trajectory's span still count as on its
+#: clock (a scan's last points come up to one revolution after its pose).
+CLOCK_SLACK_S = 1.0
+
+
+def scan_paths(inputs: Sequence[str | os.PathLike[str]]) -> list[Path]:
+    """The scan files: the files given, in the order given, or every map file of one folder in
+    natural order (``scan_9`` before ``scan_10``).
+
+    Raises:
+        MapFormatError: a missing path, a folder among several inputs, or a folder without map files.
+    """
+    from mapquality.io.maps import READ_EXTENSIONS
+
+    paths = [Path(p) for p in inputs]
+    if not paths:
+        raise MapFormatError("no scans given: expected scan files or one folder of them")
+    for p in paths:
+        if not p.exists():
+            raise MapFormatError(f"{p}: no such scan file or folder")
+    if len(paths) == 1 and paths[0].is_dir():
+        found = [p for p in paths[0].iterdir() if p.is_file() and p.suffix.lower() in READ_EXTENSIONS]
+        if not found:
+            raise MapFormatError(
+                f"{paths[0]}: folder holds no scan files; expected files ending {', '.join(READ_EXTENSIONS)}")
+        return sorted(found, key=_natural_key)
+    folders = [str(p) for p in paths if p.is_dir()]
+    if folders:
+        raise MapFormatError(f"{folders[0]} is a folder: give one folder of scans, or scan files")
+    return paths
+
+
+def _natural_key(p: Path) -> list[Any]:
+    return [int(s) if s.isdigit() else s.lower() for s in re.split(r"(\d+)", p.name)]
+
+
+def poses_at(trajectory: Trajectory, times_s: np.ndarray) -> tuple[Any, np.ndarray]:
+    """The trajectory's poses at ``times_s``: positions linear between the two poses around each
+    time, rotations along the shortest arc; before the first and after the last pose, the first
+    and last interval's motion carried on.
+
+    Args:
+        trajectory: at least two poses with rotations.
+        times_s: (N,) float64 seconds, on the trajectory's clock.
+
+    Returns:
+        (scipy ``Rotation`` of N rotations, (N, 3) float64 positions).
+
+    Raises:
+        MapFormatError: fewer than two poses, no rotations, or a time more than one interval
+            beyond the trajectory's ends.
+    """
+    from scipy.spatial.transform import Rotation
+
+    T, P, Q = trajectory.times_s, trajectory.positions_xyz, trajectory.quats_xyzw
+    if Q is None:
+        raise MapFormatError("the trajectory has no rotations: scans need full poses (TUM or KITTI)")
+    if T.size < 2 or not np.all(np.diff(T) > 0):
+        raise MapFormatError("interpolating poses needs a trajectory of two or more poses at distinct times")
+    t = np.asarray(times_s, dtype=np.float64)
+    k = np.clip(np.searchsorted(T, t, side="right") - 1, 0, T.size - 2)
+    f = (t - T[k]) / (T[k + 1] - T[k])
+    if t.size and (f.min() < -1.0 or f.max() > 2.0):
+        bad = float(t[np.argmax(np.maximum(-1.0 - f, f - 2.0))])
+        raise MapFormatError(
+            f"time {bad:.6f} s lies more than one pose interval outside the trajectory "
+            f"({T[0]:.6f} .. {T[-1]:.6f} s): expected point times on the trajectory's clock")
+    R = Rotation.from_quat(Q)
+    step = (R[:-1].inv() * R[1:]).as_rotvec()  # each interval's rotation, in the first pose's frame
+    rot = R[k] * Rotation.from_rotvec(step[k] * f[:, None])
+    pos = P[k] + (P[k + 1] - P[k]) * f[:, None]
+    return rot, pos
+
+
+def assemble_scans(
+    scans: Sequence[PointMap],
+    trajectory: Trajectory,
+    *,
+    deskew: bool = False,
+    pose_stamp: PoseStamp = "start",
+    source: str = "scans",
+) -> PointMap:
+    """One map from scans in the sensor frame and their poses (see the module docstring).
+
+    Args:
+        scans: the scans, each in its sensor's frame (metres), in order; with or without per-point
+            times.
+        trajectory: the sensor's poses in the map frame (metres): one per scan, or a trajectory on
+            the clock of the scans' own times.
+        deskew: place every point with the pose at its own time (needs per-point times).
+        pose_stamp: for per-point times that are offsets within each scan, which instant of the
+            scan a pose (and its time) is of: its first point (``"start"``), the middle of its
+            times or its last point. It shifts every time of a scan by at most its own span,
+            which matters to the deskew alone; times on the trajectory's clock need no convention.
+        source: the map's ``source``.
+
+    Returns:
+        The map: world coordinates, a time per point (seconds, the trajectory's clock), the field
+        ``scan`` and every field all scans share (same name, per-point shape); metadata
+        ``scans``, ``pose_match`` (``"order"`` or ``"time"``) and ``deskewed``.
+
+    Raises:
+        MapFormatError: no scans, poses that match the scans neither by count nor by time,
+            deskewing without per-point times or with fewer than two poses.
+    """
+    from scipy.spatial.transform import Rotation
+
+    if not scans:
+        raise MapFormatError("no scans given: expected at least one scan")
+    if trajectory.quats_xyzw is None:
+        raise MapFormatError("the trajectory has no rotations: scans need full poses (TUM or KITTI)")
+    T = trajectory.times_s
+    timed = [s.times_s is not None for s in scans]
+    if deskew and not all(timed):
+        i = timed.index(False)
+        name = f" ({scans[i].source})" if scans[i].source else ""
+        raise MapFormatError(f"deskewing needs a time per point, and scan {i}{name} has none")
+    firsts = np.array([float(s.times_s.min()) if s.times_s is not None else np.nan for s in scans])
+    lasts = np.array([float(s.times_s.max()) if s.times_s is not None else np.nan for s in scans])
+    step = float(np.median(np.diff(T))) if T.size > 1 else CLOCK_SLACK_S
+    # offsets within each scan all start alike (near 0); times on a clock start a scan apart
+    alike = len(scans) > 1 and bool(float(np.ptp(firsts)) < 0.5 * step) if all(timed) else True
+    if T.size == len(scans):
+        match = "order"
+        # on the poses' clock when each scan lies around its own pose's time (within one pose
+        # interval of the middle of its times: a pose of its start, middle or end)
+        on_clock = all(timed) and not alike and bool(np.all(np.abs(0.5 * (firsts + lasts) - T) <= step))
+    else:
+        match = "time"
+        on_clock = (all(timed) and not alike and bool(np.all(firsts >= T[0] - CLOCK_SLACK_S))
+                    and float(np.max(lasts)) <= T[-1] + CLOCK_SLACK_S)
+        if not on_clock:
+            raise MapFormatError(
+                f"{len(scans)} scan{'s' if len(scans) != 1 else ''} but {T.size} pose{'s' if T.size != 1 else ''}: "
+                f"expected one pose per scan (in order), or scans "
+                f"whose per-point times lie on the trajectory's clock ({T[0]:.6f} .. {T[-1]:.6f} s)")
+    if pose_stamp not in ("start", "middle", "end"):
+        raise MapFormatError(f"pose_stamp must be start, middle or end; found {pose_stamp!r}")
+    if deskew and T.size < 2:
+        raise MapFormatError("deskewing needs a trajectory of two or more poses")
+
+    xyz_parts, time_parts = [], []
+    for i, s in enumerate(scans):
+        p = s.world_xyz()
+        if s.times_s is None:
+            t = np.full(s.n_points, T[i])
+        elif on_clock:
+            t = s.times_s
+        else:
+            span = float(s.times_s.max()) - firsts[i]
+            t = T[i] + (s.times_s - firsts[i]) - {"start": 0.0, "middle": 0.5, "end": 1.0}[pose_stamp] * span
+        if deskew:
+            rot, pos = poses_at(trajectory, t)
+            xyz_parts.append(rot.apply(p) + pos)
+        else:
+            if match == "order":
+                rot1 = Rotation.from_quat(trajectory.quats_xyzw[i])
+                pos1 = trajectory.positions_xyz[i]
+            else:
+                r, q = poses_at(trajectory, np.array([float(t.min())]))
+                rot1, pos1 = r[0], q[0]
+            xyz_parts.append(rot1.apply(p) + pos1)
+        time_parts.append(t)
+    xyz = np.concatenate(xyz_parts)
+    columns: dict[str, np.ndarray] = {"time": np.concatenate(time_parts)}
+    columns["scan"] = np.concatenate([np.full(s.n_points, i, dtype=np.int32) for i, s in enumerate(scans)])
+    for name, arr in scans[0].fields.items():
+        if name in columns or not all(name in s.fields and s.fields[name].shape[1:] == arr.shape[1:] for s in scans):
+            continue
+        columns[name] = np.concatenate([s.fields[name] for s in scans])
+    meta = {"format": "scans", "scans": len(scans), "pose_match": match, "deskewed": bool(deskew),
+            "scan_times": "own" if on_clock else "offsets" if all(timed) else "pose" if not any(timed) else "mixed"}
+    pmap = assemble_map(columns, source=source, time_field="time", time_unit="s", metadata=meta, xyz=xyz)
+    pmap.trajectory = trajectory
+    return pmap
+
+
+def read_scans(
+    inputs: Sequence[str | os.PathLike[str]],
+    trajectory: Trajectory,
+    *,
+    deskew: bool = False,
+    pose_stamp: PoseStamp = "start",
+    time_field: str | None = None,
+    time_unit: TimeUnitArg = "auto",
+) -> PointMap:
+    """:func:`assemble_scans` of the scans read from files (:func:`scan_paths`).
+
+    Raises:
+        MapFormatError: see :func:`scan_paths`, :func:`mapquality.io.read_map` and
+            :func:`assemble_scans`.
+    """
+    from mapquality.io.maps import read_map
+
+    paths = scan_paths(inputs)
+    scans = [read_map(p, time_field=time_field, time_unit=time_unit) for p in paths]
+    src = str(paths[0].parent) if len(paths) > 1 else str(paths[0])
+    return assemble_scans(scans, trajectory, deskew=deskew, pose_stamp=pose_stamp, source=src)
