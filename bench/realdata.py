@@ -59,7 +59,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import table  # noqa: E402
 
 from mapquality.io import assemble_scans, in_metres, read_map, rotation_to_quat_xyzw  # noqa: E402
-from mapquality.pipeline import MapQualityModel, model_path, odd_points, prepare, time_windows  # noqa: E402
+from mapquality.cli import _scan_lines  # noqa: E402
+from mapquality.pipeline import (  # noqa: E402
+    MapQualityModel,
+    model_path,
+    odd_points,
+    prepare,
+    scan_summary,
+    time_windows,
+)
 from mapquality.pointmap import PointMap, Trajectory  # noqa: E402
 
 FAST_GICP = ("mobile/fast_gicp_251370668.pcd", "mobile/fast_gicp_251371071.pcd", "mobile/fast_gicp_relative.txt")
@@ -97,15 +105,20 @@ def visibly_doubled(right: np.ndarray, placed: np.ndarray, scan: np.ndarray, nrm
     return out
 
 
+#: classify's per-scan lines (``mapquality.cli._scan_lines``) of the maps scored with their scans
+SCAN_LINES: list[str] = []
+
+
 def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, doubled: np.ndarray,
-          unit_m: float = 1.0, units: str | None = None, moved: np.ndarray | None = None) -> dict:
+          unit_m: float = 1.0, units: str | None = None, moved: np.ndarray | None = None,
+          scan: np.ndarray | None = None, name: str = "") -> dict:
     """The printed row; ``unit_m`` is the map's length unit in metres (lengths printed in cm);
     ``units`` (``"ft"``) reads the map in that unit as ``--units`` does (analysed in metres);
     ``moved`` (N,) bool marks the scan, frame or line the case moves: the false alarms are also
     split into those on its points and those on the others', and so are the odd-one-out marks
     of the flagged points (``pipeline.odd_points``)."""
     t0 = time.perf_counter()
-    pmap = PointMap(xyz, times)
+    pmap = PointMap(xyz, times, fields={} if scan is None else {"scan": scan.astype(np.int32)})
     if units is not None:
         pmap = in_metres(pmap, units)
         unit_m = 1.0  # every length of the analysis is in metres then
@@ -119,6 +132,8 @@ def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, dou
                      f"{w['from_start_s'][1]:.0f} s {w['share']:.0%} (odd {w['odd_share']:.2f}"
                      + ("" if w.get("revisited_from_start_s") is None else f", with {w['revisited_from_start_s']:.0f} s")
                      + ")" for w in windows) or "-"
+    if scan is not None:
+        SCAN_LINES.extend([f"{name}:", *(_scan_lines(scan_summary(pm, prediction)) or ["  (no flag)"])])
     a = pm.patches.assignment
     point = np.where(a >= 0, pred[np.maximum(a, 0)], 0)
     flagged = point > 1
@@ -213,7 +228,8 @@ def ouster_rows(data: Path, model: MapQualityModel, near_m: float, visible_m: fl
         placed = place(P)
         doubled = visibly_doubled(right, placed, frame, nrm, near_m, visible_m)
         # the spoilt cases move the middle frame; without poses every frame is off
-        r = score(model, placed, t, doubled, moved=frame == 1 if name.startswith("middle") else None)
+        r = score(model, placed, t, doubled, moved=frame == 1 if name.startswith("middle") else None,
+                  scan=frame, name=f"Ouster, {name}")
         rows.append(["Ouster", name, "per point", *r.values()])
     # as posed, deskewed (`mapquality assemble --deskew`): each point with the pose at its own
     # time; the files do not say which instant of its frame a pose is of, so all three
@@ -347,6 +363,9 @@ def main() -> None:
           f"{args.visible_m * 100:g} cm to another scan's point within {args.near_m * 100:g} cm\n")
     print(table(rows, ["data", "registration", "time", "flagged patches", "local / loop", "doubled pts",
                        "recall", "false alarms", "of them far", "FA moved / rest", "odd moved / rest", "copy offset cm", "sigma cm", "estimate cm", "when (from the start)", "s"]))
+    # which frame to re-check, as `mapquality classify` says it for a map with a scan field
+    print("\nper scan (classify's lines; the Ouster frames as scans):")
+    print("\n".join(SCAN_LINES))
 
 
 if __name__ == "__main__":

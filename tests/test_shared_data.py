@@ -129,6 +129,38 @@ def test_a_misplaced_real_frame_is_flagged_and_the_posed_frames_are_not() -> Non
 
 
 @pytest.mark.slow
+def test_the_misplaced_frame_of_real_scans_is_the_scan_named_odd() -> None:
+    """The three real Ouster frames as scans with their KITTI poses (``assemble_scans``, as
+    ``mapquality assemble`` reads them): placed exactly as the poses say; with the middle frame
+    10 cm off, both sides of the disagreement are flagged alike, but the per-scan summary marks
+    the moved frame the odd one out several times as often as the other two; as posed it
+    singles out none."""
+    from mapquality.io import assemble_scans, read_trajectory
+    from mapquality.pipeline import MapQualityModel, classify_map, default_model_path, scan_summary
+    from mapquality.pointmap import PointMap
+
+    d = np.load(DATA / "mobile/OS-1-128_v2.3.0_1024x10_lb_n3_points_sensorframe.npz")
+    x = d["xyz"].astype(np.float64)
+    t = (d["t_ns"] - d["t_ns"].min()) / 1e9
+    frame = np.minimum((t / 0.1).astype(int), 2)
+    scans = [PointMap(x[frame == i], t[frame == i]) for i in range(3)]
+    traj = read_trajectory(DATA / "mobile/OS-1-128_v2.3.0_1024x10_lb_n3_poses_kitti.txt", period_s=0.1)
+    posed = assemble_scans(scans, traj)
+    order = np.argsort(frame, kind="stable")
+    np.testing.assert_allclose(posed.points_xyz, _ouster_frames(0.0).points_xyz[order], atol=1e-9)
+    model = MapQualityModel.load(default_model_path())
+    odd = []
+    for shift in (0.0, 0.1):
+        traj.positions_xyz[1, 1] += shift
+        _, pred, pm = classify_map(assemble_scans(scans, traj), model)
+        rows = scan_summary(pm, pred)["scans"]
+        assert [r["scan"] for r in rows] == [0, 1, 2]
+        odd.append([r["odd_share"] for r in rows])
+    assert max(odd[0]) - min(odd[0]) < 0.1
+    assert odd[1][1] > 3 * max(odd[1][0], odd[1][2])
+
+
+@pytest.mark.slow
 def test_a_raised_airborne_flight_line_is_flagged_and_the_survey_as_given_is_not() -> None:
     """Real airborne data (sample_c: four flight lines minutes apart, a point or so per square
     metre of each): its largest line raised 0.3 ft (9 cm) leaves a sparse copy over the roofs,
