@@ -59,7 +59,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import table  # noqa: E402
 
 from mapquality.io import assemble_scans, in_metres, read_map, rotation_to_quat_xyzw  # noqa: E402
-from mapquality.cli import _scan_lines  # noqa: E402
 from mapquality.pipeline import (  # noqa: E402
     MapQualityModel,
     model_path,
@@ -69,6 +68,7 @@ from mapquality.pipeline import (  # noqa: E402
     time_windows,
 )
 from mapquality.pointmap import PointMap, Trajectory  # noqa: E402
+from mapquality.per_scan import describe_scans  # noqa: E402
 
 FAST_GICP = ("mobile/fast_gicp_251370668.pcd", "mobile/fast_gicp_251371071.pcd", "mobile/fast_gicp_relative.txt")
 AERIAL = "aerial/sample_c.las"
@@ -105,7 +105,7 @@ def visibly_doubled(right: np.ndarray, placed: np.ndarray, scan: np.ndarray, nrm
     return out
 
 
-#: classify's per-scan lines (``mapquality.cli._scan_lines``) of the maps scored with their scans
+#: classify's per-scan lines (``mapquality.per_scan.describe_scans``) of the maps scored with their scans
 SCAN_LINES: list[str] = []
 
 
@@ -133,7 +133,7 @@ def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, dou
                      + ("" if w.get("revisited_from_start_s") is None else f", with {w['revisited_from_start_s']:.0f} s")
                      + ")" for w in windows) or "-"
     if scan is not None:
-        SCAN_LINES.extend([f"{name}:", *(_scan_lines(scan_summary(pm, prediction)) or ["  (no flag)"])])
+        SCAN_LINES.extend([f"{name}:", *(describe_scans(scan_summary(pm, prediction)) or ["  (no flag)"])])
     a = pm.patches.assignment
     point = np.where(a >= 0, pred[np.maximum(a, 0)], 0)
     flagged = point > 1

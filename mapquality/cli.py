@@ -238,7 +238,9 @@ def cmd_classify(args: argparse.Namespace) -> int:
               f"closure: a revisit){more}:")
         for w in shown:
             print("  " + describe(w))
-    for line in _scan_lines(rep.get("scans")):
+    from mapquality.per_scan import describe_scans
+
+    for line in describe_scans(rep.get("scans")):
         print(line)
     for notice in pred.notices:
         print(f"note: {notice}", file=sys.stderr)
@@ -247,35 +249,6 @@ def cmd_classify(args: argparse.Namespace) -> int:
 
 #: Suspicious patches ``classify`` lists (most suspicious points first).
 WORST_SHOWN = 5
-
-
-def _scan_lines(summary: dict[str, Any] | None) -> list[str]:
-    """What ``classify`` prints of the report's ``scans`` (``pipeline.scan_summary``): the scans
-    (flight lines) with flagged points, likeliest wrong first -- by their flagged share times the
-    share of it that is the odd one out (both sides of a disagreement are flagged; the odd one
-    out is the likelier wrong side), by the flagged share alone without time."""
-    if summary is None:
-        return []
-    rows = [r for r in summary["scans"] if r["flagged_share"] > 0]
-    if not rows:
-        return []
-    what = "flight line" if summary["field"] == "point_source_id" else "scan"
-    timed = all(r.get("odd_share") is not None for r in rows)
-
-    def weight(r: dict[str, Any]) -> float:
-        return float(r["flagged_share"]) * (float(r["odd_share"]) if timed else 1.0)
-
-    shown = sorted(rows, key=lambda r: (-weight(r), r["scan"]))[:WORST_SHOWN]
-    more = f"; all {len(summary['scans'])} in --report" if len(rows) > WORST_SHOWN else ""
-    order = "likeliest wrong first (flagged share x odd-one-out share)" if timed else "most flagged first"
-    lines = [f"{what}s with flagged points (field '{summary['field']}'), {order}{more}:"]
-    for r in shown:
-        text = (f"  {what} {r['scan']}: {r['flagged_share']:.0%} of its {r['n_points']:,} points flagged "
-                f"(local error {r['local_share']:.0%}, loop closure {r['loop_share']:.0%})")
-        if r.get("odd_share") is not None:
-            text += f"; {r['odd_share']:.0%} of them the odd one out"
-        lines.append(text)
-    return lines
 
 
 def _patch_line(r: dict[str, Any]) -> str:

@@ -62,6 +62,7 @@ from mapquality.layers import (
     second_layer_stats,
 )
 from mapquality.patches import PatchSet, compute_hulls
+from mapquality.per_scan import scan_field, summarize_scans
 from mapquality.pointmap import PointMap
 from mapquality.segmentation import SegmentResult, floor_notice, segment
 from mapquality.segmentation import segment_map as _segment_map
@@ -1223,51 +1224,13 @@ def report(pm: PreparedMap, pred: Prediction, model: MapQualityModel) -> dict[st
     }
 
 
-#: Per-point fields that name the scan (or flight line) a point came from, in order of preference:
-#: ``scan`` (E57 surveys, ``mapquality assemble``), ``point_source_id`` (LAS: the flight line).
-SCAN_FIELDS = ("scan", "point_source_id")
-
-
 def scan_summary(pm: PreparedMap, pred: Prediction) -> dict[str, Any] | None:
-    """Which scans (or flight lines) hold the flagged data: for a map made of several scans, the
-    unit a registration is done in, and so the unit a user re-registers.
-
-    Returns:
-        None unless the map has a :data:`SCAN_FIELDS` field of integers with two or more values;
-        else ``{"field": name, "scans": rows}`` with a row per scan, by id: ``scan``,
-        ``n_points``, ``flagged_share`` (of its points, in patches flagged suspicious),
-        ``local_share`` / ``loop_share`` (the same by cause), and ``odd_share``: of its flagged
-        points, the share in patches mostly the odd one out where they are doubled
-        (:func:`odd_points`; None without time or without a flag). Both sides of a disagreement
-        are flagged; the odd one out marks the likelier wrong side -- the scan whose share
-        stands out is the one to re-check.
-    """
-    name = next((f for f in SCAN_FIELDS if f in pm.pmap.fields), None)
+    """Which scans (or flight lines) of the map hold the flagged data
+    (:func:`mapquality.per_scan.summarize_scans`); None for a map without a scan field."""
+    name = scan_field(pm.pmap.fields)
     if name is None:
         return None
-    ids = np.asarray(pm.pmap.fields[name])
-    if ids.ndim != 1 or ids.dtype.kind not in "iu":
-        return None
-    uniq, inv = np.unique(ids, return_inverse=True)
-    if uniq.size < 2:
-        return None
-    k = uniq.size
-    n = np.bincount(inv, minlength=k)
-    pp = pred.point_pred
-    local = np.bincount(inv, weights=pp == 2, minlength=k)
-    loop = np.bincount(inv, weights=pp == 3, minlength=k)
-    flagged = local + loop
-    odd = odd_points(pm)
-    odd_n = None if odd is None else np.bincount(inv, weights=odd & (pp > 1), minlength=k)
-    rows = [{
-        "scan": int(uniq[j]),
-        "n_points": int(n[j]),
-        "flagged_share": round(float(flagged[j] / n[j]), 4),
-        "local_share": round(float(local[j] / n[j]), 4),
-        "loop_share": round(float(loop[j] / n[j]), 4),
-        "odd_share": None if odd_n is None or flagged[j] == 0 else round(float(odd_n[j] / flagged[j]), 4),
-    } for j in range(k)]
-    return {"field": name, "scans": rows}
+    return summarize_scans(name, pm.pmap.fields[name], pred.point_pred, odd_points(pm))
 
 
 def time_windows(pm: PreparedMap, pred: Prediction) -> list[dict[str, Any]] | None:

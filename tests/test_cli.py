@@ -203,27 +203,3 @@ def test_segment_in_feet_tiles_in_metres_and_writes_feet_back(tmp_path):
         assert ("analysed in metres (x 0.3048)" in res.stderr) == (units == "ft")
     assert counts == {"ft": 3, "m": 10}
     assert run("segment", tmp_path / "strip.ply", "-o", tmp_path / "o.ply", "--units", "yd").returncode == 2
-
-
-def test_the_scans_with_flagged_points_are_listed_likeliest_wrong_first():
-    """classify's per-scan lines: scans without a flag are left out; with time the order is by
-    flagged share x odd-one-out share (the moved scan first, though the others are flagged as
-    much), without time by the flagged share; LAS flight lines are called so."""
-    from mapquality.cli import _scan_lines
-
-    def row(i, flagged, odd):
-        return {"scan": i, "n_points": 1000 * (i + 1), "flagged_share": flagged, "local_share": flagged,
-                "loop_share": 0.0, "odd_share": odd}
-
-    rows = [row(0, 0.33, 0.15), row(1, 0.33, 0.63), row(2, 0.32, 0.14), row(3, 0.0, None)]
-    assert _scan_lines({"field": "scan", "scans": rows}) == [
-        "scans with flagged points (field 'scan'), likeliest wrong first (flagged share x odd-one-out share):",
-        "  scan 1: 33% of its 2,000 points flagged (local error 33%, loop closure 0%); 63% of them the odd one out",
-        "  scan 0: 33% of its 1,000 points flagged (local error 33%, loop closure 0%); 15% of them the odd one out",
-        "  scan 2: 32% of its 3,000 points flagged (local error 32%, loop closure 0%); 14% of them the odd one out"]
-    untimed = [row(0, 0.1, None), row(1, 0.3, None)]
-    assert _scan_lines({"field": "point_source_id", "scans": untimed}) == [
-        "flight lines with flagged points (field 'point_source_id'), most flagged first:",
-        "  flight line 1: 30% of its 2,000 points flagged (local error 30%, loop closure 0%)",
-        "  flight line 0: 10% of its 1,000 points flagged (local error 10%, loop closure 0%)"]
-    assert _scan_lines(None) == [] and _scan_lines({"field": "scan", "scans": [row(0, 0.0, None)]}) == []
