@@ -32,6 +32,7 @@ from mapquality.errors import MapQualityError
 from mapquality.io.maps import READ_EXTENSIONS
 from mapquality.labels import LABEL_COLORS, LABEL_SHORT_NAMES
 from mapquality.labelstore import LabelStore, load_labels, sidecar_path
+from mapquality.per_scan import scan_word
 
 logger = logging.getLogger(__name__)
 
@@ -41,6 +42,7 @@ UPLOAD_LIMIT_BYTES = 512 * 1024 * 1024
 PICK_TOLERANCE_PX = 8.0
 #: the When dropdown's first entry (no window picked)
 NO_WINDOW = "(pick a time window)"
+NO_SCAN = "(pick a scan)"
 MAP_SUFFIXES = READ_EXTENSIONS  # every format read_map reads
 
 
@@ -195,7 +197,8 @@ class InspectorServer:
 
     # ================================================================ model & map loading
     def _load_model(self, model_path: Path | None) -> None:
-        from mapquality.pipeline import MapQualityModel, model_path as resolve
+        from mapquality.pipeline import MapQualityModel
+        from mapquality.pipeline import model_path as resolve
 
         path = resolve(model_path)  # a file, or a bundled model's name (default, aerial)
         try:
@@ -428,6 +431,12 @@ class InspectorServer:
                      "scan match then; a loop closure: a revisit); pick one to select the flagged "
                      "patches built in it and fly there")
             h["when"].on_update(lambda e: self._on_window(e.client))
+            h["scan"] = gui.add_dropdown(
+                "Scan", (NO_SCAN,), initial_value=NO_SCAN, visible=False,
+                hint="the scans (flight lines) of the map with flagged data, likeliest wrong first: the "
+                     "share of a scan's flags that is the odd one out marks the wrong side; pick one to "
+                     "select the flagged patches mostly from it and fly there")
+            h["scan"].on_update(lambda e: self._on_scan(e.client))
             h["clear"] = gui.add_button("Clear selection", icon=viser.Icon.X)
             h["clear"].on_click(lambda e: self._select(e.client, [], "replace"))
             h["panel"] = gui.add_markdown(views.patch_panel_markdown({}))
@@ -767,17 +776,51 @@ class InspectorServer:
                              + ("" if w.get("revisited_from_start_s") is None else f" ↔ {w['revisited_from_start_s']:.1f} s")
                              for k, w in enumerate(s.time_windows())))
 
+    def _scan_options(self) -> tuple[str, ...]:
+        s = self.session
+        summary = None if s is None else s.scan_summary()
+        if summary is None:
+            return (NO_SCAN,)
+        what = scan_word(summary["field"])
+        # short: "1. scan 1: 33% flagged, 63% odd"
+        return (NO_SCAN, *(f"{k + 1}. {what} {r['scan']}: {r['flagged_share']:.0%} flagged"
+                           + ("" if r.get("odd_share") is None else f", {r['odd_share']:.0%} odd")
+                           for k, r in enumerate(summary["scans"])))
+
     def _update_windows(self, ui: ClientUI) -> None:
-        """The When dropdown lists the current prediction's windows (left as it is if unchanged)."""
-        h = ui.handles.get("when")
-        if h is None:
+        """The When and Scan dropdowns list the current prediction's windows and scans (left as
+        they are if unchanged); each is hidden when it has nothing to list."""
+        for key, opts in (("when", self._window_options()), ("scan", self._scan_options())):
+            h = ui.handles.get(key)
+            if h is None:
+                continue
+            if tuple(h.options) != opts:
+                h.options = opts  # viser falls back to the first option when the value is gone
+            visible = len(opts) > 1  # no time / no scan field, or nothing flagged
+            if h.visible != visible:
+                h.visible = visible
+
+    def _on_scan(self, client: viser.ClientHandle) -> None:
+        ui = self._ui(client)
+        s = self.session
+        value = str(ui.handles["scan"].value)
+        summary = None if s is None else s.scan_summary()
+        if s is None or summary is None or value == NO_SCAN:
             return
-        opts = self._window_options()
-        if tuple(h.options) != opts:
-            h.options = opts  # viser falls back to the first option when the value is gone
-        visible = len(opts) > 1  # hidden for a map without time, or nothing flagged
-        if h.visible != visible:
-            h.visible = visible
+        k = int(value.split(".", 1)[0]) - 1
+        if not 0 <= k < len(summary["scans"]):
+            return
+        row = summary["scans"][k]
+        ids = s.flagged_patches_of_scan(row["scan"])
+        what = scan_word(summary["field"])
+        if ids.size == 0:
+            self._notify(ui, "Nothing to select", f"No flagged patch is mostly from {what} {row['scan']}: its "
+                         "flagged points lie in patches built from other scans too.", color="yellow")
+            return
+        self._select(client, ids.tolist(), "replace")
+        ps = s.prepared.patches
+        lo, hi = ps.bbox_min[ids].min(axis=0), ps.bbox_max[ids].max(axis=0)
+        self._fly_to(client, (lo + hi) / 2.0, max(1.5 * float(np.max(hi - lo)), 4.0))
 
     def _on_window(self, client: viser.ClientHandle) -> None:
         ui = self._ui(client)

@@ -301,6 +301,7 @@ class MapSession:
         self.point_spacing_m = estimate_spacing(self.display_xyz)
         self._hand_patch = np.zeros(prepared.n_patches, dtype=np.uint8)
         self._windows: tuple[Any, list[dict[str, Any]]] | None = None  # (prediction, its time windows)
+        self._scans: tuple[Any, dict[str, Any] | None] | None = None  # (prediction, its scan summary)
         self._hand_version = -1
         self.display_patch = prepared.patches.assignment[self.display_idx]
         # neighbours per patch from the stage-1 graph
@@ -449,6 +450,38 @@ class MapSession:
         rows = [] if pred is None else (time_windows(self.prepared, pred) or [])
         self._windows = (pred, rows)
         return rows
+
+    def scan_summary(self) -> dict[str, Any] | None:
+        """Which scans (flight lines) hold the flagged data (``classify``'s report ``scans``,
+        :func:`mapquality.pipeline.scan_summary`) for the current prediction, its rows likeliest
+        wrong first (:func:`mapquality.per_scan.describe_scans`' order) and only those with a flag;
+        None for a map without a scan field, or without a prediction. Computed once per prediction."""
+        from mapquality.per_scan import likeliest_wrong_first
+        from mapquality.pipeline import scan_summary
+
+        pred = self.prediction
+        if self._scans is not None and self._scans[0] is pred:
+            return self._scans[1]
+        summary = None if pred is None else scan_summary(self.prepared, pred)
+        if summary is not None:
+            summary = {**summary, "scans": likeliest_wrong_first(summary["scans"])}
+        self._scans = (pred, summary)
+        return summary
+
+    def flagged_patches_of_scan(self, scan: int, *, min_share: float = 0.5) -> np.ndarray:
+        """(K,) ids of the flagged patches mostly (``min_share`` of their points) from scan
+        ``scan`` of the map's scan field, by decreasing size: that scan's share of the flags,
+        without the surfaces of other scans it lies on."""
+        summary = self.scan_summary()
+        if summary is None or self.prediction is None:
+            return np.zeros(0, dtype=np.int64)
+        pm = self.prepared
+        a = pm.patches.assignment
+        inside = (a >= 0) & (np.asarray(pm.pmap.fields[summary["field"]]) == scan)
+        built = np.bincount(a[inside], minlength=pm.n_patches)
+        n = np.maximum(pm.patches.n_points, 1)
+        ids = np.flatnonzero((np.asarray(self.prediction.patch_pred) > 1) & (built >= min_share * n))
+        return ids[np.argsort(-pm.patches.n_points[ids], kind="stable")]
 
     def patches_built_in(self, window: dict[str, Any], *, min_share: float = 0.5) -> np.ndarray:
         """(K,) ids of the patches predicted with ``window``'s label that were mostly (``min_share``

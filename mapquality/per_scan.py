@@ -34,6 +34,11 @@ def scan_field(fields: Mapping[str, np.ndarray]) -> str | None:
     return None
 
 
+def scan_word(field: str) -> str:
+    """What one value of the scan field is called: a flight line (LAS), else a scan."""
+    return "flight line" if field == "point_source_id" else "scan"
+
+
 def summarize_scans(
     field: str, scan_ids: np.ndarray, point_pred: np.ndarray, odd: np.ndarray | None
 ) -> dict[str, Any] | None:
@@ -75,22 +80,32 @@ def summarize_scans(
     return {"field": field, "scans": rows}
 
 
+def likeliest_wrong_first(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The rows of :func:`summarize_scans` with a flag, likeliest wrong first: by the flagged share
+    times the share of it that is the odd one out (both sides of a disagreement are flagged; the
+    odd one out is the likelier wrong side), then by the flagged share (alone where a row has no
+    odd-one-out share: no time), then by scan id."""
+    flagged = [r for r in rows if r["flagged_share"] > 0]
+    timed = all(r.get("odd_share") is not None for r in flagged)
+
+    def weight(r: dict[str, Any]) -> float:
+        return float(r["flagged_share"]) * float(r["odd_share"]) if timed else 0.0
+
+    return sorted(flagged, key=lambda r: (-weight(r), -float(r["flagged_share"]), r["scan"]))
+
+
 def describe_scans(summary: dict[str, Any] | None) -> list[str]:
     """The scans (flight lines) with flagged points in words, likeliest wrong first: by their
     flagged share times the share of it that is the odd one out, by the flagged share alone
     without time; at most :data:`SCANS_SHOWN`, after a header line. Empty when none is flagged."""
     if summary is None:
         return []
-    rows = [r for r in summary["scans"] if r["flagged_share"] > 0]
+    rows = likeliest_wrong_first(summary["scans"])
     if not rows:
         return []
-    what = "flight line" if summary["field"] == "point_source_id" else "scan"
+    what = scan_word(summary["field"])
     timed = all(r.get("odd_share") is not None for r in rows)
-
-    def weight(r: dict[str, Any]) -> float:
-        return float(r["flagged_share"]) * (float(r["odd_share"]) if timed else 1.0)
-
-    shown = sorted(rows, key=lambda r: (-weight(r), r["scan"]))[:SCANS_SHOWN]
+    shown = rows[:SCANS_SHOWN]
     more = f"; all {len(summary['scans'])} in --report" if len(rows) > SCANS_SHOWN else ""
     order = "likeliest wrong first (flagged share x odd-one-out share)" if timed else "most flagged first"
     lines = [f"{what}s with flagged points (field '{summary['field']}'), {order}{more}:"]

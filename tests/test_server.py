@@ -45,8 +45,10 @@ def tiny_map(path: Path, seed: int = 0) -> Path:
 
 
 def copied_wall_map(path: Path, seed: int = 0) -> Path:
-    """A floor and a wall (y = 10) built at 0-50 s and 100-150 s, and a second copy of the wall's
-    left half 30 cm in front of it (y = 9.7), built at 300-310 s (a revisit), as PLY."""
+    """A floor built at 0-50 s and a wall (y = 10) built in two passes along it, at 100-150 s
+    and 200-250 s (scan 0), and a third copy of the wall's left half 30 cm in front of it
+    (y = 9.7), built in one pass at 300-310 s (a revisit that was not closed; scan 1), as PLY
+    with a ``scan`` field."""
     from mapquality.io import write_ply
     from mapquality.pointmap import PointMap
 
@@ -58,8 +60,11 @@ def copied_wall_map(path: Path, seed: int = 0) -> Path:
     u, v = rng.uniform(0, 5, 1000), rng.uniform(0.2, 3, 1000)
     copy = np.c_[u, rng.normal(9.7, 0.005, u.size), v]
     pts = np.concatenate([floor, wall, copy])
-    t = np.concatenate([np.linspace(0, 50, len(floor)), np.linspace(100, 150, len(wall)), np.linspace(300, 310, len(copy))])
-    write_ply(path, PointMap(pts, t, source=str(path)))
+    # each spot of the wall seen once per pass (time along the wall), the copy once
+    t_wall = np.where(np.arange(len(wall)) % 2 == 0, 100.0, 200.0) + 5.0 * wall[:, 0]
+    t = np.concatenate([np.linspace(0, 50, len(floor)), t_wall, 300.0 + 2.0 * copy[:, 0]])
+    scan = np.r_[np.zeros(len(floor) + len(wall), np.int32), np.ones(len(copy), np.int32)]
+    write_ply(path, PointMap(pts, t, fields={"scan": scan}, source=str(path)))
     return path
 
 
@@ -510,6 +515,8 @@ class _Stub:
     def atomic(self) -> contextlib.AbstractContextManager[None]:
         return contextlib.nullcontext()
 
+    camera = types.SimpleNamespace(position=np.zeros(3), look_at=np.zeros(3))
+
 
 def test_a_selected_patch_shows_its_copy_in_magenta(tmp_path: Path) -> None:
     """Selecting the wall draws the copy in front of it -- exactly its second-layer points -- in
@@ -542,5 +549,37 @@ def test_a_selected_patch_shows_its_copy_in_magenta(tmp_path: Path) -> None:
         srv._on_show_copy(ui.client)
         assert not clouds["/copy"].visible and len(clouds["/selection"].points) == own.sum()
         assert "magenta" not in ui.handles["panel"].content
+    finally:
+        srv.stop()
+
+
+def test_the_scan_list_names_the_scans_with_flags_and_selects_one(tmp_path: Path) -> None:
+    """A map with a scan field: the Scan dropdown lists the scans with flagged data, likeliest
+    wrong first (the copy, built later and in less of the recording, over the wall), and picking
+    one selects the flagged patches mostly from it -- the copy's, not the wall's."""
+    from app.server import NO_SCAN, ClientUI, run_server
+
+    path = copied_wall_map(tmp_path / "copied.ply")
+    srv = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", prior=False)
+    try:
+        assert srv.wait_ready(120), srv.status_text
+        s = srv.session
+        summary = s.scan_summary()
+        assert summary["field"] == "scan" and [r["scan"] for r in summary["scans"]] == [1, 0]
+        opts = srv._scan_options()
+        r1, r0 = summary["scans"]
+        assert opts == (NO_SCAN, f"1. scan 1: {r1['flagged_share']:.0%} flagged, {r1['odd_share']:.0%} odd",
+                        f"2. scan 0: {r0['flagged_share']:.0%} flagged, {r0['odd_share']:.0%} odd")
+        assert r1["odd_share"] > r0["odd_share"]
+        ui = ClientUI(_Stub())
+        ui.handles = {k: types.SimpleNamespace(content="", value=True) for k in ("selinfo", "panel", "show_copy")}
+        ui.handles["scan"] = types.SimpleNamespace(value=opts[1])
+        srv._uis["stub"] = ui
+        srv._on_scan(ui.client)
+        a = s.prepared.patches.assignment
+        want = s.flagged_patches_of_scan(1)
+        assert sorted(ui.selection) == sorted(want.tolist()) and len(want) > 0
+        for p in ui.selection:  # every selected patch is flagged and mostly the copy's points
+            assert s.prediction.patch_pred[p] > 1 and (np.flatnonzero(a == p) >= 4500).mean() >= 0.5
     finally:
         srv.stop()

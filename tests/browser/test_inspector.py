@@ -265,7 +265,7 @@ def test_retrain_shows_confusion_matrix(browser: Any, srv: Any) -> None:
 def test_a_clicked_patch_shows_its_copy_and_the_view_tab_hides_it(browser: Any, tmp_path: Path) -> None:
     """On a map with a wall built twice 30 cm apart, clicking the wall (or its copy, whichever the
     click meets first) draws the other in magenta and says so in the panel; unticking *Show the
-    copy* in the View tab takes it away."""
+    copy* in the View tab takes it away; the Scan list selects the flagged data of a scan."""
     from app.picking import project_points
     from app.server import run_server
 
@@ -307,6 +307,12 @@ def test_a_clicked_patch_shows_its_copy_and_the_view_tab_hides_it(browser: Any, 
         page.get_by_text("Show the copy").first.click()
         wait_for(lambda: not ui.copy_cloud.visible, 10, "the copy to be hidden")
         assert len(ui.sel_cloud.points) == s.display_mask_of(np.array([p])).sum()
+        # the Scan list (the map has a scan field): the copy's scan first, picking it selects its flags
+        page.get_by_role("tab", name="Label").click()
+        page.locator("input[value='(pick a scan)']").first.click()
+        page.get_by_role("option", name="1. scan 1:").first.click()
+        want = sorted(s.flagged_patches_of_scan(1).tolist())
+        wait_for(lambda: sorted(ui.selection) == want and len(want) > 0, 15, "the scan's flagged patches")
         page.close()
     finally:
         server.stop()
