@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import types
 import socket
+import types
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
