@@ -39,7 +39,8 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
         ``{"source", "format", "n_points", "fields": {name: dtype}, "extent": {"min", "max",
         "size"} (world coordinates, file units), "origin", "time": None | {"field", "unit",
         "min_s", "max_s", "span_s"}, "labels": None | {code: {"name", "count"}}, "pred": same,
-        "dropped_non_finite", "flight_lines": None | {"count", "gap_s"}}``, and ``unit`` ({name, metres, converted}) when the file says its
+        "dropped_non_finite", "flight_lines": None | {"count", "gap_s"}, "scans": the same for a
+        ``scan`` field}``, and ``unit`` ({name, metres, converted}) when the file says its
         coordinate unit or the map was read in another unit than metres (``converted``: analysed
         in metres, written back in that unit). Time values are seconds; ``pred`` counts appear when the map carries the
         classifier's ``pred`` field.
@@ -73,15 +74,18 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
         "labels": _code_counts(pmap.fields["label"]) if "label" in pmap.fields else None,
         "pred": _code_counts(pmap.fields["pred"]) if "pred" in pmap.fields else None,
         "dropped_non_finite": int(pmap.metadata.get("dropped_non_finite", 0)),
-        "flight_lines": _flight_lines(pmap),
+        "flight_lines": _sources(pmap, "point_source_id"),
+        "scans": _sources(pmap, "scan"),
     }
 
 
-def _flight_lines(pmap: PointMap) -> dict[str, Any] | None:
-    """A LAS file's point sources (``point_source_id``: the flight lines of an airborne survey):
-    how many, and the median time between their starts, or None without that field."""
-    ids = pmap.fields.get("point_source_id")
-    if ids is None:
+def _sources(pmap: PointMap, field: str) -> dict[str, Any] | None:
+    """A map's sources by a per-point field -- a LAS file's point sources (``point_source_id``:
+    the flight lines of an airborne survey), the scans of an E57 survey or of ``mapquality
+    assemble`` (``scan``): how many, and the median time between their starts, or None without
+    that field."""
+    ids = pmap.fields.get(field)
+    if ids is None or np.asarray(ids).ndim != 1:
         return None
     ids = np.asarray(ids)
     uniq, inv = np.unique(ids, return_inverse=True)
@@ -152,6 +156,10 @@ def format_summary(d: dict[str, Any]) -> str:
         gap = f", starting {_fmt_duration(fl['gap_s'])} apart (median)" if fl.get("gap_s") is not None else ""
         lines.append(f"point sources (point_source_id; the flight lines of an airborne survey): "
                      f"{fl['count']}{gap}")
+    sc = d.get("scans")
+    if sc:
+        gap = f", starting {_fmt_duration(sc['gap_s'])} apart (median)" if sc.get("gap_s") is not None else ""
+        lines.append(f"scans (field 'scan'): {sc['count']}{gap}")
     if d.get("labels") is not None:
         lines.append("labels: " + _fmt_counts(d["labels"], n))
     if d.get("pred") is not None:

@@ -833,6 +833,10 @@ def test_info_tells_the_point_sources_and_an_undeclared_las_unit() -> None:
     assert "point sources (point_source_id; the flight lines of an airborne survey): 3, starting 2.08 min apart" in text
     assert "unit: none declared: read as metres (give --units ft" in text
     assert describe_map(PointMap(np.zeros((2, 3))))["flight_lines"] is None
+    scans = describe_map(PointMap(np.zeros((4, 3)), np.array([0.0, 0.05, 0.1, 0.3]),
+                                  fields={"scan": np.array([0, 0, 1, 2], dtype=np.int32)}))
+    assert scans["scans"] == {"count": 3, "gap_s": 0.15} and scans["flight_lines"] is None
+    assert "scans (field 'scan'): 3, starting 150 ms apart (median)" in format_summary(scans)
     given = PointMap(np.zeros((2, 3)), metadata={"format": "las/1.4/pf6", "unit_source": "given",
                                                   "coordinate_unit": "metre"})
     assert "unit: metre" in format_summary(describe_map(given))
