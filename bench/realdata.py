@@ -111,14 +111,14 @@ SCAN_LINES: list[str] = []
 
 def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, doubled: np.ndarray,
           unit_m: float = 1.0, units: str | None = None, moved: np.ndarray | None = None,
-          scan: np.ndarray | None = None, name: str = "") -> dict:
+          scan: np.ndarray | None = None, name: str = "", scan_field: str = "scan") -> dict:
     """The printed row; ``unit_m`` is the map's length unit in metres (lengths printed in cm);
     ``units`` (``"ft"``) reads the map in that unit as ``--units`` does (analysed in metres);
     ``moved`` (N,) bool marks the scan, frame or line the case moves: the false alarms are also
     split into those on its points and those on the others', and so are the odd-one-out marks
     of the flagged points (``pipeline.odd_points``)."""
     t0 = time.perf_counter()
-    pmap = PointMap(xyz, times, fields={} if scan is None else {"scan": scan.astype(np.int32)})
+    pmap = PointMap(xyz, times, fields={} if scan is None else {scan_field: scan.astype(np.int32)})
     if units is not None:
         pmap = in_metres(pmap, units)
         unit_m = 1.0  # every length of the analysis is in metres then
@@ -265,9 +265,12 @@ def aerial_rows(data: Path, model: MapQualityModel, near_m: float, visible_m: fl
             placed = right.copy()
             placed[big, 2] += dz
             doubled = visibly_doubled(right, placed, line, nrm, near, visible)
-            r = score(model, placed, m.times_s if timed else None, doubled, unit_m=FOOT_M, units=units,
-                      moved=big if dz else None)
             what = "as given" if dz == 0 else f"largest line raised {dz:g} ft"
+            # which flight line classify names (in feet, where the analysis is in metres)
+            r = score(model, placed, m.times_s if timed else None, doubled, unit_m=FOOT_M, units=units,
+                      moved=big if dz else None, scan=line if units == "ft" else None,
+                      name=f"sample_c --units ft{tag}, {what}, time {'per point' if timed else 'none'}"
+                           f" (largest line: {int(ids[np.argmax(counts)])})", scan_field="point_source_id")
             rows.append([("sample_c" if units is None else "sample_c --units ft") + tag, what,
                          "per point" if timed else "none", *r.values()])
     return rows
@@ -364,7 +367,7 @@ def main() -> None:
     print(table(rows, ["data", "registration", "time", "flagged patches", "local / loop", "doubled pts",
                        "recall", "false alarms", "of them far", "FA moved / rest", "odd moved / rest", "copy offset cm", "sigma cm", "estimate cm", "when (from the start)", "s"]))
     # which frame to re-check, as `mapquality classify` says it for a map with a scan field
-    print("\nper scan (classify's lines; the Ouster frames as scans):")
+    print("\nper scan (classify's lines; the Ouster frames as scans, sample_c's flight lines):")
     print("\n".join(SCAN_LINES))
 
 

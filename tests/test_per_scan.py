@@ -43,3 +43,10 @@ def test_the_summary_counts_each_scans_flags_and_odd_ones_exactly():
     assert scan_field({"point_source_id": np.array([1, 2]), "scan": np.array([0, 1])}) == "scan"
     assert scan_field({"point_source_id": np.array([1, 2], np.uint16)}) == "point_source_id"
     assert scan_field({"scan": np.array([0.5, 1.0])}) is None and scan_field({}) is None
+
+
+def test_a_share_above_zero_is_never_printed_as_none():
+    rows = [{"scan": 3, "n_points": 400, "flagged_share": 0.004, "local_share": 0.0, "loop_share": 0.004,
+             "odd_share": 0.0}]
+    assert describe_scans({"field": "scan", "scans": rows})[1] == (
+        "  scan 3: <1% of its 400 points flagged (local error 0%, loop closure <1%); 0% of them the odd one out")

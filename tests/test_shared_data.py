@@ -176,12 +176,21 @@ def test_a_raised_airborne_flight_line_is_flagged_and_the_survey_as_given_is_not
     for dz in (0.0, 0.3):
         xyz = m.points_xyz.copy()
         xyz[line == ids[np.argmax(counts)], 2] += dz
-        pm = prepare(PointMap(xyz, m.times_s), model.config)
-        pred = np.asarray(model.predict(pm).patch_pred)
+        pm = prepare(PointMap(xyz, m.times_s, fields={"point_source_id": line}), model.config)
+        prediction = model.predict(pm)
+        pred = np.asarray(prediction.patch_pred)
         a = pm.patches.assignment
         flagged.append(float((np.where(a >= 0, pred[np.maximum(a, 0)], 1) > 1).mean()))
     assert flagged[0] < 0.01
     assert flagged[1] > 0.1
+    # classify names the raised line first: the lines under it are flagged as much, but its
+    # flags are the odd one out
+    from mapquality.per_scan import likeliest_wrong_first
+    from mapquality.pipeline import scan_summary
+
+    rows = likeliest_wrong_first(scan_summary(pm, prediction)["scans"])
+    assert rows[0]["scan"] == ids[np.argmax(counts)]
+    assert rows[0]["odd_share"] > 3 * max(r["odd_share"] for r in rows[1:])
 
 
 @pytest.mark.slow
