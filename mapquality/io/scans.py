@@ -195,7 +195,7 @@ def assemble_scans(
 
     xyz_parts, time_parts = [], []
     for i, s in enumerate(scans):
-        p = s.world_xyz()
+        p = s.points_xyz + s.origin_xyz * s.unit_m  # the sensor frame, in metres (as the poses)
         if s.times_s is None:
             t = np.full(s.n_points, T[i])
         elif on_clock:
