@@ -129,8 +129,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
 def cmd_assemble(args: argparse.Namespace) -> int:
     from mapquality.io import read_scans, read_trajectory, write_map
 
-    traj = read_trajectory(args.trajectory, times_path=args.trajectory_times, period_s=args.period,
-                           time_unit=args.time_unit)
+    traj = read_trajectory(args.trajectory, times_path=args.trajectory_times, period_s=args.period)
     pmap = read_scans(args.scans, traj, deskew=args.deskew, pose_stamp=args.pose_stamp, time_field=args.time_field,
                       time_unit=args.time_unit)
     write_map(args.out, pmap)
@@ -346,7 +345,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="for per-point times that are offsets within a scan: the instant of the scan its pose is of")
     p.add_argument("-o", "--out", type=Path, required=True)
     p.add_argument("--time-field", default=None, help="name of the scans' per-point time field (default: auto)")
-    p.add_argument("--time-unit", default="auto", choices=TIME_UNITS, help="unit of the scans' and trajectory's times")
+    p.add_argument("--time-unit", default="auto", choices=TIME_UNITS,
+                   help="unit of the scans' per-point times (default: detected; the trajectory's are detected)")
     p.set_defaults(func=cmd_assemble)
 
     p = sub.add_parser("segment", help="add a `patch` field (plane patches by region growing)")
