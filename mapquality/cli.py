@@ -130,8 +130,10 @@ def cmd_assemble(args: argparse.Namespace) -> int:
     from mapquality.io import read_scans, read_trajectory, write_map
 
     traj = read_trajectory(args.trajectory, times_path=args.trajectory_times, period_s=args.period)
+    # KITTI poses a period apart, without times: pose i is i periods after the first point
+    from_first = args.period is not None and args.trajectory_times is None
     pmap = read_scans(args.scans, traj, deskew=args.deskew, pose_stamp=args.pose_stamp, time_field=args.time_field,
-                      time_unit=args.time_unit)
+                      time_unit=args.time_unit, clock_from_first_point=from_first)
     write_map(args.out, pmap)
     meta = pmap.metadata
     how = {"order": "one pose per scan, in order", "time": "poses at the scans' own times"}[meta["pose_match"]]
@@ -139,7 +141,8 @@ def cmd_assemble(args: argparse.Namespace) -> int:
              "pose": "their pose's time", "mixed": "per-point offsets where a scan has them, else its pose's time"}
     t = pmap.times_s
     span = 0.0 if t is None else float(t.max() - t.min())
-    print(f"wrote {args.out}: {pmap.n_points:,} points from {meta['scans']} scans ({how}; times: "
+    scans = f"{meta['scans']} scan{'s' if meta['scans'] != 1 else ''}"
+    print(f"wrote {args.out}: {pmap.n_points:,} points from {scans} ({how}; times: "
           f"{times[meta['scan_times']]}, {span:.3f} s){'; deskewed' if meta['deskewed'] else ''}")
     from mapquality.io import dropped_notice
 
@@ -338,7 +341,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trajectory", type=Path, required=True,
                    help="the sensor's poses: TUM (t x y z qx qy qz qw) or KITTI (3x4) with --trajectory-times or --period")
     p.add_argument("--trajectory-times", type=Path, default=None, help="times file for a KITTI trajectory")
-    p.add_argument("--period", type=_seconds, default=None, help="KITTI without a times file: seconds between poses")
+    p.add_argument("--period", type=_seconds, default=None,
+                   help="KITTI without a times file: seconds between poses (the first pose at the scans' first point)")
     p.add_argument("--deskew", action="store_true",
                    help="place every point with the pose at its own time (scans as the driver recorded them)")
     p.add_argument("--pose-stamp", choices=("start", "middle", "end"), default="start",

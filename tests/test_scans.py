@@ -102,6 +102,7 @@ def test_deskew_undoes_the_motion_during_a_sweep() -> None:
     scans, truth = [], []
     for i in range(3):
         t = tp[i] + np.sort(rng.uniform(0.0, 0.1, 400))
+        t[0] = tp[i]  # each scan's first point at its pose's time
         w = np.column_stack([rng.uniform(-2, 6, t.size), np.full(t.size, 5.0), rng.uniform(0, 3, t.size)])
         r, p = pose(t)
         scans.append(PointMap(r.inv().apply(w - p), t))
@@ -109,6 +110,17 @@ def test_deskew_undoes_the_motion_during_a_sweep() -> None:
     m = assemble_scans(scans, traj, deskew=True)
     np.testing.assert_allclose(m.world_xyz(), np.vstack(truth), atol=1e-9)
     assert m.metadata["deskewed"]
+    # the whole recording as one file: deskewed, the same points; with one pose, refused
+    one = PointMap(np.vstack([sc.points_xyz for sc in scans]), np.concatenate([sc.times_s for sc in scans]))
+    np.testing.assert_allclose(assemble_scans([one], traj, deskew=True).world_xyz(), np.vstack(truth), atol=1e-9)
+    with pytest.raises(MapFormatError, match=r"scan 0 spans 0.[23]\d\d s, 3 poses of the trajectory: expected a scan per "
+                                             r"pose, or deskew"):
+        assemble_scans([one], traj)
+    # a trajectory counted from 0 (KITTI with a period) on scans stamped on another clock
+    late = [PointMap(sc.points_xyz, sc.times_s + 1000.0) for sc in scans]
+    shifted = assemble_scans(late, traj, deskew=True, clock_from_first_point=True)
+    np.testing.assert_allclose(shifted.world_xyz(), np.vstack(truth), atol=1e-9)
+    np.testing.assert_allclose(shifted.trajectory.times_s, tp + 1000.0)
     rigid = assemble_scans(scans, traj)
     err = np.abs(rigid.world_xyz()[:, 1] - 5.0)
     assert 0.05 < err.max() < 0.3

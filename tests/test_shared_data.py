@@ -160,6 +160,36 @@ def test_the_misplaced_frame_of_real_scans_is_the_scan_named_odd() -> None:
     assert odd[1][1] > 3 * max(odd[1][0], odd[1][2])
 
 
+def test_the_assemble_command_deskews_a_real_recording_saved_as_one_file(tmp_path: Path) -> None:
+    """`mapquality assemble` on the Ouster recording (one file, three 0.1 s frames, per-point
+    nanosecond times) with its KITTI poses a period apart: refused with one pose per file, and
+    with --deskew every point placed with the pose at its own time -- the same map as the three
+    frames deskewed as separate scans -- 322,536 points over 0.3 s."""
+    import subprocess
+    import sys
+
+    from mapquality.io import assemble_scans, read_trajectory
+    from mapquality.pointmap import PointMap
+
+    rec = DATA / "mobile/OS-1-128_v2.3.0_1024x10_lb_n3_points_sensorframe.npz"
+    kitti = DATA / "mobile/OS-1-128_v2.3.0_1024x10_lb_n3_poses_kitti.txt"
+    cmd = [sys.executable, "-m", "mapquality.cli", "assemble", str(rec), "--trajectory", str(kitti), "--period", "0.1"]
+    res = subprocess.run([*cmd, "-o", str(tmp_path / "rigid.ply")], capture_output=True, text=True, timeout=300,
+                         check=False)
+    assert res.returncode == 1 and "scan 0 spans 0.300 s, 3 poses of the trajectory" in res.stderr
+    res = subprocess.run([*cmd, "--deskew", "-o", str(tmp_path / "deskewed.ply")], capture_output=True, text=True,
+                         timeout=300, check=False)
+    assert res.returncode == 0, res.stderr
+    assert "322,536 points from 1 scan (poses at the scans' own times" in res.stdout
+    out = read_map(tmp_path / "deskewed.ply")
+    d = np.load(rec)
+    t = (d["t_ns"] - d["t_ns"].min()) / 1e9
+    frame = np.minimum((t / 0.1).astype(int), 2)
+    scans = [PointMap(d["xyz"][frame == i].astype(np.float64), t[frame == i]) for i in range(3)]
+    split = assemble_scans(scans, read_trajectory(kitti, period_s=0.1), deskew=True)
+    np.testing.assert_allclose(out.world_xyz()[np.argsort(frame, kind="stable")], split.world_xyz(), atol=1e-4)
+
+
 @pytest.mark.slow
 def test_a_raised_airborne_flight_line_is_flagged_and_the_survey_as_given_is_not() -> None:
     """Real airborne data (sample_c: four flight lines minutes apart, a point or so per square

@@ -15,7 +15,9 @@ Which pose is whose:
 * otherwise, when every scan carries per-point times on the trajectory's clock (within its
   span, :data:`CLOCK_SLACK_S` of slack, and not all starting alike), each scan gets the
   trajectory's pose at its first point's time (positions interpolated linearly, rotations along
-  the shortest arc); anything else is an error that says what was expected.
+  the shortest arc) -- or, deskewed, each point the pose at its own time, which also puts a
+  whole recording saved as one file together; anything else is an error that says what was
+  expected.
 
 A point's time is its scan's pose time; when the scan has per-point times, plus the point's
 offset from the scan's first point (the pose is taken as the scan's start, or its middle or end:
@@ -132,6 +134,7 @@ def assemble_scans(
     *,
     deskew: bool = False,
     pose_stamp: PoseStamp = "start",
+    clock_from_first_point: bool = False,
     source: str = "scans",
 ) -> PointMap:
     """One map from scans in the sensor frame and their poses (see the module docstring).
@@ -146,6 +149,9 @@ def assemble_scans(
             scan a pose (and its time) is of: its first point (``"start"``), the middle of its
             times or its last point. It shifts every time of a scan by at most its own span,
             which matters to the deskew alone; times on the trajectory's clock need no convention.
+        clock_from_first_point: the trajectory's times count from the first point of the scans
+            (a KITTI trajectory with a constant period and no times file: pose ``i`` at the first
+            point's time + ``i`` periods), so they are shifted onto the scans' clock first.
         source: the map's ``source``.
 
     Returns:
@@ -161,10 +167,14 @@ def assemble_scans(
 
     if not scans:
         raise MapFormatError("no scans given: expected at least one scan")
-    if trajectory.quats_xyzw is None:
+    Q = trajectory.quats_xyzw
+    if Q is None:
         raise MapFormatError("the trajectory has no rotations: scans need full poses (TUM or KITTI)")
-    T = trajectory.times_s
     timed = [s.times_s is not None for s in scans]
+    if clock_from_first_point and all(timed):
+        start = min(float(s.times_s.min()) for s in scans if s.times_s is not None)
+        trajectory = Trajectory(trajectory.times_s - trajectory.times_s[0] + start, trajectory.positions_xyz, Q)
+    T = trajectory.times_s
     if deskew and not all(timed):
         i = timed.index(False)
         name = f" ({scans[i].source})" if scans[i].source else ""
@@ -192,6 +202,15 @@ def assemble_scans(
         raise MapFormatError(f"pose_stamp must be start, middle or end; found {pose_stamp!r}")
     if deskew and T.size < 2:
         raise MapFormatError("deskewing needs a trajectory of two or more poses")
+    if match == "time" and not deskew:
+        # one pose per scan: a scan built over several poses (a recording in one file) needs each
+        # point's own pose
+        long = np.flatnonzero(lasts - firsts > 1.5 * step)
+        if long.size:
+            i = int(long[0])
+            raise MapFormatError(
+                f"scan {i} spans {lasts[i] - firsts[i]:.3f} s, {int((lasts[i] - firsts[i]) / step) + 1} poses of the "
+                f"trajectory: expected a scan per pose, or deskew (each point placed with the pose at its own time)")
 
     xyz_parts, time_parts = [], []
     for i, s in enumerate(scans):
@@ -208,7 +227,7 @@ def assemble_scans(
             xyz_parts.append(rot.apply(p) + pos)
         else:
             if match == "order":
-                rot1 = Rotation.from_quat(trajectory.quats_xyzw[i])
+                rot1 = Rotation.from_quat(Q[i])
                 pos1 = trajectory.positions_xyz[i]
             else:
                 r, q = poses_at(trajectory, np.array([float(t.min())]))
@@ -235,6 +254,7 @@ def read_scans(
     *,
     deskew: bool = False,
     pose_stamp: PoseStamp = "start",
+    clock_from_first_point: bool = False,
     time_field: str | None = None,
     time_unit: TimeUnitArg = "auto",
 ) -> PointMap:
@@ -249,4 +269,5 @@ def read_scans(
     paths = scan_paths(inputs)
     scans = [read_map(p, time_field=time_field, time_unit=time_unit) for p in paths]
     src = str(paths[0].parent) if len(paths) > 1 else str(paths[0])
-    return assemble_scans(scans, trajectory, deskew=deskew, pose_stamp=pose_stamp, source=src)
+    return assemble_scans(scans, trajectory, deskew=deskew, pose_stamp=pose_stamp,
+                          clock_from_first_point=clock_from_first_point, source=src)
