@@ -333,9 +333,15 @@ def second_layer_stats(
     centre = cen[cell_patch] + cpu[:, None] * U[cell_patch] + cpv[:, None] * V[cell_patch]
     own_t = np.zeros(C)
     if t_all is not None:
-        # the time of the cell's own layer
-        own_t = np.bincount(own_inv[primary], weights=t_all[own[primary]], minlength=C) / np.maximum(
-            np.bincount(own_inv[primary], minlength=C), 1)
+        # the time of the cell's own layer; a cell whose points all lie off its densest level (two
+        # merged copies as dense as each other, the level between them) has no layer of its own:
+        # the mean time of all its points then (a zero there made the time gap the copy's time
+        # on the map's clock: huge for a ROS or GPS clock)
+        n_primary = np.bincount(own_inv[primary], minlength=C)
+        own_t = np.where(
+            n_primary > 0,
+            np.bincount(own_inv[primary], weights=t_all[own[primary]], minlength=C) / np.maximum(n_primary, 1),
+            np.bincount(own_inv, weights=t_all[own], minlength=C) / np.maximum(ccount, 1))
         t0 = float(t_all.min())
         t_span = float(t_all.max() - t0) + 10.0 * same_pose_s + 1.0
         own_tk = np.sort(own_inv[primary] * t_span + (t_all[own[primary]] - t0))
@@ -406,10 +412,13 @@ def second_layer_stats(
             assert t_all is not None
             # built within same_pose_s of a point of the cell's own layer: same pose, no copy
             qk = ci * t_span + (t_all[cand] - t0)
-            j = np.searchsorted(own_tk, qk)
-            dt = np.minimum(np.abs(qk - own_tk[np.maximum(j - 1, 0)]),
-                            np.abs(own_tk[np.minimum(j, own_tk.size - 1)] - qk))
-            later = dt >= same_pose_s
+            if own_tk.size:
+                j = np.searchsorted(own_tk, qk)
+                dt = np.minimum(np.abs(qk - own_tk[np.maximum(j - 1, 0)]),
+                                np.abs(own_tk[np.minimum(j, own_tk.size - 1)] - qk))
+                later = dt >= same_pose_s
+            else:  # no cell has a layer of its own to share a pose with
+                later = np.ones(ci.size, dtype=bool)
             cand, pp, ci, d, off = cand[later], pp[later], ci[later], d[later], off[later]
         c0 = c1
         if ci.size == 0:

@@ -381,3 +381,21 @@ def test_the_copy_of_a_patch_is_the_points_of_its_second_layer(rng):
     patches = build_patches(pts, np.zeros(len(pts), dtype=np.int64), t)
     merged = second_layer_stats(patches, pts, t, sigma_m=0.003)
     np.testing.assert_array_equal(merged.copy_of(0), np.arange(len(a), len(pts)))
+
+
+def test_the_time_gaps_do_not_depend_on_the_clocks_origin(rng):
+    """Two passes merged into one patch, 7 cm apart and as dense as each other, so that every
+    cell's densest level lies between them and no point is on it: the time gap to the copy is
+    still measured from the cell's own points (its mean time), not from 0 on the map's clock --
+    the same gaps with the clock moved to a ROS epoch (1.7e9 s), and within the recording."""
+    a = sample_plane(rng, [0, 0, 0], X, Z, 4, 3, spacing=0.05, sigma=0.001)
+    b = a + [0.0, 0.07, 0.0]
+    pts = np.concatenate([a, b])
+    t = np.concatenate([np.full(len(a), 10.0), np.full(len(b), 200.0)])
+    patches = build_patches(pts, np.zeros(len(pts), dtype=np.int64), t)
+    here = second_layer_stats(patches, pts, t, sigma_m=0.005)
+    ros = second_layer_stats(patches, pts, t + 1.7e9, sigma_m=0.005)
+    assert here.doubled_share[0] > 0.9
+    for name in ("doubled_gap_s", "doubled_gap_median_s"):
+        np.testing.assert_allclose(getattr(ros, name), getattr(here, name), atol=1e-5)
+        assert 0.0 <= getattr(here, name)[0] <= 190.0

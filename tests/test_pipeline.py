@@ -172,6 +172,26 @@ def test_refit_gives_the_same_model(model, prepared):
     assert again.to_json()["stage2"] == model.to_json()["stage2"]
 
 
+def test_the_labels_do_not_depend_on_the_clocks_origin(maps):
+    """The same map stamped on a ROS clock (1.7e9 s since the epoch) gets the same labels and
+    the same time windows (from the start) as with its recording starting at 0: only time
+    differences may matter. (A cell without a layer of its own once measured its copy's time
+    gap from 0 on the map's clock.)"""
+    from mapquality.pipeline import default_model_path, time_windows
+
+    bundled = MapQualityModel.load(default_model_path())
+    m = maps[2]
+    runs = []
+    for origin in (0.0, 1.7e9):
+        shifted = type(m)(points_xyz=m.points_xyz, times_s=m.times_s - m.times_s.min() + origin)
+        _, pred, pm = classify_map(shifted, bundled)
+        runs.append((pred, [w["from_start_s"] for w in time_windows(pm, pred)]))
+    (a, wa), (b, wb) = runs
+    np.testing.assert_array_equal(a.patch_pred, b.patch_pred)
+    np.testing.assert_allclose(a.p_suspicious, b.p_suspicious, atol=1e-4)
+    assert wa == wb and len(wa) > 0
+
+
 def test_map_without_time_runs_stage1_with_a_notice(model, maps):
     m = maps[2]
     no_time = type(m)(points_xyz=m.points_xyz, fields=dict(m.fields), source="no-time")
