@@ -32,7 +32,7 @@ from mapquality.errors import MapQualityError
 from mapquality.io.maps import READ_EXTENSIONS
 from mapquality.labels import LABEL_COLORS, LABEL_SHORT_NAMES
 from mapquality.labelstore import LabelStore, load_labels, sidecar_path
-from mapquality.per_scan import scan_word
+from mapquality.per_scan import pct, scan_word
 
 logger = logging.getLogger(__name__)
 
@@ -557,20 +557,25 @@ class InspectorServer:
             return
         mask = s.display_mask_of(np.array(ui.selection, dtype=np.int64))
         copy = np.zeros(mask.shape[0], dtype=bool)
-        if ui.selection and ("show_copy" not in ui.handles or bool(ui.handles["show_copy"].value)):
+        if ui.selection and self._shows_copy(ui):
             copy[s.display_positions_of(s.copy_points_of(ui.selection))] = True
-        size = self._point_size(s, ui)
-        for name, shown, color, factor in (("/selection", mask & ~copy, views.SELECTION_COLOR, 1.6),
-                                           ("/copy", copy, views.COPY_COLOR, 1.6)):
+        for name, shown, color in (("/selection", mask & ~copy, views.SELECTION_COLOR),
+                                   ("/copy", copy, views.COPY_COLOR)):
             pts = s.display_xyz[shown]
             handle = ui.client.scene.add_point_cloud(
                 name, pts if pts.shape[0] else np.zeros((1, 3), np.float32), np.array(color, dtype=np.uint8),
-                point_size=factor * size, precision="float32", point_shape="rounded",
+                point_size=1.6 * self._point_size(s, ui), precision="float32", point_shape="rounded",
                 point_shading="flat", visible=bool(shown.any()))
             if name == "/selection":
                 ui.sel_cloud = handle
             else:
                 ui.copy_cloud = handle
+
+    @staticmethod
+    def _shows_copy(ui: ClientUI) -> bool:
+        """Whether this tab draws the selection's copy (View > Show the copy; on by default)."""
+        h = ui.handles.get("show_copy")
+        return True if h is None else bool(h.value)
 
     def _update_legend(self, ui: ClientUI) -> None:
         s = self.session
@@ -682,7 +687,7 @@ class InspectorServer:
             return
         info = s.patch_info(ui.selection[-1])
         info["n_selected"] = n
-        if bool(ui.handles["show_copy"].value) if "show_copy" in ui.handles else True:
+        if self._shows_copy(ui):
             info["copy_shown"] = int(s.copy_points_of([ui.selection[-1]]).size)
         ui.handles["panel"].content = views.patch_panel_markdown(info)
 
@@ -783,8 +788,8 @@ class InspectorServer:
             return (NO_SCAN,)
         what = scan_word(summary["field"])
         # short: "1. scan 1: 33% flagged, 63% odd"
-        return (NO_SCAN, *(f"{k + 1}. {what} {r['scan']}: {r['flagged_share']:.0%} flagged"
-                           + ("" if r.get("odd_share") is None else f", {r['odd_share']:.0%} odd")
+        return (NO_SCAN, *(f"{k + 1}. {what} {r['scan']}: {pct(r['flagged_share'])} flagged"
+                           + ("" if r.get("odd_share") is None else f", {pct(r['odd_share'])} odd")
                            for k, r in enumerate(summary["scans"])))
 
     def _update_windows(self, ui: ClientUI) -> None:

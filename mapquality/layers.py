@@ -47,8 +47,9 @@ patch's truth is the majority of its points, so points, not cells, are counted);
 its points in cells with any second-layer point (a sparse copy: a few scans of a failed match);
 ``doubled_offset_m``, the median |offset| of the layered points; and ``doubled_gap_s`` /
 ``doubled_gap_median_s``, a low quantile (``gap_quantile``) and the median of the |time difference|
-between a layered point and the mean time of the patch's own layer in its cell (NaN without time
-or without a layer). The gap is the temporal cue of stage 2 in its most direct form: a copy built
+between a layered point and the mean time of the patch's own layer in its cell (of all the
+patch's points there when none lies on that layer: two merged copies as dense as each other;
+never the map clock's zero, so only time differences count; NaN without time or without a layer). The gap is the temporal cue of stage 2 in its most direct form: a copy built
 seconds apart points to a failed scan match, one built minutes apart to a missed loop closure.
 
 With time, each doubled cell also says which of its two layers more of the recording agrees on

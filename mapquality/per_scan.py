@@ -110,14 +110,14 @@ def describe_scans(summary: dict[str, Any] | None) -> list[str]:
     order = "likeliest wrong first (flagged share x odd-one-out share)" if timed else "most flagged first"
     lines = [f"{what}s with flagged points (field '{summary['field']}'), {order}{more}:"]
     for r in shown:
-        text = (f"  {what} {r['scan']}: {_pct(r['flagged_share'])} of its {r['n_points']:,} points flagged "
-                f"(local error {_pct(r['local_share'])}, loop closure {_pct(r['loop_share'])})")
+        text = (f"  {what} {r['scan']}: {pct(r['flagged_share'])} of its {r['n_points']:,} points flagged "
+                f"(local error {pct(r['local_share'])}, loop closure {pct(r['loop_share'])})")
         if r.get("odd_share") is not None:
-            text += f"; {_pct(r['odd_share'])} of them the odd one out"
+            text += f"; {pct(r['odd_share'])} of them the odd one out"
         lines.append(text)
     return lines
 
 
-def _pct(share: float) -> str:
+def pct(share: float) -> str:
     """A share as a whole percentage, "<1%" for a share above 0 that would print as 0%."""
     return "<1%" if 0 < share < 0.005 else f"{share:.0%}"
