@@ -24,30 +24,26 @@ TIME_UNITS = ("auto", "s", "ms", "us", "ns")
 UNITS = ("auto", "m", "ft", "us-ft")
 
 
-def _metres(text: str) -> float:
-    """argparse type of --sigma: a finite number of metres > 0."""
-    import math
+def _positive(unit: str, example: str) -> Any:
+    """An argparse type: a finite number of ``unit`` > 0 (``--sigma`` in metres, ``--period`` in
+    seconds), with a message naming the unit and an example."""
 
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a number of metres > 0 (e.g. 0.02), found {text!r}")
-    return value
+    def parse(text: str) -> float:
+        import math
+
+        try:
+            value = float(text)
+        except ValueError:
+            value = float("nan")
+        if not (math.isfinite(value) and value > 0):
+            raise argparse.ArgumentTypeError(f"expected a number of {unit} > 0 (e.g. {example}), found {text!r}")
+        return value
+
+    return parse
 
 
-def _seconds(text: str) -> float:
-    """argparse type of --period: a finite number of seconds > 0."""
-    import math
-
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a number of seconds > 0 (e.g. 0.1), found {text!r}")
-    return value
+_metres = _positive("metres", "0.02")
+_seconds = _positive("seconds", "0.1")
 
 
 def _add_units_option(p: argparse.ArgumentParser) -> None:
