@@ -32,7 +32,7 @@ from mapquality.errors import MapQualityError
 from mapquality.io.maps import READ_EXTENSIONS
 from mapquality.labels import LABEL_COLORS, LABEL_SHORT_NAMES
 from mapquality.labelstore import LabelStore, load_labels, sidecar_path
-from mapquality.per_scan import pct, scan_word
+from mapquality.per_scan import describe_scans, pct, scan_word
 
 logger = logging.getLogger(__name__)
 
@@ -826,6 +826,9 @@ class InspectorServer:
         ps = s.prepared.patches
         lo, hi = ps.bbox_min[ids].min(axis=0), ps.bbox_max[ids].max(axis=0)
         self._fly_to(client, (lo + hi) / 2.0, max(1.5 * float(np.max(hi - lo)), 4.0))
+        # the scan in words, as classify says it
+        self._notify(ui, f"{what.capitalize()} {row['scan']}",
+                     describe_scans({**summary, "scans": [row]})[1].strip(), color="blue")
 
     def _on_window(self, client: viser.ClientHandle) -> None:
         ui = self._ui(client)

@@ -20,6 +20,7 @@ import numpy as np
 from mapquality.errors import TrainingDataError
 from mapquality.labels import LABEL_SHORT_NAMES
 from mapquality.labelstore import LabelStore
+from mapquality.per_scan import scan_field
 from mapquality.pointmap import PointMap
 
 logger = logging.getLogger(__name__)
@@ -387,7 +388,7 @@ class MapSession:
         return np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
 
     def display_arrays(self, positions: np.ndarray | None = None) -> dict[str, Any]:
-        """Per displayed point: pred, hand, patch, confidence, time (inputs of views.point_colors).
+        """Per displayed point: pred, hand, patch, confidence, time, scan (inputs of views.point_colors).
 
         Args:
             positions: (K,) int positions into the displayed points, or None for all of them.
@@ -404,12 +405,14 @@ class MapSession:
             pos = np.asarray(positions, dtype=np.int64)
             idx, patch = self.display_idx[pos], self.display_patch[pos]
         k = patch.shape[0]
+        scan = scan_field(pmap.fields)
         return {
             "pred": pred.point_pred[idx] if pred is not None else np.zeros(k, dtype=np.uint8),
             "hand": self.store.labels[idx],
             "patch": patch,
             "confidence": pred.point_confidence[idx] if pred is not None else np.zeros(k, np.float32),
             "times_s": None if pmap.times_s is None else pmap.times_s[idx],
+            "scan": None if scan is None else np.asarray(pmap.fields[scan])[idx],
         }
 
     def most_uncertain(self, exclude: set[int]) -> int:

@@ -18,7 +18,7 @@ from mapquality.labels import LABEL_COLORS, LABEL_SHORT_NAMES
 from mapquality.layers import MAX_OFFSET_M, NEAR_OFFSET_M
 
 ColorMode = Literal["predicted", "hand label", "time", "patch id", "confidence"]
-COLOR_MODES: tuple[str, ...] = ("predicted", "hand label", "time", "patch id", "confidence")
+COLOR_MODES: tuple[str, ...] = ("predicted", "hand label", "time", "patch id", "confidence", "scan")
 
 #: brightness of a prediction's colour where a hand label is shown at full strength (mode "predicted")
 PRED_DIM = 0.45
@@ -67,6 +67,7 @@ def point_colors(
     patch: np.ndarray,
     confidence: np.ndarray,
     times_s: np.ndarray | None,
+    scan: np.ndarray | None = None,
 ) -> np.ndarray:
     """Colours of the displayed points in one colour mode.
 
@@ -77,6 +78,8 @@ def point_colors(
         patch: (N,) int patch id, -1 = none.
         confidence: (N,) float confidence of the prediction in [0, 1].
         times_s: (N,) float64 seconds, or None.
+        scan: (N,) int the scan (flight line) each point came from
+            (:data:`mapquality.per_scan.SCAN_FIELDS`), or None.
 
     Returns:
         (N, 3) uint8. In ``"predicted"`` mode hand-labelled points show their hand label at full
@@ -103,6 +106,10 @@ def point_colors(
     if mode == "confidence":
         c = np.where(np.asarray(patch) >= 0, confidence, np.nan)
         return _ramp(c)
+    if mode == "scan":  # one colour per scan or flight line; grey without a scan field
+        if scan is None:
+            return np.broadcast_to(LABEL_COLORS[0], (pred.shape[0], 3)).copy()
+        return patch_id_colors(np.asarray(scan, dtype=np.int64))
     raise ValueError(f"colour mode must be one of {', '.join(COLOR_MODES)}, found {mode!r}")
 
 
@@ -123,6 +130,7 @@ def legend_markdown(
         "time": "Purple → yellow: early → late point time.",
         "patch id": "One colour per patch.",
         "confidence": "Purple → yellow: low → high confidence.",
+        "scan": "One colour per scan or flight line (grey: the map has none).",
     }.get(mode, "")
     return "\n".join(rows) + f"\n\n{n_points:,} points · {n_patches:,} patches · {note}"
 

@@ -123,6 +123,9 @@ def test_point_colors_modes() -> None:
     np.testing.assert_array_equal(cf[3], LABEL_COLORS[0])  # not in a patch
     p = views.point_colors("patch id", **kw)
     assert len({tuple(x) for x in p[:3]}) == 3
+    sc = views.point_colors("scan", **kw, scan=np.array([4, 4, 7, 9]))  # one colour per scan
+    assert tuple(sc[0]) == tuple(sc[1]) and len({tuple(x) for x in sc[1:]}) == 3
+    np.testing.assert_array_equal(views.point_colors("scan", **kw), np.tile(LABEL_COLORS[0], (4, 1)))
     with pytest.raises(ValueError, match="colour mode"):
         views.point_colors("rainbow", **kw)
 
