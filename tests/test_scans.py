@@ -112,7 +112,9 @@ def test_deskew_undoes_the_motion_during_a_sweep() -> None:
     assert m.metadata["deskewed"]
     # the whole recording as one file: deskewed, the same points; with one pose, refused
     one = PointMap(np.vstack([sc.points_xyz for sc in scans]), np.concatenate([sc.times_s for sc in scans]))
-    np.testing.assert_allclose(assemble_scans([one], traj, deskew=True).world_xyz(), np.vstack(truth), atol=1e-9)
+    whole = assemble_scans([one], traj, deskew=True)
+    np.testing.assert_allclose(whole.world_xyz(), np.vstack(truth), atol=1e-9)
+    np.testing.assert_array_equal(whole.fields["scan"], np.repeat([0, 1, 2], 400))  # its frames
     with pytest.raises(MapFormatError, match=r"scan 0 spans 0.[23]\d\d s, 3 poses of the trajectory: expected a scan per "
                                              r"pose, or deskew"):
         assemble_scans([one], traj)

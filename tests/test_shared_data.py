@@ -164,7 +164,7 @@ def test_the_assemble_command_deskews_a_real_recording_saved_as_one_file(tmp_pat
     """`mapquality assemble` on the Ouster recording (one file, three 0.1 s frames, per-point
     nanosecond times) with its KITTI poses a period apart: refused with one pose per file, and
     with --deskew every point placed with the pose at its own time -- the same map as the three
-    frames deskewed as separate scans -- 322,536 points over 0.3 s."""
+    frames deskewed as separate scans, its `scan` field the frames -- 322,536 points over 0.3 s."""
     import subprocess
     import sys
 
@@ -187,7 +187,10 @@ def test_the_assemble_command_deskews_a_real_recording_saved_as_one_file(tmp_pat
     frame = np.minimum((t / 0.1).astype(int), 2)
     scans = [PointMap(d["xyz"][frame == i].astype(np.float64), t[frame == i]) for i in range(3)]
     split = assemble_scans(scans, read_trajectory(kitti, period_s=0.1), deskew=True)
-    np.testing.assert_allclose(out.world_xyz()[np.argsort(frame, kind="stable")], split.world_xyz(), atol=1e-4)
+    order = np.argsort(frame, kind="stable")
+    np.testing.assert_allclose(out.world_xyz()[order], split.world_xyz(), atol=1e-4)
+    # its scans are the poses' intervals: the three frames
+    assert (out.fields["scan"][order] == frame[order]).mean() > 0.999
 
 
 @pytest.mark.slow

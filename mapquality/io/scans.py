@@ -156,7 +156,9 @@ def assemble_scans(
 
     Returns:
         The map: world coordinates, a time per point (seconds, the trajectory's clock), the field
-        ``scan`` and every field all scans share (same name, per-point shape); metadata
+        ``scan`` (the scan's index; for one file deskewed over several poses, the index of the
+        pose whose interval the point's time falls in: its frame) and every field all scans share
+        (same name, per-point shape); metadata
         ``scans``, ``pose_match`` (``"order"`` or ``"time"``) and ``deskewed``.
 
     Raises:
@@ -236,7 +238,13 @@ def assemble_scans(
         time_parts.append(t)
     xyz = np.concatenate(xyz_parts)
     columns: dict[str, np.ndarray] = {"time": np.concatenate(time_parts)}
-    columns["scan"] = np.concatenate([np.full(s.n_points, i, dtype=np.int32) for i, s in enumerate(scans)])
+    if len(scans) == 1 and deskew and match == "time":
+        # a recording in one file: its scans are the poses' intervals (the frames), each point
+        # in the one its time falls in
+        frame = np.clip(np.searchsorted(T, columns["time"], side="right") - 1, 0, T.size - 1)
+        columns["scan"] = frame.astype(np.int32)
+    else:
+        columns["scan"] = np.concatenate([np.full(s.n_points, i, dtype=np.int32) for i, s in enumerate(scans)])
     for name, arr in scans[0].fields.items():
         if name in columns or not all(name in s.fields and s.fields[name].shape[1:] == arr.shape[1:] for s in scans):
             continue
