@@ -38,7 +38,7 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
     Returns:
         ``{"source", "format", "n_points", "fields": {name: dtype}, "extent": {"min", "max",
         "size"} (world coordinates, file units), "origin", "time": None | {"field", "unit",
-        "min_s", "max_s", "span_s"}, "labels": None | {code: {"name", "count"}}, "pred": same,
+        "min_s", "max_s", "span_s", "resolution_s"}, "labels": None | {code: {"name", "count"}}, "pred": same,
         "dropped_non_finite", "flight_lines": None | {"count", "gap_s"}, "scans": the same for a
         ``scan`` field}``, and ``unit`` ({name, metres, converted}) when the file says its
         coordinate unit or the map was read in another unit than metres (``converted``: analysed
@@ -60,7 +60,8 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
     if pmap.times_s is not None:
         t0 = float(pmap.times_s.min())
         t1 = float(pmap.times_s.max())
-        time = {"field": pmap.time_field, "unit": pmap.time_unit, "min_s": t0, "max_s": t1, "span_s": t1 - t0}
+        time = {"field": pmap.time_field, "unit": pmap.time_unit, "min_s": t0, "max_s": t1, "span_s": t1 - t0,
+                "resolution_s": pmap.metadata.get("time_resolution_s")}
     return {
         "source": pmap.source,
         "format": pmap.metadata.get("format"),
@@ -147,6 +148,8 @@ def format_summary(d: dict[str, Any]) -> str:
         lines.append("time: none (stage 2 needs per-point time)")
     else:
         clock = "" if t["span_s"] > 0 else "; one value for every point: no clock, classified as a map without time"
+        if t.get("resolution_s"):
+            clock += f"; stored in single precision: resolves only {t['resolution_s']:.3g} s"
         lines.append(
             f"time: field '{t['field']}' in {t['unit']}, {t['min_s']:.6f} .. {t['max_s']:.6f} s "
             f"(span {_fmt_duration(t['span_s'])}{clock})"

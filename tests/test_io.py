@@ -667,7 +667,8 @@ def test_describe_map_pinned() -> None:
     assert d["fields"] == {"label": "uint8", "intensity": "uint16"}
     assert d["extent"]["min"] == [600000.0, -1.0, 0.0] and d["extent"]["max"] == [600001.0, 2.0, 3.0]
     assert d["origin"] == [600000.0, 0.0, 0.0]
-    assert d["time"] == {"field": "t", "unit": "s", "min_s": 10.0, "max_s": 12.5, "span_s": 2.5}
+    assert d["time"] == {"field": "t", "unit": "s", "min_s": 10.0, "max_s": 12.5, "span_s": 2.5,
+                         "resolution_s": None}
     assert {k: v["count"] for k, v in d["labels"].items()} == {"0": 0, "1": 1, "2": 0, "3": 2}
     assert d["pred"] is None
     text = format_summary(d)
@@ -876,3 +877,24 @@ def test_e57_points_marked_invalid_are_not_in_the_map(tmp_path: Path) -> None:
     e57.close()
     m = read_map(tmp_path / "inv.e57")
     np.testing.assert_allclose(m.points_xyz, pts[invalid == 0], atol=1e-6)
+
+
+def test_a_single_precision_clock_far_from_zero_is_reported(tmp_path: Path) -> None:
+    """A float32 time field holding epoch seconds resolves 128 s: `info` and the pipeline's
+    notices say so; float32 seconds from the start, or float64 epoch seconds, are fine."""
+    from mapquality.pipeline import _time_resolution_notices
+
+    props = [("x", "float"), ("y", "float"), ("z", "float"), ("time", "float")]
+    for t0, coarse in ((1.7e9, True), (0.0, False)):
+        rows = [(float(i), 0.0, 0.0, t0 + 0.01 * i) for i in range(5)]
+        (tmp_path / "t.ply").write_bytes(ply_bytes("binary_little_endian", props, rows))
+        m = read_map(tmp_path / "t.ply")
+        text = format_summary(describe_map(m))
+        assert ("stored in single precision: resolves only 128 s" in text) == coarse, text
+        notes = _time_resolution_notices(m)
+        assert (notes == ["the map's time field 'time' is stored in single precision and at its values resolves "
+                          "only 128 s, so points built within that share one time; store times as double "
+                          "(float64) or from the recording's start"]) == coarse
+    double = [(float(i), 0.0, 0.0, 1.7e9 + 0.01 * i) for i in range(5)]
+    (tmp_path / "d.ply").write_bytes(ply_bytes("binary_little_endian", props[:3] + [("time", "double")], double))
+    assert _time_resolution_notices(read_map(tmp_path / "d.ply")) == []

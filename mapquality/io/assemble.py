@@ -36,6 +36,11 @@ logger = logging.getLogger(__name__)
 SHIFT_THRESHOLD_M = 1.0e4
 
 
+#: A time field whose stored precision is coarser than this (seconds) is reported: at 1 ms a
+#: spinning lidar's points of one spot are still told from a revolution later.
+TIME_RESOLUTION_S = 1e-3
+
+
 class DroppedPointsWarning(UserWarning):
     """Points with a non-finite coordinate or time were dropped while reading a map."""
 
@@ -151,6 +156,13 @@ def assemble_map(
             raise MapFormatError(f"time unit must be auto, s, ms, us or ns; found '{time_unit}'")
         times_s = to_seconds(raw, unit)
         meta["time_unit_reason"] = reason
+        if raw.dtype.kind == "f" and raw.dtype.itemsize < 8:
+            # a float32 clock far from its zero (epoch seconds) cannot tell nearby times apart
+            finite = raw[np.isfinite(raw)]
+            if finite.size:
+                step = float(np.spacing(np.abs(finite).max().astype(raw.dtype))) * UNIT_SCALE[unit]
+                if step > TIME_RESOLUTION_S:
+                    meta["time_resolution_s"] = step
         logger.info("%s: time field '%s' in %s (%s)", source, tname, unit, reason)
 
     # ---- non-finite points
