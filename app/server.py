@@ -822,13 +822,20 @@ class InspectorServer:
             self._notify(ui, "Nothing to select", f"No flagged patch is mostly from {what} {row['scan']}: its "
                          "flagged points lie in patches built from other scans too.", color="yellow")
             return
+        self._select_and_fly(client, ids)
+        # the scan in words, as classify says it
+        self._notify(ui, f"{what.capitalize()} {row['scan']}",
+                     describe_scans({**summary, "scans": [row]})[1].strip(), color="blue")
+
+    def _select_and_fly(self, client: viser.ClientHandle, ids: np.ndarray) -> None:
+        """Select the patches ``ids`` and fly to where they all are (the When and Scan lists)."""
+        s = self.session
+        if s is None:
+            return
         self._select(client, ids.tolist(), "replace")
         ps = s.prepared.patches
         lo, hi = ps.bbox_min[ids].min(axis=0), ps.bbox_max[ids].max(axis=0)
         self._fly_to(client, (lo + hi) / 2.0, max(1.5 * float(np.max(hi - lo)), 4.0))
-        # the scan in words, as classify says it
-        self._notify(ui, f"{what.capitalize()} {row['scan']}",
-                     describe_scans({**summary, "scans": [row]})[1].strip(), color="blue")
 
     def _on_window(self, client: viser.ClientHandle) -> None:
         ui = self._ui(client)
@@ -845,10 +852,7 @@ class InspectorServer:
             self._notify(ui, "Nothing to select", "No flagged patch was mostly built in that window: its "
                          "points are spread over patches built at other times too.", color="yellow")
             return
-        self._select(client, ids.tolist(), "replace")
-        ps = s.prepared.patches
-        lo, hi = ps.bbox_min[ids].min(axis=0), ps.bbox_max[ids].max(axis=0)
-        self._fly_to(client, (lo + hi) / 2.0, max(1.5 * float(np.max(hi - lo)), 4.0))
+        self._select_and_fly(client, ids)
         # the window in words: its share, which side is odd, a loop's other end
         from mapquality.timeline import describe
 

@@ -478,29 +478,27 @@ class MapSession:
         summary = self.scan_summary()
         if summary is None or self.prediction is None:
             return np.zeros(0, dtype=np.int64)
-        pm = self.prepared
-        a = pm.patches.assignment
-        inside = (a >= 0) & (np.asarray(pm.pmap.fields[summary["field"]]) == scan)
-        built = np.bincount(a[inside], minlength=pm.n_patches)
-        n = np.maximum(pm.patches.n_points, 1)
-        ids = np.flatnonzero((np.asarray(self.prediction.patch_pred) > 1) & (built >= min_share * n))
-        return ids[np.argsort(-pm.patches.n_points[ids], kind="stable")]
+        points = np.asarray(self.prepared.pmap.fields[summary["field"]]) == scan
+        return self._patches_mostly_of(points, np.asarray(self.prediction.patch_pred) > 1, min_share)
+
+    def _patches_mostly_of(self, points: np.ndarray, candidates: np.ndarray, min_share: float) -> np.ndarray:
+        """(K,) ids of the ``candidates`` ((P,) bool) patches with at least ``min_share`` of their
+        points among ``points`` ((N,) bool), by decreasing size."""
+        ps = self.prepared.patches
+        a = ps.assignment
+        built = np.bincount(a[(a >= 0) & points], minlength=ps.n_patches)
+        ids = np.flatnonzero(candidates & (built >= min_share * np.maximum(ps.n_points, 1)))
+        return ids[np.argsort(-ps.n_points[ids], kind="stable")]
 
     def patches_built_in(self, window: dict[str, Any], *, min_share: float = 0.5) -> np.ndarray:
         """(K,) ids of the patches predicted with ``window``'s label that were mostly (``min_share``
         of their points) built within it: the data a failed scan match or a revisit put there,
         without the surfaces it lies on (built at other times), by decreasing size."""
-        pm = self.prepared
-        t = pm.pmap.times_s
+        t = self.prepared.pmap.times_s
         if t is None or self.prediction is None:
             return np.zeros(0, dtype=np.int64)
-        a = pm.patches.assignment
-        inside = (a >= 0) & (t >= window["start_s"]) & (t <= window["end_s"])
-        built = np.bincount(a[inside], minlength=pm.n_patches)
-        n = np.maximum(pm.patches.n_points, 1)
-        pred = np.asarray(self.prediction.patch_pred)
-        ids = np.flatnonzero((pred == window["label"]) & (built >= min_share * n))
-        return ids[np.argsort(-pm.patches.n_points[ids], kind="stable")]
+        return self._patches_mostly_of((t >= window["start_s"]) & (t <= window["end_s"]),
+                                       np.asarray(self.prediction.patch_pred) == window["label"], min_share)
 
     def patch_info(self, p: int) -> dict[str, Any]:
         """Everything the patch panel shows about patch ``p``."""

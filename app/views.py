@@ -17,7 +17,7 @@ import numpy as np
 from mapquality.labels import LABEL_COLORS, LABEL_SHORT_NAMES
 from mapquality.layers import MAX_OFFSET_M, NEAR_OFFSET_M
 
-ColorMode = Literal["predicted", "hand label", "time", "patch id", "confidence"]
+ColorMode = Literal["predicted", "hand label", "time", "patch id", "confidence", "scan"]
 COLOR_MODES: tuple[str, ...] = ("predicted", "hand label", "time", "patch id", "confidence", "scan")
 
 #: brightness of a prediction's colour where a hand label is shown at full strength (mode "predicted")

@@ -140,23 +140,22 @@ def cmd_assemble(args: argparse.Namespace) -> int:
     scans = f"{meta['scans']} scan{'s' if meta['scans'] != 1 else ''}"
     print(f"wrote {args.out}: {pmap.n_points:,} points from {scans} ({how}; times: "
           f"{times[meta['scan_times']]}, {span:.3f} s){'; deskewed' if meta['deskewed'] else ''}")
-    from mapquality.io import dropped_notice
+    from mapquality.io import reading_notices
 
-    note = dropped_notice(pmap)
-    if note:
+    for note in reading_notices(pmap):
         print(f"note: {note}", file=sys.stderr)
     return 0
 
 
 def cmd_segment(args: argparse.Namespace) -> int:
-    from mapquality.io import conversion_notice, dropped_notice, write_map
+    from mapquality.io import conversion_notice, reading_notices, write_map
     from mapquality.segmentation import (  # not pipeline's: no scipy on this path
         floor_notice,
         segment_map,
     )
 
     pmap = _read(args.map, args)
-    for note in (dropped_notice(pmap), conversion_notice(pmap)):
+    for note in [*reading_notices(pmap), conversion_notice(pmap)]:
         if note:
             print(f"note: {note}", file=sys.stderr)
     out, res = segment_map(pmap, _config(args).segmentation)

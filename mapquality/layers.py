@@ -466,8 +466,8 @@ def second_layer_stats(
         far_hit = g >= REVISIT_GAP_S
         revisited = _grouped_quantile(hp[far_hit], lt[far_hit], P, 0.5)
         count_s = count_slot_s(t_all)
-        n_own = distinct_slots(own_inv[primary], t_all[own[primary]], C, t0=float(t_all.min()), slot_s=count_s)
-        n_copy = distinct_slots(lc, lt, C, t0=float(t_all.min()), slot_s=count_s)
+        n_own = distinct_slots(own_inv[primary], t_all[own[primary]], C, t0=t0, slot_s=count_s)
+        n_copy = distinct_slots(lc, lt, C, t0=t0, slot_s=count_s)
         odd, confirmed = share(layered & (n_copy > n_own)), share(layered & (n_own > n_copy))
         hc = np.concatenate([h[0] for h in loose_hits]) if loose_hits else np.zeros(0, dtype=np.int32)
         hi = np.concatenate([h[1] for h in loose_hits]) if loose_hits else np.zeros(0, dtype=np.int32)

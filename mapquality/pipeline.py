@@ -52,7 +52,7 @@ from mapquality.features import (
 )
 from mapquality.graph import GraphCache, PatchGraph, build_graph
 from mapquality.io.atomic import atomic_write
-from mapquality.io.maps import conversion_notice, dropped_notice, unit_undeclared
+from mapquality.io.maps import conversion_notice, reading_notices, unit_undeclared
 from mapquality.layers import (
     LayerStats,
     VoxelIndex,
@@ -248,8 +248,7 @@ def prepare(
     prog = progress or _noop
     timings: dict[str, float] = {}
     pmap, notices = _without_constant_time(pmap)
-    dropped = dropped_notice(pmap)
-    notices += ([dropped] if dropped else []) + _time_resolution_notices(pmap) + _unit_notices(pmap, cfg)
+    notices += reading_notices(pmap) + _unit_notices(pmap, cfg)
     pts, times = pmap.points_xyz, pmap.times_s
 
     with _workers(2) as pool:
@@ -329,17 +328,6 @@ def prepare(
         notices=notices,
         graph_cache=graph_cache,
     )
-
-
-def _time_resolution_notices(pmap: PointMap) -> list[str]:
-    """What the user should know about a time field stored too coarsely (a float32 clock far from
-    its zero: epoch seconds in float32 resolve about two minutes)."""
-    step = pmap.metadata.get("time_resolution_s")
-    if not isinstance(step, (int, float)) or pmap.times_s is None:
-        return []
-    return [f"the map's time field '{pmap.time_field}' is stored in single precision and at its values resolves "
-            f"only {step:.3g} s, so points built within that share one time; store times as double (float64) "
-            "or from the recording's start"]
 
 
 def _unit_notices(pmap: PointMap, cfg: PipelineConfig) -> list[str]:

@@ -882,7 +882,7 @@ def test_e57_points_marked_invalid_are_not_in_the_map(tmp_path: Path) -> None:
 def test_a_single_precision_clock_far_from_zero_is_reported(tmp_path: Path) -> None:
     """A float32 time field holding epoch seconds resolves 128 s: `info` and the pipeline's
     notices say so; float32 seconds from the start, or float64 epoch seconds, are fine."""
-    from mapquality.pipeline import _time_resolution_notices
+    from mapquality.io import time_resolution_notice
 
     props = [("x", "float"), ("y", "float"), ("z", "float"), ("time", "float")]
     for t0, coarse in ((1.7e9, True), (0.0, False)):
@@ -891,10 +891,10 @@ def test_a_single_precision_clock_far_from_zero_is_reported(tmp_path: Path) -> N
         m = read_map(tmp_path / "t.ply")
         text = format_summary(describe_map(m))
         assert ("stored in single precision: resolves only 128 s" in text) == coarse, text
-        notes = _time_resolution_notices(m)
-        assert (notes == ["the map's time field 'time' is stored in single precision and at its values resolves "
-                          "only 128 s, so points built within that share one time; store times as double "
-                          "(float64) or from the recording's start"]) == coarse
+        note = time_resolution_notice(m)
+        assert (note == ("the map's time field 'time' is stored in single precision and at its values resolves "
+                         "only 128 s, so points built within that share one time; store times as double "
+                         "(float64) or from the recording's start")) == coarse
     double = [(float(i), 0.0, 0.0, 1.7e9 + 0.01 * i) for i in range(5)]
     (tmp_path / "d.ply").write_bytes(ply_bytes("binary_little_endian", props[:3] + [("time", "double")], double))
-    assert _time_resolution_notices(read_map(tmp_path / "d.ply")) == []
+    assert time_resolution_notice(read_map(tmp_path / "d.ply")) is None

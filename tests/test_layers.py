@@ -20,6 +20,14 @@ def _stats(parts, times=None, sigma=0.005, **kwargs):
     return second_layer_stats(patches, pts, t, sigma_m=sigma, **kwargs), patches
 
 
+def _merged_passes(a, b):
+    """Two passes over one wall, built at 10 s and 200 s, merged by region growing into one patch:
+    (points, times, patches)."""
+    pts = np.concatenate([a, b])
+    t = np.concatenate([np.full(len(a), 10.0), np.full(len(b), 200.0)])
+    return pts, t, build_patches(pts, np.zeros(len(pts), dtype=np.int64), t)
+
+
 def test_doubled_wall_is_seen_from_both_copies(rng):
     wall = sample_plane(rng, [0, 0, 0], X, Z, 4, 3, spacing=0.05, sigma=0.003)
     copy = sample_plane(rng, [0, 0.3, 0], X, Z, 4, 3, spacing=0.05, sigma=0.003)
@@ -136,9 +144,7 @@ def test_copy_merged_into_the_patch_is_seen(rng):
     patch is second-layer evidence; a single pass with the same points is not."""
     a = sample_plane(rng, [0, 0, 0], X, Z, 4, 3, spacing=0.05, sigma=0.005)
     b = sample_plane(rng, [0, 0.08, 0], X, Z, 4, 3, spacing=0.05, sigma=0.005)
-    pts = np.concatenate([a, b])
-    t = np.concatenate([np.full(len(a), 10.0), np.full(len(b), 200.0)])
-    patches = build_patches(pts, np.zeros(len(pts), dtype=np.int64), t)
+    pts, t, patches = _merged_passes(a, b)
     s = second_layer_stats(patches, pts, t, sigma_m=0.005)
     assert s.doubled_share[0] > 0.9 and abs(s.doubled_offset_m[0] - 0.08) < 0.01
     assert np.allclose(s.doubled_gap_s, 190.0)
@@ -376,9 +382,7 @@ def test_the_copy_of_a_patch_is_the_points_of_its_second_layer(rng):
     assert s.copy_of(1).size == 0 and s.copy_of(1).dtype == np.int64
     a = sample_plane(rng, [0, 0, 0], X, Z, 4, 3, spacing=0.05, sigma=0.003)
     b = sample_plane(rng, [0, 0.08, 0], X, Z, 4, 3, spacing=0.07, sigma=0.003)
-    pts = np.concatenate([a, b])
-    t = np.concatenate([np.full(len(a), 10.0), np.full(len(b), 200.0)])
-    patches = build_patches(pts, np.zeros(len(pts), dtype=np.int64), t)
+    pts, t, patches = _merged_passes(a, b)
     merged = second_layer_stats(patches, pts, t, sigma_m=0.003)
     np.testing.assert_array_equal(merged.copy_of(0), np.arange(len(a), len(pts)))
 
@@ -390,9 +394,7 @@ def test_the_time_gaps_do_not_depend_on_the_clocks_origin(rng):
     the same gaps with the clock moved to a ROS epoch (1.7e9 s), and within the recording."""
     a = sample_plane(rng, [0, 0, 0], X, Z, 4, 3, spacing=0.05, sigma=0.001)
     b = a + [0.0, 0.07, 0.0]
-    pts = np.concatenate([a, b])
-    t = np.concatenate([np.full(len(a), 10.0), np.full(len(b), 200.0)])
-    patches = build_patches(pts, np.zeros(len(pts), dtype=np.int64), t)
+    pts, t, patches = _merged_passes(a, b)
     here = second_layer_stats(patches, pts, t, sigma_m=0.005)
     ros = second_layer_stats(patches, pts, t + 1.7e9, sigma_m=0.005)
     assert here.doubled_share[0] > 0.9

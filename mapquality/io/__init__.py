@@ -15,6 +15,8 @@ from mapquality.io.maps import conversion_notice as conversion_notice
 from mapquality.io.maps import dropped_notice as dropped_notice
 from mapquality.io.maps import in_metres as in_metres
 from mapquality.io.maps import read_map as read_map
+from mapquality.io.maps import reading_notices as reading_notices
+from mapquality.io.maps import time_resolution_notice as time_resolution_notice
 from mapquality.io.maps import unit_undeclared as unit_undeclared
 from mapquality.io.maps import write_map as write_map
 from mapquality.io.npz import read_npz as read_npz
@@ -58,8 +60,10 @@ __all__ = [
     "read_ply",
     "read_scans",
     "read_trajectory",
+    "reading_notices",
     "rotation_to_quat_xyzw",
     "scan_paths",
+    "time_resolution_notice",
     "to_seconds",
     "unit_undeclared",
     "write_map",

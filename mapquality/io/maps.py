@@ -143,6 +143,24 @@ def dropped_notice(pmap: PointMap) -> str | None:
             f"left out of the analysis; files written keep them in place (patch -1, pred 0)")
 
 
+def time_resolution_notice(pmap: PointMap) -> str | None:
+    """The sentence telling the user that ``pmap``'s time field was stored too coarsely to tell
+    nearby times apart (a float32 clock far from its zero: epoch seconds in float32 resolve about
+    two minutes), or None."""
+    step = pmap.metadata.get("time_resolution_s")
+    if not isinstance(step, (int, float)) or pmap.times_s is None:
+        return None
+    return (f"the map's time field '{pmap.time_field}' is stored in single precision and at its values resolves "
+            f"only {step:.3g} s, so points built within that share one time; store times as double (float64) "
+            "or from the recording's start")
+
+
+def reading_notices(pmap: PointMap) -> list[str]:
+    """What every command tells the user about how ``pmap`` was read: rows left out
+    (:func:`dropped_notice`) and a time field too coarse to use (:func:`time_resolution_notice`)."""
+    return [n for n in (dropped_notice(pmap), time_resolution_notice(pmap)) if n]
+
+
 def in_metres(pmap: PointMap, units: str = "auto") -> PointMap:
     """``pmap`` with its coordinates in metres (see :func:`read_map`'s ``units``).
 

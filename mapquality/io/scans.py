@@ -185,7 +185,7 @@ def assemble_scans(
     lasts = np.array([float(s.times_s.max()) if s.times_s is not None else np.nan for s in scans])
     step = float(np.median(np.diff(T))) if T.size > 1 else CLOCK_SLACK_S
     # offsets within each scan all start alike (near 0); times on a clock start a scan apart
-    alike = len(scans) > 1 and bool(float(np.ptp(firsts)) < 0.5 * step) if all(timed) else True
+    alike = not all(timed) or (len(scans) > 1 and float(np.ptp(firsts)) < 0.5 * step)
     if T.size == len(scans):
         match = "order"
         # on the poses' clock when each scan lies around its own pose's time (within one pose
