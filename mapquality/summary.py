@@ -38,7 +38,8 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
     Returns:
         ``{"source", "format", "n_points", "fields": {name: dtype}, "extent": {"min", "max",
         "size"} (world coordinates, file units), "origin", "time": None | {"field", "unit",
-        "min_s", "max_s", "span_s", "resolution_s"}, "labels": None | {code: {"name", "count"}}, "pred": same,
+        "min_s", "max_s", "span_s", "resolution_s"}, "time_note": None | why a file's times were not used,
+        "labels": None | {code: {"name", "count"}}, "pred": same,
         "dropped_non_finite", "flight_lines": None | {"count", "gap_s"}, "scans": the same for a
         ``scan`` field}``, and ``unit`` ({name, metres, converted}) when the file says its
         coordinate unit or the map was read in another unit than metres (``converted``: analysed
@@ -72,6 +73,7 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
         "unit": unit,
         "unit_undeclared": unit_undeclared(pmap),
         "time": time,
+        "time_note": pmap.metadata.get("e57_time_note") or None,
         "labels": _code_counts(pmap.fields["label"]) if "label" in pmap.fields else None,
         "pred": _code_counts(pmap.fields["pred"]) if "pred" in pmap.fields else None,
         "dropped_non_finite": int(pmap.metadata.get("dropped_non_finite", 0)),
@@ -145,7 +147,7 @@ def format_summary(d: dict[str, Any]) -> str:
             lines.append(f"unit: {u['name']}")
     t = d["time"]
     if t is None:
-        lines.append("time: none (stage 2 needs per-point time)")
+        lines.append(f"time: none ({d.get('time_note') or 'stage 2 needs per-point time'})")
     else:
         clock = "" if t["span_s"] > 0 else "; one value for every point: no clock, classified as a map without time"
         if t.get("resolution_s"):

@@ -751,6 +751,110 @@ def test_e57_scan_start_times_become_the_points_times(tmp_path: Path) -> None:
     np.testing.assert_array_equal(m.times_s, np.repeat([1.0e9, 1.0e9 + 600.0], 200))
 
 
+def _write_timed_e57(path: Path, scans: list[dict]) -> None:
+    """An E57 file whose scans carry a per-point ``timeStamp`` (pye57 writes none: the scans are
+    written through its libE57Format bindings). Each scan: ``xyz`` (n, 3), ``stamp`` (n,) or
+    None, optional ``invalid_time`` / ``invalid_xyz`` (n,) 0/1 and ``start`` (acquisitionStart)."""
+    pye57 = pytest.importorskip("pye57")
+    from pye57 import libe57
+
+    e57 = pye57.E57(str(path), mode="w")
+    imf = e57.image_file
+    for k, sc in enumerate(scans):
+        xyz = sc["xyz"]
+        node = libe57.StructureNode(imf)
+        node.set("guid", libe57.StringNode(imf, "{%08d-0000-0000-0000-000000000000}" % k))
+        node.set("name", libe57.StringNode(imf, f"s{k}"))
+        if sc.get("start") is not None:
+            start = libe57.StructureNode(imf)
+            start.set("dateTimeValue", libe57.FloatNode(imf, float(sc["start"])))
+            start.set("isAtomicClockReferenced", libe57.IntegerNode(imf, 1))
+            node.set("acquisitionStart", start)
+        proto = libe57.StructureNode(imf)
+        fields = {}
+        for i, name in enumerate(("cartesianX", "cartesianY", "cartesianZ")):
+            proto.set(name, libe57.FloatNode(imf, 0.0, libe57.E57_DOUBLE, -1e9, 1e9))
+            fields[name] = np.ascontiguousarray(xyz[:, i], dtype=np.float64)
+        if sc.get("stamp") is not None:
+            proto.set("timeStamp", libe57.FloatNode(imf, 0.0, libe57.E57_DOUBLE, -1e10, 1e10))
+            fields["timeStamp"] = np.ascontiguousarray(sc["stamp"], dtype=np.float64)
+        for key, name in (("invalid_time", "isTimeStampInvalid"), ("invalid_xyz", "cartesianInvalidState")):
+            if sc.get(key) is not None:
+                proto.set(name, libe57.IntegerNode(imf, 0, 0, 2))
+                fields[name] = np.ascontiguousarray(sc[key], dtype=np.int8)
+        points = libe57.CompressedVectorNode(imf, proto, libe57.VectorNode(imf, True))
+        node.set("points", points)
+        e57.data3d.append(node)
+        buffers = libe57.VectorSourceDestBuffer()
+        for name, arr in fields.items():
+            buffers.append(libe57.SourceDestBuffer(imf, name, arr, arr.size, True, True))
+        writer = points.writer(buffers)
+        writer.write(xyz.shape[0])
+        writer.close()
+    e57.close()
+
+
+def test_e57_per_point_time_stamps_are_the_points_times(tmp_path: Path) -> None:
+    """A mobile mapper's export: one scan, each point stamped (seconds since the scan's start, as
+    the standard says); a point with an invalid time stamp is left out, and a point pye57 drops
+    for invalid coordinates takes its time stamp with it (the times stay aligned)."""
+    xyz = np.arange(15.0).reshape(5, 3)
+    stamp = np.array([0.0, 0.5, 1.0, 1.5, 2.0])
+    path = tmp_path / "slam.e57"
+    _write_timed_e57(path, [{"xyz": xyz, "stamp": stamp, "start": 1.3e9,
+                             "invalid_time": np.array([0, 0, 1, 0, 0]),
+                             "invalid_xyz": np.array([0, 1, 0, 0, 0])}])
+    with pytest.warns(DroppedPointsWarning, match="dropped 1 of 4 points"):
+        m = read_map(path)
+    assert m.time_field == "gps_time" and m.time_unit == "s"
+    np.testing.assert_array_equal(m.times_s, 1.3e9 + np.array([0.0, 1.5, 2.0]))
+    np.testing.assert_array_equal(m.points_xyz + m.origin_xyz, xyz[[0, 3, 4]])
+
+
+def test_e57_time_stamps_on_the_start_clock_are_taken_as_they_are(tmp_path: Path) -> None:
+    """Some writers store GPS time in timeStamp itself: stamps within a day of the scan's start
+    are not added to it again."""
+    xyz = np.random.default_rng(2).random((4, 3))
+    path = tmp_path / "gps.e57"
+    _write_timed_e57(path, [{"xyz": xyz, "stamp": 1.3e9 + np.arange(4.0), "start": 1.3e9}])
+    np.testing.assert_array_equal(read_map(path).times_s, 1.3e9 + np.arange(4.0))
+
+
+def test_e57_scans_without_start_times_keep_stamps_only_on_one_clock(tmp_path: Path) -> None:
+    """Without start times, stamps are used as they are when the scans' ranges do not overlap;
+    stamps that each scan restarts cannot be put on one clock: no time, and info says why."""
+    xyz = np.random.default_rng(3).random((3, 3))
+    apart = tmp_path / "apart.e57"
+    _write_timed_e57(apart, [{"xyz": xyz, "stamp": np.array([0.0, 1, 2])},
+                             {"xyz": xyz, "stamp": np.array([10.0, 11, 12])}])
+    m = read_map(apart)
+    assert m.time_field == "timestamp"
+    np.testing.assert_array_equal(m.times_s, [0.0, 1, 2, 10, 11, 12])
+    restart = tmp_path / "restart.e57"
+    _write_timed_e57(restart, [{"xyz": xyz, "stamp": np.array([0.0, 1, 2])},
+                               {"xyz": xyz, "stamp": np.array([0.5, 1.5, 2.5])}])
+    m = read_map(restart)
+    assert m.times_s is None and "overlap" in m.metadata["e57_time_note"]
+    from mapquality.io import reading_notices
+
+    assert any("cannot be put on one clock" in n for n in reading_notices(m))
+    assert "time: none (E57: the scans' per-point time stamps overlap" in format_summary(describe_map(m))
+    partly = tmp_path / "partly.e57"
+    _write_timed_e57(partly, [{"xyz": xyz, "stamp": np.array([0.0, 1, 2])}, {"xyz": xyz, "stamp": None}])
+    m = read_map(partly)
+    assert m.times_s is None and "neither a start time nor per-point time stamps" in m.metadata["e57_time_note"]
+
+
+def test_e57_scans_mix_time_stamps_and_start_times(tmp_path: Path) -> None:
+    """With start times, a scan with stamps counts them from its start and a static scan without
+    gets its start for every point."""
+    xyz = np.random.default_rng(4).random((2, 3))
+    path = tmp_path / "mixed.e57"
+    _write_timed_e57(path, [{"xyz": xyz, "stamp": np.array([0.25, 0.75]), "start": 1.0e9},
+                            {"xyz": xyz, "stamp": None, "start": 1.0e9 + 60.0}])
+    np.testing.assert_array_equal(read_map(path).times_s, [1.0e9 + 0.25, 1.0e9 + 0.75, 1.0e9 + 60, 1.0e9 + 60])
+
+
 def test_a_corrupt_e57_is_one_clear_error(tmp_path: Path) -> None:
     pytest.importorskip("pye57")
     bad = tmp_path / "bad.e57"

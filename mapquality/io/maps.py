@@ -157,8 +157,10 @@ def time_resolution_notice(pmap: PointMap) -> str | None:
 
 def reading_notices(pmap: PointMap) -> list[str]:
     """What every command tells the user about how ``pmap`` was read: rows left out
-    (:func:`dropped_notice`) and a time field too coarse to use (:func:`time_resolution_notice`)."""
-    return [n for n in (dropped_notice(pmap), time_resolution_notice(pmap)) if n]
+    (:func:`dropped_notice`), a time field too coarse to use (:func:`time_resolution_notice`) and
+    an E57 file's times that could not be put on one clock (``metadata["e57_time_note"]``)."""
+    e57 = str(pmap.metadata.get("e57_time_note", ""))
+    return [n for n in (dropped_notice(pmap), time_resolution_notice(pmap), e57) if n]
 
 
 def in_metres(pmap: PointMap, units: str = "auto") -> PointMap:
