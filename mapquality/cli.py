@@ -100,8 +100,21 @@ def _with_overrides(model: Any, args: argparse.Namespace) -> Any:
 
 # ----------------------------------------------------------------------------- commands
 def cmd_info(args: argparse.Namespace) -> int:
+    from mapquality.io.rosbag import bag_topics, is_bag
     from mapquality.summary import describe_map, format_summary
 
+    if is_bag(args.map):
+        topics = bag_topics(args.map)
+        if args.json:
+            print(json.dumps({"source": str(args.map), "format": "rosbag",
+                              "topics": [{"topic": t, "type": m, "messages": n} for t, m, n in topics]}, indent=1))
+        else:
+            print(f"{args.map}: ROS recording, {len(topics)} topic{'s' if len(topics) != 1 else ''}")
+            for t, m, n in topics:
+                print(f"  {t}  {m}  {n:,} messages")
+            print(f"put its clouds together with: mapquality assemble {args.map} --topic CLOUDS "
+                  "--trajectory-topic POSES (or --trajectory FILE) -o map.ply")
+        return 0
     pmap = _read(args.map, args)
     summary = describe_map(pmap)
     print(json.dumps(summary, indent=1) if args.json else format_summary(summary))
@@ -123,13 +136,32 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 
 def cmd_assemble(args: argparse.Namespace) -> int:
+    from mapquality.errors import MapFormatError
     from mapquality.io import read_scans, read_trajectory, write_map
+    from mapquality.io.rosbag import is_bag, read_bag
+    from mapquality.io.scans import parse_extrinsic
 
-    traj = read_trajectory(args.trajectory, times_path=args.trajectory_times, period_s=args.period)
-    # KITTI poses a period apart, without times: pose i is i periods after the first point
-    from_first = args.period is not None and args.trajectory_times is None
-    pmap = read_scans(args.scans, traj, deskew=args.deskew, pose_stamp=args.pose_stamp, time_field=args.time_field,
-                      time_unit=args.time_unit, clock_from_first_point=from_first)
+    bag = len(args.scans) == 1 and is_bag(args.scans[0])
+    if args.trajectory is None and not (bag and args.trajectory_topic is not None):
+        raise MapFormatError("give the poses: --trajectory FILE (TUM or KITTI)"
+                             + (", or --trajectory-topic TOPIC of the bag" if bag else ""))
+    for name in ("topic", "trajectory_topic"):
+        if getattr(args, name) is not None and not bag:
+            raise MapFormatError(f"--{name.replace('_', '-')} is for a ROS bag; {args.scans[0]} is not one")
+    traj = None if args.trajectory is None else read_trajectory(
+        args.trajectory, times_path=args.trajectory_times, period_s=args.period)
+    extrinsic = None if args.extrinsic is None else parse_extrinsic(args.extrinsic)
+    if bag:
+        pmap = read_bag(args.scans[0], traj, topic=args.topic, trajectory_topic=args.trajectory_topic,
+                        extrinsic=extrinsic, every=args.every, deskew=args.deskew, time_field=args.time_field,
+                        time_unit=args.time_unit)
+    else:
+        assert traj is not None
+        # KITTI poses a period apart, without times: pose i is i periods after the first point
+        from_first = args.period is not None and args.trajectory_times is None
+        pmap = read_scans(args.scans, traj, deskew=args.deskew, pose_stamp=args.pose_stamp,
+                          time_field=args.time_field, time_unit=args.time_unit,
+                          clock_from_first_point=from_first, extrinsic=extrinsic)
     write_map(args.out, pmap)
     meta = pmap.metadata
     how = {"order": "one pose per scan, in order", "time": "poses at the scans' own times"}[meta["pose_match"]]
@@ -140,6 +172,9 @@ def cmd_assemble(args: argparse.Namespace) -> int:
     scans = f"{meta['scans']} scan{'s' if meta['scans'] != 1 else ''}"
     print(f"wrote {args.out}: {pmap.n_points:,} points from {scans} ({how}; times: "
           f"{times[meta['scan_times']]}, {span:.3f} s){'; deskewed' if meta['deskewed'] else ''}")
+    if meta.get("bag_scans_outside"):
+        print(f"note: {meta['bag_scans_outside']} clouds recorded outside the poses' times were left out",
+              file=sys.stderr)
     from mapquality.io import reading_notices
 
     for note in reading_notices(pmap):
@@ -332,9 +367,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("assemble", help="one map with time from scans in the sensor frame and their poses")
-    p.add_argument("scans", type=Path, nargs="+", help="scan files in order, or one folder of them (natural order)")
-    p.add_argument("--trajectory", type=Path, required=True,
+    p.add_argument("scans", type=Path, nargs="+",
+                   help="scan files in order, one folder of them (natural order), or a ROS bag (.bag, .db3, .mcap, "
+                        "a ROS 2 bag folder)")
+    p.add_argument("--trajectory", type=Path, default=None,
                    help="the sensor's poses: TUM (t x y z qx qy qz qw) or KITTI (3x4) with --trajectory-times or --period")
+    p.add_argument("--topic", default=None, help="ROS bag: the PointCloud2 topic (default: the only one)")
+    p.add_argument("--trajectory-topic", default=None,
+                   help="ROS bag: take the poses from this Odometry / PoseStamped topic instead of --trajectory")
+    p.add_argument("--extrinsic", default=None, metavar="'X Y Z QX QY QZ QW'",
+                   help="the sensor's pose in the frame the poses are of (an odometry's body): scans are moved by it first")
+    p.add_argument("--every", type=int, default=1, help="ROS bag: keep every N-th cloud (default: all)")
     p.add_argument("--trajectory-times", type=Path, default=None, help="times file for a KITTI trajectory")
     p.add_argument("--period", type=_seconds, default=None,
                    help="KITTI without a times file: seconds between poses (the first pose at the scans' first point)")

@@ -72,6 +72,12 @@ def read_map(
     if time_unit not in ("auto", *UNIT_SCALE):
         raise MapFormatError(f"time unit must be auto, s, ms, us or ns; found '{time_unit}'")
     ext = p.suffix.lower()
+    from mapquality.io.rosbag import is_bag
+
+    if is_bag(p):
+        raise MapFormatError(
+            f"{p} is a ROS recording, not a map: put its clouds together first with "
+            f"'mapquality assemble {p} --trajectory-topic TOPIC -o map.ply' ('mapquality info {p}' lists its topics)")
     if ext not in _READERS:
         raise MapFormatError(
             f"{p}: unknown map format '{p.suffix or '(no extension)'}'; expected one of "

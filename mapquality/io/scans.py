@@ -136,6 +136,7 @@ def assemble_scans(
     pose_stamp: PoseStamp = "start",
     clock_from_first_point: bool = False,
     source: str = "scans",
+    by_time: bool = False,
 ) -> PointMap:
     """One map from scans in the sensor frame and their poses (see the module docstring).
 
@@ -153,6 +154,9 @@ def assemble_scans(
             (a KITTI trajectory with a constant period and no times file: pose ``i`` at the first
             point's time + ``i`` periods), so they are shifted onto the scans' clock first.
         source: the map's ``source``.
+        by_time: the scans are messages of one recording, timed on the trajectory's clock (a ROS
+            bag): each goes with the pose at its own time, even when there are as many poses as
+            scans, and a sweep may span several poses of a fast trajectory.
 
     Returns:
         The map: world coordinates, a time per point (seconds, the trajectory's clock), the field
@@ -186,7 +190,7 @@ def assemble_scans(
     step = float(np.median(np.diff(T))) if T.size > 1 else CLOCK_SLACK_S
     # offsets within each scan all start alike (near 0); times on a clock start a scan apart
     alike = not all(timed) or (len(scans) > 1 and float(np.ptp(firsts)) < 0.5 * step)
-    if T.size == len(scans):
+    if T.size == len(scans) and not by_time:
         match = "order"
         # on the poses' clock when each scan lies around its own pose's time (within one pose
         # interval of the middle of its times: a pose of its start, middle or end)
@@ -204,7 +208,7 @@ def assemble_scans(
         raise MapFormatError(f"pose_stamp must be start, middle or end; found {pose_stamp!r}")
     if deskew and T.size < 2:
         raise MapFormatError("deskewing needs a trajectory of two or more poses")
-    if match == "time" and not deskew:
+    if match == "time" and not deskew and not by_time:
         # one pose per scan: a scan built over several poses (a recording in one file) needs each
         # point's own pose
         long = np.flatnonzero(lasts - firsts > 1.5 * step)
@@ -256,6 +260,38 @@ def assemble_scans(
     return pmap
 
 
+def parse_extrinsic(text: str) -> tuple[np.ndarray, np.ndarray]:
+    """``"x y z qx qy qz qw"`` (the sensor's pose in the trajectory's body frame, metres and a
+    unit quaternion, TUM's order) as ``(translation (3,), quaternion xyzw (4,))``.
+
+    Raises:
+        MapFormatError: not seven numbers, or not a unit quaternion.
+    """
+    try:
+        v = np.array([float(s) for s in text.replace(",", " ").split()])
+    except ValueError:
+        v = np.zeros(0)
+    if v.size != 7 or not np.isfinite(v).all():
+        raise MapFormatError(f"extrinsic must be seven numbers 'x y z qx qy qz qw', found {text!r}")
+    if abs(float(np.linalg.norm(v[3:])) - 1.0) > 1e-3:
+        raise MapFormatError(f"extrinsic rotation {v[3:].tolist()} is not a unit quaternion (qx qy qz qw)")
+    return v[:3], v[3:] / np.linalg.norm(v[3:])
+
+
+def apply_extrinsic(scans: Sequence[PointMap], translation: np.ndarray, quat_xyzw: np.ndarray) -> list[PointMap]:
+    """The scans moved from the sensor frame into the body frame whose poses the trajectory
+    gives: ``p_body = R p_sensor + t``."""
+    from scipy.spatial.transform import Rotation
+
+    rot = Rotation.from_quat(quat_xyzw)
+    out = []
+    for s in scans:
+        p = s.points_xyz + s.origin_xyz * s.unit_m
+        out.append(PointMap(rot.apply(p) + translation, s.times_s, s.fields, source=s.source,
+                            time_field=s.time_field, time_unit=s.time_unit, metadata=s.metadata))
+    return out
+
+
 def read_scans(
     inputs: Sequence[str | os.PathLike[str]],
     trajectory: Trajectory,
@@ -265,8 +301,10 @@ def read_scans(
     clock_from_first_point: bool = False,
     time_field: str | None = None,
     time_unit: TimeUnitArg = "auto",
+    extrinsic: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> PointMap:
-    """:func:`assemble_scans` of the scans read from files (:func:`scan_paths`).
+    """:func:`assemble_scans` of the scans read from files (:func:`scan_paths`), moved by
+    ``extrinsic`` (:func:`apply_extrinsic`) first when the poses are of another frame.
 
     Raises:
         MapFormatError: see :func:`scan_paths`, :func:`mapquality.io.read_map` and
@@ -276,6 +314,8 @@ def read_scans(
 
     paths = scan_paths(inputs)
     scans = [read_map(p, time_field=time_field, time_unit=time_unit) for p in paths]
+    if extrinsic is not None:
+        scans = apply_extrinsic(scans, *extrinsic)
     src = str(paths[0].parent) if len(paths) > 1 else str(paths[0])
     return assemble_scans(scans, trajectory, deskew=deskew, pose_stamp=pose_stamp,
                           clock_from_first_point=clock_from_first_point, source=src)

@@ -1,0 +1,285 @@
+"""Scans and poses from a ROS recording: ROS 1 ``.bag``, ROS 2 bags (a folder with
+``metadata.yaml``, or its ``.db3`` / ``.mcap`` file), read with the pure-Python ``rosbags``
+package (no ROS installation needed).
+
+A SLAM engineer's raw material is often the recording itself: the LiDAR's ``sensor_msgs/PointCloud2``
+messages in the sensor frame, and the poses -- a TUM / KITTI file the SLAM system wrote, or its
+odometry topic in the same bag (``nav_msgs/Odometry``, ``geometry_msgs/PoseStamped`` or
+``PoseWithCovarianceStamped``). Each cloud message is one scan for
+:func:`mapquality.io.scans.assemble_scans`:
+
+* its points are the message's ``x, y, z`` (any numeric ``PointField`` types, either byte order,
+  rows padded or not); points that are not finite, or exactly at the sensor's origin (where the
+  Ouster and other drivers put a beam with no return in an organised cloud), are no points;
+* every other numeric single-value field is kept (``intensity``, ``ring``, ``reflectivity`` ...);
+* time: the per-point time field, found by name as for map files (``time``, ``t``,
+  ``timestamp``, ``offset_time`` ..., unit detected; :mod:`mapquality.io.times`), taken as it is
+  when it is on the message stamp's clock (within a day of it) and otherwise as offsets from the
+  stamp (Velodyne, Ouster, Hesai and Livox drivers all write offsets); a cloud without one gets
+  its stamp for every point. The stamp is the message header's (the bag's receive time when the
+  header is zero).
+
+Odometry poses are of the message's ``child_frame_id`` (the robot's body) unless the cloud's frame
+is that frame; :func:`mapquality.io.scans.apply_extrinsic` moves scans from the sensor frame into the body frame first
+(``assemble --extrinsic``).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mapquality.errors import MapFormatError
+from mapquality.io.times import TimeUnitArg, detect_time_unit, find_time_field, to_seconds
+from mapquality.pointmap import PointMap, Trajectory
+
+CLOUD_TYPE = "sensor_msgs/msg/PointCloud2"
+POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped",
+              "geometry_msgs/msg/PoseWithCovarianceStamped")
+
+#: ``sensor_msgs/PointField`` datatype codes and their numpy types.
+POINT_FIELD_TYPES: dict[int, str] = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+
+#: Per-point times within this of the message stamp (seconds) are on its clock already.
+_SAME_CLOCK_S = 86_400.0
+
+
+def is_bag(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` is a ROS recording: a ``.bag`` / ``.db3`` / ``.mcap`` file, or a folder
+    holding a ROS 2 bag's ``metadata.yaml``."""
+    p = Path(path)
+    if p.is_dir():
+        return (p / "metadata.yaml").is_file()
+    return p.suffix.lower() in (".bag", ".db3", ".mcap")
+
+
+def _reader(path: Path) -> Any:
+    try:
+        from rosbags.highlevel import AnyReader
+        from rosbags.typesys import Stores, get_typestore
+    except ImportError:
+        raise MapFormatError("reading ROS bags needs the rosbags package (pip install rosbags)") from None
+    bag = path
+    if path.suffix.lower() in (".db3", ".mcap") and (path.parent / "metadata.yaml").is_file():
+        bag = path.parent  # a ROS 2 bag is read as its folder
+    if not path.exists():
+        raise MapFormatError(f"{path}: no such ROS bag")
+    return AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+
+
+def bag_topics(path: str | os.PathLike[str]) -> list[tuple[str, str, int]]:
+    """The recording's topics: ``(topic, message type, message count)``, in topic order.
+
+    Raises:
+        MapFormatError: rosbags is missing, or the file is not a readable bag.
+    """
+    p = Path(path)
+    try:
+        with _reader(p) as reader:
+            return sorted((c.topic, c.msgtype, int(c.msgcount)) for c in reader.connections)
+    except MapFormatError:
+        raise
+    except Exception as exc:  # noqa: BLE001  (rosbags raises its own error types)
+        raise MapFormatError(f"{p}: not a readable ROS bag ({type(exc).__name__}: {exc})") from None
+
+
+def _pick_topic(path: Path, topics: list[tuple[str, str, int]], wanted: str | None, types: Sequence[str],
+                what: str) -> str:
+    """The topic to read: ``wanted`` (which must have one of ``types``), or the only one of them."""
+    of_type = [t for t, m, _ in topics if m in types]
+    listing = ", ".join(f"{t} ({m})" for t, m, _ in topics) or "none"
+    if wanted is not None:
+        found = [(t, m) for t, m, _ in topics if t == wanted]
+        if not found:
+            raise MapFormatError(f"{path}: no topic {wanted}; the bag has: {listing}")
+        if found[0][1] not in types:
+            raise MapFormatError(f"{path}: topic {wanted} is {found[0][1]}, expected {' or '.join(types)}")
+        return wanted
+    if len(of_type) == 1:
+        return of_type[0]
+    if not of_type:
+        raise MapFormatError(f"{path}: no {what} topic ({' or '.join(types)}); the bag has: {listing}")
+    raise MapFormatError(f"{path}: several {what} topics ({', '.join(of_type)}): name one")
+
+
+def _stamp_s(header: Any, fallback_ns: int) -> float:
+    s = float(header.stamp.sec) + 1e-9 * float(header.stamp.nanosec)
+    return s if s > 0 else 1e-9 * float(fallback_ns)
+
+
+def cloud_columns(msg: Any) -> dict[str, np.ndarray]:
+    """A ``PointCloud2`` message's numeric single-value fields as arrays, one value per point
+    (``height * width`` points, row by row).
+
+    Raises:
+        MapFormatError: no ``x, y, z``, or a field or buffer that does not fit the message's
+            ``point_step`` / ``row_step``.
+    """
+    endian = ">" if msg.is_bigendian else "<"
+    names, formats, offsets = [], [], []
+    for f in msg.fields:
+        code = POINT_FIELD_TYPES.get(int(f.datatype))
+        if code is None or int(f.count) != 1:
+            continue  # padding or a multi-value field: nothing mapquality uses
+        names.append(str(f.name))
+        formats.append(endian + code)
+        offsets.append(int(f.offset))
+    if not {"x", "y", "z"} <= set(names):
+        raise MapFormatError(f"point cloud without x, y, z fields (fields: {', '.join(f.name for f in msg.fields)})")
+    step, width, height = int(msg.point_step), int(msg.width), int(msg.height)
+    row = int(msg.row_step) or step * width
+    data = np.frombuffer(bytes(msg.data) if not isinstance(msg.data, np.ndarray) else msg.data.tobytes(),
+                         dtype=np.uint8)
+    if width * step > row or data.size < row * height or max(
+            o + np.dtype(f).itemsize for o, f in zip(offsets, formats)) > step:
+        raise MapFormatError(f"point cloud of {height} x {width} points of {step} bytes does not fit its "
+                             f"{data.size} bytes (row_step {row})")
+    rows = data[: row * height].reshape(height, row)[:, : width * step].reshape(-1)
+    dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": step})
+    points = np.frombuffer(rows.tobytes(), dtype=dtype)
+    return {n: points[n].astype(points[n].dtype.newbyteorder("="), copy=True) for n in names}
+
+
+def read_bag_scans(
+    path: str | os.PathLike[str],
+    *,
+    topic: str | None = None,
+    every: int = 1,
+    time_field: str | None = None,
+    time_unit: TimeUnitArg = "auto",
+) -> list[PointMap]:
+    """The recording's point clouds on ``topic``, one scan each, in time order (module docstring).
+
+    Args:
+        path: the bag.
+        topic: the ``PointCloud2`` topic; None = the bag's only one.
+        every: keep every ``every``-th message (a long recording at 10-20 Hz is many scans).
+        time_field: the per-point time field's name; None = detect.
+        time_unit: its unit; ``"auto"`` = detect.
+
+    Returns:
+        The scans in the sensor frame, each with a time per point (seconds, the stamps' clock) and
+        ``metadata["frame_id"]``.
+
+    Raises:
+        MapFormatError: no such or no unique cloud topic, a message without x, y, z, or no points.
+    """
+    p = Path(path)
+    if every < 1:
+        raise MapFormatError(f"every must be 1 or more, found {every}")
+    wanted = _pick_topic(p, bag_topics(p), topic, (CLOUD_TYPE,), "point cloud")
+    scans: list[PointMap] = []
+    unit: Any = None
+    with _reader(p) as reader:
+        conns = [c for c in reader.connections if c.topic == wanted]
+        for k, (conn, bag_ns, raw) in enumerate(reader.messages(connections=conns)):
+            if k % every:
+                continue
+            msg = reader.deserialize(raw, conn.msgtype)
+            try:
+                cols = cloud_columns(msg)
+            except MapFormatError as exc:
+                raise MapFormatError(f"{p}: message {k} on {wanted}: {exc}") from None
+            stamp = _stamp_s(msg.header, bag_ns)
+            xyz = np.column_stack([cols.pop(c).astype(np.float64) for c in ("x", "y", "z")])
+            try:
+                tname = find_time_field(list(cols), time_field)
+            except MapFormatError as exc:
+                raise MapFormatError(f"{p}: topic {wanted}: {exc}") from None
+            if tname is not None:
+                raw_t = cols.pop(tname)
+                if unit is None:  # decided on the first cloud, for all (a short one could mislead)
+                    unit = detect_time_unit(tname, raw_t)[0] if time_unit == "auto" else time_unit
+                t = to_seconds(raw_t, unit)
+                if not (np.isfinite(t).any() and abs(float(np.nanmedian(t)) - stamp) <= _SAME_CLOCK_S):
+                    t = stamp + t  # offsets from the stamp, as the drivers write them
+            else:
+                t = np.full(xyz.shape[0], stamp)
+            keep = np.isfinite(xyz).all(axis=1) & np.isfinite(t) & np.any(xyz != 0.0, axis=1)
+            if not keep.any():
+                continue  # a message with no return at all (a blocked sensor): no scan
+            fields = {n: v[keep] for n, v in cols.items()}
+            scans.append(PointMap(xyz[keep], t[keep], fields, source=f"{p}:{wanted}#{k}",
+                                  time_field="time", time_unit="s",
+                                  metadata={"format": "rosbag", "frame_id": str(msg.header.frame_id)}))
+    if not scans:
+        raise MapFormatError(f"{p}: topic {wanted} holds no points")
+    return scans
+
+
+def read_bag_trajectory(path: str | os.PathLike[str], *, topic: str | None = None) -> Trajectory:
+    """The poses on ``topic`` (``nav_msgs/Odometry``, ``geometry_msgs/PoseStamped`` or
+    ``PoseWithCovarianceStamped``; None = the bag's only one), by their header stamps.
+
+    Raises:
+        MapFormatError: no such or no unique pose topic, or fewer than one pose.
+    """
+    p = Path(path)
+    wanted = _pick_topic(p, bag_topics(p), topic, POSE_TYPES, "pose")
+    times, pos, quat = [], [], []
+    with _reader(p) as reader:
+        conns = [c for c in reader.connections if c.topic == wanted]
+        for conn, bag_ns, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            pose = msg.pose.pose if hasattr(msg.pose, "pose") else msg.pose
+            times.append(_stamp_s(msg.header, bag_ns))
+            pos.append((pose.position.x, pose.position.y, pose.position.z))
+            quat.append((pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w))
+    if not times:
+        raise MapFormatError(f"{p}: topic {wanted} holds no poses")
+    t = np.asarray(times)
+    _, first = np.unique(t, return_index=True)  # a pose published twice at one stamp counts once
+    q = np.asarray(quat, dtype=np.float64)[first]
+    norm = np.linalg.norm(q, axis=1)
+    if not np.all(np.abs(norm - 1.0) < 1e-3):
+        raise MapFormatError(f"{p}: topic {wanted} has orientations that are not unit quaternions")
+    return Trajectory(t[first], np.asarray(pos, dtype=np.float64)[first], q / norm[:, None])
+
+
+def read_bag(
+    path: str | os.PathLike[str],
+    trajectory: Trajectory | None = None,
+    *,
+    topic: str | None = None,
+    trajectory_topic: str | None = None,
+    extrinsic: tuple[np.ndarray, np.ndarray] | None = None,
+    every: int = 1,
+    deskew: bool = False,
+    time_field: str | None = None,
+    time_unit: TimeUnitArg = "auto",
+) -> PointMap:
+    """One map from a recording: its clouds (:func:`read_bag_scans`) placed with ``trajectory``
+    (a file's poses on the stamps' clock) or the poses on ``trajectory_topic``
+    (:func:`read_bag_trajectory`), moved by ``extrinsic`` first, by
+    :func:`mapquality.io.scans.assemble_scans`. Clouds recorded before the first pose or after
+    the last (odometry starts after the driver) are left out; ``metadata["bag_scans_outside"]``
+    counts them.
+
+    Raises:
+        MapFormatError: see the functions named; no cloud within the poses' span.
+    """
+    from mapquality.io.scans import CLOCK_SLACK_S, apply_extrinsic, assemble_scans
+
+    p = Path(path)
+    scans = read_bag_scans(p, topic=topic, every=every, time_field=time_field, time_unit=time_unit)
+    if trajectory is None:
+        trajectory = read_bag_trajectory(p, topic=trajectory_topic)
+    T = trajectory.times_s
+    inside = [s for s in scans if s.times_s is not None and float(s.times_s.min()) >= T[0] - CLOCK_SLACK_S
+              and float(s.times_s.max()) <= T[-1] + CLOCK_SLACK_S]
+    if not inside:
+        first, last = float(scans[0].times_s.min()), float(scans[-1].times_s.max())  # type: ignore[union-attr]
+        raise MapFormatError(
+            f"{p}: no cloud lies within the poses' times ({T[0]:.6f} .. {T[-1]:.6f} s; the clouds: "
+            f"{first:.6f} .. {last:.6f} s): expected poses on the recording's clock")
+    if extrinsic is not None:
+        inside = apply_extrinsic(inside, *extrinsic)
+    # the stamps are one clock for clouds and poses: each cloud goes with the pose at its time
+    pmap = assemble_scans(inside, trajectory, deskew=deskew, source=str(p),
+                          by_time=True)
+    pmap.metadata["bag_scans_outside"] = len(scans) - len(inside)
+    return pmap

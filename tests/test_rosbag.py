@@ -1,0 +1,254 @@
+"""ROS recordings: clouds and poses read from ROS 1 and ROS 2 bags written here with rosbags."""
+
+from __future__ import annotations
+
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mapquality.errors import MapFormatError
+from mapquality.io.rosbag import bag_topics, cloud_columns, is_bag, read_bag, read_bag_scans
+from mapquality.io.scans import poses_at
+from mapquality.pointmap import Trajectory
+
+rosbags = pytest.importorskip("rosbags")
+from rosbags.typesys import Stores, get_typestore  # noqa: E402
+
+T0 = 1_700_000_000.0  # a ROS clock
+
+
+def _stamp(ts, t: float):
+    sec = int(np.floor(t))
+    return ts.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((t - sec) * 1e9)))
+
+
+def _header(ts, t: float, frame: str, ros1: bool):
+    H = ts.types["std_msgs/msg/Header"]
+    return H(seq=0, stamp=_stamp(ts, t), frame_id=frame) if ros1 else H(stamp=_stamp(ts, t), frame_id=frame)
+
+
+def _cloud(ts, t: float, cols: dict[str, np.ndarray], *, ros1: bool, pad: int = 4, big: bool = False):
+    """A PointCloud2 of the named columns (in order), each field followed by ``pad`` bytes."""
+    PF = ts.types["sensor_msgs/msg/PointField"]
+    codes = {"i1": 1, "u1": 2, "i2": 3, "u2": 4, "i4": 5, "u4": 6, "f4": 7, "f8": 8}
+    fields, formats, offsets, off = [], [], [], 0
+    for name, arr in cols.items():
+        kind = arr.dtype.str[1:]
+        fields.append(PF(name=name, offset=off, datatype=codes[kind], count=1))
+        formats.append((">" if big else "<") + kind)
+        offsets.append(off)
+        off += arr.dtype.itemsize + pad
+    n = len(next(iter(cols.values())))
+    dt = np.dtype({"names": list(cols), "formats": formats, "offsets": offsets, "itemsize": off})
+    rec = np.zeros(n, dtype=dt)
+    for name, arr in cols.items():
+        rec[name] = arr
+    data = np.frombuffer(rec.tobytes(), dtype=np.uint8)
+    return ts.types["sensor_msgs/msg/PointCloud2"](
+        header=_header(ts, t, "os_sensor", ros1), height=1, width=n, fields=fields, is_bigendian=big,
+        point_step=off, row_step=off * n, data=data, is_dense=False)
+
+
+def _odometry(ts, t: float, pos: np.ndarray, quat: np.ndarray, *, ros1: bool):
+    g = ts.types
+    pose = g["geometry_msgs/msg/Pose"](position=g["geometry_msgs/msg/Point"](x=pos[0], y=pos[1], z=pos[2]),
+                                       orientation=g["geometry_msgs/msg/Quaternion"](
+                                           x=quat[0], y=quat[1], z=quat[2], w=quat[3]))
+    cov = np.zeros(36)
+    twist = g["geometry_msgs/msg/Twist"](linear=g["geometry_msgs/msg/Vector3"](x=0, y=0, z=0),
+                                         angular=g["geometry_msgs/msg/Vector3"](x=0, y=0, z=0))
+    return g["nav_msgs/msg/Odometry"](
+        header=_header(ts, t, "map", ros1), child_frame_id="os_sensor",
+        pose=g["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov),
+        twist=g["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=cov))
+
+
+def _write(path: Path, messages: list[tuple[str, str, float, object]], *, ros1: bool) -> None:
+    """Write ``(topic, msgtype, receive time, message)`` to a ROS 1 bag or a ROS 2 (sqlite3) bag."""
+    if ros1:
+        from rosbags.rosbag1 import Writer
+
+        ts = get_typestore(Stores.ROS1_NOETIC)
+        writer, ser = Writer(path), ts.serialize_ros1
+    else:
+        from rosbags.rosbag2 import Writer
+
+        ts = get_typestore(Stores.ROS2_HUMBLE)
+        writer, ser = Writer(path, version=9), ts.serialize_cdr
+    with writer:
+        conns: dict[str, object] = {}
+        for topic, msgtype, t, msg in messages:
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, msgtype, typestore=ts)
+            writer.write(conns[topic], int(t * 1e9), ser(msg, msgtype))
+
+
+def _motion() -> Trajectory:
+    """The sensor drives along x at 2 m/s, turning about z at 0.5 rad/s; poses at 20 Hz."""
+    t = T0 + np.arange(0.0, 0.65, 0.05)
+    pos = np.c_[2.0 * (t - T0), np.zeros(t.size), np.full(t.size, 1.5)]
+    quat = Rotation.from_euler("z", 0.5 * (t - T0)[:, None]).as_quat()
+    return Trajectory(t, pos, quat)
+
+
+def _sweeps(rng: np.random.Generator) -> list[tuple[float, np.ndarray, np.ndarray]]:
+    """Three 0.1 s sweeps, 10 Hz, starting 0.1 s after the first pose: (stamp, points, offsets s)."""
+    out = []
+    for k in range(3):
+        n = 400
+        pts = rng.uniform(-10, 10, (n, 3))
+        out.append((T0 + 0.1 + 0.1 * k, pts, np.sort(rng.uniform(0.0, 0.1, n))))
+    return out
+
+
+def _ouster_bag(path: Path, *, ros1: bool, rng: np.random.Generator) -> tuple[Trajectory, list]:
+    ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    traj = _motion()
+    sweeps = _sweeps(rng)
+    msgs = []
+    for t, pos, q in zip(traj.times_s, traj.positions_xyz, traj.quats_xyzw):
+        msgs.append(("/odom", "nav_msgs/msg/Odometry", t, _odometry(ts, t, pos, q, ros1=ros1)))
+    for stamp, pts, off in sweeps:
+        n = len(pts)
+        # an organised cloud's no-return beam (all zeros) and a NaN point are no points
+        x = np.r_[pts[:, 0], 0.0, np.nan].astype(np.float32)
+        y = np.r_[pts[:, 1], 0.0, 1.0].astype(np.float32)
+        z = np.r_[pts[:, 2], 0.0, 1.0].astype(np.float32)
+        cols = {"x": x, "y": y, "z": z, "intensity": np.arange(n + 2, dtype=np.float32),
+                "t": np.r_[np.round(off * 1e9), 0, 0].astype(np.uint32), "ring": np.arange(n + 2, dtype=np.uint16) % 64}
+        msgs.append(("/os_cloud_node/points", "sensor_msgs/msg/PointCloud2", stamp + 0.1,
+                     _cloud(ts, stamp, cols, ros1=ros1)))
+    msgs.sort(key=lambda m: m[2])
+    _write(path, msgs, ros1=ros1)
+    return traj, sweeps
+
+
+@pytest.mark.parametrize("ros1", [True, False], ids=["ros1", "ros2"])
+def test_a_bag_is_assembled_with_its_odometry_deskewed(tmp_path: Path, ros1: bool) -> None:
+    """Each cloud a scan, each point placed with the odometry pose at its own time (stamp + the
+    driver's ns offset): exactly the world points the motion gives; no-return and NaN points
+    dropped; intensity and ring kept; time on the recording's clock."""
+    path = tmp_path / ("drive.bag" if ros1 else "drive")
+    traj, sweeps = _ouster_bag(path, ros1=ros1, rng=np.random.default_rng(0))
+    assert is_bag(path)
+    topics = dict((t, (m, n)) for t, m, n in bag_topics(path))
+    assert topics["/os_cloud_node/points"] == ("sensor_msgs/msg/PointCloud2", 3)
+    pmap = read_bag(path, trajectory_topic="/odom", deskew=True)
+    t = np.concatenate([s + off for s, _, off in sweeps])
+    pts = np.concatenate([p for _, p, _ in sweeps]).astype(np.float32).astype(np.float64)
+    rot, pos = poses_at(traj, t)
+    np.testing.assert_allclose(pmap.points_xyz + pmap.origin_xyz, rot.apply(pts) + pos, atol=1e-6)
+    np.testing.assert_allclose(pmap.times_s, t, atol=1e-6)
+    np.testing.assert_array_equal(pmap.fields["scan"], np.repeat([0, 1, 2], 400))
+    np.testing.assert_array_equal(pmap.fields["ring"], np.tile(np.arange(400) % 64, 3))
+    assert pmap.fields["intensity"].dtype == np.float32 and pmap.metadata["bag_scans_outside"] == 0
+
+
+def test_without_deskew_each_cloud_takes_the_pose_at_its_first_point(tmp_path: Path) -> None:
+    path = tmp_path / "drive.bag"
+    traj, sweeps = _ouster_bag(path, ros1=True, rng=np.random.default_rng(1))
+    pmap = read_bag(path, trajectory_topic="/odom")
+    assert [s.times_s.min() for s in read_bag_scans(path, every=2)] == pytest.approx([sweeps[0][0], sweeps[2][0]])
+    world = pmap.points_xyz + pmap.origin_xyz
+    for k, (stamp, pts, off) in enumerate(sweeps):
+        rot, pos = poses_at(traj, np.array([stamp + off[0]]))
+        np.testing.assert_allclose(world[400 * k: 400 * (k + 1)], rot.apply(pts.astype(np.float32)) + pos[0],
+                                   atol=1e-5)
+
+
+def test_a_trajectory_file_and_an_extrinsic(tmp_path: Path) -> None:
+    """Poses of the robot's body from a file, the LiDAR 0.3 m above and turned 90 degrees in it:
+    world = pose(t) (R_e p + t_e). Per-point absolute times (float64 seconds, as Hesai writes
+    them) and a big-endian cloud with padding between rows."""
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    traj = _motion()
+    rng = np.random.default_rng(2)
+    pts = rng.uniform(-5, 5, (50, 3))
+    t_abs = T0 + 0.2 + np.linspace(0, 0.09, 50)
+    cols = {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "timestamp": t_abs}
+    msg = _cloud(ts, T0 + 0.2, cols, ros1=False, big=True)
+    path = tmp_path / "hesai"
+    _write(path, [("/lidar", "sensor_msgs/msg/PointCloud2", T0 + 0.3, msg)], ros1=False)
+    ext_t, ext_q = np.array([0.0, 0.0, 0.3]), Rotation.from_euler("z", 90, degrees=True).as_quat()
+    pmap = read_bag(path, traj, extrinsic=(ext_t, ext_q), deskew=True)
+    rot, pos = poses_at(traj, t_abs)
+    body = Rotation.from_quat(ext_q).apply(pts) + ext_t
+    np.testing.assert_allclose(pmap.points_xyz + pmap.origin_xyz, rot.apply(body) + pos, atol=1e-6)
+    np.testing.assert_allclose(pmap.times_s, t_abs, atol=1e-6)
+
+
+def test_cloud_columns_read_padded_rows_exactly() -> None:
+    """An organised 2 x 2 cloud whose rows carry 8 bytes of padding; a multi-value field is skipped."""
+    rec = np.zeros(4, dtype=np.dtype({"names": ["x", "y", "z"], "formats": ["<f4"] * 3,
+                                      "offsets": [0, 4, 8], "itemsize": 16}))
+    rec["x"], rec["y"], rec["z"] = [1, 2, 3, 4], [5, 6, 7, 8], [9, 10, 11, 12]
+    raw = rec.tobytes()
+    data = raw[:32] + b"\xff" * 8 + raw[32:] + b"\xff" * 8
+    field = types.SimpleNamespace
+    msg = types.SimpleNamespace(
+        fields=[field(name="x", offset=0, datatype=7, count=1), field(name="y", offset=4, datatype=7, count=1),
+                field(name="z", offset=8, datatype=7, count=1), field(name="rgb3", offset=12, datatype=2, count=3)],
+        is_bigendian=False, point_step=16, width=2, height=2, row_step=40, data=np.frombuffer(data, np.uint8))
+    cols = cloud_columns(msg)
+    assert sorted(cols) == ["x", "y", "z"]
+    np.testing.assert_array_equal(cols["x"], [1, 2, 3, 4])
+    np.testing.assert_array_equal(cols["z"], [9, 10, 11, 12])
+    msg.row_step = 30  # shorter than a row of points
+    with pytest.raises(MapFormatError, match="does not fit"):
+        cloud_columns(msg)
+
+
+def test_bag_topics_are_named_when_the_choice_is_unclear(tmp_path: Path) -> None:
+    path = tmp_path / "two.bag"
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    cols = {"x": np.ones(3, np.float32), "y": np.ones(3, np.float32), "z": np.ones(3, np.float32)}
+    _write(path, [("/front", "sensor_msgs/msg/PointCloud2", T0, _cloud(ts, T0, cols, ros1=True)),
+                  ("/rear", "sensor_msgs/msg/PointCloud2", T0, _cloud(ts, T0, cols, ros1=True))], ros1=True)
+    with pytest.raises(MapFormatError, match=r"several point cloud topics \(/front, /rear\): name one"):
+        read_bag_scans(path)
+    with pytest.raises(MapFormatError, match="no topic /top; the bag has: /front"):
+        read_bag_scans(path, topic="/top")
+    with pytest.raises(MapFormatError, match="no pose topic"):
+        read_bag(path, topic="/front")
+    assert len(read_bag_scans(path, topic="/rear")) == 1
+    with pytest.raises(MapFormatError, match="no cloud lies within the poses' times"):
+        read_bag(path, _motion().__class__(np.array([1.0, 2.0]), np.zeros((2, 3)), np.tile([0, 0, 0, 1.0], (2, 1))),
+                 topic="/front")
+
+
+def test_a_file_that_is_no_bag_is_one_clear_error(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.bag"
+    bad.write_bytes(b"#ROSBAG V2.0\n" + b"\0" * 50)
+    with pytest.raises(MapFormatError, match="not a readable ROS bag"):
+        bag_topics(bad)
+
+
+def test_the_command_line_lists_topics_and_assembles_a_bag(tmp_path: Path) -> None:
+    """`info` lists a bag's topics, `classify` of a bag says to assemble it, `assemble` puts it
+    together (the same map as the library) and says what it needs when the poses are missing."""
+    import subprocess
+    import sys
+
+    from mapquality.io import read_map
+
+    path = tmp_path / "drive.bag"
+    _ouster_bag(path, ros1=True, rng=np.random.default_rng(3))
+    mq = [sys.executable, "-m", "mapquality.cli"]
+    res = subprocess.run([*mq, "info", str(path)], capture_output=True, text=True)
+    assert res.returncode == 0 and "/os_cloud_node/points  sensor_msgs/msg/PointCloud2  3 messages" in res.stdout
+    res = subprocess.run([*mq, "classify", str(path), "-o", str(tmp_path / "c.ply")], capture_output=True, text=True)
+    assert res.returncode == 1 and "is a ROS recording, not a map" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+    res = subprocess.run([*mq, "assemble", str(path), "-o", str(tmp_path / "m.ply")], capture_output=True, text=True)
+    assert res.returncode == 1 and "--trajectory-topic TOPIC of the bag" in res.stderr
+    out = tmp_path / "map.ply"
+    res = subprocess.run([*mq, "assemble", str(path), "--trajectory-topic", "/odom", "--deskew", "-o", str(out)],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert "1,200 points from 3 scans" in res.stdout
+    got, want = read_map(out), read_bag(path, trajectory_topic="/odom", deskew=True)
+    np.testing.assert_allclose(got.points_xyz + got.origin_xyz, want.points_xyz + want.origin_xyz, atol=1e-6)
+    np.testing.assert_array_equal(got.times_s, want.times_s)
