@@ -763,7 +763,7 @@ def _write_timed_e57(path: Path, scans: list[dict]) -> None:
     for k, sc in enumerate(scans):
         xyz = sc["xyz"]
         node = libe57.StructureNode(imf)
-        node.set("guid", libe57.StringNode(imf, "{%08d-0000-0000-0000-000000000000}" % k))
+        node.set("guid", libe57.StringNode(imf, f"{{{k:08d}-0000-0000-0000-000000000000}}"))
         node.set("name", libe57.StringNode(imf, f"s{k}"))
         if sc.get("start") is not None:
             start = libe57.StructureNode(imf)

@@ -15,14 +15,14 @@ from mapquality.io.scans import poses_at
 from mapquality.pointmap import Trajectory
 
 rosbags = pytest.importorskip("rosbags")
-from rosbags.typesys import Stores, get_typestore  # noqa: E402
+from rosbags.typesys import Stores, get_typestore
 
 T0 = 1_700_000_000.0  # a ROS clock
 
 
 def _stamp(ts, t: float):
     sec = int(np.floor(t))
-    return ts.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((t - sec) * 1e9)))
+    return ts.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=round((t - sec) * 1e9))
 
 
 def _header(ts, t: float, frame: str, ros1: bool):
@@ -134,7 +134,7 @@ def test_a_bag_is_assembled_with_its_odometry_deskewed(tmp_path: Path, ros1: boo
     path = tmp_path / ("drive.bag" if ros1 else "drive")
     traj, sweeps = _ouster_bag(path, ros1=ros1, rng=np.random.default_rng(0))
     assert is_bag(path)
-    topics = dict((t, (m, n)) for t, m, n in bag_topics(path))
+    topics = {t: (m, n) for t, m, n in bag_topics(path)}
     assert topics["/os_cloud_node/points"] == ("sensor_msgs/msg/PointCloud2", 3)
     pmap = read_bag(path, trajectory_topic="/odom", deskew=True)
     t = np.concatenate([s + off for s, _, off in sweeps])
@@ -237,16 +237,16 @@ def test_the_command_line_lists_topics_and_assembles_a_bag(tmp_path: Path) -> No
     path = tmp_path / "drive.bag"
     _ouster_bag(path, ros1=True, rng=np.random.default_rng(3))
     mq = [sys.executable, "-m", "mapquality.cli"]
-    res = subprocess.run([*mq, "info", str(path)], capture_output=True, text=True)
+    res = subprocess.run([*mq, "info", str(path)], capture_output=True, text=True, check=False)
     assert res.returncode == 0 and "/os_cloud_node/points  sensor_msgs/msg/PointCloud2  3 messages" in res.stdout
-    res = subprocess.run([*mq, "classify", str(path), "-o", str(tmp_path / "c.ply")], capture_output=True, text=True)
+    res = subprocess.run([*mq, "classify", str(path), "-o", str(tmp_path / "c.ply")], capture_output=True, text=True, check=False)
     assert res.returncode == 1 and "is a ROS recording, not a map" in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1
-    res = subprocess.run([*mq, "assemble", str(path), "-o", str(tmp_path / "m.ply")], capture_output=True, text=True)
+    res = subprocess.run([*mq, "assemble", str(path), "-o", str(tmp_path / "m.ply")], capture_output=True, text=True, check=False)
     assert res.returncode == 1 and "--trajectory-topic TOPIC of the bag" in res.stderr
     out = tmp_path / "map.ply"
     res = subprocess.run([*mq, "assemble", str(path), "--trajectory-topic", "/odom", "--deskew", "-o", str(out)],
-                         capture_output=True, text=True)
+                         capture_output=True, text=True, check=False)
     assert res.returncode == 0, res.stderr
     assert "1,200 points from 3 scans" in res.stdout
     got, want = read_map(out), read_bag(path, trajectory_topic="/odom", deskew=True)

@@ -28,6 +28,7 @@ scan has neither, the map has no time (stage 1 only) and ``metadata["e57_time_no
 
 from __future__ import annotations
 
+import itertools
 import os
 from typing import Any
 
@@ -141,7 +142,7 @@ def scan_times(
         return "timestamp", None, ("E57: some scans have neither a start time nor per-point time "
                                    "stamps; read without time (stage 1 only)")
     ranges = sorted((float(np.nanmin(s)), float(np.nanmax(s))) for s in given if np.isfinite(s).any())
-    if any(b[0] <= a[1] for a, b in zip(ranges, ranges[1:])):
+    if any(b[0] <= a[1] for a, b in itertools.pairwise(ranges)):
         return "timestamp", None, ("E57: the scans' per-point time stamps overlap and the scans have no "
                                    "start times, so their times cannot be put on one clock; read "
                                    "without time (stage 1 only)")
