@@ -135,8 +135,9 @@ class LayerStats:
             :func:`slot_evidence` (None without time).
         odd_share, confirmed_share: (P,) float64 in [0, 1], the share of the patch's points in
             doubled cells where its own layer was built in fewer (odd) or more (confirmed)
-            seconds of the recording than the copy over it (:func:`distinct_slots`; None
-            without time).
+            seconds of the recording than the copy over it (:func:`distinct_slots`; a cell with
+            no point on its own layer, both copies merged into the patch, counts as neither;
+            None without time).
         revisited_time_s: (P,) float64 seconds on the map's clock, the median time at which
             the second-layer points over the patch that were built at least
             :data:`REVISIT_GAP_S` apart from its own layer were built (NaN where there are
@@ -468,7 +469,10 @@ def second_layer_stats(
         count_s = count_slot_s(t_all)
         n_own = distinct_slots(own_inv[primary], t_all[own[primary]], C, t0=t0, slot_s=count_s)
         n_copy = distinct_slots(lc, lt, C, t0=t0, slot_s=count_s)
-        odd, confirmed = share(layered & (n_copy > n_own)), share(layered & (n_own > n_copy))
+        # a cell with no point on its own layer (two merged copies as dense as each other) has
+        # no side of its own to be odd or confirmed: neither
+        decided = layered & (n_own > 0)
+        odd, confirmed = share(decided & (n_copy > n_own)), share(decided & (n_own > n_copy))
         hc = np.concatenate([h[0] for h in loose_hits]) if loose_hits else np.zeros(0, dtype=np.int32)
         hi = np.concatenate([h[1] for h in loose_hits]) if loose_hits else np.zeros(0, dtype=np.int32)
         off_pt = np.zeros(pts.shape[0], dtype=bool)  # a second-layer point of some patch's cell

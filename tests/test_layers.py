@@ -401,3 +401,6 @@ def test_the_time_gaps_do_not_depend_on_the_clocks_origin(rng):
     for name in ("doubled_gap_s", "doubled_gap_median_s"):
         np.testing.assert_allclose(getattr(ros, name), getattr(here, name), atol=1e-5)
         assert 0.0 <= getattr(here, name)[0] <= 190.0
+    # the patch holds both copies and neither is its own layer: it is neither the odd one out
+    # nor confirmed there (an empty own layer counted as built in no second made it "odd")
+    assert here.odd_share[0] == 0.0 and here.confirmed_share[0] == 0.0
