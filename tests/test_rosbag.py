@@ -252,3 +252,56 @@ def test_the_command_line_lists_topics_and_assembles_a_bag(tmp_path: Path) -> No
     got, want = read_map(out), read_bag(path, trajectory_topic="/odom", deskew=True)
     np.testing.assert_allclose(got.points_xyz + got.origin_xyz, want.points_xyz + want.origin_xyz, atol=1e-6)
     np.testing.assert_array_equal(got.times_s, want.times_s)
+
+
+def _pose_stamped(ts, t: float, pos: np.ndarray, quat: np.ndarray):
+    g = ts.types
+    pose = g["geometry_msgs/msg/Pose"](position=g["geometry_msgs/msg/Point"](x=pos[0], y=pos[1], z=pos[2]),
+                                       orientation=g["geometry_msgs/msg/Quaternion"](
+                                           x=quat[0], y=quat[1], z=quat[2], w=quat[3]))
+    return g["geometry_msgs/msg/PoseStamped"](header=_header(ts, t, "map", False), pose=pose)
+
+
+def test_the_real_ouster_recording_as_a_bag_is_the_recording_assembled(tmp_path: Path) -> None:
+    """The real Ouster drive (../shared/data) published as its ROS driver does -- a PointCloud2
+    per 0.1 s frame stamped at its first point, per-point ``t`` in uint32 ns from the stamp --
+    with its KITTI poses as a PoseStamped topic: deskewed, the same map as the frames assembled
+    from the file (322,536 points)."""
+    import os
+
+    from mapquality.io import assemble_scans, read_trajectory
+    from mapquality.pointmap import PointMap
+
+    env = os.environ.get("MAPQUALITY_SHARED_DATA")
+    data = Path(env) if env else Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+    rec = data / "mobile/OS-1-128_v2.3.0_1024x10_lb_n3_points_sensorframe.npz"
+    if not rec.is_file():
+        pytest.skip(f"shared test data not found at {data} (set MAPQUALITY_SHARED_DATA)")
+    kitti = rec.parent / "OS-1-128_v2.3.0_1024x10_lb_n3_poses_kitti.txt"
+    d = np.load(rec)
+    t_ns = d["t_ns"].astype(np.int64)
+    t = (t_ns - t_ns.min()) / 1e9
+    frame = np.minimum((t / 0.1).astype(int), 2)
+    traj = read_trajectory(kitti, period_s=0.1)
+    start = T0
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    msgs = []
+    for i in range(3):
+        sel = frame == i
+        stamp_ns = int(t_ns[sel].min())
+        cols = {"x": d["xyz"][sel, 0], "y": d["xyz"][sel, 1], "z": d["xyz"][sel, 2],
+                "t": (t_ns[sel] - stamp_ns).astype(np.uint32)}
+        stamp = start + (stamp_ns - t_ns.min()) / 1e9
+        msgs.append(("/ouster/points", "sensor_msgs/msg/PointCloud2", stamp + 0.1, _cloud(ts, stamp, cols, ros1=False)))
+        msgs.append(("/pose", "geometry_msgs/msg/PoseStamped", start + 0.1 * i,
+                     _pose_stamped(ts, start + 0.1 * i, traj.positions_xyz[i], traj.quats_xyzw[i])))
+    path = tmp_path / "ouster"
+    _write(path, sorted(msgs, key=lambda m: m[2]), ros1=False)
+    got = read_bag(path, trajectory_topic="/pose", deskew=True)
+    scans = [PointMap(d["xyz"][frame == i].astype(np.float64), t[frame == i]) for i in range(3)]
+    want = assemble_scans(scans, read_trajectory(kitti, period_s=0.1), deskew=True)
+    assert got.n_points == want.n_points == 322_536
+    order = np.argsort(frame, kind="stable")
+    np.testing.assert_allclose(got.world_xyz(), want.world_xyz(), atol=1e-4)
+    np.testing.assert_allclose(got.times_s - start, want.times_s, atol=1e-6)
+    np.testing.assert_array_equal(got.fields["scan"], frame[order])
