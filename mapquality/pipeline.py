@@ -250,8 +250,12 @@ def prepare(
     pmap, notices = _without_constant_time(pmap)
     notices += reading_notices(pmap) + _unit_notices(pmap, cfg)
     pts, times = pmap.points_xyz, pmap.times_s
+    serial = serial_notice(pmap.n_points, available_memory_bytes())
+    if serial:
+        notices.append(serial)
+        logger.info("%s", serial)
 
-    with _workers(2) as pool:
+    with _workers(2, serial=serial is not None) as pool:
         ours = cfg.flavour == "ours"
         # what the second-layer evidence needs of the points alone, while the map is segmented
         pre = pool.submit(_timed, _layer_prework, pts) if ours else None
@@ -402,11 +406,57 @@ class _Inline(Executor):
         return fut
 
 
-def _workers(n: int) -> Executor:
-    """A pool of ``n`` worker threads, or the inline executor when ``MAPQUALITY_SERIAL=1``."""
-    if os.environ.get(SERIAL_ENV, "").strip() == "1":
+def _workers(n: int, *, serial: bool = False) -> Executor:
+    """A pool of ``n`` worker threads, or the inline executor when ``serial`` or
+    ``MAPQUALITY_SERIAL=1``."""
+    if serial or os.environ.get(SERIAL_ENV, "").strip() == "1":
         return _Inline()
     return ThreadPoolExecutor(max_workers=n, thread_name_prefix="mapquality-prepare")
+
+
+#: Memory :func:`prepare` adds to a loaded map, bytes per point, with its steps overlapped and one
+#: after the other (a 1.3M-point paper map: 563 MB and 321 MB above the map read, sampled every
+#: 5 ms; rounded up).
+OVERLAPPED_BYTES_PER_POINT = 450
+SERIAL_BYTES_PER_POINT = 260
+
+
+def available_memory_bytes() -> int | None:
+    """Memory this process can still take: the kernel's ``MemAvailable``, capped by the control
+    group's limit less its use (a container's); None where neither can be read (not Linux)."""
+    avail: int | None = None
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    avail = int(line.split()[1]) * 1024
+                    break
+    except (OSError, ValueError, IndexError):
+        return None
+    try:
+        with open("/sys/fs/cgroup/memory.max", encoding="ascii") as f:
+            limit = f.read().strip()
+        with open("/sys/fs/cgroup/memory.current", encoding="ascii") as f:
+            used = int(f.read().strip())
+        if limit != "max" and avail is not None:
+            avail = min(avail, int(limit) - used)
+    except (OSError, ValueError):
+        pass
+    return avail
+
+
+def serial_notice(n_points: int, available: int | None) -> str | None:
+    """Why :func:`prepare` runs its steps one after the other for a map this large, or None when
+    overlapping them fits in ``available`` bytes (unknown: overlap, as before)."""
+    if available is None or n_points * OVERLAPPED_BYTES_PER_POINT <= available:
+        return None
+    gb = 1024.0**3
+    text = (f"the steps ran one after the other, not overlapped on two threads: overlapped they would need about "
+            f"{n_points * OVERLAPPED_BYTES_PER_POINT / gb:.1f} GB beside the map, and {available / gb:.1f} GB is free")
+    need = n_points * SERIAL_BYTES_PER_POINT
+    if need > available:
+        text += f"; even so they need about {need / gb:.1f} GB and may run out of memory (classify the map in parts)"
+    return text
 
 
 def _timed(fn: Callable[..., Any], *args: Any) -> tuple[Any, float]:

@@ -56,6 +56,49 @@ def test_serial_prepare_gives_the_same_features(maps, prepared, monkeypatch):
     assert np.array_equal(pm.untimed_features()[0], prepared[0].untimed_features()[0])
 
 
+def test_a_map_too_large_to_overlap_runs_serially_with_a_notice(maps, prepared, monkeypatch):
+    """Where the overlapped steps would not fit in the free memory, prepare runs them one after
+    the other (same features) and says so; where they fit, or the free memory is unknown, it
+    overlaps them and says nothing."""
+    import threading
+
+    import mapquality.pipeline as pl
+
+    n = maps[0].n_points
+    threads: set[str] = set()
+    real_segment = pl.segment
+
+    def segment(*args, **kwargs):
+        threads.update(t.name for t in threading.enumerate())
+        return real_segment(*args, **kwargs)
+
+    monkeypatch.setattr(pl, "segment", segment)
+    monkeypatch.setattr(pl, "available_memory_bytes", lambda: n * pl.OVERLAPPED_BYTES_PER_POINT - 1)
+    pm = prepare(maps[0])
+    assert not any(t.startswith("mapquality-prepare") for t in threads)
+    assert any("the steps ran one after the other" in t for t in pm.notices)
+    assert np.array_equal(pm.node_features, prepared[0].node_features)
+    assert np.array_equal(pm.edge_features, prepared[0].edge_features)
+    threads.clear()
+    monkeypatch.setattr(pl, "available_memory_bytes", lambda: n * pl.OVERLAPPED_BYTES_PER_POINT)
+    pm = prepare(maps[0])
+    assert any(t.startswith("mapquality-prepare") for t in threads)
+    assert not any("one after the other" in t for t in pm.notices)
+
+
+def test_the_serial_notice_says_what_is_needed_and_free():
+    from mapquality.pipeline import serial_notice
+
+    gb = 1024**3
+    assert serial_notice(10_000_000, None) is None
+    assert serial_notice(10_000_000, 8 * gb) is None
+    assert serial_notice(40_000_000, 16 * gb) == (
+        "the steps ran one after the other, not overlapped on two threads: overlapped they would need "
+        "about 16.8 GB beside the map, and 16.0 GB is free")
+    assert serial_notice(40_000_000, 8 * gb).endswith(
+        "; even so they need about 9.7 GB and may run out of memory (classify the map in parts)")
+
+
 def test_prepare_reports_a_failing_worker_step_instead_of_hanging(maps, monkeypatch):
     # the features' noise sigma is computed on a worker thread and awaited by the features step:
     # a failure there must reach the caller
