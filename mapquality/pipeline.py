@@ -415,10 +415,10 @@ def _workers(n: int, *, serial: bool = False) -> Executor:
 
 
 #: Memory :func:`prepare` adds to a loaded map, bytes per point, with its steps overlapped and one
-#: after the other (a 1.3M-point paper map: 563 MB and 321 MB above the map read, sampled every
-#: 5 ms; rounded up).
-OVERLAPPED_BYTES_PER_POINT = 450
-SERIAL_BYTES_PER_POINT = 260
+#: after the other: ``bench/memory.py`` prints 482 / 291 on a 1.3M-point paper map and 384 / 267
+#: on a 5M-point large one (rounded up from the larger).
+OVERLAPPED_BYTES_PER_POINT = 500
+SERIAL_BYTES_PER_POINT = 300
 
 
 def available_memory_bytes() -> int | None:

@@ -94,9 +94,9 @@ def test_the_serial_notice_says_what_is_needed_and_free():
     assert serial_notice(10_000_000, 8 * gb) is None
     assert serial_notice(40_000_000, 16 * gb) == (
         "the steps ran one after the other, not overlapped on two threads: overlapped they would need "
-        "about 16.8 GB beside the map, and 16.0 GB is free")
+        "about 18.6 GB beside the map, and 16.0 GB is free")
     assert serial_notice(40_000_000, 8 * gb).endswith(
-        "; even so they need about 9.7 GB and may run out of memory (classify the map in parts)")
+        "; even so they need about 11.2 GB and may run out of memory (classify the map in parts)")
 
 
 def test_prepare_reports_a_failing_worker_step_instead_of_hanging(maps, monkeypatch):
