@@ -98,6 +98,42 @@ def _with_overrides(model: Any, args: argparse.Namespace) -> Any:
     return model
 
 
+class TerminalProgress:
+    """The step a long command is at, on one line of a terminal: ``mapquality: segment (12 s)``,
+    rewritten in place and cleared at the end; nothing when the stream is not a terminal (a pipe,
+    a log file, the tests), so that output stays exactly the results."""
+
+    STEPS = {"segment": "segmenting into plane patches", "graph": "building the patch graph",
+             "features": "computing the features and the second-layer evidence",
+             "prepare": "preparing the training maps", "stage1": "stage 1 (plausible or suspicious)",
+             "stage2": "stage 2 (local error or loop closure)", "writing": "writing the classified map"}
+
+    def __init__(self, stream: Any = None) -> None:
+        import time
+
+        self.stream = stream if stream is not None else sys.stderr
+        self.on = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.t0 = time.perf_counter()
+        self.width = 0
+
+    def __call__(self, step: str, frac: float) -> None:
+        import time
+
+        if not self.on:
+            return
+        done = f" {frac:.0%}" if 0.0 < frac < 1.0 else ""
+        text = f"mapquality: {self.STEPS.get(step, step)}{done} ({time.perf_counter() - self.t0:.0f} s)"
+        self.stream.write("\r" + text.ljust(self.width))
+        self.stream.flush()
+        self.width = len(text)
+
+    def clear(self) -> None:
+        if self.on and self.width:
+            self.stream.write("\r" + " " * self.width + "\r")
+            self.stream.flush()
+            self.width = 0
+
+
 # ----------------------------------------------------------------------------- commands
 def cmd_info(args: argparse.Namespace) -> int:
     from mapquality.io.rosbag import bag_topics, is_bag
@@ -221,7 +257,12 @@ def cmd_train(args: argparse.Namespace) -> int:
             lab = hand if lab is None else np.where(hand > 0, hand, lab).astype(np.uint8)
         maps.append(pmap)
         labels.append(lab)
-    model = MapQualityModel(_config(args)).fit(maps, labels, provenance={"command": "mapquality train"})
+    progress = TerminalProgress()
+    try:
+        model = MapQualityModel(_config(args)).fit(maps, labels, progress=progress,
+                                                   provenance={"command": "mapquality train"})
+    finally:
+        progress.clear()
     model.save(args.out)
     prov = model.provenance
     print(
@@ -239,8 +280,13 @@ def cmd_classify(args: argparse.Namespace) -> int:
 
     model = _with_overrides(_load_model(args.model), args)
     pmap = _read(args.map, args)
-    out, pred, pm = classify_map(pmap, model)
-    write_map(args.out, out)
+    progress = TerminalProgress()
+    try:
+        out, pred, pm = classify_map(pmap, model, progress=progress)
+        progress("writing", 0.0)
+        write_map(args.out, out)
+    finally:
+        progress.clear()
     rep = report(pm, pred, model)
     if args.report is not None:
         from mapquality.pipeline import write_text_atomic

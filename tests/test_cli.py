@@ -203,3 +203,30 @@ def test_segment_in_feet_tiles_in_metres_and_writes_feet_back(tmp_path):
         assert ("analysed in metres (x 0.3048)" in res.stderr) == (units == "ft")
     assert counts == {"ft": 3, "m": 10}
     assert run("segment", tmp_path / "strip.ply", "-o", tmp_path / "o.ply", "--units", "yd").returncode == 2
+
+
+def test_progress_is_shown_on_a_terminal_only():
+    """A long command says the step it is at on one terminal line, rewritten and cleared at the
+    end; into a pipe or a file it writes nothing (the output stays the results)."""
+    import io
+
+    from mapquality.cli import TerminalProgress
+
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    tty = Tty()
+    p = TerminalProgress(tty)
+    p("segment", 0.0)
+    p("prepare", 0.5)
+    p.clear()
+    text = tty.getvalue()
+    assert text.startswith("\rmapquality: segmenting into plane patches (0 s)")
+    assert "\rmapquality: preparing the training maps 50% (0 s)" in text
+    assert text.endswith("\r" + " " * len("mapquality: preparing the training maps 50% (0 s)") + "\r")
+    pipe = io.StringIO()
+    q = TerminalProgress(pipe)
+    q("segment", 0.0)
+    q.clear()
+    assert pipe.getvalue() == ""
