@@ -22,6 +22,17 @@ logger = logging.getLogger("mapquality")
 # they are mapquality.io's (UNITS_CHOICES, and "auto" with the keys of UNIT_SCALE)
 TIME_UNITS = ("auto", "s", "ms", "us", "ns")
 UNITS = ("auto", "m", "ft", "us-ft")
+MAP_OUT = (".ply", ".npz", ".las", ".laz")  # mapquality.io.WRITE_EXTENSIONS
+
+
+def _map_out(text: str) -> Path:
+    """An argparse type: an output map path whose extension a writer understands, checked before
+    the work rather than after it."""
+    path = Path(text)
+    if path.suffix.lower() not in MAP_OUT:
+        raise argparse.ArgumentTypeError(
+            f"cannot write '{path.suffix or '(no extension)'}' maps; expected {', '.join(MAP_OUT)}")
+    return path
 
 
 def _positive(unit: str, example: str) -> Any:
@@ -431,7 +442,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="place every point with the pose at its own time (scans as the driver recorded them)")
     p.add_argument("--pose-stamp", choices=("start", "middle", "end"), default="start",
                    help="for per-point times that are offsets within a scan: the instant of the scan its pose is of")
-    p.add_argument("-o", "--out", type=Path, required=True)
+    p.add_argument("-o", "--out", type=_map_out, required=True)
     p.add_argument("--time-field", default=None, help="name of the scans' per-point time field (default: auto)")
     p.add_argument("--time-unit", default="auto", choices=TIME_UNITS,
                    help="unit of the scans' per-point times (default: detected; the trajectory's are detected)")
@@ -439,7 +450,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("segment", help="add a `patch` field (plane patches by region growing)")
     p.add_argument("map", type=Path)
-    p.add_argument("-o", "--out", type=Path, required=True)
+    p.add_argument("-o", "--out", type=_map_out, required=True)
     _add_sigma_option(p)
     _add_map_options(p)
     p.set_defaults(func=cmd_segment)
@@ -454,7 +465,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("classify", help="add patch, pred and confidence fields")
     p.add_argument("map", type=Path)
-    p.add_argument("-o", "--out", type=Path, required=True)
+    p.add_argument("-o", "--out", type=_map_out, required=True)
     p.add_argument("--report", type=Path, default=None, help="also write a JSON report")
     _add_model_options(p)
     _add_map_options(p)

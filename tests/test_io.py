@@ -1002,3 +1002,80 @@ def test_a_single_precision_clock_far_from_zero_is_reported(tmp_path: Path) -> N
     double = [(float(i), 0.0, 0.0, 1.7e9 + 0.01 * i) for i in range(5)]
     (tmp_path / "d.ply").write_bytes(ply_bytes("binary_little_endian", props[:3] + [("time", "double")], double))
     assert time_resolution_notice(read_map(tmp_path / "d.ply")) is None
+
+
+def test_a_las_map_is_written_back_as_las_with_its_header_and_every_dimension(tmp_path: Path) -> None:
+    """classify a LAS survey to .laz: the file's coordinate system (WKT VLR), scales, offsets and
+    point format carry over, every dimension is written back as it was (coordinates to the same
+    integers, gps_time, intensity, classification, an array extra dimension), and the tool's
+    fields are extra-bytes dimensions a LAS reader sees."""
+    laspy = pytest.importorskip("laspy")
+    src = tmp_path / "survey.las"
+    wkt = ('PROJCS["NAD83 / Oregon GIC Lambert (ft)",GEOGCS["NAD83",UNIT["degree",0.0174532925199433]],'
+           'PROJECTION["Lambert_Conformal_Conic_2SP"],UNIT["US survey foot",0.304800609601219]]')
+    hdr = laspy.LasHeader(point_format=3, version="1.2")
+    hdr.scales = np.array([0.01, 0.01, 0.001])
+    hdr.offsets = np.array([630000.0, 4830000.0, 0.0])
+    hdr.vlrs.append(laspy.vlrs.known.WktCoordinateSystemVlr(wkt))
+    hdr.add_extra_dims([laspy.ExtraBytesParams(name="normal", type="3f4")])
+    las = laspy.LasData(hdr)
+    rng = np.random.default_rng(5)
+    n = 50
+    las.x = 630000.0 + rng.uniform(0, 100, n)
+    las.y = 4830000.0 + rng.uniform(0, 100, n)
+    las.z = rng.uniform(0, 30, n)
+    las.gps_time = 3.0e5 + np.arange(n) * 0.5
+    las.intensity = rng.integers(0, 65535, n).astype(np.uint16)
+    las.classification = rng.integers(0, 10, n).astype(np.uint8)
+    las.normal = rng.random((n, 3)).astype(np.float32)
+    las.write(str(src))
+    m = read_map(src, units="m")
+    out = m.with_fields(patch=np.arange(n, dtype=np.int32) - 1, pred=np.full(n, 2, np.uint8),
+                        confidence=np.linspace(0, 1, n).astype(np.float32))
+    dest = tmp_path / "classified.laz"
+    write_map(dest, out)
+    back = laspy.read(str(dest))
+    orig = laspy.read(str(src))
+    for dim in ("X", "Y", "Z", "gps_time", "intensity", "classification", "normal"):
+        np.testing.assert_array_equal(np.asarray(back[dim]), np.asarray(orig[dim]))
+    np.testing.assert_array_equal(back.header.scales, orig.header.scales)
+    np.testing.assert_array_equal(back.header.offsets, orig.header.offsets)
+    assert back.header.point_format.id == 3
+    assert any("US survey foot" in getattr(v, "string", "") for v in back.header.vlrs)
+    np.testing.assert_array_equal(np.asarray(back["patch"]), np.arange(n) - 1)
+    np.testing.assert_array_equal(np.asarray(back["pred"]), 2)
+    np.testing.assert_array_equal(np.asarray(back["confidence"]), np.linspace(0, 1, n).astype(np.float32))
+    # read in metres (its WKT says US survey feet), it is still written back in the file's feet
+    in_m = read_map(src)
+    assert in_m.unit_m != 1.0
+    write_map(tmp_path / "from_metres.las", in_m)
+    np.testing.assert_array_equal(np.asarray(laspy.read(str(tmp_path / "from_metres.las")).X), np.asarray(orig.X))
+    # and it reads back as the map it was, with the tool's fields
+    again = read_map(dest, units="m")
+    np.testing.assert_array_equal(again.times_s, m.times_s)
+    np.testing.assert_array_equal(again.fields["pred"], 2)
+
+
+def test_a_ply_map_written_as_las_gets_a_header_of_its_own(tmp_path: Path) -> None:
+    """A map from elsewhere: LAS 1.4 point format 6 with its time as gps_time, millimetre scales;
+    a field that fits a standard dimension fills it, one that does not (a float intensity) is kept
+    beside it as it is; coordinates within half a millimetre; a non-finite coordinate is refused."""
+    laspy = pytest.importorskip("laspy")
+    rng = np.random.default_rng(6)
+    xyz = rng.uniform(-50, 50, (40, 3))
+    m = PointMap(xyz, np.arange(40) * 0.1, fields={"classification": np.full(40, 6, np.uint8),
+                                                    "intensity": rng.random(40).astype(np.float32),
+                                                    "ring": (np.arange(40) % 16).astype(np.int64)})
+    dest = tmp_path / "map.las"
+    write_map(dest, m)
+    las = laspy.read(str(dest))
+    assert (str(las.header.version), las.header.point_format.id) == ("1.4", 6)
+    np.testing.assert_allclose(np.c_[las.x, las.y, las.z], xyz, atol=5e-4)
+    np.testing.assert_array_equal(np.asarray(las.gps_time), np.arange(40) * 0.1)
+    np.testing.assert_array_equal(np.asarray(las.classification), 6)
+    np.testing.assert_array_equal(np.asarray(las["intensity_value"]), m.fields["intensity"])
+    np.testing.assert_array_equal(np.asarray(las["ring"]), np.arange(40) % 16)
+    bad_xyz = xyz.copy()
+    bad_xyz[0, 0] = np.inf
+    with pytest.raises(MapFormatError, match="1 rows have a non-finite coordinate"):
+        write_map(tmp_path / "bad.las", PointMap(bad_xyz))

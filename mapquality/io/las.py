@@ -9,8 +9,10 @@ The raw integer ``X, Y, Z`` are not kept (they are ``x, y, z`` unscaled).
 
 from __future__ import annotations
 
+import copy
 import logging
 import os
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -113,3 +115,150 @@ def read_las(
         columns, xyz=xyz, source=str(path), time_field=time_field, time_unit=time_unit,
         shift_origin=shift_origin, metadata=meta,
     )
+
+
+#: Extra-byte dimension types LAS allows (LAS 1.4 R15, table 24), by numpy dtype.
+_EXTRA_TYPES = ("u1", "i1", "u2", "i2", "u4", "i4", "u8", "i8", "f4", "f8")
+
+
+def _source_header(pmap: PointMap) -> Any:
+    """The header of the LAS/LAZ file ``pmap`` was read from, when it is still there with as many
+    rows (so its coordinate system, scales, offsets, point format and VLRs carry over), else None."""
+    import laspy
+
+    src = Path(pmap.source) if pmap.source else None
+    if not str(pmap.metadata.get("format", "")).startswith("las/") or src is None or not src.is_file():
+        return None
+    try:
+        with laspy.open(str(src)) as reader:
+            header = copy.deepcopy(reader.header)
+    except Exception:  # noqa: BLE001  (changed or unreadable since: write a header of our own)
+        return None
+    rows = pmap.n_points + (0 if pmap.dropped is None else int(pmap.dropped.index.shape[0]))
+    return header if int(header.point_count) == rows else None
+
+
+def _new_header(world: np.ndarray, has_time: bool, fields: dict[str, np.ndarray]) -> Any:
+    """A header for a map that did not come from LAS: LAS 1.4 point format 6 (7 with colour) when
+    the map has time, else LAS 1.2 format 0 (2 with colour); millimetre scales in the file's unit,
+    offsets at the floor of the coordinates."""
+    import laspy
+
+    rgb = all(c in fields for c in ("red", "green", "blue"))
+    if has_time:
+        header = laspy.LasHeader(version="1.4", point_format=7 if rgb else 6)
+    else:
+        header = laspy.LasHeader(version="1.2", point_format=2 if rgb else 0)
+    finite = world[np.isfinite(world).all(axis=1)]
+    header.offsets = np.floor(finite.min(axis=0)) if finite.size else np.zeros(3)
+    header.scales = np.full(3, 0.001)
+    return header
+
+
+def write_las(path: str | os.PathLike[str], pmap: PointMap) -> None:
+    """Write a map as LAS, or LAZ for a ``.laz`` path, atomically, in the map's point order.
+
+    A map read from a LAS/LAZ file that is still there keeps that file's header: its coordinate
+    system and other VLRs, scales, offsets and point format, so every dimension it had is written
+    back as it was (coordinates to the same integers). Any other map gets a header of its own
+    (:func:`_new_header`). The fields a point format has by name (``intensity``,
+    ``classification``, ``gps_time`` ...) fill those dimensions when their values fit the
+    dimension's type; the time goes to the dimension it was read from, else ``gps_time`` (seconds),
+    else an extra dimension ``time``; every other field -- ``patch``, ``pred``, ``confidence``,
+    ``label`` -- becomes an extra-bytes dimension (multi-value fields ``d_0 .. d_k`` of a file's
+    array dimension ``d`` go back into it).
+
+    Raises:
+        MapFormatError: a non-finite coordinate (LAS stores integers), a coordinate out of the
+            header's integer range, a field name longer than LAS's 32 bytes or of a type LAS
+            cannot hold, an unwritable destination.
+    """
+    import laspy
+
+    from mapquality.io.atomic import atomic_write
+    from mapquality.io.times import UNIT_SCALE
+    from mapquality.pointmap import TOOL_FIELDS
+
+    p = Path(path)
+    world, times, fields = pmap.file_rows()
+    if not np.isfinite(world).all():
+        bad = int((~np.isfinite(world).all(axis=1)).sum())
+        raise MapFormatError(f"cannot write {p}: {bad} rows have a non-finite coordinate; LAS stores integer "
+                             "coordinates (write .ply or .npz to keep them)")
+    header = _source_header(pmap)
+    if header is None:
+        header = _new_header(world, times is not None, fields)
+    dims = {d.name: d for d in header.point_format.dimensions}
+    time_dim = None
+    if times is not None:
+        time_dim = pmap.time_field if pmap.time_field in dims else "gps_time" if "gps_time" in dims else "time"
+    columns: dict[str, np.ndarray] = {}
+    for name, arr in fields.items():
+        a = np.asarray(arr)
+        if name in TOOL_FIELDS:
+            a = a.astype(TOOL_FIELDS[name], copy=False)
+        if a.dtype.kind == "b":
+            a = a.astype("u1")
+        if a.ndim == 2:
+            for j in range(a.shape[1]):
+                columns[f"{name}_{j}"] = a[:, j]
+        else:
+            columns[name] = a
+    if time_dim is not None:
+        assert times is not None
+        unit = pmap.time_unit if time_dim == pmap.time_field and pmap.time_unit in UNIT_SCALE else "s"
+        columns[time_dim] = np.asarray(times, dtype=np.float64) * UNIT_SCALE[unit]
+    # a file's array dimension d comes back from its d_0 .. d_k fields
+    arrays: dict[str, np.ndarray] = {}
+    for name, dim in dims.items():
+        k = int(getattr(dim, "num_elements", 1) or 1)
+        parts = [f"{name}_{j}" for j in range(k)]
+        if k > 1 and all(q in columns for q in parts):
+            arrays[name] = np.column_stack([columns.pop(q) for q in parts])
+    standard: dict[str, np.ndarray] = {}
+    extra: dict[str, np.ndarray] = {}
+    for name, a in columns.items():
+        dim = dims.get(name)
+        if dim is not None and name not in ("X", "Y", "Z"):
+            want = np.dtype(dim.dtype) if getattr(dim, "dtype", None) is not None else None
+            if want is None or _fits(a, want):
+                standard[name] = a
+                continue
+            name = f"{name}_value"  # values the dimension cannot hold: kept beside it, as they are
+        if a.dtype.kind == "f" and a.dtype.itemsize < 4:
+            a = a.astype("f4")
+        if a.dtype.str[1:] not in _EXTRA_TYPES:
+            raise MapFormatError(f"cannot write {p}: field '{name}' has dtype {a.dtype}, which LAS cannot hold")
+        if len(name.encode("utf-8")) > 32:
+            raise MapFormatError(f"cannot write {p}: field name '{name}' is longer than LAS's 32 bytes")
+        extra[name] = a
+    try:
+        new = [laspy.ExtraBytesParams(name=n, type=a.dtype) for n, a in extra.items() if n not in dims]
+        if new:
+            header.add_extra_dims(new)
+        las = laspy.LasData(header)
+        las.points = laspy.ScaleAwarePointRecord.zeros(world.shape[0], header=header)
+        las.x, las.y, las.z = world[:, 0], world[:, 1], world[:, 2]
+        for name, a in {**standard, **extra, **arrays}.items():
+            las[name] = a
+        with atomic_write(p) as fh:
+            las.write(fh, do_compress=p.suffix.lower() == ".laz")
+    except MapFormatError:
+        raise
+    except (OverflowError, ValueError) as exc:
+        raise MapFormatError(f"cannot write {p}: {exc} (coordinates beyond the header's integer range?)") from None
+
+
+def _fits(a: np.ndarray, dtype: np.dtype) -> bool:
+    """Whether every value of ``a`` is held exactly by ``dtype``."""
+    if a.dtype == dtype or np.can_cast(a.dtype, dtype, casting="safe"):
+        return True
+    if dtype.kind == "f":
+        return a.dtype.kind in "iuf" and bool(np.all(a.astype(dtype) == a))
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
+        return False
+    if a.size == 0:
+        return True
+    info = np.iinfo(dtype)
+    lo, hi = a.min(), a.max()
+    return bool(lo >= info.min and hi <= info.max and np.all(a == np.round(a)))

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from mapquality.errors import MapFormatError
 from mapquality.io.e57 import read_e57
-from mapquality.io.las import read_las
+from mapquality.io.las import read_las, write_las
 from mapquality.io.npz import read_npz, write_npz
 from mapquality.io.pcd import read_pcd
 from mapquality.io.ply import read_ply, write_ply
@@ -23,7 +23,8 @@ _READERS: dict[str, Callable[..., PointMap]] = {
     ".npz": read_npz,
     ".e57": read_e57,
 }
-_WRITERS: dict[str, Callable[[Path, PointMap], None]] = {".ply": write_ply, ".npz": write_npz}
+_WRITERS: dict[str, Callable[[Path, PointMap], None]] = {".ply": write_ply, ".npz": write_npz, ".las": write_las,
+                                                          ".laz": write_las}
 
 #: Extensions :func:`read_map` understands.
 READ_EXTENSIONS: tuple[str, ...] = tuple(_READERS)
