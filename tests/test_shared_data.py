@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mapquality.io import read_map, read_trajectory
+from mapquality.io import read_map, read_trajectory, write_map
 from mapquality.summary import describe_map, format_summary
 
 
@@ -282,3 +282,22 @@ def test_the_airborne_model_does_not_flood_a_survey_without_gps_time() -> None:
     a = pm.patches.assignment
     flagged = np.where(a >= 0, pred[np.maximum(a, 0)], 0) > 1
     assert flagged[big].mean() > 0.5
+
+
+@pytest.mark.parametrize("name", sorted(n for n in EXPECTED if n.endswith((".las", ".laz"))))
+def test_a_real_las_file_written_back_keeps_every_dimension(name: str, tmp_path: Path) -> None:
+    """Every real LAS / LAZ file (LAS 1.2-1.4, point formats 1, 3 and 8, extra-byte blocks, RGB
+    and NIR, UTM-sized coordinates), read and written as LAZ with the tool's fields: its point
+    format, VLRs and every dimension come back exactly, the tool's fields beside them."""
+    import laspy
+
+    m = read_map(DATA / name)
+    n = m.n_points
+    write_map(tmp_path / "out.laz", m.with_fields(pred=np.full(n, 1, np.uint8), patch=np.zeros(n, np.int32)))
+    a, b = laspy.read(str(DATA / name)), laspy.read(str(tmp_path / "out.laz"))
+    assert b.header.point_format.id == a.header.point_format.id
+    ids = [(v.user_id, v.record_id) for v in a.header.vlrs]  # the extra dimensions' VLR is added
+    assert set(ids) <= {(v.user_id, v.record_id) for v in b.header.vlrs}
+    for dim in a.point_format.dimension_names:
+        np.testing.assert_array_equal(np.asarray(b[dim]), np.asarray(a[dim]), err_msg=dim)
+    np.testing.assert_array_equal(np.asarray(b["pred"]), 1)
