@@ -474,7 +474,7 @@ class InspectorServer:
             h["upload"] = gui.add_upload_button("Open a map (upload)", icon=viser.Icon.UPLOAD,
                                                 hint=f"PLY, PCD, LAS/LAZ, NPZ, E57 up to {self.upload_limit_bytes // 2**20} MB")
             h["upload"].on_upload(lambda e: self._on_upload(e.client, e.target.value))
-            for key, label in (("dl_map", "Download labelled map (PLY)"), ("dl_model", "Download model (JSON)"),
+            for key, label in (("dl_map", "Download labelled map (PLY; LAZ for a LAS map)"), ("dl_model", "Download model (JSON)"),
                                ("dl_labels", "Download labels (NPZ)"), ("dl_html", "Export scene (HTML)")):
                 h[key] = gui.add_button(label, icon=viser.Icon.DOWNLOAD)
                 h[key].on_click(lambda e, k=key: self._on_download(e.client, k))
@@ -1101,9 +1101,16 @@ class InspectorServer:
         self._notify(ui, "Opening upload", f"{name}: {pmap.n_points:,} points", color="blue")
         self._worker(self._load, dest, pmap, name="load")
 
+    def labelled_map_suffix(self) -> str:
+        """The download's format: LAZ for a map read from LAS / LAZ (its header -- coordinate
+        system, scales, point format -- and every dimension kept), binary PLY otherwise."""
+        s = self.session
+        return ".laz" if s is not None and s.map_path.suffix.lower() in (".las", ".laz") else ".ply"
+
     def labelled_map_bytes(self) -> bytes:
-        """The current map as binary PLY with DESIGN fields label, pred, patch, confidence."""
-        from mapquality.io import write_ply
+        """The current map with DESIGN fields label, pred, patch, confidence, in
+        :meth:`labelled_map_suffix`'s format."""
+        from mapquality.io import write_map
 
         s = self.session
         if s is None:
@@ -1117,8 +1124,8 @@ class InspectorServer:
             confidence=pred.point_confidence if pred is not None else np.zeros(n, np.float32),
         )
         with tempfile.TemporaryDirectory() as d:
-            out = Path(d) / "map.ply"
-            write_ply(out, pm)
+            out = Path(d) / f"map{self.labelled_map_suffix()}"
+            write_map(out, pm)
             return out.read_bytes()
 
     def _on_download(self, client: viser.ClientHandle, key: str) -> None:
@@ -1129,7 +1136,7 @@ class InspectorServer:
         stem = s.map_path.stem
         try:
             if key == "dl_map":
-                client.send_file_download(f"{stem}_labelled.ply", self.labelled_map_bytes())
+                client.send_file_download(f"{stem}_labelled{self.labelled_map_suffix()}", self.labelled_map_bytes())
             elif key == "dl_model":
                 if self.model is None:
                     raise MapQualityError("no model yet: retrain first")

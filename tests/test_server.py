@@ -201,6 +201,34 @@ def test_server_start_label_restart_stop(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+def test_a_las_map_downloads_as_laz_with_its_dimensions(tmp_path: Path) -> None:
+    """A surveyor's LAS map comes back as LAZ from the inspector: the file's dimensions as they
+    were (classification, gps_time, coordinates to the same integers) and the hand labels and
+    predictions beside them."""
+    laspy = pytest.importorskip("laspy")
+    from app.server import run_server
+    from mapquality.io import read_map, write_map
+
+    ply = tiny_map(tmp_path / "tiny.ply")
+    m = read_map(ply)
+    path = tmp_path / "survey.las"
+    write_map(path, m.with_fields(classification=np.full(m.n_points, 2, np.uint8)))
+    srv = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", prior=False)
+    try:
+        assert srv.wait_ready(120), srv.status_text
+        assert srv.labelled_map_suffix() == ".laz"
+        srv.relabel([0], 3, client="test")
+        down = tmp_path / "down.laz"
+        down.write_bytes(srv.labelled_map_bytes())
+    finally:
+        srv.stop()
+    got, orig = laspy.read(str(down)), laspy.read(str(path))
+    for dim in ("X", "Y", "Z", "gps_time", "classification"):
+        np.testing.assert_array_equal(np.asarray(got[dim]), np.asarray(orig[dim]))
+    assert 3 in set(np.unique(np.asarray(got["label"]))) and "pred" in got.point_format.dimension_names
+
+
+@pytest.mark.slow
 def test_next_suspicious_goes_most_suspicious_points_first_and_skips_labelled_and_visited(tmp_path: Path) -> None:
     import dataclasses
 
