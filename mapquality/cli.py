@@ -14,7 +14,7 @@ import os
 import sys
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 logger = logging.getLogger("mapquality")
 
@@ -114,8 +114,8 @@ class TerminalProgress:
     rewritten in place and cleared at the end; nothing when the stream is not a terminal (a pipe,
     a log file, the tests), so that output stays exactly the results."""
 
-    STEPS = {"segment": "segmenting into plane patches", "graph": "building the patch graph",
-             "features": "computing the features and the second-layer evidence",
+    STEPS: ClassVar[dict[str, str]] = {"segment": "segmenting into plane patches", "graph": "building the patch graph",
+             "features": "computing the features and the second-layer evidence", "tile": "classifying tile by tile",
              "prepare": "preparing the training maps", "stage1": "stage 1 (plausible or suspicious)",
              "stage2": "stage 2 (local error or loop closure)", "writing": "writing the classified map"}
 
@@ -293,21 +293,31 @@ def cmd_classify(args: argparse.Namespace) -> int:
     pmap = _read(args.map, args)
     progress = TerminalProgress()
     try:
-        out, pred, pm = classify_map(pmap, model, progress=progress)
+        if args.tile is None:
+            out, pred, pm = classify_map(pmap, model, progress=progress)
+            rep = report(pm, pred, model)
+            flagged = [rep["patches"][p] for p in rank_suspicious(pred, pm.patches)]
+        else:
+            from mapquality.tiles import classify_tiled
+
+            out, rep = classify_tiled(pmap, model, args.tile, margin_m=args.tile_margin, progress=progress)
+            # as rank_suspicious orders them: most suspicious points (points x p(suspicious)) first
+            flagged = sorted((r for r in rep["patches"] if r["pred"] != 1),
+                             key=lambda r: (-r["n_points"] * r["p_suspicious"], r["patch"]))
         progress("writing", 0.0)
         write_map(args.out, out)
     finally:
         progress.clear()
-    rep = report(pm, pred, model)
     if args.report is not None:
         from mapquality.pipeline import write_text_atomic
 
         write_text_atomic(args.report, json.dumps(rep, indent=1))
-    c = pred.counts()["patches"]
+    c = {int(k): v for k, v in rep["patch_counts"].items()}
+    tiles = f" in {rep['tiles']['count']} tiles of {args.tile:g} m" if args.tile is not None else ""
     print(
-        f"wrote {args.out}: {pm.n_patches} patches: {c[1]} plausible, {c[2]} local error, {c[3]} loop closure"
+        f"wrote {args.out}: {rep['n_patches']} patches{tiles}: {c[1]} plausible, {c[2]} local error, "
+        f"{c[3]} loop closure"
     )
-    flagged = [rep["patches"][p] for p in rank_suspicious(pred, pm.patches)]
     if flagged:
         more = f"; all {len(flagged)} in --report" if len(flagged) > WORST_SHOWN else ""
         given = ("; p(loop closure) is stage 2's, given suspicious"
@@ -331,7 +341,7 @@ def cmd_classify(args: argparse.Namespace) -> int:
 
     for line in describe_scans(rep.get("scans")):
         print(line)
-    for notice in pred.notices:
+    for notice in rep["notices"]:
         print(f"note: {notice}", file=sys.stderr)
     return 0
 
@@ -467,6 +477,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("map", type=Path)
     p.add_argument("-o", "--out", type=_map_out, required=True)
     p.add_argument("--report", type=Path, default=None, help="also write a JSON report")
+    p.add_argument("--tile", type=_positive("metres", "--tile 200"), default=None, metavar="M",
+                   help="classify the map in squares of M metres, each with a margin of context (a map too "
+                        "large for memory; default: the whole map at once)")
+    p.add_argument("--tile-margin", type=_positive("metres", "--tile-margin 20"), default=20.0, metavar="M",
+                   help="the context around each tile, metres (default 20)")
     _add_model_options(p)
     _add_map_options(p)
     p.set_defaults(func=cmd_classify)

@@ -455,7 +455,8 @@ def serial_notice(n_points: int, available: int | None) -> str | None:
             f"{n_points * OVERLAPPED_BYTES_PER_POINT / gb:.1f} GB beside the map, and {available / gb:.1f} GB is free")
     need = n_points * SERIAL_BYTES_PER_POINT
     if need > available:
-        text += f"; even so they need about {need / gb:.1f} GB and may run out of memory (classify the map in parts)"
+        text += (f"; even so they need about {need / gb:.1f} GB and may run out of memory "
+                 "(classify it in tiles: --tile 100)")
     return text
 
 
@@ -1288,12 +1289,24 @@ def time_windows(pm: PreparedMap, pred: Prediction) -> list[dict[str, Any]] | No
     t = pm.pmap.times_s
     if t is None:
         return None
-    t0 = float(t.min())
-    slot = count_slot_s(t)  # 1 s, finer for a recording of a few seconds
+    return windows_of_points(t, pred.point_pred, odd_points(pm), revisited_points(pm))
+
+
+def windows_of_points(times_s: np.ndarray, point_pred: np.ndarray, odd: np.ndarray | None,
+                      revisited: np.ndarray | None) -> list[dict[str, Any]]:
+    """:func:`time_windows` from per-point arrays (the labels, :func:`odd_points`,
+    :func:`revisited_points`): a tiled classification has no one prepared map."""
+    t0 = float(times_s.min())
+    slot = count_slot_s(times_s)  # 1 s, finer for a recording of a few seconds
+    return [w.to_dict(t0) for w in error_windows(times_s, point_pred, slot_s=slot, merge_gap_s=MERGE_GAP_SLOTS * slot,
+                                                 odd_points=odd, revisited_times=revisited)]
+
+
+def revisited_points(pm: PreparedMap) -> np.ndarray | None:
+    """(N,) seconds: when the copy from another pass over the point's patch was built
+    (:class:`mapquality.layers.LayerStats`' ``revisited_time_s``), NaN where none; None without time."""
     L = pm.layers
-    rv = None if L is None or L.revisited_time_s is None else _per_point(pm, L.revisited_time_s, np.nan)
-    return [w.to_dict(t0) for w in error_windows(t, pred.point_pred, slot_s=slot, merge_gap_s=MERGE_GAP_SLOTS * slot,
-                                                 odd_points=odd_points(pm), revisited_times=rv)]
+    return None if L is None or L.revisited_time_s is None else _per_point(pm, L.revisited_time_s, np.nan)
 
 
 def _per_point(pm: PreparedMap, per_patch: np.ndarray, fill: Any) -> np.ndarray:

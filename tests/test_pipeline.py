@@ -96,7 +96,7 @@ def test_the_serial_notice_says_what_is_needed_and_free():
         "the steps ran one after the other, not overlapped on two threads: overlapped they would need "
         "about 18.6 GB beside the map, and 16.0 GB is free")
     assert serial_notice(40_000_000, 8 * gb).endswith(
-        "; even so they need about 11.2 GB and may run out of memory (classify the map in parts)")
+        "; even so they need about 11.2 GB and may run out of memory (classify it in tiles: --tile 100)")
 
 
 def test_prepare_reports_a_failing_worker_step_instead_of_hanging(maps, monkeypatch):

@@ -1,0 +1,80 @@
+"""Classifying a map in parts (mapquality.tiles)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mapquality.errors import MapQualityError
+from mapquality.tiles import TILE_MARGIN_M, classify_tiled, tile_runs
+
+SAMPLE = Path(__file__).resolve().parents[1] / "sample_maps" / "town_small_seed1.ply"
+
+
+@pytest.fixture(scope="module")
+def small_map():
+    from mapquality.io import read_map
+
+    return read_map(SAMPLE)
+
+
+def test_tile_runs_exact_on_a_line_of_points():
+    """Points every metre along x: 5 m tiles with a 1.5 m margin. Each point is the core of
+    exactly one tile; a run holds its tile and the points within the margin of it."""
+    xy = np.c_[np.arange(11.0), np.zeros(11)]
+    runs = list(tile_runs(xy, 5.0, 1.5))
+    assert [ij for ij, _, _ in runs] == [(0, 0), (1, 0), (2, 0)]
+    assert [r.tolist() for _, r, _ in runs] == [[0, 1, 2, 3, 4, 5, 6], [4, 5, 6, 7, 8, 9, 10], [9, 10]]
+    assert [r[c].tolist() for _, r, c in runs] == [[0, 1, 2, 3, 4], [5, 6, 7, 8, 9], [10]]
+    # a margin wider than a tile reaches the tiles beyond the neighbours
+    far = list(tile_runs(xy, 2.0, 4.5))
+    assert far[0][1].tolist() == [0, 1, 2, 3, 4, 5, 6]
+    with pytest.raises(MapQualityError, match="size > 0 and a margin >= 0"):
+        list(tile_runs(xy, 0.0, 1.0))
+
+
+def test_one_tile_larger_than_the_map_is_the_whole_map(small_map):
+    from mapquality.pipeline import MapQualityModel, classify_map, default_model_path, report
+
+    model = MapQualityModel.load(default_model_path())
+    whole, pred, pm = classify_map(small_map, model)
+    out, rep = classify_tiled(small_map, model, 1000.0)
+    for name in ("patch", "pred", "confidence"):
+        np.testing.assert_array_equal(out.fields[name], whole.fields[name])
+    full = report(pm, pred, model)
+    assert rep["patches"] == full["patches"] and rep["time_windows"] == full["time_windows"]
+    assert rep["scans"] == full["scans"] and rep["tiles"]["count"] == 1
+
+
+def test_tiles_label_every_point_once_with_unique_patch_ids(small_map):
+    from mapquality.pipeline import MapQualityModel, default_model_path
+
+    model = MapQualityModel.load(default_model_path())
+    out, rep = classify_tiled(small_map, model, 30.0, margin_m=TILE_MARGIN_M)
+    patch, pred = out.fields["patch"], out.fields["pred"]
+    assert rep["tiles"]["count"] > 1
+    assert sum(t["core_points"] for t in rep["tiles"]["each"]) == small_map.n_points
+    assert ((patch >= 0) == (pred > 0)).all()
+    ids = {r["patch"] for r in rep["patches"]}
+    assert ids == set(np.unique(patch[patch >= 0]).tolist())  # one row per patch holding points
+    assert rep["point_counts"] == {str(c): int((pred == c).sum()) for c in (0, 1, 2, 3)}
+    for r in rep["patches"][:50]:  # each row's label is its points' label
+        assert set(np.unique(pred[patch == r["patch"]]).tolist()) == {r["pred"]}
+
+
+def test_the_command_line_classifies_in_tiles(tmp_path: Path):
+    import json
+    import subprocess
+    import sys
+
+    from mapquality import cli
+
+    assert cli.build_parser().parse_args(["classify", "m.ply", "-o", "o.ply"]).tile_margin == TILE_MARGIN_M
+    res = subprocess.run([sys.executable, "-m", "mapquality.cli", "classify", str(SAMPLE), "--tile", "40",
+                          "-o", str(tmp_path / "t.ply"), "--report", str(tmp_path / "r.json")],
+                         capture_output=True, text=True, check=False)
+    assert res.returncode == 0, res.stderr
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert f"patches in {rep['tiles']['count']} tiles of 40 m" in res.stdout
