@@ -198,14 +198,14 @@ def cmd_assemble(args: argparse.Namespace) -> int:
     traj = None if args.trajectory is None else read_trajectory(
         args.trajectory, times_path=args.trajectory_times, period_s=args.period)
     extrinsic = None if args.extrinsic is None else parse_extrinsic(args.extrinsic)
+    # KITTI poses a period apart, without times: pose i is i periods after the first point
+    from_first = args.period is not None and args.trajectory_times is None
     if bag:
         pmap = read_bag(args.scans[0], traj, topic=args.topic, trajectory_topic=args.trajectory_topic,
                         extrinsic=extrinsic, every=args.every, deskew=args.deskew, time_field=args.time_field,
-                        time_unit=args.time_unit)
+                        time_unit=args.time_unit, clock_from_first_point=from_first)
     else:
         assert traj is not None
-        # KITTI poses a period apart, without times: pose i is i periods after the first point
-        from_first = args.period is not None and args.trajectory_times is None
         pmap = read_scans(args.scans, traj, deskew=args.deskew, pose_stamp=args.pose_stamp,
                           time_field=args.time_field, time_unit=args.time_unit,
                           clock_from_first_point=from_first, extrinsic=extrinsic)

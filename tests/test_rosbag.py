@@ -305,3 +305,6 @@ def test_the_real_ouster_recording_as_a_bag_is_the_recording_assembled(tmp_path:
     np.testing.assert_allclose(got.world_xyz(), want.world_xyz(), atol=1e-4)
     np.testing.assert_allclose(got.times_s - start, want.times_s, atol=1e-6)
     np.testing.assert_array_equal(got.fields["scan"], frame[order])
+    # the KITTI file itself, its poses a period apart from the first cloud's first point
+    from_file = read_bag(path, read_trajectory(kitti, period_s=0.1), clock_from_first_point=True, deskew=True)
+    np.testing.assert_allclose(from_file.world_xyz(), want.world_xyz(), atol=1e-4)

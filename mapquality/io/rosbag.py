@@ -251,11 +251,13 @@ def read_bag(
     deskew: bool = False,
     time_field: str | None = None,
     time_unit: TimeUnitArg = "auto",
+    clock_from_first_point: bool = False,
 ) -> PointMap:
     """One map from a recording: its clouds (:func:`read_bag_scans`) placed with ``trajectory``
     (a file's poses on the stamps' clock) or the poses on ``trajectory_topic``
     (:func:`read_bag_trajectory`), moved by ``extrinsic`` first, by
-    :func:`mapquality.io.scans.assemble_scans`. Clouds recorded before the first pose or after
+    :func:`mapquality.io.scans.assemble_scans` (``clock_from_first_point``: the file's pose times
+    count from the first cloud's first point, a KITTI trajectory ``--period`` apart). Clouds recorded before the first pose or after
     the last (odometry starts after the driver) are left out; ``metadata["bag_scans_outside"]``
     counts them.
 
@@ -268,6 +270,11 @@ def read_bag(
     scans = read_bag_scans(p, topic=topic, every=every, time_field=time_field, time_unit=time_unit)
     if trajectory is None:
         trajectory = read_bag_trajectory(p, topic=trajectory_topic)
+    elif clock_from_first_point:
+        # poses a period apart from 0 (KITTI without times): the first at the first cloud's first point
+        start = min(float(s.times_s.min()) for s in scans if s.times_s is not None)
+        trajectory = Trajectory(trajectory.times_s - trajectory.times_s[0] + start, trajectory.positions_xyz,
+                                trajectory.quats_xyzw)
     T = trajectory.times_s
     inside = [s for s in scans if s.times_s is not None and float(s.times_s.min()) >= T[0] - CLOCK_SLACK_S
               and float(s.times_s.max()) <= T[-1] + CLOCK_SLACK_S]
