@@ -40,7 +40,8 @@ def scan_word(field: str) -> str:
 
 
 def summarize_scans(
-    field: str, scan_ids: np.ndarray, point_pred: np.ndarray, odd: np.ndarray | None
+    field: str, scan_ids: np.ndarray, point_pred: np.ndarray, odd: np.ndarray | None,
+    times_s: np.ndarray | None = None,
 ) -> dict[str, Any] | None:
     """Per scan, how much of it is flagged, by which cause, and how much of that is the odd one out.
 
@@ -50,12 +51,15 @@ def summarize_scans(
         point_pred: (N,) uint8 each point's predicted label (0..3).
         odd: (N,) bool each point's patch is mostly the odd one out where doubled, or None
             (no time).
+        times_s: (N,) seconds per point, or None: gives each row when its scan was built.
 
     Returns:
         None for fewer than two scans; else ``{"field": field, "scans": rows}``, a row per scan by
         id: ``scan``, ``n_points``, ``flagged_share`` (of its points, flagged suspicious),
-        ``local_share`` / ``loop_share`` (the same by cause) and ``odd_share`` (of its flagged
-        points, the odd one out; None without time or without a flag).
+        ``local_share`` / ``loop_share`` (the same by cause), ``odd_share`` (of its flagged
+        points, the odd one out; None without time or without a flag) and, with times,
+        ``from_start_s``: its first and last point's time, seconds from the map's first point
+        (where to look in the recording or the log).
     """
     ids = np.asarray(scan_ids)
     uniq, inv = np.unique(ids, return_inverse=True)
@@ -77,6 +81,15 @@ def summarize_scans(
         "loop_share": round(float(loop[j] / n[j]), 4),
         "odd_share": None if odd_n is None or flagged[j] == 0 else round(float(odd_n[j] / flagged[j]), 4),
     } for j in range(k)]
+    if times_s is not None:
+        t = np.asarray(times_s, dtype=np.float64)
+        first = np.full(k, np.inf)
+        last = np.full(k, -np.inf)
+        np.minimum.at(first, inv, t)
+        np.maximum.at(last, inv, t)
+        t0 = float(t.min())
+        for j, r in enumerate(rows):
+            r["from_start_s"] = [round(float(first[j] - t0), 3), round(float(last[j] - t0), 3)]
     return {"field": field, "scans": rows}
 
 
@@ -110,7 +123,11 @@ def describe_scans(summary: dict[str, Any] | None) -> list[str]:
     order = "likeliest wrong first (flagged share x odd-one-out share)" if timed else "most flagged first"
     lines = [f"{what}s with flagged points (field '{summary['field']}'), {order}{more}:"]
     for r in shown:
-        text = (f"  {what} {r['scan']}: {pct(r['flagged_share'])} of its {r['n_points']:,} points flagged "
+        when = ""
+        if r.get("from_start_s") is not None:
+            a, b = r["from_start_s"]
+            when = f" ({a:.2f}-{b:.2f} s from the start)"
+        text = (f"  {what} {r['scan']}{when}: {pct(r['flagged_share'])} of its {r['n_points']:,} points flagged "
                 f"(local error {pct(r['local_share'])}, loop closure {pct(r['loop_share'])})")
         if r.get("odd_share") is not None:
             text += f"; {pct(r['odd_share'])} of them the odd one out"

@@ -1280,7 +1280,7 @@ def scan_summary(pm: PreparedMap, pred: Prediction) -> dict[str, Any] | None:
     name = scan_field(pm.pmap.fields)
     if name is None:
         return None
-    return summarize_scans(name, pm.pmap.fields[name], pred.point_pred, odd_points(pm))
+    return summarize_scans(name, pm.pmap.fields[name], pred.point_pred, odd_points(pm), pm.pmap.times_s)
 
 
 def time_windows(pm: PreparedMap, pred: Prediction) -> list[dict[str, Any]] | None:

@@ -187,7 +187,7 @@ def classify_tiled(
         "timings_s": timings,
         "time_windows": None if t is None else windows_of_points(t, pred, odd_arr,
                                                                  revisited if has_revisit else None),
-        "scans": None if name is None else summarize_scans(name, pmap.fields[name], pred, odd_arr),
+        "scans": None if name is None else summarize_scans(name, pmap.fields[name], pred, odd_arr, t),
         "tiles": {"tile_m": float(tile_m), "margin_m": float(margin_m), "count": len(tiles_info),
                   "each": tiles_info},
         "patches": rows,

@@ -39,6 +39,13 @@ def test_the_summary_counts_each_scans_flags_and_odd_ones_exactly():
         {"scan": 7, "n_points": 2, "flagged_share": 0.5, "local_share": 0.0, "loop_share": 0.5, "odd_share": 1.0},
         {"scan": 9, "n_points": 2, "flagged_share": 0.0, "local_share": 0.0, "loop_share": 0.0, "odd_share": None}]}
     assert summarize_scans("scan", ids, pred, None)["scans"][0]["odd_share"] is None
+    # with times, when each scan was built (from the map's first point): where to look in the log
+    t = 1.7e9 + np.array([0.5, 0.6, 0.7, 0.8, 1.0, 1.25, 2.0, 2.5])
+    timed = summarize_scans("scan", ids, pred, odd, t)["scans"]
+    assert [r["from_start_s"] for r in timed] == [[0.0, 0.3], [0.5, 0.75], [1.5, 2.0]]
+    assert describe_scans({"field": "scan", "scans": timed})[1] == (
+        "  scan 7 (0.50-0.75 s from the start): 50% of its 2 points flagged (local error 0%, loop closure 50%); "
+        "100% of them the odd one out")
     assert summarize_scans("scan", np.zeros(8, int), pred, odd) is None  # one scan: nothing to compare
     assert scan_field({"point_source_id": np.array([1, 2]), "scan": np.array([0, 1])}) == "scan"
     assert scan_field({"point_source_id": np.array([1, 2], np.uint16)}) == "point_source_id"
