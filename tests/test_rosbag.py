@@ -196,6 +196,10 @@ def test_cloud_columns_read_padded_rows_exactly() -> None:
     assert sorted(cols) == ["x", "y", "z"]
     np.testing.assert_array_equal(cols["x"], [1, 2, 3, 4])
     np.testing.assert_array_equal(cols["z"], [9, 10, 11, 12])
+    msg.fields.append(field(name="x", offset=4, datatype=7, count=1))  # a name given twice: the first counts
+    np.testing.assert_array_equal(cloud_columns(msg)["x"], [1, 2, 3, 4])
+    msg.data = data  # bytes, as another reader may hand them
+    np.testing.assert_array_equal(cloud_columns(msg)["y"], [5, 6, 7, 8])
     msg.row_step = 30  # shorter than a row of points
     with pytest.raises(MapFormatError, match="does not fit"):
         cloud_columns(msg)

@@ -123,8 +123,8 @@ def cloud_columns(msg: Any) -> dict[str, np.ndarray]:
     names, formats, offsets = [], [], []
     for f in msg.fields:
         code = POINT_FIELD_TYPES.get(int(f.datatype))
-        if code is None or int(f.count) != 1:
-            continue  # padding or a multi-value field: nothing mapquality uses
+        if code is None or int(f.count) != 1 or str(f.name) in names:
+            continue  # padding, a multi-value field or a name given twice: nothing mapquality uses
         names.append(str(f.name))
         formats.append(endian + code)
         offsets.append(int(f.offset))
@@ -132,15 +132,16 @@ def cloud_columns(msg: Any) -> dict[str, np.ndarray]:
         raise MapFormatError(f"point cloud without x, y, z fields (fields: {', '.join(f.name for f in msg.fields)})")
     step, width, height = int(msg.point_step), int(msg.width), int(msg.height)
     row = int(msg.row_step) or step * width
-    data = np.frombuffer(bytes(msg.data) if not isinstance(msg.data, np.ndarray) else msg.data.tobytes(),
-                         dtype=np.uint8)
+    raw = msg.data
+    data = (np.frombuffer(raw, dtype=np.uint8) if isinstance(raw, (bytes, bytearray, memoryview))
+            else np.asarray(raw, dtype=np.uint8).reshape(-1))
     if width * step > row or data.size < row * height or max(
             o + np.dtype(f).itemsize for o, f in zip(offsets, formats)) > step:
         raise MapFormatError(f"point cloud of {height} x {width} points of {step} bytes does not fit its "
                              f"{data.size} bytes (row_step {row})")
-    rows = data[: row * height].reshape(height, row)[:, : width * step].reshape(-1)
+    rows = np.ascontiguousarray(data[: row * height].reshape(height, row)[:, : width * step]).reshape(-1)
     dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": step})
-    points = np.frombuffer(rows.tobytes(), dtype=dtype)
+    points = rows.view(dtype)
     return {n: points[n].astype(points[n].dtype.newbyteorder("="), copy=True) for n in names}
 
 
