@@ -1057,19 +1057,25 @@ def test_a_las_map_is_written_back_as_las_with_its_header_and_every_dimension(tm
 
 
 def test_a_ply_map_written_as_las_gets_a_header_of_its_own(tmp_path: Path) -> None:
-    """A map from elsewhere: LAS 1.4 point format 6 with its time as gps_time, millimetre scales;
+    """A map from elsewhere: LAS 1.4 point format 6 (7 with colour) with its time as gps_time,
+    millimetre scales;
     a field that fits a standard dimension fills it, one that does not (a float intensity) is kept
     beside it as it is; coordinates within half a millimetre; a non-finite coordinate is refused."""
     laspy = pytest.importorskip("laspy")
     rng = np.random.default_rng(6)
     xyz = rng.uniform(-50, 50, (40, 3))
     m = PointMap(xyz, np.arange(40) * 0.1, fields={"classification": np.full(40, 6, np.uint8),
+                                                    "red": np.full(40, 255, np.uint8), "green": np.zeros(40, np.uint8),
+                                                    "blue": np.full(40, 1, np.uint8), "X": np.ones(40),
                                                     "intensity": rng.random(40).astype(np.float32),
                                                     "ring": (np.arange(40) % 16).astype(np.int64)})
     dest = tmp_path / "map.las"
     write_map(dest, m)
     las = laspy.read(str(dest))
-    assert (str(las.header.version), las.header.point_format.id) == ("1.4", 6)
+    assert (str(las.header.version), las.header.point_format.id) == ("1.4", 7)  # 7: with colour
+    np.testing.assert_array_equal(np.asarray(las.red), 65535)  # 8-bit colour in LAS's 16-bit range
+    np.testing.assert_array_equal(np.asarray(las.blue), 257)
+    np.testing.assert_array_equal(np.asarray(las["X_value"]), 1.0)  # a field named X is not the raw X
     np.testing.assert_allclose(np.c_[las.x, las.y, las.z], xyz, atol=5e-4)
     np.testing.assert_array_equal(np.asarray(las.gps_time), np.arange(40) * 0.1)
     np.testing.assert_array_equal(np.asarray(las.classification), 6)

@@ -74,7 +74,7 @@ def read_e57_columns(path: str | os.PathLike[str]) -> tuple[np.ndarray, dict[str
                 xyz_parts.append(xyz.astype(np.float64))
                 scan_parts.append(np.full(xyz.shape[0], k, dtype=np.int32))
                 starts.append(_acquisition_start(header))
-                stamps.append(_time_stamps(e57, header, k) if "timeStamp" in fields else None)
+                stamps.append(_time_stamps(e57, header) if "timeStamp" in fields else None)
                 if stamps[-1] is not None and stamps[-1].shape[0] != xyz.shape[0]:
                     raise MapFormatError(f"{src}: scan {k} has {stamps[-1].shape[0]} time stamps for "
                                          f"{xyz.shape[0]} points")
@@ -156,8 +156,8 @@ def _on_clock_of(stamp: np.ndarray, start: float) -> bool:
     return finite.size > 0 and float(np.median(np.abs(finite - start))) <= _SAME_CLOCK_S
 
 
-def _time_stamps(e57: Any, header: Any, index: int) -> np.ndarray:
-    """Scan ``index``'s per-point ``timeStamp`` (float64 seconds, NaN where ``isTimeStampInvalid``),
+def _time_stamps(e57: Any, header: Any) -> np.ndarray:
+    """A scan's per-point ``timeStamp`` (float64 seconds, NaN where ``isTimeStampInvalid``),
     for the points pye57's ``read_scan`` keeps (those its coordinate invalid state does not mark)."""
     from pye57 import libe57
     from pye57.e57 import COORDINATE_SYSTEMS

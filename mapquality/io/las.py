@@ -188,6 +188,9 @@ def write_las(path: str | os.PathLike[str], pmap: PointMap) -> None:
     header = _source_header(pmap)
     if header is None:
         header = _new_header(world, times is not None, fields)
+        # 8-bit colour (PLY's usual) into LAS's 16-bit colour range
+        fields = {k: (v.astype(np.uint16) * 257 if k in ("red", "green", "blue") and v.dtype == np.uint8 else v)
+                  for k, v in fields.items()}
     dims = {d.name: d for d in header.point_format.dimensions}
     time_dim = None
     if times is not None:
@@ -219,7 +222,9 @@ def write_las(path: str | os.PathLike[str], pmap: PointMap) -> None:
     extra: dict[str, np.ndarray] = {}
     for name, a in columns.items():
         dim = dims.get(name)
-        if dim is not None and name not in ("X", "Y", "Z"):
+        if name in ("X", "Y", "Z"):  # a field named like the raw integer coordinates: kept beside them
+            dim, name = None, f"{name}_value"
+        if dim is not None:
             want = np.dtype(dim.dtype) if getattr(dim, "dtype", None) is not None else None
             if want is None or _fits(a, want):
                 standard[name] = a

@@ -201,7 +201,8 @@ def in_metres(pmap: PointMap, units: str = "auto") -> PointMap:
 
 
 def write_map(path: str | os.PathLike[str], pmap: PointMap) -> None:
-    """Write a map by extension: ``.ply`` (binary, :func:`write_ply`) or ``.npz`` (:func:`write_npz`).
+    """Write a map by extension: ``.ply`` (binary, :func:`write_ply`), ``.npz`` (:func:`write_npz`)
+    or ``.las`` / ``.laz`` (:func:`mapquality.io.las.write_las`: a map read from LAS keeps its header).
 
     World coordinates (local + origin) are written, in the map's point order, atomically; the rows
     a reader dropped (a non-finite coordinate or time) are put back in their places, as the file
