@@ -73,7 +73,7 @@ def summarize_scans(
     loop = np.bincount(inv, weights=pp == 3, minlength=k)
     flagged = local + loop
     odd_n = None if odd is None else np.bincount(inv, weights=np.asarray(odd) & (pp > 1), minlength=k)
-    rows = [{
+    rows: list[dict[str, Any]] = [{
         "scan": int(uniq[j]),
         "n_points": int(n[j]),
         "flagged_share": round(float(flagged[j] / n[j]), 4),
