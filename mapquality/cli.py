@@ -117,7 +117,8 @@ class TerminalProgress:
     STEPS: ClassVar[dict[str, str]] = {"segment": "segmenting into plane patches", "graph": "building the patch graph",
              "features": "computing the features and the second-layer evidence", "tile": "classifying tile by tile",
              "prepare": "preparing the training maps", "stage1": "stage 1 (plausible or suspicious)",
-             "stage2": "stage 2 (local error or loop closure)", "writing": "writing the classified map"}
+             "stage2": "stage 2 (local error or loop closure)", "writing": "writing the map",
+                                         "scans": "reading the scans", "clouds": "reading the clouds"}
 
     def __init__(self, stream: Any = None) -> None:
         import time
@@ -200,16 +201,21 @@ def cmd_assemble(args: argparse.Namespace) -> int:
     extrinsic = None if args.extrinsic is None else parse_extrinsic(args.extrinsic)
     # KITTI poses a period apart, without times: pose i is i periods after the first point
     from_first = args.period is not None and args.trajectory_times is None
-    if bag:
-        pmap = read_bag(args.scans[0], traj, topic=args.topic, trajectory_topic=args.trajectory_topic,
-                        extrinsic=extrinsic, every=args.every, deskew=args.deskew, time_field=args.time_field,
-                        time_unit=args.time_unit, clock_from_first_point=from_first)
-    else:
-        assert traj is not None
-        pmap = read_scans(args.scans, traj, deskew=args.deskew, pose_stamp=args.pose_stamp,
-                          time_field=args.time_field, time_unit=args.time_unit,
-                          clock_from_first_point=from_first, extrinsic=extrinsic)
-    write_map(args.out, pmap)
+    progress = TerminalProgress()
+    try:
+        if bag:
+            pmap = read_bag(args.scans[0], traj, topic=args.topic, trajectory_topic=args.trajectory_topic,
+                            extrinsic=extrinsic, every=args.every, deskew=args.deskew, time_field=args.time_field,
+                            time_unit=args.time_unit, clock_from_first_point=from_first, progress=progress)
+        else:
+            assert traj is not None
+            pmap = read_scans(args.scans, traj, deskew=args.deskew, pose_stamp=args.pose_stamp,
+                              time_field=args.time_field, time_unit=args.time_unit,
+                              clock_from_first_point=from_first, extrinsic=extrinsic, progress=progress)
+        progress("writing", 0.0)
+        write_map(args.out, pmap)
+    finally:
+        progress.clear()
     meta = pmap.metadata
     how = {"order": "one pose per scan, in order", "time": "poses at the scans' own times"}[meta["pose_match"]]
     times = {"own": "their own per-point times", "offsets": "pose time + per-point offsets",

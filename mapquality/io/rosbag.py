@@ -152,6 +152,7 @@ def read_bag_scans(
     every: int = 1,
     time_field: str | None = None,
     time_unit: TimeUnitArg = "auto",
+    progress: Any = None,
 ) -> list[PointMap]:
     """The recording's point clouds on ``topic``, one scan each, in time order (module docstring).
 
@@ -159,6 +160,7 @@ def read_bag_scans(
         path: the bag.
         topic: the ``PointCloud2`` topic; None = the bag's only one.
         every: keep every ``every``-th message (a long recording at 10-20 Hz is many scans).
+        progress: called with ``("clouds", share read)``.
         time_field: the per-point time field's name; None = detect.
         time_unit: its unit; ``"auto"`` = detect.
 
@@ -177,9 +179,12 @@ def read_bag_scans(
     unit: Any = None
     with _reader(p) as reader:
         conns = [c for c in reader.connections if c.topic == wanted]
+        total = max(1, sum(int(c.msgcount) for c in conns))
         for k, (conn, bag_ns, raw) in enumerate(reader.messages(connections=conns)):
             if k % every:
                 continue
+            if progress is not None:
+                progress("clouds", k / total)
             msg = reader.deserialize(raw, conn.msgtype)
             try:
                 cols = cloud_columns(msg)
@@ -253,6 +258,7 @@ def read_bag(
     time_field: str | None = None,
     time_unit: TimeUnitArg = "auto",
     clock_from_first_point: bool = False,
+    progress: Any = None,
 ) -> PointMap:
     """One map from a recording: its clouds (:func:`read_bag_scans`) placed with ``trajectory``
     (a file's poses on the stamps' clock) or the poses on ``trajectory_topic``
@@ -268,7 +274,8 @@ def read_bag(
     from mapquality.io.scans import CLOCK_SLACK_S, apply_extrinsic, assemble_scans
 
     p = Path(path)
-    scans = read_bag_scans(p, topic=topic, every=every, time_field=time_field, time_unit=time_unit)
+    scans = read_bag_scans(p, topic=topic, every=every, time_field=time_field, time_unit=time_unit,
+                           progress=progress)
     if trajectory is None:
         trajectory = read_bag_trajectory(p, topic=trajectory_topic)
     elif clock_from_first_point:

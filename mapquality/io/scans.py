@@ -302,9 +302,11 @@ def read_scans(
     time_field: str | None = None,
     time_unit: TimeUnitArg = "auto",
     extrinsic: tuple[np.ndarray, np.ndarray] | None = None,
+    progress: Any = None,
 ) -> PointMap:
     """:func:`assemble_scans` of the scans read from files (:func:`scan_paths`), moved by
-    ``extrinsic`` (:func:`apply_extrinsic`) first when the poses are of another frame.
+    ``extrinsic`` (:func:`apply_extrinsic`) first when the poses are of another frame;
+    ``progress`` is called with ``("scans", share read)``.
 
     Raises:
         MapFormatError: see :func:`scan_paths`, :func:`mapquality.io.read_map` and
@@ -313,7 +315,11 @@ def read_scans(
     from mapquality.io.maps import read_map
 
     paths = scan_paths(inputs)
-    scans = [read_map(p, time_field=time_field, time_unit=time_unit) for p in paths]
+    scans = []
+    for k, p in enumerate(paths):
+        if progress is not None:
+            progress("scans", k / len(paths))
+        scans.append(read_map(p, time_field=time_field, time_unit=time_unit))
     if extrinsic is not None:
         scans = apply_extrinsic(scans, *extrinsic)
     src = str(paths[0].parent) if len(paths) > 1 else str(paths[0])
