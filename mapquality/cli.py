@@ -114,11 +114,14 @@ class TerminalProgress:
     rewritten in place and cleared at the end; nothing when the stream is not a terminal (a pipe,
     a log file, the tests), so that output stays exactly the results."""
 
-    STEPS: ClassVar[dict[str, str]] = {"segment": "segmenting into plane patches", "graph": "building the patch graph",
-             "features": "computing the features and the second-layer evidence", "tile": "classifying tile by tile",
-             "prepare": "preparing the training maps", "stage1": "stage 1 (plausible or suspicious)",
-             "stage2": "stage 2 (local error or loop closure)", "writing": "writing the map",
-                                         "scans": "reading the scans", "clouds": "reading the clouds"}
+    STEPS: ClassVar[dict[str, str]] = {
+        "scans": "reading the scans", "clouds": "reading the clouds",
+        "segment": "segmenting into plane patches", "graph": "building the patch graph",
+        "features": "computing the features and the second-layer evidence",
+        "prepare": "preparing the training maps", "tile": "classifying tile by tile",
+        "stage1": "stage 1 (plausible or suspicious)", "stage2": "stage 2 (local error or loop closure)",
+        "writing": "writing the map",
+    }
 
     def __init__(self, stream: Any = None) -> None:
         import time
