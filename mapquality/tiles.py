@@ -25,6 +25,7 @@ run.
 from __future__ import annotations
 
 import logging
+import re
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -79,6 +80,26 @@ def tile_runs(xy: np.ndarray, tile_m: float, margin_m: float) -> Iterator[tuple[
         yield (i, j), run, key[run] == k
 
 
+def merge_notices(per_tile: list[list[str]]) -> list[str]:
+    """The tiles' notices said once each: what every tile says, as it is; what some say, with how
+    many (a notice that differs from tile to tile only in its figures counts as one, with the
+    first one's figures)."""
+    notes: dict[str, list[Any]] = {}
+    for tile in per_tile:
+        for note in tile:
+            key = re.sub(r"[0-9.,]+", "#", note)
+            if key not in notes:
+                notes[key] = [note, 0]
+            notes[key][1] += 1
+    out = []
+    for text, count in notes.values():
+        if count < len(per_tile):
+            figures = "; the first one's figures" if re.search(r"[0-9]", text) else ""
+            text = f"{text} (in {count} of the {len(per_tile)} tiles{figures})"
+        out.append(text)
+    return out
+
+
 def classify_tiled(
     pmap: PointMap,
     model: Any,
@@ -119,7 +140,7 @@ def classify_tiled(
     revisited = np.full(n, np.nan)
     has_odd = has_revisit = False
     rows: list[dict[str, Any]] = []
-    notices: list[str] = []
+    tile_notices: list[list[str]] = []
     timings: dict[str, float] = {}
     tiles_info: list[dict[str, Any]] = []
     largest: dict[str, Any] = {}
@@ -150,9 +171,7 @@ def classify_tiled(
         for r in rep["patches"]:
             if kept[r["patch"]]:
                 rows.append({**r, "patch": r["patch"] + offset})
-        for note in rep["notices"]:
-            if note not in notices:
-                notices.append(note)
+        tile_notices.append(list(rep["notices"]))
         for step, secs in rep["timings_s"].items():
             timings[step] = round(timings.get(step, 0.0) + float(secs), 3)
         info = {"tile": [i, j], "core_points": int(core.sum()), "run_points": int(run.size),
@@ -168,13 +187,14 @@ def classify_tiled(
     if progress is not None:
         progress("tile", 1.0)
     out = pmap.with_fields(patch=patch, pred=pred, confidence=conf)
+    notices = merge_notices(tile_notices)
     t = pmap.times_s
     name = scan_field(pmap.fields)
     odd_arr = odd if has_odd else None
     full = {
         "map": pmap.source,
         "n_points": n,
-        "n_patches": offset,
+        "n_patches": len(rows),
         "points_in_patches": int((patch >= 0).sum()),
         "sigma_m": largest.get("sigma_m"),
         "sigma_source": largest.get("sigma_source"),

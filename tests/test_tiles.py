@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from mapquality.errors import MapQualityError
-from mapquality.tiles import TILE_MARGIN_M, classify_tiled, tile_runs
+from mapquality.tiles import TILE_MARGIN_M, classify_tiled, merge_notices, tile_runs
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_maps" / "town_small_seed1.ply"
 
@@ -59,6 +59,7 @@ def test_tiles_label_every_point_once_with_unique_patch_ids(small_map):
     assert ((patch >= 0) == (pred > 0)).all()
     ids = {r["patch"] for r in rep["patches"]}
     assert ids == set(np.unique(patch[patch >= 0]).tolist())  # one row per patch holding points
+    assert rep["n_patches"] == len(ids) == sum(int(v) for v in rep["patch_counts"].values())
     assert rep["point_counts"] == {str(c): int((pred == c).sum()) for c in (0, 1, 2, 3)}
     for r in rep["patches"][:50]:  # each row's label is its points' label
         assert set(np.unique(pred[patch == r["patch"]]).tolist()) == {r["pred"]}
@@ -78,3 +79,12 @@ def test_the_command_line_classifies_in_tiles(tmp_path: Path):
     assert res.returncode == 0, res.stderr
     rep = json.loads((tmp_path / "r.json").read_text())
     assert f"patches in {rep['tiles']['count']} tiles of 40 m" in res.stdout
+
+
+def test_the_tiles_notices_are_said_once_each():
+    per_tile = [["map has no time", "no patch in 88 points"], ["map has no time"],
+                ["map has no time", "no patch in 57 points"]]
+    assert merge_notices(per_tile) == [
+        "map has no time", "no patch in 88 points (in 2 of the 3 tiles; the first one's figures)"]
+    assert merge_notices([["a"], ["b"]]) == ["a (in 1 of the 2 tiles)", "b (in 1 of the 2 tiles)"]
+    assert merge_notices([["a"]]) == ["a"]
