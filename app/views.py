@@ -203,7 +203,8 @@ def patch_panel_markdown(info: dict[str, Any]) -> str:
     return "\n\n".join(head) + "\n\n" + "\n".join(table)
 
 
-def export_html(points_xyz: np.ndarray, colors: np.ndarray, *, title: str, budget: int = 300_000, seed: int = 0) -> str:
+def export_html(points_xyz: np.ndarray, colors: np.ndarray, *, title: str, budget: int = 300_000, seed: int = 0,
+                summary: list[str] | None = None) -> str:
     """A standalone HTML page drawing the coloured points on a canvas (no network, no three.js).
 
     Args:
@@ -212,6 +213,7 @@ def export_html(points_xyz: np.ndarray, colors: np.ndarray, *, title: str, budge
         title: page title.
         budget: at most this many points are embedded (uniform random subsample).
         seed: subsampling seed.
+        summary: lines of text shown in a panel beside the scene (``classify --html``: its summary).
 
     Returns:
         The HTML text.
@@ -232,4 +234,6 @@ def export_html(points_xyz: np.ndarray, colors: np.ndarray, *, title: str, budge
             {"name": LABEL_SHORT_NAMES[c], "rgb": [int(v) for v in LABEL_COLORS[c]]} for c in (1, 2, 3, 0)
         ],
     }
-    return template.replace("__TITLE__", html.escape(title)).replace("__DATA__", json.dumps(data))
+    text = html.escape("\n".join(summary or []))
+    return (template.replace("__TITLE__", html.escape(title)).replace("__SUMMARY__", text)
+            .replace("__DATA__", json.dumps(data)))

@@ -321,19 +321,28 @@ def cmd_classify(args: argparse.Namespace) -> int:
         from mapquality.pipeline import write_text_atomic
 
         write_text_atomic(args.report, json.dumps(rep, indent=1))
+    lines = _classify_summary(args, rep, flagged)
+    print("\n".join(lines))
+    if args.html is not None:
+        _write_html(args.html, out, rep, lines)
+    for notice in rep["notices"]:
+        print(f"note: {notice}", file=sys.stderr)
+    return 0
+
+
+def _classify_summary(args: argparse.Namespace, rep: dict[str, Any], flagged: list[dict[str, Any]]) -> list[str]:
+    """What ``classify`` prints: the counts, the most suspicious patches, when the flagged data was
+    built and which scans hold it."""
     c = {int(k): v for k, v in rep["patch_counts"].items()}
     tiles = f" in {rep['tiles']['count']} tiles of {args.tile:g} m" if args.tile is not None else ""
-    print(
-        f"wrote {args.out}: {rep['n_patches']} patches{tiles}: {c[1]} plausible, {c[2]} local error, "
-        f"{c[3]} loop closure"
-    )
+    lines = [f"wrote {args.out}: {rep['n_patches']} patches{tiles}: {c[1]} plausible, {c[2]} local error, "
+             f"{c[3]} loop closure"]
     if flagged:
         more = f"; all {len(flagged)} in --report" if len(flagged) > WORST_SHOWN else ""
         given = ("; p(loop closure) is stage 2's, given suspicious"
                  if any(r.get("p_loop") is not None for r in flagged) else "")
-        print(f"suspicious patches, most suspicious points first (points x p(suspicious){given}){more}:")
-        for r in flagged[:WORST_SHOWN]:
-            print("  " + _patch_line(r))
+        lines.append(f"suspicious patches, most suspicious points first (points x p(suspicious){given}){more}:")
+        lines += ["  " + _patch_line(r) for r in flagged[:WORST_SHOWN]]
     windows = rep.get("time_windows") or []
     if windows:
         from mapquality.timeline import describe
@@ -342,17 +351,26 @@ def cmd_classify(args: argparse.Namespace) -> int:
         shown = sorted(sorted(windows, key=lambda w: -w["share"] * w["n_points"])[:WORST_SHOWN],
                        key=lambda w: w["start_s"])
         more = f"; all {len(windows)} in --report" if len(windows) > WORST_SHOWN else ""
-        print(f"when the flagged data was built (a local error: a failed scan match then; a loop "
-              f"closure: a revisit){more}:")
-        for w in shown:
-            print("  " + describe(w))
+        lines.append(f"when the flagged data was built (a local error: a failed scan match then; a loop "
+                     f"closure: a revisit){more}:")
+        lines += ["  " + describe(w) for w in shown]
     from mapquality.per_scan import describe_scans
 
-    for line in describe_scans(rep.get("scans")):
-        print(line)
-    for notice in rep["notices"]:
-        print(f"note: {notice}", file=sys.stderr)
-    return 0
+    return lines + describe_scans(rep.get("scans"))
+
+
+def _write_html(path: Path, out: Any, rep: dict[str, Any], lines: list[str]) -> None:
+    """The classified map as one standalone HTML page (points coloured by label, as the
+    inspector's export) with ``classify``'s summary and notes beside it."""
+    from app.views import export_html
+    from mapquality.labels import colors_for
+    from mapquality.pipeline import write_text_atomic
+
+    colors = colors_for(out.fields["pred"])
+    counts = lines[0].split(": ", 1)[1]  # "wrote OUT: 702 patches: ..." without the file written
+    summary = [counts, *lines[1:], *(f"note: {n}" for n in rep["notices"])]
+    write_text_atomic(path, export_html(out.points_xyz, colors, title=f"{Path(out.source).name} — mapquality",
+                                        summary=summary))
 
 
 #: Suspicious patches ``classify`` lists (most suspicious points first).
@@ -486,6 +504,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("map", type=Path)
     p.add_argument("-o", "--out", type=_map_out, required=True)
     p.add_argument("--report", type=Path, default=None, help="also write a JSON report")
+    p.add_argument("--html", type=Path, default=None,
+                   help="also write the classified map as one standalone HTML page with the summary (to share)")
     p.add_argument("--tile", type=_positive("metres", "--tile 200"), default=None, metavar="M",
                    help="classify the map in squares of M metres, each with a margin of context (a map too "
                         "large for memory; default: the whole map at once)")

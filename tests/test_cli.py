@@ -239,3 +239,25 @@ def test_progress_is_shown_on_a_terminal_only():
     q("segment", 0.0)
     q.clear()
     assert pipe.getvalue() == ""
+
+
+def test_classify_writes_a_standalone_page_to_share(tmp_path):
+    """--html: every point of the sample map in the colour of its predicted label, and the
+    summary classify prints beside it."""
+    import base64
+    import re
+
+    from mapquality.io import read_map
+    from mapquality.labels import colors_for
+
+    sample = REPO / "sample_maps" / "town_small_seed1.ply"
+    res = run("classify", sample, "-o", tmp_path / "c.ply", "--html", tmp_path / "c.html")
+    assert res.returncode == 0, res.stderr
+    page = (tmp_path / "c.html").read_text()
+    data = json.loads(re.search(r'<script id="data" type="application/json">(.*?)</script>', page, re.S).group(1))
+    rgb = np.frombuffer(base64.b64decode(data["rgb"]), np.uint8).reshape(-1, 3)
+    out = read_map(tmp_path / "c.ply")
+    assert data["n"] == out.n_points == 100_000
+    np.testing.assert_array_equal(rgb, colors_for(out.fields["pred"]))
+    counts = res.stdout.splitlines()[0].split(": ", 1)[1]
+    assert f'<pre id="summary-text">{counts}' in page and "suspicious patches, most suspicious points first" in page
