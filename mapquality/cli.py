@@ -335,8 +335,8 @@ def _classify_summary(args: argparse.Namespace, rep: dict[str, Any], flagged: li
     built and which scans hold it."""
     c = {int(k): v for k, v in rep["patch_counts"].items()}
     tiles = f" in {rep['tiles']['count']} tiles of {args.tile:g} m" if args.tile is not None else ""
-    lines = [f"wrote {args.out}: {rep['n_patches']} patches{tiles}: {c[1]} plausible, {c[2]} local error, "
-             f"{c[3]} loop closure"]
+    lines = [(f"wrote {args.out}: {rep['n_patches']} patches{tiles}: {c[1]} plausible, {c[2]} local error, "
+              f"{c[3]} loop closure")]
     if flagged:
         more = f"; all {len(flagged)} in --report" if len(flagged) > WORST_SHOWN else ""
         given = ("; p(loop closure) is stage 2's, given suspicious"

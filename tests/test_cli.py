@@ -254,7 +254,7 @@ def test_classify_writes_a_standalone_page_to_share(tmp_path):
     res = run("classify", sample, "-o", tmp_path / "c.ply", "--html", tmp_path / "c.html")
     assert res.returncode == 0, res.stderr
     page = (tmp_path / "c.html").read_text()
-    data = json.loads(re.search(r'<script id="data" type="application/json">(.*?)</script>', page, re.S).group(1))
+    data = json.loads(re.search(r'<script id="data" type="application/json">(.*?)</script>', page, re.DOTALL).group(1))
     rgb = np.frombuffer(base64.b64decode(data["rgb"]), np.uint8).reshape(-1, 3)
     out = read_map(tmp_path / "c.ply")
     assert data["n"] == out.n_points == 100_000
