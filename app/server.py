@@ -1101,6 +1101,19 @@ class InspectorServer:
         self._notify(ui, "Opening upload", f"{name}: {pmap.n_points:,} points", color="blue")
         self._worker(self._load, dest, pmap, name="load")
 
+    def summary_lines(self) -> list[str]:
+        """The current classification in words, as ``classify`` prints it, and its notes (for the
+        exported page); empty before the first prediction."""
+        from mapquality.pipeline import rank_suspicious, report
+        from mapquality.summary import classification_lines
+
+        s = self.session
+        if s is None or s.prediction is None or self.model is None:
+            return []
+        rep = report(s.prepared, s.prediction, self.model)
+        flagged = [rep["patches"][p] for p in rank_suspicious(s.prediction, s.prepared.patches)]
+        return [*classification_lines(rep, flagged), *(f"note: {n}" for n in rep["notices"])]
+
     def labelled_map_suffix(self) -> str:
         """The download's format: LAZ for a map read from LAS / LAZ (its header -- coordinate
         system, scales, point format -- and every dimension kept), binary PLY otherwise."""
@@ -1147,7 +1160,8 @@ class InspectorServer:
                 client.send_file_download(sidecar_path(s.map_path).name, sidecar_path(s.map_path).read_bytes())
             elif key == "dl_html":
                 colors = self._colors_for(ui, s)
-                page = views.export_html(s.display_xyz, colors, title=f"{s.map_path.name} — {ui.mode}")
+                page = views.export_html(s.display_xyz, colors, title=f"{s.map_path.name} — {ui.mode}",
+                                         summary=self.summary_lines())
                 client.send_file_download(f"{stem}_scene.html", page.encode())
         except (MapQualityError, OSError) as exc:
             self._notify(ui, "Download failed", str(exc), color="red")

@@ -321,42 +321,16 @@ def cmd_classify(args: argparse.Namespace) -> int:
         from mapquality.pipeline import write_text_atomic
 
         write_text_atomic(args.report, json.dumps(rep, indent=1))
-    lines = _classify_summary(args, rep, flagged)
+    from mapquality.summary import classification_lines
+
+    tiles = f" in {rep['tiles']['count']} tiles of {args.tile:g} m" if args.tile is not None else ""
+    lines = classification_lines(rep, flagged, prefix=f"wrote {args.out}: ", tiles=tiles)
     print("\n".join(lines))
     if args.html is not None:
         _write_html(args.html, out, rep, lines)
     for notice in rep["notices"]:
         print(f"note: {notice}", file=sys.stderr)
     return 0
-
-
-def _classify_summary(args: argparse.Namespace, rep: dict[str, Any], flagged: list[dict[str, Any]]) -> list[str]:
-    """What ``classify`` prints: the counts, the most suspicious patches, when the flagged data was
-    built and which scans hold it."""
-    c = {int(k): v for k, v in rep["patch_counts"].items()}
-    tiles = f" in {rep['tiles']['count']} tiles of {args.tile:g} m" if args.tile is not None else ""
-    lines = [(f"wrote {args.out}: {rep['n_patches']} patches{tiles}: {c[1]} plausible, {c[2]} local error, "
-              f"{c[3]} loop closure")]
-    if flagged:
-        more = f"; all {len(flagged)} in --report" if len(flagged) > WORST_SHOWN else ""
-        given = ("; p(loop closure) is stage 2's, given suspicious"
-                 if any(r.get("p_loop") is not None for r in flagged) else "")
-        lines.append(f"suspicious patches, most suspicious points first (points x p(suspicious){given}){more}:")
-        lines += ["  " + _patch_line(r) for r in flagged[:WORST_SHOWN]]
-    windows = rep.get("time_windows") or []
-    if windows:
-        from mapquality.timeline import describe
-
-        # the windows with the most flagged points, in the order of the recording
-        shown = sorted(sorted(windows, key=lambda w: -w["share"] * w["n_points"])[:WORST_SHOWN],
-                       key=lambda w: w["start_s"])
-        more = f"; all {len(windows)} in --report" if len(windows) > WORST_SHOWN else ""
-        lines.append(f"when the flagged data was built (a local error: a failed scan match then; a loop "
-                     f"closure: a revisit){more}:")
-        lines += ["  " + describe(w) for w in shown]
-    from mapquality.per_scan import describe_scans
-
-    return lines + describe_scans(rep.get("scans"))
 
 
 def _write_html(path: Path, out: Any, rep: dict[str, Any], lines: list[str]) -> None:
@@ -368,32 +342,9 @@ def _write_html(path: Path, out: Any, rep: dict[str, Any], lines: list[str]) -> 
 
     colors = colors_for(out.fields["pred"])
     counts = lines[0].split(": ", 1)[1]  # "wrote OUT: 702 patches: ..." without the file written
-    summary = [counts, *lines[1:], *(f"note: {n}" for n in rep["notices"])]
+    summary = [counts, *lines[1:], *(f"note: {n}" for n in rep["notices"])]  # the page's panel
     write_text_atomic(path, export_html(out.points_xyz, colors, title=f"{Path(out.source).name} — mapquality",
                                         summary=summary))
-
-
-#: Suspicious patches ``classify`` lists (most suspicious points first).
-WORST_SHOWN = 5
-
-
-def _patch_line(r: dict[str, Any]) -> str:
-    """One ``report`` row in words: where the patch is, what it is called, and the copy behind it."""
-    from mapquality.labels import LABEL_SHORT_NAMES
-
-    name = LABEL_SHORT_NAMES[int(r["pred"])]
-    x, y, z = r["centroid"]
-    # p(suspicious), what the list is ranked by; a flag can sit below 0.5 (the labels are decided
-    # with balanced class weights and the neighbours' edges, the probability is calibrated to the
-    # training maps' frequencies: README, "Confidence")
-    cause = "" if r.get("p_loop") is None or int(r["pred"]) == 1 else f", p(loop closure) {r['p_loop']:.2f}"
-    text = (f"patch {r['patch']}: {name} (p(suspicious) {r['p_suspicious']:.2f}{cause}), {r['n_points']:,} points "
-            f"at ({x:.1f}, {y:.1f}, {z:.1f})")
-    if r.get("copy_offset_m") is not None:
-        text += f"; a copy over {r['copy_share']:.0%} of it, {100 * r['copy_offset_m']:.0f} cm off"
-        if r.get("copy_gap_s") is not None:
-            text += f", built {r['copy_gap_s']:.3g} s apart"
-    return text
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:

@@ -1,4 +1,6 @@
-"""A short description of a map, for ``mapquality info`` (as text or as JSON)."""
+"""Maps and classifications in words: a short description of a map, for ``mapquality info`` (as
+text or as JSON), and a classification's summary as ``classify`` prints it (and the standalone
+HTML pages of ``classify --html`` and the inspector show it)."""
 
 from __future__ import annotations
 
@@ -172,3 +174,55 @@ def format_summary(d: dict[str, Any]) -> str:
     if d.get("dropped_non_finite"):
         lines.append(f"dropped: {d['dropped_non_finite']} points with a non-finite coordinate or time")
     return "\n".join(lines)
+
+
+#: Suspicious patches, time windows and scans a classification summary lists.
+WORST_SHOWN = 5
+
+
+def patch_line(r: dict[str, Any]) -> str:
+    """One report row (:func:`mapquality.pipeline.report`) in words: where the patch is, what it
+    is called, and the copy behind it."""
+    from mapquality.labels import LABEL_SHORT_NAMES
+
+    name = LABEL_SHORT_NAMES[int(r["pred"])]
+    x, y, z = r["centroid"]
+    # p(suspicious), what the list is ranked by; a flag can sit below 0.5 (the labels are decided
+    # with balanced class weights and the neighbours' edges, the probability is calibrated to the
+    # training maps' frequencies: README, "Confidence")
+    cause = "" if r.get("p_loop") is None or int(r["pred"]) == 1 else f", p(loop closure) {r['p_loop']:.2f}"
+    text = (f"patch {r['patch']}: {name} (p(suspicious) {r['p_suspicious']:.2f}{cause}), {r['n_points']:,} points "
+            f"at ({x:.1f}, {y:.1f}, {z:.1f})")
+    if r.get("copy_offset_m") is not None:
+        text += f"; a copy over {r['copy_share']:.0%} of it, {100 * r['copy_offset_m']:.0f} cm off"
+        if r.get("copy_gap_s") is not None:
+            text += f", built {r['copy_gap_s']:.3g} s apart"
+    return text
+
+
+def classification_lines(rep: dict[str, Any], flagged: list[dict[str, Any]], *, prefix: str = "",
+                         tiles: str = "") -> list[str]:
+    """A classification in words, as ``classify`` prints it: the counts (after ``prefix``), the
+    most suspicious patches (``flagged``: report rows, most suspicious points first), when the
+    flagged data was built and which scans hold it."""
+    from mapquality.per_scan import describe_scans
+    from mapquality.timeline import describe
+
+    c = {int(k): v for k, v in rep["patch_counts"].items()}
+    lines = [f"{prefix}{rep['n_patches']} patches{tiles}: {c[1]} plausible, {c[2]} local error, {c[3]} loop closure"]
+    if flagged:
+        more = f"; all {len(flagged)} in --report" if len(flagged) > WORST_SHOWN else ""
+        given = ("; p(loop closure) is stage 2's, given suspicious"
+                 if any(r.get("p_loop") is not None for r in flagged) else "")
+        lines.append(f"suspicious patches, most suspicious points first (points x p(suspicious){given}){more}:")
+        lines += ["  " + patch_line(r) for r in flagged[:WORST_SHOWN]]
+    windows = rep.get("time_windows") or []
+    if windows:
+        # the windows with the most flagged points, in the order of the recording
+        shown = sorted(sorted(windows, key=lambda w: -w["share"] * w["n_points"])[:WORST_SHOWN],
+                       key=lambda w: w["start_s"])
+        more = f"; all {len(windows)} in --report" if len(windows) > WORST_SHOWN else ""
+        lines.append(f"when the flagged data was built (a local error: a failed scan match then; a loop "
+                     f"closure: a revisit){more}:")
+        lines += ["  " + describe(w) for w in shown]
+    return lines + describe_scans(rep.get("scans"))

@@ -198,6 +198,9 @@ def test_server_start_label_restart_stop(tmp_path: Path) -> None:
         assert (tmp_path / "tiny.ply.labels.npz").exists()
         data = srv.labelled_map_bytes()
         assert data.startswith(b"ply") and b"property uchar label" in data and b"property int patch" in data
+        # the exported page's summary is classify's
+        lines = srv.summary_lines()
+        assert lines[0].startswith(f"{s.n_patches} patches: ") and lines[0].endswith("loop closure")
     finally:
         srv.stop()
     assert_reopened_with(path, tmp_path, labels)
