@@ -151,18 +151,25 @@ class TerminalProgress:
 
 # ----------------------------------------------------------------------------- commands
 def cmd_info(args: argparse.Namespace) -> int:
-    from mapquality.io.rosbag import bag_topics, is_bag
+    from mapquality.io.rosbag import bag_summary, is_bag
     from mapquality.summary import describe_map, format_summary
 
     if is_bag(args.map):
-        topics = bag_topics(args.map)
+        topics, span = bag_summary(args.map)
+
+        def rate(n: int) -> float | None:
+            return round((n - 1) / span, 2) if span > 0 and n > 1 else None
+
         if args.json:
-            print(json.dumps({"source": str(args.map), "format": "rosbag",
-                              "topics": [{"topic": t, "type": m, "messages": n} for t, m, n in topics]}, indent=1))
+            print(json.dumps({"source": str(args.map), "format": "rosbag", "duration_s": round(span, 3),
+                              "topics": [{"topic": t, "type": m, "messages": n, "per_second": rate(n)}
+                                         for t, m, n in topics]}, indent=1))
         else:
-            print(f"{args.map}: ROS recording, {len(topics)} topic{'s' if len(topics) != 1 else ''}")
+            print(f"{args.map}: ROS recording of {span:.1f} s, {len(topics)} topic{'s' if len(topics) != 1 else ''}")
             for t, m, n in topics:
-                print(f"  {t}  {m}  {n:,} messages")
+                hz = rate(n)
+                print(f"  {t}  {m}  {n:,} messages" + (f" (about {hz:g} a second over the recording)"
+                                                        if hz is not None else ""))
             print(f"put its clouds together with: mapquality assemble {args.map} --topic CLOUDS "
                   "--trajectory-topic POSES (or --trajectory FILE) -o map.ply")
         return 0

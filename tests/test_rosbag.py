@@ -243,6 +243,8 @@ def test_the_command_line_lists_topics_and_assembles_a_bag(tmp_path: Path) -> No
     mq = [sys.executable, "-m", "mapquality.cli"]
     res = subprocess.run([*mq, "info", str(path)], capture_output=True, text=True, check=False)
     assert res.returncode == 0 and "/os_cloud_node/points  sensor_msgs/msg/PointCloud2  3 messages" in res.stdout
+    assert res.stdout.startswith(f"{path}: ROS recording of 0.6 s, 2 topics")  # odometry 0 .. 0.6 s
+    assert "/odom  nav_msgs/msg/Odometry  13 messages (about 20 a second over the recording)" in res.stdout
     res = subprocess.run([*mq, "classify", str(path), "-o", str(tmp_path / "c.ply")], capture_output=True, text=True, check=False)
     assert res.returncode == 1 and "is a ROS recording, not a map" in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1

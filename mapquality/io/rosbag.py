@@ -77,10 +77,22 @@ def bag_topics(path: str | os.PathLike[str]) -> list[tuple[str, str, int]]:
     Raises:
         MapFormatError: rosbags is missing, or the file is not a readable bag.
     """
+    return bag_summary(path)[0]
+
+
+def bag_summary(path: str | os.PathLike[str]) -> tuple[list[tuple[str, str, int]], float]:
+    """The recording's topics (:func:`bag_topics`) and how long it runs, seconds (first to last
+    message as recorded; 0 for an empty bag).
+
+    Raises:
+        MapFormatError: rosbags is missing, or the file is not a readable bag.
+    """
     p = Path(path)
     try:
         with _reader(p) as reader:
-            return sorted((c.topic, c.msgtype, int(c.msgcount)) for c in reader.connections)
+            topics = sorted((c.topic, c.msgtype, int(c.msgcount)) for c in reader.connections)
+            span = max(0.0, 1e-9 * float(reader.duration)) if topics else 0.0
+            return topics, span
     except MapFormatError:
         raise
     except Exception as exc:  # noqa: BLE001  (rosbags raises its own error types)
