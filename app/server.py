@@ -29,6 +29,7 @@ import viser
 from app import picking, views
 from app.state import MapSession, RetrainResult, retrain
 from mapquality.errors import MapQualityError
+from mapquality.export import export_html
 from mapquality.io.maps import READ_EXTENSIONS
 from mapquality.labels import LABEL_COLORS, LABEL_SHORT_NAMES
 from mapquality.labelstore import LabelStore, load_labels, sidecar_path
@@ -1160,7 +1161,7 @@ class InspectorServer:
                 client.send_file_download(sidecar_path(s.map_path).name, sidecar_path(s.map_path).read_bytes())
             elif key == "dl_html":
                 colors = self._colors_for(ui, s)
-                page = views.export_html(s.display_xyz, colors, title=f"{s.map_path.name} — {ui.mode}",
+                page = export_html(s.display_xyz, colors, title=f"{s.map_path.name} — {ui.mode}",
                                          summary=self.summary_lines())
                 client.send_file_download(f"{stem}_scene.html", page.encode())
         except (MapQualityError, OSError) as exc:

@@ -343,7 +343,7 @@ def cmd_classify(args: argparse.Namespace) -> int:
 def _write_html(path: Path, out: Any, rep: dict[str, Any], lines: list[str]) -> None:
     """The classified map as one standalone HTML page (points coloured by label, as the
     inspector's export) with ``classify``'s summary and notes beside it."""
-    from app.views import export_html
+    from mapquality.export import export_html
     from mapquality.labels import colors_for
     from mapquality.pipeline import write_text_atomic
 

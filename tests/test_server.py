@@ -131,12 +131,14 @@ def test_point_colors_modes() -> None:
 
 
 def test_export_html_is_standalone() -> None:
+    from mapquality.export import export_html
+
     pts = np.random.default_rng(0).uniform(size=(1000, 3))
-    page = views.export_html(pts, np.zeros((1000, 3), np.uint8), title="m <1>", budget=100)
+    page = export_html(pts, np.zeros((1000, 3), np.uint8), title="m <1>", budget=100)
     assert '"n": 100' in page and "m &lt;1&gt;" in page
     assert "<script src" not in page and "http" not in page.split("<script id")[1]
     assert '<pre id="summary-text"></pre>' in page  # no summary: the panel stays hidden
-    with_text = views.export_html(pts, np.zeros((1000, 3), np.uint8), title="m", summary=["a <b>", "c"])
+    with_text = export_html(pts, np.zeros((1000, 3), np.uint8), title="m", summary=["a <b>", "c"])
     assert '<pre id="summary-text">a &lt;b&gt;\nc</pre>' in with_text
 
 
