@@ -1009,7 +1009,8 @@ class MapQualityModel:
             if pm.t_min_s is None:
                 notices.append(
                     "the map has no per-point time: stage 2 (loop closure vs local error) needs it, "
-                    "so suspicious patches are shown as local mapping errors (2) without a cause"
+                    "so suspicious patches are shown as local mapping errors (2) without a cause; a map "
+                    "made of scans gets its time from their poses with 'mapquality assemble'"
                 )
             elif self.stage2_ is None:
                 notices.append("the model has no stage 2: suspicious patches are shown as local errors (2)")

@@ -241,6 +241,9 @@ def test_map_without_time_runs_stage1_with_a_notice(model, maps):
     out, pred, pm = classify_map(no_time, model)
     assert pm.t_min_s is None
     assert any("time" in n for n in pred.notices)
+    # ... and says how to get time for a map made of scans
+    assert any("stage 2 (loop closure vs local error) needs it" in n and "mapquality assemble" in n
+               for n in pred.notices)
     # trained on maps with time, the model keeps a spatial-only stage 1 for maps without it
     assert model.stage1_spatial_ is not None
     sp = model.stage1_spatial_
