@@ -788,8 +788,12 @@ class InspectorServer:
         if summary is None:
             return (NO_SCAN,)
         what = scan_word(summary["field"])
-        # short: "1. scan 1: 33% flagged, 63% odd"
-        return (NO_SCAN, *(f"{k + 1}. {what} {r['scan']}: {pct(r['flagged_share'])} flagged"
+        # short: "1. scan 1 (0.1 s): 33% flagged, 63% odd", the seconds from the start of the recording
+
+        def when(r: dict[str, Any]) -> str:
+            return "" if r.get("from_start_s") is None else f" ({r['from_start_s'][0]:.1f} s)"
+
+        return (NO_SCAN, *(f"{k + 1}. {what} {r['scan']}{when(r)}: {pct(r['flagged_share'])} flagged"
                            + ("" if r.get("odd_share") is None else f", {pct(r['odd_share'])} odd")
                            for k, r in enumerate(summary["scans"])))
 

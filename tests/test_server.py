@@ -607,8 +607,11 @@ def test_the_scan_list_names_the_scans_with_flags_and_selects_one(tmp_path: Path
         assert summary["field"] == "scan" and [r["scan"] for r in summary["scans"]] == [1, 0]
         opts = srv._scan_options()
         r1, r0 = summary["scans"]
-        assert opts == (NO_SCAN, f"1. scan 1: {r1['flagged_share']:.0%} flagged, {r1['odd_share']:.0%} odd",
-                        f"2. scan 0: {r0['flagged_share']:.0%} flagged, {r0['odd_share']:.0%} odd")
+        assert opts == (NO_SCAN, f"1. scan 1 ({r1['from_start_s'][0]:.1f} s): {r1['flagged_share']:.0%} flagged, "
+                                 f"{r1['odd_share']:.0%} odd",
+                        f"2. scan 0 ({r0['from_start_s'][0]:.1f} s): {r0['flagged_share']:.0%} flagged, "
+                        f"{r0['odd_share']:.0%} odd")
+        assert r0["from_start_s"][0] == 0.0 and r1["from_start_s"][0] > 0  # the copy was built later
         assert r1["odd_share"] > r0["odd_share"]
         ui = ClientUI(_Stub())
         ui.handles = {k: types.SimpleNamespace(content="", value=True) for k in ("selinfo", "panel", "show_copy")}

@@ -310,7 +310,7 @@ def test_a_clicked_patch_shows_its_copy_and_the_view_tab_hides_it(browser: Any, 
         # the Scan list (the map has a scan field): the copy's scan first, picking it selects its flags
         page.get_by_role("tab", name="Label").click()
         page.locator("input[value='(pick a scan)']").first.click()
-        page.get_by_role("option", name="1. scan 1:").first.click()
+        page.get_by_role("option", name="1. scan 1 (").first.click()
         want = sorted(s.flagged_patches_of_scan(1).tolist())
         wait_for(lambda: sorted(ui.selection) == want and len(want) > 0, 15, "the scan's flagged patches")
         page.close()
