@@ -492,6 +492,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line(exc: BaseException) -> str:
+    """An error as one line: a library's message quoted inside ours (a YAML parser's, a LAS
+    reader's) may span several."""
+    return " ".join(str(exc).split())
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -514,10 +520,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except MapQualityError as exc:
-        print(f"mapquality: {exc}", file=sys.stderr)
+        print(f"mapquality: {_one_line(exc)}", file=sys.stderr)
         return 1
     except (OSError, ValueError) as exc:  # unwritable output, a bad option value ...
-        print(f"mapquality: {type(exc).__name__}: {exc}", file=sys.stderr)
+        print(f"mapquality: {type(exc).__name__}: {_one_line(exc)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("mapquality: interrupted", file=sys.stderr)

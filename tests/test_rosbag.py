@@ -314,3 +314,18 @@ def test_the_real_ouster_recording_as_a_bag_is_the_recording_assembled(tmp_path:
     # the KITTI file itself, its poses a period apart from the first cloud's first point
     from_file = read_bag(path, read_trajectory(kitti, period_s=0.1), clock_from_first_point=True, deskew=True)
     np.testing.assert_allclose(from_file.world_xyz(), want.world_xyz(), atol=1e-4)
+
+
+def test_a_broken_bag_folder_is_one_line_of_error(tmp_path: Path) -> None:
+    """A ROS 2 bag folder whose metadata.yaml is not YAML: the parser's several-line message
+    comes out as one line of the command's error."""
+    import subprocess
+    import sys
+
+    bag = tmp_path / "bag"
+    bag.mkdir()
+    (bag / "metadata.yaml").write_text("garbage: [\n")
+    res = subprocess.run([sys.executable, "-m", "mapquality.cli", "info", str(bag)], capture_output=True, text=True,
+                         check=False)
+    assert res.returncode == 1 and "not a readable ROS bag" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
