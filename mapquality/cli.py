@@ -22,7 +22,7 @@ logger = logging.getLogger("mapquality")
 # they are mapquality.io's (UNITS_CHOICES, and "auto" with the keys of UNIT_SCALE)
 TIME_UNITS = ("auto", "s", "ms", "us", "ns")
 UNITS = ("auto", "m", "ft", "us-ft")
-MAP_OUT = (".ply", ".npz", ".las", ".laz")  # mapquality.io.WRITE_EXTENSIONS
+MAP_OUT = (".ply", ".pcd", ".npz", ".las", ".laz")  # mapquality.io.WRITE_EXTENSIONS
 
 
 def _map_out(text: str) -> Path:

@@ -43,7 +43,7 @@ def test_the_unit_choices_are_the_readers():
 
 def test_an_output_map_no_writer_understands_is_refused_before_the_work(tmp_path):
     res = run("classify", REPO / "sample_maps" / "town_small_seed1.ply", "-o", tmp_path / "out.xyz")
-    assert res.returncode == 2 and "cannot write '.xyz' maps; expected .ply, .npz, .las, .laz" in res.stderr
+    assert res.returncode == 2 and "cannot write '.xyz' maps; expected .ply, .pcd, .npz, .las, .laz" in res.stderr
     assert not (tmp_path / "out.xyz").exists()
 
 

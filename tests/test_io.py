@@ -1085,3 +1085,35 @@ def test_a_ply_map_written_as_las_gets_a_header_of_its_own(tmp_path: Path) -> No
     bad_xyz[0, 0] = np.inf
     with pytest.raises(MapFormatError, match="1 rows have a non-finite coordinate"):
         write_map(tmp_path / "bad.las", PointMap(bad_xyz))
+
+
+def test_a_map_written_as_pcd_reads_back_exactly_and_opens_in_open3d(tmp_path: Path) -> None:
+    """Binary PCD out: float32 coordinates when they are float32 values (what PCL's point types
+    hold), float64 when they need it; colour packed into PCL's rgb as the reader unpacks it; time
+    and the tool's fields kept; open3d (PCL's format, another reader) sees the same points and
+    colours."""
+    rng = np.random.default_rng(7)
+    xyz32 = rng.uniform(-20, 20, (500, 3)).astype(np.float32).astype(np.float64)
+    red = rng.integers(0, 256, 500).astype(np.uint8)
+    m = PointMap(xyz32, np.arange(500) * 0.01, fields={
+        "red": red, "green": np.full(500, 7, np.uint8), "blue": np.full(500, 200, np.uint8),
+        "intensity": rng.random(500).astype(np.float32)}).with_fields(pred=np.full(500, 2), patch=np.arange(500))
+    dest = tmp_path / "map.pcd"
+    write_map(dest, m)
+    head = dest.read_bytes().split(b"DATA binary")[0].decode()
+    assert "FIELDS x y z time intensity pred patch rgb" in head and "SIZE 4 4 4 8 4 1 4 4" in head
+    back = read_map(dest)
+    np.testing.assert_array_equal(back.points_xyz + back.origin_xyz, xyz32)
+    np.testing.assert_array_equal(back.times_s, m.times_s)
+    for name in ("red", "green", "blue", "intensity", "pred", "patch"):
+        np.testing.assert_array_equal(back.fields[name], m.fields[name])
+    o3d = pytest.importorskip("open3d")
+    pc = o3d.io.read_point_cloud(str(dest))
+    np.testing.assert_allclose(np.asarray(pc.points), xyz32, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(pc.colors)[:, 0] * 255, red, atol=0.5)
+    # a survey's large coordinates need float64 to come back exactly
+    big = PointMap(np.c_[6.0e5 + rng.random(10), 6.8e6 + rng.random(10), rng.random(10)])
+    write_map(tmp_path / "big.pcd", big)
+    assert b"SIZE 8 8 8" in (tmp_path / "big.pcd").read_bytes()[:300]
+    again = read_map(tmp_path / "big.pcd")
+    np.testing.assert_array_equal(again.points_xyz + again.origin_xyz, big.points_xyz + big.origin_xyz)

@@ -301,3 +301,14 @@ def test_a_real_las_file_written_back_keeps_every_dimension(name: str, tmp_path:
     for dim in a.point_format.dimension_names:
         np.testing.assert_array_equal(np.asarray(b[dim]), np.asarray(a[dim]), err_msg=dim)
     np.testing.assert_array_equal(np.asarray(b["pred"]), 1)
+
+
+def test_a_real_pcd_scan_written_back_as_pcd_is_the_same_scan(tmp_path: Path) -> None:
+    """A real Velodyne scan (binary PCD, float32 x y z intensity), read and written as PCD with
+    the tool's fields: float32 coordinates again (PCL's types), every value as it was."""
+    m = read_map(DATA / "mobile/fast_gicp_251370668.pcd")
+    write_map(tmp_path / "out.pcd", m.with_fields(pred=np.ones(m.n_points, np.uint8)))
+    assert b"SIZE 4 4 4 4 1" in (tmp_path / "out.pcd").read_bytes()[:300]
+    back = read_map(tmp_path / "out.pcd")
+    np.testing.assert_array_equal(back.points_xyz + back.origin_xyz, m.points_xyz + m.origin_xyz)
+    np.testing.assert_array_equal(back.fields["intensity"], m.fields["intensity"])

@@ -10,7 +10,7 @@ from mapquality.errors import MapFormatError
 from mapquality.io.e57 import read_e57
 from mapquality.io.las import read_las, write_las
 from mapquality.io.npz import read_npz, write_npz
-from mapquality.io.pcd import read_pcd
+from mapquality.io.pcd import read_pcd, write_pcd
 from mapquality.io.ply import read_ply, write_ply
 from mapquality.io.times import UNIT_SCALE, TimeUnitArg
 from mapquality.pointmap import PointMap
@@ -23,8 +23,8 @@ _READERS: dict[str, Callable[..., PointMap]] = {
     ".npz": read_npz,
     ".e57": read_e57,
 }
-_WRITERS: dict[str, Callable[[Path, PointMap], None]] = {".ply": write_ply, ".npz": write_npz, ".las": write_las,
-                                                          ".laz": write_las}
+_WRITERS: dict[str, Callable[[Path, PointMap], None]] = {".ply": write_ply, ".pcd": write_pcd, ".npz": write_npz,
+                                                          ".las": write_las, ".laz": write_las}
 
 #: Extensions :func:`read_map` understands.
 READ_EXTENSIONS: tuple[str, ...] = tuple(_READERS)
@@ -201,8 +201,9 @@ def in_metres(pmap: PointMap, units: str = "auto") -> PointMap:
 
 
 def write_map(path: str | os.PathLike[str], pmap: PointMap) -> None:
-    """Write a map by extension: ``.ply`` (binary, :func:`write_ply`), ``.npz`` (:func:`write_npz`)
-    or ``.las`` / ``.laz`` (:func:`mapquality.io.las.write_las`: a map read from LAS keeps its header).
+    """Write a map by extension: ``.ply`` (binary, :func:`write_ply`), ``.pcd`` (binary,
+    :func:`mapquality.io.pcd.write_pcd`), ``.npz`` (:func:`write_npz`) or ``.las`` / ``.laz``
+    (:func:`mapquality.io.las.write_las`: a map read from LAS keeps its header).
 
     World coordinates (local + origin) are written, in the map's point order, atomically; the rows
     a reader dropped (a non-finite coordinate or time) are put back in their places, as the file

@@ -199,3 +199,62 @@ def read_pcd(
         columns, source=str(path), time_field=time_field, time_unit=time_unit,
         shift_origin=shift_origin, metadata=meta,
     )
+
+
+_PCD_TYPES = {"f": "F", "i": "I", "u": "U"}
+
+
+def write_pcd(path: str | os.PathLike[str], pmap: PointMap) -> None:
+    """Write a map as binary PCD (v0.7), atomically, in the map's point order, for PCL and the
+    tools around it.
+
+    ``x, y, z`` are float32 -- what PCL's point types hold -- when that keeps every coordinate
+    exactly (a map read from a float32 PCD or PLY), else float64 (a survey's large coordinates);
+    the time is ``time`` in seconds (float64); ``red, green, blue`` (uint8, with ``alpha``) are
+    packed into PCL's ``rgb`` (``rgba``) as the reader unpacks them; every other field keeps its
+    type (the tool's fields as DESIGN fixes them).
+
+    Raises:
+        MapFormatError: see :func:`mapquality.io.ply.ply_columns_for`; an unwritable destination.
+    """
+    from mapquality.io.atomic import atomic_write
+    from mapquality.io.ply import ply_columns_for
+
+    cols = dict(ply_columns_for(pmap))
+    for axis in ("x", "y", "z"):
+        c = cols[axis]
+        narrow = c.astype(np.float32)
+        if np.array_equal(narrow.astype(np.float64), c, equal_nan=True):
+            cols[axis] = narrow
+    if all(k in cols and cols[k].dtype == np.uint8 for k in ("red", "green", "blue")):
+        r, g, b = (cols.pop(k).astype(np.uint32) for k in ("red", "green", "blue"))
+        packed = (r << 16) | (g << 8) | b
+        if "alpha" in cols and cols["alpha"].dtype == np.uint8:
+            cols["rgba"] = packed | (cols.pop("alpha").astype(np.uint32) << 24)
+        else:
+            cols["rgb"] = packed.view(np.float32)  # PCL's packed colour: the bits of a float
+    names = list(cols)
+    for n in names:
+        if cols[n].dtype.kind not in _PCD_TYPES:
+            raise MapFormatError(f"cannot write PCD: field '{n}' has dtype {cols[n].dtype}; expected numbers")
+    rows = cols["x"].shape[0]
+    header = "\n".join([
+        "# .PCD v0.7 - Point Cloud Data file format (written by mapquality)",
+        "VERSION 0.7",
+        "FIELDS " + " ".join(names),
+        "SIZE " + " ".join(str(cols[n].dtype.itemsize) for n in names),
+        "TYPE " + " ".join(_PCD_TYPES[cols[n].dtype.kind] for n in names),
+        "COUNT " + " ".join("1" for _ in names),
+        f"WIDTH {rows}",
+        "HEIGHT 1",
+        "VIEWPOINT 0 0 0 1 0 0 0",
+        f"POINTS {rows}",
+        "DATA binary",
+    ]) + "\n"
+    dt = np.dtype([(n, "<" + cols[n].dtype.str[1:]) for n in names])
+    rec = np.empty(rows, dt)
+    for n in names:
+        rec[n] = cols[n]
+    with atomic_write(path) as fh:
+        fh.write(header.encode("ascii"))
+        fh.write(rec.view(np.uint8).data)
