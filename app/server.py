@@ -475,7 +475,7 @@ class InspectorServer:
             h["upload"] = gui.add_upload_button("Open a map (upload)", icon=viser.Icon.UPLOAD,
                                                 hint=f"PLY, PCD, LAS/LAZ, NPZ, E57 up to {self.upload_limit_bytes // 2**20} MB")
             h["upload"].on_upload(lambda e: self._on_upload(e.client, e.target.value))
-            for key, label in (("dl_map", "Download labelled map (PLY; LAZ for a LAS map)"), ("dl_model", "Download model (JSON)"),
+            for key, label in (("dl_map", "Download labelled map (PLY; PCD, LAZ for those maps)"), ("dl_model", "Download model (JSON)"),
                                ("dl_labels", "Download labels (NPZ)"), ("dl_html", "Export scene (HTML)")):
                 h[key] = gui.add_button(label, icon=viser.Icon.DOWNLOAD)
                 h[key].on_click(lambda e, k=key: self._on_download(e.client, k))
@@ -1121,9 +1121,11 @@ class InspectorServer:
 
     def labelled_map_suffix(self) -> str:
         """The download's format: LAZ for a map read from LAS / LAZ (its header -- coordinate
-        system, scales, point format -- and every dimension kept), binary PLY otherwise."""
+        system, scales, point format -- and every dimension kept), PCD for a PCD map, binary PLY
+        otherwise."""
         s = self.session
-        return ".laz" if s is not None and s.map_path.suffix.lower() in (".las", ".laz") else ".ply"
+        ext = "" if s is None else s.map_path.suffix.lower()
+        return ".laz" if ext in (".las", ".laz") else ".pcd" if ext == ".pcd" else ".ply"
 
     def labelled_map_bytes(self) -> bytes:
         """The current map with DESIGN fields label, pred, patch, confidence, in

@@ -210,7 +210,7 @@ def test_server_start_label_restart_stop(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_a_las_map_downloads_as_laz_with_its_dimensions(tmp_path: Path) -> None:
-    """A surveyor's LAS map comes back as LAZ from the inspector: the file's dimensions as they
+    """A surveyor's LAS map comes back as LAZ from the inspector (and a PCD map as PCD): the file's dimensions as they
     were (classification, gps_time, coordinates to the same integers) and the hand labels and
     predictions beside them."""
     laspy = pytest.importorskip("laspy")
@@ -231,6 +231,14 @@ def test_a_las_map_downloads_as_laz_with_its_dimensions(tmp_path: Path) -> None:
     finally:
         srv.stop()
     got, orig = laspy.read(str(down)), laspy.read(str(path))
+    pcd = tmp_path / "scan.pcd"
+    write_map(pcd, m)
+    srv = run_server(pcd, None, port=free_port(), block=False, work_dir=tmp_path / "work2", prior=False)
+    try:
+        assert srv.wait_ready(120), srv.status_text
+        assert srv.labelled_map_suffix() == ".pcd" and srv.labelled_map_bytes().startswith(b"# .PCD v0.7")
+    finally:
+        srv.stop()
     for dim in ("X", "Y", "Z", "gps_time", "classification"):
         np.testing.assert_array_equal(np.asarray(got[dim]), np.asarray(orig[dim]))
     assert 3 in set(np.unique(np.asarray(got["label"]))) and "pred" in got.point_format.dimension_names
