@@ -444,8 +444,8 @@ def test_missing_file_folder_and_unknown_extension(tmp_path: Path) -> None:
     (tmp_path / "m.xyz").write_text("1 2 3\n")
     with pytest.raises(MapFormatError, match=r"unknown map format '.xyz'; expected one of .ply, .pcd"):
         read_map(tmp_path / "m.xyz")
-    with pytest.raises(MapFormatError, match="cannot write '.pcd' maps"):
-        write_map(tmp_path / "o.pcd", small_map(3))
+    with pytest.raises(MapFormatError, match="cannot write '.e57' maps"):
+        write_map(tmp_path / "o.e57", small_map(3))
     with pytest.raises(MapFormatError, match="does not exist"):
         write_map(tmp_path / "no" / "o.ply", small_map(3))
 
