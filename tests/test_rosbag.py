@@ -329,3 +329,60 @@ def test_a_broken_bag_folder_is_one_line_of_error(tmp_path: Path) -> None:
                          check=False)
     assert res.returncode == 1 and "not a readable ROS bag" in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1
+
+
+LIVOX_POINT = """uint32 offset_time
+float32 x
+float32 y
+float32 z
+uint8 reflectivity
+uint8 tag
+uint8 line
+"""
+LIVOX_MSG = """std_msgs/Header header
+uint64 timebase
+uint32 point_num
+uint8 lidar_id
+uint8[3] rsvd
+CustomPoint[] points
+"""
+
+
+def test_a_livox_recording_is_assembled_from_its_custom_messages(tmp_path: Path) -> None:
+    """Livox's CustomMsg (what FAST-LIO records from a Livox LiDAR): each point at the message's
+    time base plus its offset_time (ns); deskewed with the odometry, exactly the motion's world
+    points; reflectivity and line kept."""
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import get_types_from_msg
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    ts.register({**get_types_from_msg(LIVOX_POINT, "livox_ros_driver/msg/CustomPoint"),
+                 **get_types_from_msg(LIVOX_MSG, "livox_ros_driver/msg/CustomMsg")})
+    CP, CM = ts.types["livox_ros_driver/msg/CustomPoint"], ts.types["livox_ros_driver/msg/CustomMsg"]
+    traj = _motion()
+    rng = np.random.default_rng(8)
+    sweeps = []
+    path = tmp_path / "livox.bag"
+    with Writer(path) as w:
+        odom = w.add_connection("/Odometry", "nav_msgs/msg/Odometry", typestore=ts)
+        lidar = w.add_connection("/livox/lidar", "livox_ros_driver/msg/CustomMsg", typestore=ts)
+        for t, pos, q in zip(traj.times_s, traj.positions_xyz, traj.quats_xyzw):
+            w.write(odom, int(t * 1e9), ts.serialize_ros1(_odometry(ts, t, pos, q, ros1=True), "nav_msgs/msg/Odometry"))
+        for k in range(2):
+            base_ns = int((T0 + 0.15 + 0.1 * k) * 1e9)
+            pts = rng.uniform(-8, 8, (300, 3)).astype(np.float32)
+            off = np.sort(rng.integers(0, 100_000_000, 300)).astype(np.uint32)
+            points = [CP(offset_time=int(o), x=float(a), y=float(b), z=float(c), reflectivity=7, tag=0, line=i % 6)
+                      for i, (o, (a, b, c)) in enumerate(zip(off, pts))]
+            msg = CM(header=_header(ts, base_ns / 1e9, "livox_frame", True), timebase=base_ns, point_num=300,
+                     lidar_id=0, rsvd=np.zeros(3, np.uint8), points=points)
+            w.write(lidar, base_ns + 100_000_000, ts.serialize_ros1(msg, "livox_ros_driver/msg/CustomMsg"))
+            sweeps.append((base_ns, pts, off))
+    pmap = read_bag(path, trajectory_topic="/Odometry", deskew=True)
+    t = np.concatenate([1e-9 * (b + o.astype(np.float64)) for b, _, o in sweeps])
+    rot, pos = poses_at(traj, t)
+    p = np.concatenate([q for _, q, _ in sweeps]).astype(np.float64)
+    np.testing.assert_allclose(pmap.points_xyz + pmap.origin_xyz, rot.apply(p) + pos, atol=1e-5)
+    np.testing.assert_allclose(pmap.times_s, t, atol=1e-6)
+    np.testing.assert_array_equal(pmap.fields["line"], np.tile(np.arange(300) % 6, 2))
+    assert set(np.unique(pmap.fields["reflectivity"])) == {7}

@@ -3,7 +3,8 @@
 package (no ROS installation needed).
 
 A SLAM engineer's raw material is often the recording itself: the LiDAR's ``sensor_msgs/PointCloud2``
-messages in the sensor frame, and the poses -- a TUM / KITTI file the SLAM system wrote, or its
+messages (or Livox's ``livox_ros_driver/CustomMsg``: its time base plus each point's
+``offset_time``, both ns) in the sensor frame, and the poses -- a TUM / KITTI file the SLAM system wrote, or its
 odometry topic in the same bag (``nav_msgs/Odometry``, ``geometry_msgs/PoseStamped`` or
 ``PoseWithCovarianceStamped``). Each cloud message is one scan for
 :func:`mapquality.io.scans.assemble_scans`:
@@ -38,6 +39,9 @@ from mapquality.io.times import TimeUnitArg, detect_time_unit, find_time_field, 
 from mapquality.pointmap import PointMap, Trajectory
 
 CLOUD_TYPE = "sensor_msgs/msg/PointCloud2"
+#: Livox's own cloud message (FAST-LIO and other Livox pipelines record it): a time base in ns
+#: and per-point ``offset_time`` (ns), ``x, y, z``, ``reflectivity``, ``tag``, ``line``.
+LIVOX_TYPES = ("livox_ros_driver/msg/CustomMsg", "livox_ros_driver2/msg/CustomMsg")
 POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped",
               "geometry_msgs/msg/PoseWithCovarianceStamped")
 
@@ -186,7 +190,7 @@ def read_bag_scans(
     p = Path(path)
     if every < 1:
         raise MapFormatError(f"every must be 1 or more, found {every}")
-    wanted = _pick_topic(p, bag_topics(p), topic, (CLOUD_TYPE,), "point cloud")
+    wanted = _pick_topic(p, bag_topics(p), topic, (CLOUD_TYPE, *LIVOX_TYPES), "point cloud")
     scans: list[PointMap] = []
     unit: Any = None
     with _reader(p) as reader:
@@ -198,17 +202,22 @@ def read_bag_scans(
             if progress is not None:
                 progress("clouds", k / total)
             msg = reader.deserialize(raw, conn.msgtype)
+            livox = conn.msgtype in LIVOX_TYPES
             try:
-                cols = cloud_columns(msg)
+                cols = livox_columns(msg) if livox else cloud_columns(msg)
             except MapFormatError as exc:
                 raise MapFormatError(f"{p}: message {k} on {wanted}: {exc}") from None
             stamp = _stamp_s(msg.header, bag_ns)
             xyz = np.column_stack([cols.pop(c).astype(np.float64) for c in ("x", "y", "z")])
             try:
-                tname = find_time_field(list(cols), time_field)
+                tname = None if livox else find_time_field(list(cols), time_field)
             except MapFormatError as exc:
                 raise MapFormatError(f"{p}: topic {wanted}: {exc}") from None
-            if tname is not None:
+            if livox:  # the message's time base plus each point's offset, both in ns
+                t = 1e-9 * (float(msg.timebase) + cols["offset_time"].astype(np.float64))
+                if msg.timebase == 0:
+                    t = t + stamp
+            elif tname is not None:
                 raw_t = cols.pop(tname)
                 if unit is None:  # decided on the first cloud, for all (a short one could mislead)
                     unit = detect_time_unit(tname, raw_t)[0] if time_unit == "auto" else time_unit
@@ -227,6 +236,23 @@ def read_bag_scans(
     if not scans:
         raise MapFormatError(f"{p}: topic {wanted} holds no points")
     return scans
+
+
+def livox_columns(msg: Any) -> dict[str, np.ndarray]:
+    """A Livox ``CustomMsg``'s points as arrays: ``x, y, z`` (float32), ``offset_time`` (uint32 ns
+    from ``timebase``), ``reflectivity``, ``tag``, ``line`` (uint8).
+
+    Raises:
+        MapFormatError: a message whose points lack those attributes.
+    """
+    pts = msg.points
+    n = len(pts)
+    spec = (("x", np.float32), ("y", np.float32), ("z", np.float32), ("offset_time", np.uint32),
+            ("reflectivity", np.uint8), ("tag", np.uint8), ("line", np.uint8))
+    try:
+        return {name: np.fromiter((getattr(q, name) for q in pts), dtype=dt, count=n) for name, dt in spec}
+    except AttributeError as exc:
+        raise MapFormatError(f"a Livox CustomMsg point without {exc.name}") from None
 
 
 def read_bag_trajectory(path: str | os.PathLike[str], *, topic: str | None = None) -> Trajectory:
