@@ -386,3 +386,45 @@ def test_a_livox_recording_is_assembled_from_its_custom_messages(tmp_path: Path)
     np.testing.assert_allclose(pmap.times_s, t, atol=1e-6)
     np.testing.assert_array_equal(pmap.fields["line"], np.tile(np.arange(300) % 6, 2))
     assert set(np.unique(pmap.fields["reflectivity"])) == {7}
+
+
+def test_the_bags_static_transforms_move_the_clouds_into_the_odometrys_frame(tmp_path: Path) -> None:
+    """Odometry of the robot's base, clouds of the LiDAR on a mount: the chain base_link -> mount
+    -> lidar in /tf_static (0.2 m up, then 0.1 m up and turned 90 degrees) is the extrinsic, found
+    without --extrinsic; the command says so."""
+    from mapquality.io.rosbag import frame_transform
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    g = ts.types
+    traj = _motion()
+
+    def stamped(parent: str, child: str, t: np.ndarray, q: np.ndarray):
+        return g["geometry_msgs/msg/TransformStamped"](
+            header=_header(ts, T0, parent, False), child_frame_id=child,
+            transform=g["geometry_msgs/msg/Transform"](
+                translation=g["geometry_msgs/msg/Vector3"](x=t[0], y=t[1], z=t[2]),
+                rotation=g["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3])))
+
+    yaw = Rotation.from_euler("z", 90, degrees=True).as_quat()
+    tf = g["tf2_msgs/msg/TFMessage"](transforms=[stamped("base_link", "mount", np.array([0, 0, 0.2]), np.array([0, 0, 0, 1.0])),
+                                                 stamped("mount", "lidar", np.array([0, 0, 0.1]), yaw)])
+    pts = np.random.default_rng(9).uniform(-5, 5, (60, 3))
+    cols = {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2]}
+    cloud = _cloud(ts, T0 + 0.2, cols, ros1=False)
+    cloud.header.frame_id = "lidar"
+    msgs = [("/tf_static", "tf2_msgs/msg/TFMessage", T0, tf), ("/lidar", "sensor_msgs/msg/PointCloud2", T0 + 0.3, cloud)]
+    for t, pos, q in zip(traj.times_s, traj.positions_xyz, traj.quats_xyzw):
+        odo = _odometry(ts, t, pos, q, ros1=False)
+        odo.child_frame_id = "base_link"
+        msgs.append(("/odom", "nav_msgs/msg/Odometry", t, odo))
+    path = tmp_path / "robot"
+    _write(path, sorted(msgs, key=lambda m: m[2]), ros1=False)
+    pmap = read_bag(path, trajectory_topic="/odom")
+    rot, pos = poses_at(traj, np.array([T0 + 0.2]))
+    body = Rotation.from_quat(yaw).apply(pts) + [0, 0, 0.3]
+    np.testing.assert_allclose(pmap.points_xyz + pmap.origin_xyz, rot.apply(body) + pos[0], atol=1e-6)
+    assert "by the bag's static transforms" in pmap.metadata["bag_notes"][0]
+    # the lookup itself, both ways round, and frames no chain joins
+    t, q = frame_transform({("a", "b"): (np.array([1.0, 0, 0]), yaw)}, "a", "b")
+    np.testing.assert_allclose(Rotation.from_quat(q).apply([1.0, 0, 0]) + t, [0, 0, 0], atol=1e-12)
+    assert frame_transform({("a", "b"): (np.zeros(3), yaw)}, "a", "c") is None

@@ -262,13 +262,20 @@ def read_bag_trajectory(path: str | os.PathLike[str], *, topic: str | None = Non
     Raises:
         MapFormatError: no such or no unique pose topic, or fewer than one pose.
     """
-    p = Path(path)
+    return _bag_poses(Path(path), topic)[0]
+
+
+def _bag_poses(p: Path, topic: str | None) -> tuple[Trajectory, str]:
+    """:func:`read_bag_trajectory` and the frame the poses are of (an Odometry's
+    ``child_frame_id``; "" when the message type does not say)."""
     wanted = _pick_topic(p, bag_topics(p), topic, POSE_TYPES, "pose")
     times, pos, quat = [], [], []
+    frame = ""
     with _reader(p) as reader:
         conns = [c for c in reader.connections if c.topic == wanted]
         for conn, bag_ns, raw in reader.messages(connections=conns):
             msg = reader.deserialize(raw, conn.msgtype)
+            frame = str(getattr(msg, "child_frame_id", "") or "")
             pose = msg.pose.pose if hasattr(msg.pose, "pose") else msg.pose
             times.append(_stamp_s(msg.header, bag_ns))
             pos.append((pose.position.x, pose.position.y, pose.position.z))
@@ -281,7 +288,59 @@ def read_bag_trajectory(path: str | os.PathLike[str], *, topic: str | None = Non
     norm = np.linalg.norm(q, axis=1)
     if not np.all(np.abs(norm - 1.0) < 1e-3):
         raise MapFormatError(f"{p}: topic {wanted} has orientations that are not unit quaternions")
-    return Trajectory(t[first], np.asarray(pos, dtype=np.float64)[first], q / norm[:, None])
+    return Trajectory(t[first], np.asarray(pos, dtype=np.float64)[first], q / norm[:, None]), frame
+
+
+TF_TYPE = "tf2_msgs/msg/TFMessage"
+
+
+def static_transforms(path: str | os.PathLike[str]) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]:
+    """The recording's static transforms (``/tf_static``): ``(parent, child) -> (translation,
+    quaternion xyzw)``, the pose of ``child`` in ``parent`` (``p_parent = R p_child + t``); empty
+    without that topic."""
+    p = Path(path)
+    out: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
+    if not any(t == "/tf_static" and m == TF_TYPE for t, m, _ in bag_topics(p)):
+        return out
+    with _reader(p) as reader:
+        conns = [c for c in reader.connections if c.topic == "/tf_static"]
+        for conn, _, raw in reader.messages(connections=conns):
+            for tr in reader.deserialize(raw, conn.msgtype).transforms:
+                v, r = tr.transform.translation, tr.transform.rotation
+                key = (str(tr.header.frame_id).lstrip("/"), str(tr.child_frame_id).lstrip("/"))
+                out[key] = (np.array([v.x, v.y, v.z], dtype=np.float64),
+                            np.array([r.x, r.y, r.z, r.w], dtype=np.float64))
+    return out
+
+
+def frame_transform(tf: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]], source: str,
+                    target: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """The transform taking points of frame ``source`` into frame ``target`` (``p_target = R
+    p_source + t``) through a chain of ``tf``'s transforms in either direction, as (translation,
+    quaternion xyzw); None when no chain joins them."""
+    from scipy.spatial.transform import Rotation
+
+    source, target = source.lstrip("/"), target.lstrip("/")
+    # edges: frame -> (neighbour, R, t) with p_neighbour = R p_frame + t
+    edges: dict[str, list[tuple[str, Any, np.ndarray]]] = {}
+    for (parent, child), (t, q) in tf.items():
+        rot = Rotation.from_quat(q)
+        edges.setdefault(child, []).append((parent, rot, t))
+        inv = rot.inv()
+        edges.setdefault(parent, []).append((child, inv, -inv.apply(t)))
+    best: dict[str, tuple[Any, np.ndarray]] = {source: (Rotation.identity(), np.zeros(3))}
+    todo = [source]
+    while todo:
+        frame = todo.pop(0)
+        rot, t = best[frame]
+        for nb, r, tt in edges.get(frame, []):
+            if nb not in best:
+                best[nb] = (r * rot, r.apply(t) + tt)
+                todo.append(nb)
+    if target not in best:
+        return None
+    rot, t = best[target]
+    return t, rot.as_quat()
 
 
 def read_bag(
@@ -314,8 +373,20 @@ def read_bag(
     p = Path(path)
     scans = read_bag_scans(p, topic=topic, every=every, time_field=time_field, time_unit=time_unit,
                            progress=progress)
+    notes: list[str] = []
     if trajectory is None:
-        trajectory = read_bag_trajectory(p, topic=trajectory_topic)
+        trajectory, body = _bag_poses(p, trajectory_topic)
+        cloud = str(scans[0].metadata.get("frame_id", "")).lstrip("/")
+        if extrinsic is None and body and cloud and body.lstrip("/") != cloud:
+            # odometry of the robot's body, clouds of the LiDAR: the static transform between them
+            extrinsic = frame_transform(static_transforms(p), cloud, body)
+            if extrinsic is None:
+                notes.append(f"the poses are of frame '{body}' and the clouds of '{cloud}', and the bag has no "
+                             "static transform between them: the clouds were placed as if in the poses' frame "
+                             "(give --extrinsic if the LiDAR sits elsewhere on the robot)")
+            else:
+                notes.append(f"the clouds were moved from frame '{cloud}' into the poses' frame '{body}' by the "
+                             "bag's static transforms (/tf_static)")
     elif clock_from_first_point:
         # poses a period apart from 0 (KITTI without times): the first at the first cloud's first point
         start = min(float(s.times_s.min()) for s in scans if s.times_s is not None)
@@ -335,4 +406,6 @@ def read_bag(
     pmap = assemble_scans(inside, trajectory, deskew=deskew, source=str(p),
                           by_time=True)
     pmap.metadata["bag_scans_outside"] = len(scans) - len(inside)
+    if notes:
+        pmap.metadata["bag_notes"] = notes
     return pmap
