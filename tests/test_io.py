@@ -1117,3 +1117,20 @@ def test_a_map_written_as_pcd_reads_back_exactly_and_opens_in_open3d(tmp_path: P
     assert b"SIZE 8 8 8" in (tmp_path / "big.pcd").read_bytes()[:300]
     again = read_map(tmp_path / "big.pcd")
     np.testing.assert_array_equal(again.points_xyz + again.origin_xyz, big.points_xyz + big.origin_xyz)
+
+
+def test_cloudcompares_scalar_fields_are_found_as_time(tmp_path: Path) -> None:
+    """CloudCompare writes a PLY's scalar fields as scalar_<name>: its GPS time is the map's time
+    (seconds by its name), a name without a prefix still wins, and a named field is as given."""
+    from mapquality.io.times import find_time_field, unit_from_name
+
+    assert find_time_field(["x", "y", "z", "scalar_Intensity", "scalar_GpsTime"]) == "scalar_GpsTime"
+    assert find_time_field(["scalar_time", "time"]) == "time"
+    assert find_time_field(["scalar_Intensity"]) is None
+    assert unit_from_name("scalar_GpsTime") == "s" and unit_from_name("scalar_t_ns") == "ns"
+    path = tmp_path / "cc.ply"
+    pts = np.random.default_rng(3).random((20, 3))
+    write_ply(path, PointMap(pts, fields={"scalar_GpsTime": 3.0e5 + np.arange(20.0)}))
+    m = read_map(path)
+    assert m.time_field == "scalar_GpsTime" and m.time_unit == "s"
+    np.testing.assert_array_equal(m.times_s, 3.0e5 + np.arange(20.0))

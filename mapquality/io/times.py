@@ -2,8 +2,8 @@
 
 Detection order (DESIGN.md, "Files"):
 
-1. **Field**: the first of :data:`TIME_FIELD_CANDIDATES` present in the file (case-insensitive), unless
-   the caller names the field.
+1. **Field**: the first of :data:`TIME_FIELD_CANDIDATES` present in the file (case-insensitive; also
+   with CloudCompare's ``scalar_`` prefix, ``scalar_GpsTime``), unless the caller names the field.
 2. **Unit**, unless the caller gives it:
 
    a. the name decides when it carries a unit: a ``_ns`` / ``nsec`` suffix -> ns, ``_us`` / ``usec`` /
@@ -54,6 +54,10 @@ TIME_FIELD_CANDIDATES: tuple[str, ...] = (
     "times",
 )
 
+#: The prefix CloudCompare gives the scalar fields it writes to PLY (``scalar_GpsTime``): a time
+#: field is found under its name without it.
+_SCALAR_PREFIX = "scalar_"
+
 #: Ticks per second of each unit (exact in float64).
 UNIT_SCALE: dict[str, int] = {"s": 1, "ms": 1_000, "us": 1_000_000, "ns": 1_000_000_000}
 
@@ -75,6 +79,9 @@ def find_time_field(names: list[str], requested: str | None = None) -> str | Non
         MapFormatError: ``requested`` is not among ``names``.
     """
     lower = {n.lower(): n for n in reversed(names)}  # first spelling wins on case clashes
+    for n in reversed(names):  # CloudCompare writes a PLY's scalar fields as "scalar_<name>"
+        if n.lower().startswith(_SCALAR_PREFIX) and n.lower()[len(_SCALAR_PREFIX):] not in lower:
+            lower.setdefault(n.lower()[len(_SCALAR_PREFIX):], n)
     if requested is not None:
         found = lower.get(requested.lower())
         if found is None:
@@ -91,6 +98,8 @@ def find_time_field(names: list[str], requested: str | None = None) -> str | Non
 def unit_from_name(name: str) -> TimeUnit | None:
     """The unit a field name states, or None (rule 2a of the module docstring)."""
     n = name.lower()
+    if n.startswith(_SCALAR_PREFIX):
+        n = n[len(_SCALAR_PREFIX):]
     if n in ("gps_time", "gpstime"):
         return "s"
     if n.endswith(("_ns", "nsec", "nanoseconds")):
