@@ -248,6 +248,8 @@ def prepare(
     prog = progress or _noop
     timings: dict[str, float] = {}
     pmap, notices = _without_constant_time(pmap)
+    pmap, restart = _without_restarting_time(pmap)
+    notices += restart
     notices += reading_notices(pmap) + _unit_notices(pmap, cfg)
     pts, times = pmap.points_xyz, pmap.times_s
     serial = serial_notice(pmap.n_points, available_memory_bytes())
@@ -384,6 +386,30 @@ def _without_constant_time(pmap: PointMap) -> tuple[PointMap, list[str]]:
     note = (f"the map's time field '{src}' holds one value for every point, so it is no clock: the map is "
             f"treated as a map without time (the value is kept as the field '{name}')")
     logger.info("%s", note)  # the commands and the inspector show it as a note
+    out = dataclasses.replace(pmap, times_s=None, time_field=None, time_unit=None,
+                              fields={**pmap.fields, name: t})
+    return out, [note]
+
+
+def _without_restarting_time(pmap: PointMap) -> tuple[PointMap, list[str]]:
+    """``pmap`` unchanged, or, when its time field restarts scan after scan
+    (:func:`mapquality.io.times.restarting_runs`: per-scan offsets, not a clock), the map without
+    time -- the values kept as a plain field -- and a notice: judged by such times, every scan's
+    data would be "built at once" with every other's, and the copies looked for dismissed."""
+    from mapquality.io.times import restarting_runs
+
+    t = pmap.times_s
+    runs = None if t is None else restarting_runs(t)
+    if runs is None:
+        return pmap, []
+    assert t is not None
+    src = pmap.time_field or "time"
+    name = "time" if "time" not in pmap.fields else f"{src}_offsets"
+    note = (f"the map's time field '{src}' starts again {runs} times in the file's order, each time over "
+            f"{float(t.max() - t.min()):.3g} s: offsets within each scan, not one clock, so the map is "
+            f"treated as a map without time (the values are kept as the field '{name}'); a map made of "
+            "scans gets its time from their poses with 'mapquality assemble'")
+    logger.info("%s", note)
     out = dataclasses.replace(pmap, times_s=None, time_field=None, time_unit=None,
                               fields={**pmap.fields, name: t})
     return out, [note]

@@ -40,7 +40,7 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
     Returns:
         ``{"source", "format", "n_points", "fields": {name: dtype}, "extent": {"min", "max",
         "size"} (world coordinates, file units), "origin", "time": None | {"field", "unit",
-        "min_s", "max_s", "span_s", "resolution_s"}, "time_note": None | why a file's times were not used,
+        "min_s", "max_s", "span_s", "resolution_s", "restarts"}, "time_note": None | why a file's times were not used,
         "labels": None | {code: {"name", "count"}}, "pred": same,
         "dropped_non_finite", "flight_lines": None | {"count", "gap_s"}, "scans": the same for a
         ``scan`` field}``, and ``unit`` ({name, metres, converted}) when the file says its
@@ -63,8 +63,10 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
     if pmap.times_s is not None:
         t0 = float(pmap.times_s.min())
         t1 = float(pmap.times_s.max())
+        from mapquality.io.times import restarting_runs
+
         time = {"field": pmap.time_field, "unit": pmap.time_unit, "min_s": t0, "max_s": t1, "span_s": t1 - t0,
-                "resolution_s": pmap.metadata.get("time_resolution_s")}
+                "resolution_s": pmap.metadata.get("time_resolution_s"), "restarts": restarting_runs(pmap.times_s)}
     return {
         "source": pmap.source,
         "format": pmap.metadata.get("format"),
@@ -152,6 +154,9 @@ def format_summary(d: dict[str, Any]) -> str:
         lines.append(f"time: none ({d.get('time_note') or 'stage 2 needs per-point time'})")
     else:
         clock = "" if t["span_s"] > 0 else "; one value for every point: no clock, classified as a map without time"
+        if t.get("restarts"):
+            clock += (f"; starts again {t['restarts']} times in file order: offsets within each scan, no clock, "
+                      "classified as a map without time")
         if t.get("resolution_s"):
             clock += f"; stored in single precision: resolves only {t['resolution_s']:.3g} s"
         lines.append(

@@ -1134,3 +1134,19 @@ def test_cloudcompares_scalar_fields_are_found_as_time(tmp_path: Path) -> None:
     m = read_map(path)
     assert m.time_field == "scalar_GpsTime" and m.time_unit == "s"
     np.testing.assert_array_equal(m.times_s, 3.0e5 + np.arange(20.0))
+
+
+def test_a_time_field_that_restarts_every_scan_is_told_from_a_clock():
+    """Per-scan offsets (an accumulated map saved scan by scan, each point's time within its
+    scan) restart in file order: 20 scans are 20 runs. A clock in time order, in random order,
+    or keyframes stored out of time order are clocks."""
+    from mapquality.io.times import restarting_runs
+
+    rng = np.random.default_rng(4)
+    offsets = np.concatenate([np.sort(rng.uniform(0, 0.1, 200)) for _ in range(20)])
+    assert restarting_runs(offsets) == 20
+    clock = np.sort(rng.uniform(0, 300, 4000))
+    assert restarting_runs(clock) is None and restarting_runs(rng.permutation(clock)) is None
+    keyframes = np.concatenate([k + np.sort(rng.uniform(0, 0.1, 200)) for k in rng.permutation(20)])
+    assert restarting_runs(keyframes) is None
+    assert restarting_runs(offsets[:190]) is None  # too few points to say

@@ -522,3 +522,23 @@ def test_a_loop_closure_window_names_an_other_end_built_where_its_data_is(prepar
         then = np.abs(t - w["revisited_s"]) <= 5.0
         d, _ = cKDTree(x[then]).query(x[mine], distance_upper_bound=1.0)
         assert np.isfinite(d).mean() > 0.9  # 0.99 here; 0.00-0.03 at most other times of the map
+
+
+def test_a_map_whose_time_restarts_every_scan_is_classified_without_time(maps, model):
+    """The same map with each point's time replaced by its offset within its 0.1 s scan (in scan
+    order, as an accumulated map saved scan by scan): treated as a map without time, the offsets
+    kept as a field, a notice that says why and what to do; info says it too."""
+    from mapquality.pointmap import PointMap
+    from mapquality.summary import describe_map, format_summary
+
+    m = maps[0]
+    order = np.argsort(m.times_s, kind="stable")
+    t = m.times_s[order]
+    offsets = t - np.floor(t / 0.1) * 0.1
+    sawtooth = PointMap(m.points_xyz[order], offsets, fields={k: v[order] for k, v in m.fields.items()},
+                        time_field="time", source="sawtooth")
+    pm = prepare(sawtooth, model.config)
+    assert pm.pmap.times_s is None and pm.t_min_s is None
+    np.testing.assert_array_equal(pm.pmap.fields["time"], offsets)
+    assert any("starts again" in n and "not one clock" in n for n in pm.notices)
+    assert "offsets within each scan, no clock" in format_summary(describe_map(sawtooth))

@@ -59,6 +59,10 @@ def test_shared_map_loads(name: str) -> None:
         assert np.ptp(m.times_s) == pytest.approx(span, rel=0.02)
     text = format_summary(describe_map(m))
     assert f"{n:,} points" in text
+    if m.times_s is not None:  # a clock, not per-scan offsets
+        from mapquality.io.times import restarting_runs
+
+        assert restarting_runs(m.times_s) is None
 
 
 def test_large_coordinate_laz_gets_a_whole_metre_origin() -> None:

@@ -176,3 +176,49 @@ def to_seconds(values: np.ndarray, unit: str) -> np.ndarray:
         return whole.astype(np.float64) + rem.astype(np.float64) / scale
     out = v.astype(np.float64)
     return out / scale if scale > 1 else out
+
+
+#: A time field that restarts at least this many times in file order, each run covering most of
+#: its span, is per-scan offsets, not a clock (:func:`restarting_runs`).
+MIN_RESTART_RUNS = 10
+#: ... with runs of at least this many points (median): a clock in random point order drops back
+#: all the time too, but in runs of a point or two (a thinned map keeps a few dozen points a scan).
+MIN_RUN_POINTS = 20
+
+
+def restarting_runs(times_s: np.ndarray) -> int | None:
+    """How many runs a time field restarts in, when it is per-scan offsets rather than a clock,
+    else None.
+
+    An accumulated map saved scan by scan with each point's time *within its scan* (0 .. 0.1 s
+    for every scan: some SLAM systems' saved maps, a ``curvature`` or ``time`` field kept from the
+    driver) makes every scan look built at the same instants: the copies the two stages look for
+    would all be "built at once" and dismissed as structure. Its signature in file order: at
+    least :data:`MIN_RESTART_RUNS` runs that each climb over most of the span (a median run
+    covering half of it or more) and hold :data:`MIN_RUN_POINTS` points or more (median), mostly
+    increasing within (90% of the steps), separated by drops of over half the span. A clock in
+    time order has no such drops; one in random order drops constantly but in runs of a point or
+    two; keyframes in another order than time each cover a small part of a long span.
+    """
+    t = np.asarray(times_s, dtype=np.float64).reshape(-1)
+    if t.size < MIN_RESTART_RUNS * MIN_RUN_POINTS:
+        return None
+    span = float(t.max() - t.min())
+    if not span > 0:
+        return None
+    d = np.diff(t)
+    drops = np.flatnonzero(d < -0.5 * span)
+    if drops.size + 1 < MIN_RESTART_RUNS:
+        return None
+    starts = np.r_[0, drops + 1]
+    ends = np.r_[drops + 1, t.size]
+    if float(np.median(ends - starts)) < MIN_RUN_POINTS:
+        return None
+    cover = np.maximum.reduceat(t, starts) - np.minimum.reduceat(t, starts)
+    if float(np.median(cover)) < 0.5 * span:
+        return None
+    within = np.ones(d.size, dtype=bool)
+    within[drops] = False
+    if float(np.mean(d[within] >= 0)) < 0.9:
+        return None
+    return int(starts.size)
