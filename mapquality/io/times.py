@@ -97,9 +97,7 @@ def find_time_field(names: list[str], requested: str | None = None) -> str | Non
 
 def unit_from_name(name: str) -> TimeUnit | None:
     """The unit a field name states, or None (rule 2a of the module docstring)."""
-    n = name.lower()
-    if n.startswith(_SCALAR_PREFIX):
-        n = n[len(_SCALAR_PREFIX):]
+    n = name.lower().removeprefix(_SCALAR_PREFIX)
     if n in ("gps_time", "gpstime"):
         return "s"
     if n.endswith(("_ns", "nsec", "nanoseconds")):
