@@ -66,17 +66,17 @@ def _odometry(ts, t: float, pos: np.ndarray, quat: np.ndarray, *, ros1: bool):
         twist=g["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=cov))
 
 
-def _write(path: Path, messages: list[tuple[str, str, float, object]], *, ros1: bool) -> None:
+def _write(path: Path, messages: list[tuple[str, str, float, object]], *, ros1: bool, ts=None) -> None:
     """Write ``(topic, msgtype, receive time, message)`` to a ROS 1 bag or a ROS 2 (sqlite3) bag."""
     if ros1:
         from rosbags.rosbag1 import Writer
 
-        ts = get_typestore(Stores.ROS1_NOETIC)
+        ts = ts or get_typestore(Stores.ROS1_NOETIC)
         writer, ser = Writer(path), ts.serialize_ros1
     else:
         from rosbags.rosbag2 import Writer
 
-        ts = get_typestore(Stores.ROS2_HUMBLE)
+        ts = ts or get_typestore(Stores.ROS2_HUMBLE)
         writer, ser = Writer(path, version=9), ts.serialize_cdr
     with writer:
         conns: dict[str, object] = {}
@@ -331,53 +331,37 @@ def test_a_broken_bag_folder_is_one_line_of_error(tmp_path: Path) -> None:
     assert len(res.stderr.strip().splitlines()) == 1
 
 
-LIVOX_POINT = """uint32 offset_time
-float32 x
-float32 y
-float32 z
-uint8 reflectivity
-uint8 tag
-uint8 line
-"""
-LIVOX_MSG = """std_msgs/Header header
-uint64 timebase
-uint32 point_num
-uint8 lidar_id
-uint8[3] rsvd
-CustomPoint[] points
-"""
-
-
-def test_a_livox_recording_is_assembled_from_its_custom_messages(tmp_path: Path) -> None:
+@pytest.mark.parametrize("ros1", [True, False], ids=["ros1", "ros2"])
+def test_a_livox_recording_is_assembled_from_its_custom_messages(tmp_path: Path, ros1: bool) -> None:
     """Livox's CustomMsg (what FAST-LIO records from a Livox LiDAR): each point at the message's
     time base plus its offset_time (ns); deskewed with the odometry, exactly the motion's world
     points; reflectivity and line kept."""
-    from rosbags.rosbag1 import Writer
     from rosbags.typesys import get_types_from_msg
 
-    ts = get_typestore(Stores.ROS1_NOETIC)
-    ts.register({**get_types_from_msg(LIVOX_POINT, "livox_ros_driver/msg/CustomPoint"),
-                 **get_types_from_msg(LIVOX_MSG, "livox_ros_driver/msg/CustomMsg")})
-    CP, CM = ts.types["livox_ros_driver/msg/CustomPoint"], ts.types["livox_ros_driver/msg/CustomMsg"]
+    from mapquality.io.rosbag import LIVOX_CLOUD_MSG, LIVOX_POINT_MSG
+
+    pkg = "livox_ros_driver" if ros1 else "livox_ros_driver2"
+    ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    ts.register({**get_types_from_msg(LIVOX_POINT_MSG, f"{pkg}/msg/CustomPoint"),
+                 **get_types_from_msg(LIVOX_CLOUD_MSG, f"{pkg}/msg/CustomMsg")})
+    CP, CM = ts.types[f"{pkg}/msg/CustomPoint"], ts.types[f"{pkg}/msg/CustomMsg"]
     traj = _motion()
     rng = np.random.default_rng(8)
+    msgs = [("/Odometry", "nav_msgs/msg/Odometry", t, _odometry(ts, t, pos, q, ros1=ros1))
+            for t, pos, q in zip(traj.times_s, traj.positions_xyz, traj.quats_xyzw)]
     sweeps = []
-    path = tmp_path / "livox.bag"
-    with Writer(path) as w:
-        odom = w.add_connection("/Odometry", "nav_msgs/msg/Odometry", typestore=ts)
-        lidar = w.add_connection("/livox/lidar", "livox_ros_driver/msg/CustomMsg", typestore=ts)
-        for t, pos, q in zip(traj.times_s, traj.positions_xyz, traj.quats_xyzw):
-            w.write(odom, int(t * 1e9), ts.serialize_ros1(_odometry(ts, t, pos, q, ros1=True), "nav_msgs/msg/Odometry"))
-        for k in range(2):
-            base_ns = int((T0 + 0.15 + 0.1 * k) * 1e9)
-            pts = rng.uniform(-8, 8, (300, 3)).astype(np.float32)
-            off = np.sort(rng.integers(0, 100_000_000, 300)).astype(np.uint32)
-            points = [CP(offset_time=int(o), x=float(a), y=float(b), z=float(c), reflectivity=7, tag=0, line=i % 6)
-                      for i, (o, (a, b, c)) in enumerate(zip(off, pts))]
-            msg = CM(header=_header(ts, base_ns / 1e9, "livox_frame", True), timebase=base_ns, point_num=300,
-                     lidar_id=0, rsvd=np.zeros(3, np.uint8), points=points)
-            w.write(lidar, base_ns + 100_000_000, ts.serialize_ros1(msg, "livox_ros_driver/msg/CustomMsg"))
-            sweeps.append((base_ns, pts, off))
+    for k in range(2):
+        base_ns = int((T0 + 0.15 + 0.1 * k) * 1e9)
+        pts = rng.uniform(-8, 8, (300, 3)).astype(np.float32)
+        off = np.sort(rng.integers(0, 100_000_000, 300)).astype(np.uint32)
+        points = [CP(offset_time=int(o), x=float(a), y=float(b), z=float(c), reflectivity=7, tag=0, line=i % 6)
+                  for i, (o, (a, b, c)) in enumerate(zip(off, pts))]
+        msg = CM(header=_header(ts, base_ns / 1e9, "os_sensor", ros1), timebase=base_ns, point_num=300,
+                 lidar_id=0, rsvd=np.zeros(3, np.uint8), points=points)
+        msgs.append(("/livox/lidar", f"{pkg}/msg/CustomMsg", base_ns / 1e9 + 0.1, msg))
+        sweeps.append((base_ns, pts, off))
+    path = tmp_path / ("livox.bag" if ros1 else "livox")
+    _write(path, sorted(msgs, key=lambda m: m[2]), ros1=ros1, ts=ts)
     pmap = read_bag(path, trajectory_topic="/Odometry", deskew=True)
     t = np.concatenate([1e-9 * (b + o.astype(np.float64)) for b, _, o in sweeps])
     rot, pos = poses_at(traj, t)

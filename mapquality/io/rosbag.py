@@ -64,7 +64,6 @@ def is_bag(path: str | os.PathLike[str]) -> bool:
 def _reader(path: Path) -> Any:
     try:
         from rosbags.highlevel import AnyReader
-        from rosbags.typesys import Stores, get_typestore
     except ImportError:
         raise MapFormatError("reading ROS bags needs the rosbags package (pip install rosbags)") from None
     bag = path
@@ -72,7 +71,39 @@ def _reader(path: Path) -> Any:
         bag = path.parent  # a ROS 2 bag is read as its folder
     if not path.exists():
         raise MapFormatError(f"{path}: no such ROS bag")
-    return AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+    return AnyReader([bag], default_typestore=_typestore())
+
+
+#: Livox's message definitions (``livox_ros_driver`` and ``livox_ros_driver2`` alike), for a ROS 2
+#: bag that does not carry its own.
+LIVOX_POINT_MSG = """uint32 offset_time
+float32 x
+float32 y
+float32 z
+uint8 reflectivity
+uint8 tag
+uint8 line
+"""
+LIVOX_CLOUD_MSG = """std_msgs/Header header
+uint64 timebase
+uint32 point_num
+uint8 lidar_id
+uint8[3] rsvd
+CustomPoint[] points
+"""
+
+
+def _typestore() -> Any:
+    """ROS 2 Humble's message types, and Livox's."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    types: dict[str, Any] = {}
+    for pkg in ("livox_ros_driver", "livox_ros_driver2"):
+        types.update(get_types_from_msg(LIVOX_POINT_MSG, f"{pkg}/msg/CustomPoint"))
+        types.update(get_types_from_msg(LIVOX_CLOUD_MSG, f"{pkg}/msg/CustomMsg"))
+    store.register(types)
+    return store
 
 
 def bag_topics(path: str | os.PathLike[str]) -> list[tuple[str, str, int]]:
