@@ -668,7 +668,7 @@ def test_describe_map_pinned() -> None:
     assert d["extent"]["min"] == [600000.0, -1.0, 0.0] and d["extent"]["max"] == [600001.0, 2.0, 3.0]
     assert d["origin"] == [600000.0, 0.0, 0.0]
     assert d["time"] == {"field": "t", "unit": "s", "min_s": 10.0, "max_s": 12.5, "span_s": 2.5,
-                         "resolution_s": None}
+                         "resolution_s": None, "restarts": None}
     assert {k: v["count"] for k, v in d["labels"].items()} == {"0": 0, "1": 1, "2": 0, "3": 2}
     assert d["pred"] is None
     text = format_summary(d)
