@@ -1251,6 +1251,7 @@ def rank_suspicious(pred: Prediction, patches: PatchSet) -> np.ndarray:
 def report(pm: PreparedMap, pred: Prediction, model: MapQualityModel) -> dict[str, Any]:
     """A JSON-serialisable summary of a classification, with a per-patch table."""
     counts = pred.counts()
+    odd = odd_points(pm)  # the time windows and the scans both need it
     patches = pm.patches
     lay = pm.layers
 
@@ -1295,28 +1296,36 @@ def report(pm: PreparedMap, pred: Prediction, model: MapQualityModel) -> dict[st
         "point_counts": {str(k): v for k, v in counts["points"].items()},
         "notices": pred.notices,
         "timings_s": {**pm.timings_s, **pred.timings_s},
-        "time_windows": time_windows(pm, pred),
-        "scans": scan_summary(pm, pred),
+        "time_windows": time_windows(pm, pred, odd=odd),
+        "scans": scan_summary(pm, pred, odd=odd),
         "patches": table,
     }
 
 
-def scan_summary(pm: PreparedMap, pred: Prediction) -> dict[str, Any] | None:
+#: "Not given" for the optional ``odd`` below (None is a value: no odd-one-out evidence).
+_UNSET: Any = object()
+
+
+def scan_summary(pm: PreparedMap, pred: Prediction, *, odd: Any = _UNSET) -> dict[str, Any] | None:
     """Which scans (or flight lines) of the map hold the flagged data
-    (:func:`mapquality.per_scan.summarize_scans`); None for a map without a scan field."""
+    (:func:`mapquality.per_scan.summarize_scans`); None for a map without a scan field. ``odd``:
+    :func:`odd_points` of ``pm`` when the caller has it already."""
     name = scan_field(pm.pmap.fields)
     if name is None:
         return None
-    return summarize_scans(name, pm.pmap.fields[name], pred.point_pred, odd_points(pm), pm.pmap.times_s)
+    odd = odd_points(pm) if odd is _UNSET else odd
+    return summarize_scans(name, pm.pmap.fields[name], pred.point_pred, odd, pm.pmap.times_s)
 
 
-def time_windows(pm: PreparedMap, pred: Prediction) -> list[dict[str, Any]] | None:
+def time_windows(pm: PreparedMap, pred: Prediction, *, odd: Any = _UNSET) -> list[dict[str, Any]] | None:
     """When the flagged data was built (:mod:`mapquality.timeline`), JSON-ready, by start time;
-    None for a map without time."""
+    None for a map without time. ``odd`` as for :func:`scan_summary`."""
     t = pm.pmap.times_s
     if t is None:
         return None
-    return windows_of_points(t, pred.point_pred, odd_points(pm), revisited_points(pm))
+    odd = odd_points(pm) if odd is _UNSET else odd
+    return windows_of_points(t, pred.point_pred, odd, revisited_points(pm))
+
 
 
 def windows_of_points(times_s: np.ndarray, point_pred: np.ndarray, odd: np.ndarray | None,
