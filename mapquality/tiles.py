@@ -76,6 +76,7 @@ def tile_runs(xy: np.ndarray, tile_m: float, margin_m: float) -> Iterator[tuple[
         p = xy[cand]
         near = ((p[:, 0] >= x0 - margin_m) & (p[:, 0] < x0 + tile_m + margin_m)
                 & (p[:, 1] >= y0 - margin_m) & (p[:, 1] < y0 + tile_m + margin_m))
+        near |= key[cand] == k  # the tile's own points whatever the rounding at its edges
         run = cand[near]
         yield (i, j), run, key[run] == k
 
