@@ -12,7 +12,7 @@ points, 140 x 150 m) 50 m tiles with a 10 m margin lose up to 0.03 of point accu
 whole map at once (0.640 against 0.670 on one of them), with the default 20 m margin at most
 0.002 (patch accuracy 0.014 and 0.003 lower), at 0.62-0.74 of the peak memory (the map itself
 included) and about twice the time (the margins are computed again by every tile they touch).
-A tile's labels are not the whole map's on 11-13% of the points: a patch's label depends on its
+A tile's labels are not the whole map's on 8-16% of the points: a patch's label depends on its
 neighbourhood, and a tile's edge cuts it differently.
 
 Patches are the tiles' own: a surface cut by a tile's edge is two patches, one per tile (ids are
