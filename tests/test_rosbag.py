@@ -412,3 +412,15 @@ def test_the_bags_static_transforms_move_the_clouds_into_the_odometrys_frame(tmp
     t, q = frame_transform({("a", "b"): (np.array([1.0, 0, 0]), yaw)}, "a", "b")
     np.testing.assert_allclose(Rotation.from_quat(q).apply([1.0, 0, 0]) + t, [0, 0, 0], atol=1e-12)
     assert frame_transform({("a", "b"): (np.zeros(3), yaw)}, "a", "c") is None
+
+
+def test_clouds_the_poses_do_not_reach_are_left_out_not_an_error(tmp_path: Path) -> None:
+    """Poses reach one interval past their last: deskewed, a cloud whose points run beyond that
+    is left out (and counted); placed by its first point, it stays while that point is reached."""
+    path = tmp_path / "drive.bag"
+    traj, sweeps = _ouster_bag(path, ros1=True, rng=np.random.default_rng(10))
+    short = Trajectory(traj.times_s[:7], traj.positions_xyz[:7], traj.quats_xyzw[:7])  # up to 0.30 s
+    deskewed = read_bag(path, short, deskew=True)
+    assert deskewed.metadata["bag_scans_outside"] == 1 and deskewed.n_points == 800
+    rigid = read_bag(path, short)
+    assert rigid.metadata["bag_scans_outside"] == 0 and rigid.n_points == 1200

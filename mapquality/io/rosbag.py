@@ -424,8 +424,12 @@ def read_bag(
         trajectory = Trajectory(trajectory.times_s - trajectory.times_s[0] + start, trajectory.positions_xyz,
                                 trajectory.quats_xyzw)
     T = trajectory.times_s
-    inside = [s for s in scans if s.times_s is not None and float(s.times_s.min()) >= T[0] - CLOCK_SLACK_S
-              and float(s.times_s.max()) <= T[-1] + CLOCK_SLACK_S]
+    # the poses reach one interval beyond their ends (mapquality.io.scans.poses_at): a cloud takes
+    # the pose at its first point, or deskewed each point its own, so those must lie within
+    lo, hi = (T[0] - (T[1] - T[0]), T[-1] + (T[-1] - T[-2])) if T.size > 1 else (T[0] - CLOCK_SLACK_S,
+                                                                                T[-1] + CLOCK_SLACK_S)
+    inside = [s for s in scans if s.times_s is not None and float(s.times_s.min()) >= lo
+              and (float(s.times_s.max()) if deskew else float(s.times_s.min())) <= hi]
     if not inside:
         first, last = float(scans[0].times_s.min()), float(scans[-1].times_s.max())  # type: ignore[union-attr]
         raise MapFormatError(
