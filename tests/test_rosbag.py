@@ -418,7 +418,7 @@ def test_clouds_the_poses_do_not_reach_are_left_out_not_an_error(tmp_path: Path)
     """Poses reach one interval past their last: deskewed, a cloud whose points run beyond that
     is left out (and counted); placed by its first point, it stays while that point is reached."""
     path = tmp_path / "drive.bag"
-    traj, sweeps = _ouster_bag(path, ros1=True, rng=np.random.default_rng(10))
+    traj, _ = _ouster_bag(path, ros1=True, rng=np.random.default_rng(10))
     short = Trajectory(traj.times_s[:7], traj.positions_xyz[:7], traj.quats_xyzw[:7])  # up to 0.30 s
     deskewed = read_bag(path, short, deskew=True)
     assert deskewed.metadata["bag_scans_outside"] == 1 and deskewed.n_points == 800
