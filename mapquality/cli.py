@@ -309,16 +309,29 @@ def cmd_classify(args: argparse.Namespace) -> int:
 
     model = _with_overrides(_load_model(args.model), args)
     pmap = _read(args.map, args)
+    tile = args.tile
+    auto_tile = ""
+    if tile is None:
+        from mapquality.pipeline import SERIAL_BYTES_PER_POINT, available_memory_bytes
+        from mapquality.tiles import tile_to_fit
+
+        tile = tile_to_fit(pmap.points_xyz[:, :2], SERIAL_BYTES_PER_POINT, available_memory_bytes(),
+                           margin_m=args.tile_margin)
+        if tile is not None:
+            auto_tile = (f"the map is too large to classify at once in the free memory: it was classified in "
+                         f"tiles of {tile:g} m with a {args.tile_margin:g} m margin (--tile sets their size)")
     progress = TerminalProgress()
     try:
-        if args.tile is None:
+        if tile is None:
             out, pred, pm = classify_map(pmap, model, progress=progress)
             rep = report(pm, pred, model)
             flagged = [rep["patches"][p] for p in rank_suspicious(pred, pm.patches)]
         else:
             from mapquality.tiles import classify_tiled
 
-            out, rep = classify_tiled(pmap, model, args.tile, margin_m=args.tile_margin, progress=progress)
+            out, rep = classify_tiled(pmap, model, tile, margin_m=args.tile_margin, progress=progress)
+            if auto_tile:
+                rep["notices"].insert(0, auto_tile)
             # as rank_suspicious orders them: most suspicious points (points x p(suspicious)) first
             flagged = sorted((r for r in rep["patches"] if r["pred"] != 1),
                              key=lambda r: (-r["n_points"] * r["p_suspicious"], r["patch"]))
@@ -332,7 +345,7 @@ def cmd_classify(args: argparse.Namespace) -> int:
         write_text_atomic(args.report, json.dumps(rep, indent=1))
     from mapquality.summary import classification_lines
 
-    tiles = f" in {rep['tiles']['count']} tiles of {args.tile:g} m" if args.tile is not None else ""
+    tiles = f" in {rep['tiles']['count']} tiles of {tile:g} m" if tile is not None else ""
     lines = classification_lines(rep, flagged, prefix=f"wrote {args.out}: ", tiles=tiles)
     print("\n".join(lines))
     if args.html is not None:

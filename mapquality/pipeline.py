@@ -38,6 +38,7 @@ from scipy.spatial import cKDTree
 from mapquality.config import PipelineConfig
 from mapquality.crf import UNUSED, BinaryCRF
 from mapquality.errors import (
+    ConfigError,
     MissingTimeError,
     ModelFormatError,
     NotFittedError,
@@ -447,9 +448,29 @@ OVERLAPPED_BYTES_PER_POINT = 500
 SERIAL_BYTES_PER_POINT = 300
 
 
+#: Environment variable: a memory budget in bytes (``4e9``) that :func:`available_memory_bytes`
+#: never exceeds, for a machine shared with other work.
+MEMORY_ENV = "MAPQUALITY_MEMORY_BYTES"
+
+
 def available_memory_bytes() -> int | None:
     """Memory this process can still take: the kernel's ``MemAvailable``, capped by the control
-    group's limit less its use (a container's); None where neither can be read (not Linux)."""
+    group's limit less its use (a container's) and by :data:`MEMORY_ENV`; None where none of
+    them can be read (not Linux, no budget given)."""
+    budget: int | None = None
+    text = os.environ.get(MEMORY_ENV, "").strip()
+    if text:
+        try:
+            budget = int(float(text))
+        except ValueError:
+            raise ConfigError(f"{MEMORY_ENV} must be a number of bytes (4e9), found {text!r}") from None
+    avail = _system_memory_bytes()
+    if budget is not None:
+        avail = budget if avail is None else min(avail, budget)
+    return avail
+
+
+def _system_memory_bytes() -> int | None:
     avail: int | None = None
     try:
         with open("/proc/meminfo", encoding="ascii") as f:

@@ -81,6 +81,46 @@ def tile_runs(xy: np.ndarray, tile_m: float, margin_m: float) -> Iterator[tuple[
         yield (i, j), run, key[run] == k
 
 
+#: Tile edges tried when a map must be split to fit in memory (:func:`tile_to_fit`), metres.
+FIT_TILES_M = (400.0, 200.0, 100.0, 50.0)
+#: Share of the free memory a tile's run may take.
+FIT_SHARE = 0.7
+
+
+def tile_to_fit(xy: np.ndarray, bytes_per_point: float, available: int | None,
+                margin_m: float = TILE_MARGIN_M) -> float | None:
+    """The largest tile edge of :data:`FIT_TILES_M` whose largest run (the tile and its margin)
+    takes at most :data:`FIT_SHARE` of ``available`` bytes at ``bytes_per_point``; None when the
+    whole map fits (or the free memory is unknown); the smallest edge when none does.
+
+    The runs' sizes come from a 10 m grid of point counts (each run's bounding squares, rounded
+    out to the grid), so no tile is cut to find them.
+    """
+    n = xy.shape[0]
+    if available is None or n * bytes_per_point <= FIT_SHARE * available:
+        return None
+    cell = 10.0
+    lo = xy.min(axis=0)
+    ij = np.floor((xy - lo) / cell).astype(np.int64)
+    shape = ij.max(axis=0) + 1
+    grid = np.zeros(tuple(shape), dtype=np.int64)
+    np.add.at(grid, (ij[:, 0], ij[:, 1]), 1)
+    summed = np.pad(grid.cumsum(0).cumsum(1), ((1, 0), (1, 0)))  # summed-area table
+    limit = FIT_SHARE * available / bytes_per_point
+    for tile in FIT_TILES_M:
+        k = int(np.ceil(tile / cell))
+        m = int(np.ceil(margin_m / cell))
+        worst = 0
+        for a in range(0, int(shape[0]), k):
+            for b in range(0, int(shape[1]), k):
+                a0, a1 = max(a - m, 0), min(a + k + m, int(shape[0]))
+                b0, b1 = max(b - m, 0), min(b + k + m, int(shape[1]))
+                worst = max(worst, int(summed[a1, b1] - summed[a0, b1] - summed[a1, b0] + summed[a0, b0]))
+        if worst <= limit:
+            return tile
+    return FIT_TILES_M[-1]
+
+
 def merge_notices(per_tile: list[list[str]]) -> list[str]:
     """The tiles' notices said once each: what every tile says, as it is; what some say, with how
     many (a notice that differs from tile to tile only in its figures counts as one, with the

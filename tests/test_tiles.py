@@ -91,3 +91,35 @@ def test_the_tiles_notices_are_said_once_each():
         "map has no time", "no patch in 88 points (in 2 of the 3 tiles; the first one's figures)"]
     assert merge_notices([["a"], ["b"]]) == ["a (in 1 of the 2 tiles)", "b (in 1 of the 2 tiles)"]
     assert merge_notices([["a"]]) == ["a"]
+
+
+def test_the_tile_to_fit_is_the_largest_whose_runs_fit():
+    """A 1 km x 100 m strip of 200,000 points: with memory for all, no tiles; for fewer, the
+    largest edge whose worst run (tile + 20 m margin) fits in 70% of it; none fits: the smallest."""
+    from mapquality.tiles import tile_to_fit
+
+    xy = np.c_[np.random.default_rng(0).uniform(0, 1000, 200_000), np.random.default_rng(1).uniform(0, 100, 200_000)]
+    assert tile_to_fit(xy, 300, None) is None and tile_to_fit(xy, 300, 10**9) is None
+    # a 200 m tile's run is 240 m of the strip: ~48,000 points; a 100 m tile's ~28,000
+    budget = int(50_000 * 300 / 0.7)
+    assert tile_to_fit(xy, 300, budget) == 200.0
+    assert tile_to_fit(xy, 300, int(30_000 * 300 / 0.7)) == 100.0
+    assert tile_to_fit(xy, 300, 1000) == 50.0
+
+
+def test_classify_tiles_by_itself_when_the_map_does_not_fit(tmp_path: Path):
+    """With a memory budget too small for the sample map at once (MAPQUALITY_MEMORY_BYTES), classify
+    picks tiles itself and says so; the budget must be a number."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, MAPQUALITY_MEMORY_BYTES="2e7")  # 20 MB: far less than 100k points need
+    res = subprocess.run([sys.executable, "-m", "mapquality.cli", "classify", str(SAMPLE), "-o", str(tmp_path / "t.ply")],
+                         capture_output=True, text=True, check=False, env=env)
+    assert res.returncode == 0, res.stderr
+    assert "tiles of 50 m" in res.stdout and "classified in tiles of 50 m with a 20 m margin" in res.stderr
+    env["MAPQUALITY_MEMORY_BYTES"] = "lots"
+    res = subprocess.run([sys.executable, "-m", "mapquality.cli", "classify", str(SAMPLE), "-o", str(tmp_path / "t.ply")],
+                         capture_output=True, text=True, check=False, env=env)
+    assert res.returncode == 1 and "MAPQUALITY_MEMORY_BYTES must be a number of bytes" in res.stderr
