@@ -270,6 +270,7 @@ class InspectorServer:
                 span = {"segment": 35, "graph": 15, "features": 20, "stage1": 10, "stage2": 8}.get(stage, 5)
                 self._set_status(f"{names.get(stage, stage)}…", base + span * float(frac))
 
+            _check_memory(pmap.n_points, path.name)
             prepared = prepare(pmap, self._config(), progress=prog)
             prediction = None
             model_notice = ""
@@ -1172,6 +1173,21 @@ class InspectorServer:
                 client.send_file_download(f"{stem}_scene.html", page.encode())
         except (MapQualityError, OSError) as exc:
             self._notify(ui, "Download failed", str(exc), color="red")
+
+
+def _check_memory(n_points: int, name: str) -> None:
+    """Refuse, with what to do instead, a map whose preparation cannot fit in the free memory even
+    one step after the other (the inspector does not tile; being killed would lose the session)."""
+    from mapquality.pipeline import SERIAL_BYTES_PER_POINT, available_memory_bytes
+
+    avail = available_memory_bytes()
+    need = n_points * SERIAL_BYTES_PER_POINT
+    if avail is not None and need > avail:
+        gb = 1024.0**3
+        raise MapQualityError(
+            f"its {n_points:,} points need about {need / gb:.1f} GB to prepare and {avail / gb:.1f} GB is free: "
+            f"classify it in tiles instead ('mapquality classify {name} --tile 100 --html {Path(name).stem}.html' "
+            "and open the page)")
 
 
 def _pct(x: Any) -> str:

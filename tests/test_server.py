@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import socket
+import time
 import types
 from collections.abc import Iterator
 from pathlib import Path
@@ -631,5 +632,24 @@ def test_the_scan_list_names_the_scans_with_flags_and_selects_one(tmp_path: Path
         assert sorted(ui.selection) == sorted(want.tolist()) and len(want) > 0
         for p in ui.selection:  # every selected patch is flagged and mostly the copy's points
             assert s.prediction.patch_pred[p] > 1 and (np.flatnonzero(a == p) >= 4500).mean() >= 0.5
+    finally:
+        srv.stop()
+
+
+def test_a_map_too_large_for_the_free_memory_is_refused_with_what_to_do(tmp_path: Path, monkeypatch) -> None:
+    """The inspector does not tile: a map whose preparation cannot fit is refused with a message
+    that says how to classify it instead, and the server stays up."""
+    from app.server import run_server
+    from mapquality.pipeline import MEMORY_ENV
+
+    path = tiny_map(tmp_path / "tiny.ply")
+    monkeypatch.setenv(MEMORY_ENV, "1e5")  # 100 kB
+    srv = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", prior=False)
+    try:
+        deadline = time.time() + 60
+        while "Could not load" not in srv.status_text and time.time() < deadline:
+            time.sleep(0.1)
+        assert "need about" in srv.status_text and "--tile 100 --html tiny.html" in srv.status_text
+        assert srv.session is None
     finally:
         srv.stop()
