@@ -424,3 +424,21 @@ def test_clouds_the_poses_do_not_reach_are_left_out_not_an_error(tmp_path: Path)
     assert deskewed.metadata["bag_scans_outside"] == 1 and deskewed.n_points == 800
     rigid = read_bag(path, short)
     assert rigid.metadata["bag_scans_outside"] == 0 and rigid.n_points == 1200
+
+
+def test_an_empty_first_cloud_does_not_decide_the_time_unit(tmp_path: Path) -> None:
+    """A driver's first message can be empty (or a few points): the unit of the per-point times
+    (here uint32 ns offsets) is decided on a full cloud, so the later clouds' times are right."""
+    ts = get_typestore(Stores.ROS1_NOETIC)
+
+    def cols(n: int) -> dict[str, np.ndarray]:
+        return {"x": np.ones(n, np.float32), "y": np.arange(n, dtype=np.float32), "z": np.zeros(n, np.float32),
+                "t": (np.arange(n) * 50_000).astype(np.uint32)}
+
+    msgs = [("/points", "sensor_msgs/msg/PointCloud2", T0 + 0.1 * k + 0.1, _cloud(ts, T0 + 0.1 * k, cols(n), ros1=True))
+            for k, n in enumerate((0, 1500, 1500))]
+    path = tmp_path / "start.bag"
+    _write(path, msgs, ros1=True)
+    scans = read_bag_scans(path)
+    assert len(scans) == 2  # the empty message is no scan
+    np.testing.assert_allclose(scans[0].times_s, T0 + 0.1 + np.arange(1500) * 50e-6, atol=1e-6)

@@ -48,6 +48,9 @@ POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped",
 #: ``sensor_msgs/PointField`` datatype codes and their numpy types.
 POINT_FIELD_TYPES: dict[int, str] = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
 
+#: A cloud of at least this many points decides the unit of the per-point times for the recording.
+_UNIT_POINTS = 1000
+
 #: Per-point times within this of the message stamp (seconds) are on its clock already.
 _SAME_CLOCK_S = 86_400.0
 
@@ -250,9 +253,10 @@ def read_bag_scans(
                     t = t + stamp
             elif tname is not None:
                 raw_t = cols.pop(tname)
-                if unit is None:  # decided on the first cloud, for all (a short one could mislead)
-                    unit = detect_time_unit(tname, raw_t)[0] if time_unit == "auto" else time_unit
-                t = to_seconds(raw_t, unit)
+                this = unit or (detect_time_unit(tname, raw_t)[0] if time_unit == "auto" else time_unit)
+                if unit is None and raw_t.size >= _UNIT_POINTS:
+                    unit = this  # decided on the first full cloud, for all (a few points could mislead)
+                t = to_seconds(raw_t, this)
                 if not (np.isfinite(t).any() and abs(float(np.nanmedian(t)) - stamp) <= _SAME_CLOCK_S):
                     t = stamp + t  # offsets from the stamp, as the drivers write them
             else:
