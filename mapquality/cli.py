@@ -346,8 +346,8 @@ def cmd_classify(args: argparse.Namespace) -> int:
     from mapquality.summary import classification_lines
 
     tiles = f" in {rep['tiles']['count']} tiles of {tile:g} m" if tile is not None else ""
-    lines = classification_lines(rep, flagged, prefix=f"wrote {args.out}: ", tiles=tiles)
-    print("\n".join(lines))
+    lines = classification_lines(rep, flagged, tiles=tiles)
+    print(f"wrote {args.out}: " + "\n".join(lines))
     if args.html is not None:
         _write_html(args.html, out, rep, lines)
     for notice in rep["notices"]:
@@ -363,8 +363,7 @@ def _write_html(path: Path, out: Any, rep: dict[str, Any], lines: list[str]) -> 
     from mapquality.pipeline import write_text_atomic
 
     colors = colors_for(out.fields["pred"])
-    counts = lines[0].split(": ", 1)[1]  # "wrote OUT: 702 patches: ..." without the file written
-    summary = [counts, *lines[1:], *(f"note: {n}" for n in rep["notices"])]  # the page's panel
+    summary = [*lines, *(f"note: {n}" for n in rep["notices"])]  # the page's panel
     write_text_atomic(path, export_html(out.points_xyz, colors, title=f"{Path(out.source).name} — mapquality",
                                         summary=summary))
 

@@ -386,9 +386,16 @@ def _without_constant_time(pmap: PointMap) -> tuple[PointMap, list[str]]:
     name = "time" if "time" not in pmap.fields else f"{src}_constant"
     note = (f"the map's time field '{src}' holds one value for every point, so it is no clock: the map is "
             f"treated as a map without time (the value is kept as the field '{name}')")
+    return _untimed(pmap, name, note)
+
+
+def _untimed(pmap: PointMap, name: str, note: str) -> tuple[PointMap, list[str]]:
+    """``pmap`` without time, its times kept as the plain field ``name`` (seconds, as the writers
+    store time), and ``note`` -- a time field that is no clock."""
+    assert pmap.times_s is not None
     logger.info("%s", note)  # the commands and the inspector show it as a note
     out = dataclasses.replace(pmap, times_s=None, time_field=None, time_unit=None,
-                              fields={**pmap.fields, name: t})
+                              fields={**pmap.fields, name: pmap.times_s})
     return out, [note]
 
 
@@ -410,10 +417,7 @@ def _without_restarting_time(pmap: PointMap) -> tuple[PointMap, list[str]]:
             f"{float(t.max() - t.min()):.3g} s: offsets within each scan, not one clock, so the map is "
             f"treated as a map without time (the values are kept as the field '{name}'); a map made of "
             "scans gets its time from their poses with 'mapquality assemble'")
-    logger.info("%s", note)
-    out = dataclasses.replace(pmap, times_s=None, time_field=None, time_unit=None,
-                              fields={**pmap.fields, name: t})
-    return out, [note]
+    return _untimed(pmap, name, note)
 
 
 #: Environment variable: "1" runs :func:`prepare`'s steps one after the other in the calling
@@ -1269,10 +1273,9 @@ def rank_suspicious(pred: Prediction, patches: PatchSet) -> np.ndarray:
     return flagged[np.lexsort((flagged, -weight))]
 
 
-def report(pm: PreparedMap, pred: Prediction, model: MapQualityModel) -> dict[str, Any]:
-    """A JSON-serialisable summary of a classification, with a per-patch table."""
-    counts = pred.counts()
-    odd = odd_points(pm)  # the time windows and the scans both need it
+def patch_table(pm: PreparedMap, pred: Prediction, ids: np.ndarray | None = None) -> list[dict[str, Any]]:
+    """The report's row per patch (all, or the patches ``ids``): id, points, centroid (the file's
+    frame and unit), label, confidence, both stages' probabilities and the evidence behind them."""
     patches = pm.patches
     lay = pm.layers
 
@@ -1280,8 +1283,8 @@ def report(pm: PreparedMap, pred: Prediction, model: MapQualityModel) -> dict[st
         return round(float(v), nd) if np.isfinite(v) else None
 
     table = []
-    world_centroids = pm.pmap.to_world(patches.centroids)  # the file's frame and unit
-    for p in range(pm.n_patches):
+    world_centroids = pm.pmap.to_world(patches.centroids)
+    for p in (range(pm.n_patches) if ids is None else (int(i) for i in ids)):
         row: dict[str, Any] = {
             "patch": p,
             "n_points": int(patches.n_points[p]),
@@ -1303,6 +1306,16 @@ def report(pm: PreparedMap, pred: Prediction, model: MapQualityModel) -> dict[st
                 row["odd_share"] = round(float(lay.odd_share[p]), 4)
                 row["confirmed_share"] = round(float(lay.confirmed_share[p]), 4)
         table.append(row)
+    return table
+
+
+def report(pm: PreparedMap, pred: Prediction, model: MapQualityModel) -> dict[str, Any]:
+    """A JSON-serialisable summary of a classification, with a per-patch table
+    (:func:`patch_table`)."""
+    counts = pred.counts()
+    odd = odd_points(pm)  # the time windows and the scans both need it
+    patches = pm.patches
+    table = patch_table(pm, pred)
     return {
         "map": pm.pmap.source,
         "n_points": pm.pmap.n_points,

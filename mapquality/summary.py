@@ -205,16 +205,15 @@ def patch_line(r: dict[str, Any]) -> str:
     return text
 
 
-def classification_lines(rep: dict[str, Any], flagged: list[dict[str, Any]], *, prefix: str = "",
-                         tiles: str = "") -> list[str]:
-    """A classification in words, as ``classify`` prints it: the counts (after ``prefix``), the
-    most suspicious patches (``flagged``: report rows, most suspicious points first), when the
-    flagged data was built and which scans hold it."""
+def classification_lines(rep: dict[str, Any], flagged: list[dict[str, Any]], *, tiles: str = "") -> list[str]:
+    """A classification in words, as ``classify`` prints it: the counts (``tiles`` after the
+    patch count), the most suspicious patches (``flagged``: report rows, most suspicious points
+    first), when the flagged data was built and which scans hold it."""
     from mapquality.per_scan import describe_scans
     from mapquality.timeline import describe
 
     c = {int(k): v for k, v in rep["patch_counts"].items()}
-    lines = [f"{prefix}{rep['n_patches']} patches{tiles}: {c[1]} plausible, {c[2]} local error, {c[3]} loop closure"]
+    lines = [f"{rep['n_patches']} patches{tiles}: {c[1]} plausible, {c[2]} local error, {c[3]} loop closure"]
     if flagged:
         more = f"; all {len(flagged)} in --report" if len(flagged) > WORST_SHOWN else ""
         given = ("; p(loop closure) is stage 2's, given suspicious"

@@ -10,7 +10,7 @@ surface (2.5 m), and enough of every second of the recording for its slot eviden
 ``bench/tiles.py`` measures what the margin buys: on two unseen synthetic ``paper`` maps (1.3M
 points, 140 x 150 m) 50 m tiles with a 10 m margin lose up to 0.03 of point accuracy against the
 whole map at once (0.640 against 0.670 on one of them), with the default 20 m margin at most
-0.002 (patch accuracy 0.014 and 0.003 lower), at 0.62-0.74 of the peak memory (the map itself
+0.002 (patch accuracy 0.014 and 0.003 lower), at 0.64-0.74 of the peak memory (the map itself
 included) and about twice the time (the margins are computed again by every tile they touch).
 A tile's labels are not the whole map's on 8-16% of the points: a patch's label depends on its
 neighbourhood, and a tile's edge cuts it differently.
@@ -167,8 +167,8 @@ def classify_tiled(
     from mapquality.per_scan import scan_field, summarize_scans
     from mapquality.pipeline import (
         odd_points,
+        patch_table,
         prepare,
-        report,
         revisited_points,
         windows_of_points,
     )
@@ -206,21 +206,18 @@ def classify_tiled(
             odd[own], has_odd = o[core], True
         if rv is not None:
             revisited[own], has_revisit = rv[core], True
-        rep = report(pm, pr, model)
-        kept = np.zeros(pm.n_patches, dtype=bool)
-        kept[local[local >= 0]] = True
-        for r in rep["patches"]:
-            if kept[r["patch"]]:
-                rows.append({**r, "patch": r["patch"] + offset})
-        tile_notices.append(list(rep["notices"]))
-        for step, secs in rep["timings_s"].items():
+        # the rows of the patches holding the tile's own points, ids offset tile by tile
+        rows += [{**r, "patch": r["patch"] + offset} for r in patch_table(pm, pr, np.unique(local[local >= 0]))]
+        tile_notices.append(list(pr.notices))
+        for step, secs in {**pm.timings_s, **pr.timings_s}.items():
             timings[step] = round(timings.get(step, 0.0) + float(secs), 3)
         info = {"tile": [i, j], "core_points": int(core.sum()), "run_points": int(run.size),
                 "patches": int(pm.n_patches)}
         tiles_info.append(info)
         if not largest or info["core_points"] > largest["points"]:
-            largest = {"points": info["core_points"], "sigma_m": rep["sigma_m"], "sigma_source": rep["sigma_source"],
-                       "t_min_s": rep["t_min_s"], "t_min_source": rep["t_min_source"]}
+            largest = {"points": info["core_points"], "sigma_m": pm.patches.sigma_m,
+                       "sigma_source": pm.patches.sigma_source, "t_min_s": pm.t_min_s,
+                       "t_min_source": pm.t_min_source}
         offset += pm.n_patches
         logger.info("tile %d,%d: %d points (%d with the margin), %d patches", i, j, info["core_points"],
                     info["run_points"], pm.n_patches)

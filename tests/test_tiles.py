@@ -31,9 +31,10 @@ def test_tile_runs_exact_on_a_line_of_points():
     # a margin wider than a tile reaches the tiles beyond the neighbours
     far = list(tile_runs(xy, 2.0, 4.5))
     assert far[0][1].tolist() == [0, 1, 2, 3, 4, 5, 6]
-    # without a margin, every point is still in its own tile's run, also where 0.1 * 3 rounds
-    xy0 = np.c_[np.arange(30) * 0.1, np.zeros(30)]
-    assert sum(int(c.sum()) for _, r, c in tile_runs(xy0, 0.3, 0.0)) == 30
+    # without a margin, every point is still in its own tile's run where the tile's edge rounds:
+    # 23.2 / 2.9 floors to tile 7, whose edge 100000.1 + 8 * 2.9 is the point itself
+    xy0 = np.array([[100000.0, 100000.1], [100000.0, 100023.3]])
+    assert sum(int(c.sum()) for _, r, c in tile_runs(xy0, 2.9, 0.0)) == 2
     with pytest.raises(MapQualityError, match="size > 0 and a margin >= 0"):
         list(tile_runs(xy, 0.0, 1.0))
 

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from mapquality.errors import MapFormatError
-from mapquality.io.times import TimeUnitArg
+from mapquality.io.times import TimeUnitArg, on_clock_of
 from mapquality.pointmap import PointMap
 
 
@@ -104,10 +104,6 @@ def read_e57_columns(path: str | os.PathLike[str]) -> tuple[np.ndarray, dict[str
     return np.concatenate(xyz_parts), columns, meta
 
 
-#: Per-point time stamps within this of a scan's start (seconds) are on the start's clock already.
-_SAME_CLOCK_S = 86_400.0
-
-
 def scan_times(
     starts: np.ndarray, stamps: list[np.ndarray | None], counts: list[int]
 ) -> tuple[str, np.ndarray | None, str]:
@@ -132,7 +128,7 @@ def scan_times(
         for start, stamp, n in zip(starts, stamps, counts):
             if stamp is None:
                 parts.append(np.full(n, start))
-            elif _on_clock_of(stamp, start):
+            elif on_clock_of(stamp, start):
                 parts.append(stamp)  # already on the start's clock
             else:
                 parts.append(start + stamp)  # the standard: seconds since the scan's start
@@ -147,13 +143,6 @@ def scan_times(
                                    "start times, so their times cannot be put on one clock; read "
                                    "without time (stage 1 only)")
     return "timestamp", np.concatenate(given), ""
-
-
-def _on_clock_of(stamp: np.ndarray, start: float) -> bool:
-    """Whether time stamps are on the clock of a scan start (within :data:`_SAME_CLOCK_S` of it)
-    rather than seconds since it."""
-    finite = stamp[np.isfinite(stamp)]
-    return finite.size > 0 and float(np.median(np.abs(finite - start))) <= _SAME_CLOCK_S
 
 
 def _time_stamps(e57: Any, header: Any) -> np.ndarray:

@@ -35,7 +35,13 @@ from typing import Any
 import numpy as np
 
 from mapquality.errors import MapFormatError
-from mapquality.io.times import TimeUnitArg, detect_time_unit, find_time_field, to_seconds
+from mapquality.io.times import (
+    TimeUnitArg,
+    detect_time_unit,
+    find_time_field,
+    on_clock_of,
+    to_seconds,
+)
 from mapquality.pointmap import PointMap, Trajectory
 
 CLOUD_TYPE = "sensor_msgs/msg/PointCloud2"
@@ -51,8 +57,6 @@ POINT_FIELD_TYPES: dict[int, str] = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4"
 #: A cloud of at least this many points decides the unit of the per-point times for the recording.
 _UNIT_POINTS = 1000
 
-#: Per-point times within this of the message stamp (seconds) are on its clock already.
-_SAME_CLOCK_S = 86_400.0
 
 
 def is_bag(path: str | os.PathLike[str]) -> bool:
@@ -257,7 +261,7 @@ def read_bag_scans(
                 if unit is None and raw_t.size >= _UNIT_POINTS:
                     unit = this  # decided on the first full cloud, for all (a few points could mislead)
                 t = to_seconds(raw_t, this)
-                if not (np.isfinite(t).any() and abs(float(np.nanmedian(t)) - stamp) <= _SAME_CLOCK_S):
+                if not on_clock_of(t, stamp):
                     t = stamp + t  # offsets from the stamp, as the drivers write them
             else:
                 t = np.full(xyz.shape[0], stamp)
@@ -403,7 +407,7 @@ def read_bag(
     Raises:
         MapFormatError: see the functions named; no cloud within the poses' span.
     """
-    from mapquality.io.scans import CLOCK_SLACK_S, apply_extrinsic, assemble_scans
+    from mapquality.io.scans import CLOCK_SLACK_S, apply_extrinsic, assemble_scans, pose_reach
 
     p = Path(path)
     scans = read_bag_scans(p, topic=topic, every=every, time_field=time_field, time_unit=time_unit,
@@ -428,10 +432,9 @@ def read_bag(
         trajectory = Trajectory(trajectory.times_s - trajectory.times_s[0] + start, trajectory.positions_xyz,
                                 trajectory.quats_xyzw)
     T = trajectory.times_s
-    # the poses reach one interval beyond their ends (mapquality.io.scans.poses_at): a cloud takes
-    # the pose at its first point, or deskewed each point its own, so those must lie within
-    lo, hi = (T[0] - (T[1] - T[0]), T[-1] + (T[-1] - T[-2])) if T.size > 1 else (T[0] - CLOCK_SLACK_S,
-                                                                                T[-1] + CLOCK_SLACK_S)
+    # a cloud takes the pose at its first point, or deskewed each point its own: those must lie
+    # where the poses reach
+    lo, hi = pose_reach(T) if T.size > 1 else (T[0] - CLOCK_SLACK_S, T[-1] + CLOCK_SLACK_S)
     inside = [s for s in scans if s.times_s is not None and float(s.times_s.min()) >= lo
               and (float(s.times_s.max()) if deskew else float(s.times_s.min())) <= hi]
     if not inside:

@@ -116,8 +116,9 @@ def poses_at(trajectory: Trajectory, times_s: np.ndarray) -> tuple[Any, np.ndarr
     t = np.asarray(times_s, dtype=np.float64)
     k = np.clip(np.searchsorted(T, t, side="right") - 1, 0, T.size - 2)
     f = (t - T[k]) / (T[k + 1] - T[k])
-    if t.size and (f.min() < -1.0 or f.max() > 2.0):
-        bad = float(t[np.argmax(np.maximum(-1.0 - f, f - 2.0))])
+    lo, hi = pose_reach(T)
+    if t.size and (t.min() < lo or t.max() > hi):
+        bad = float(t[np.argmax(np.maximum(lo - t, t - hi))])
         raise MapFormatError(
             f"time {bad:.6f} s lies more than one pose interval outside the trajectory "
             f"({T[0]:.6f} .. {T[-1]:.6f} s): expected point times on the trajectory's clock")
@@ -126,6 +127,13 @@ def poses_at(trajectory: Trajectory, times_s: np.ndarray) -> tuple[Any, np.ndarr
     rot = R[k] * Rotation.from_rotvec(step[k] * f[:, None])
     pos = P[k] + (P[k + 1] - P[k]) * f[:, None]
     return rot, pos
+
+
+def pose_reach(times_s: np.ndarray) -> tuple[float, float]:
+    """The span :func:`poses_at` gives poses over: the trajectory's own times, one interval (its
+    first, its last) beyond each end."""
+    T = np.asarray(times_s, dtype=np.float64)
+    return float(T[0] - (T[1] - T[0])), float(T[-1] + (T[-1] - T[-2]))
 
 
 def assemble_scans(

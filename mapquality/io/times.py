@@ -220,3 +220,17 @@ def restarting_runs(times_s: np.ndarray) -> int | None:
     if float(np.mean(d[within] >= 0)) < 0.9:
         return None
     return int(starts.size)
+
+
+#: Per-point times within this of a reference instant (seconds: a day) are on its clock already,
+#: rather than offsets from it.
+SAME_CLOCK_S = 86_400.0
+
+
+def on_clock_of(times_s: np.ndarray, reference_s: float) -> bool:
+    """Whether per-point times are on the clock of ``reference_s`` (an E57 scan's start, a ROS
+    message's stamp): their median within :data:`SAME_CLOCK_S` of it, rather than seconds since
+    it. False when no time is finite."""
+    finite = np.asarray(times_s, dtype=np.float64)
+    finite = finite[np.isfinite(finite)]
+    return finite.size > 0 and float(np.median(np.abs(finite - reference_s))) <= SAME_CLOCK_S
