@@ -171,7 +171,7 @@ def cmd_info(args: argparse.Namespace) -> int:
                 print(f"  {t}  {m}  {n:,} messages" + (f" (about {hz:g} a second over the recording)"
                                                         if hz is not None else ""))
             print(f"put its clouds together with: mapquality assemble {args.map} --topic CLOUDS "
-                  "--trajectory-topic POSES (or --trajectory FILE) -o map.ply")
+                  "--trajectory-topic POSES (an odometry topic, or /tf; or --trajectory FILE) -o map.ply")
         return 0
     pmap = _read(args.map, args)
     summary = describe_map(pmap)
@@ -203,7 +203,7 @@ def cmd_assemble(args: argparse.Namespace) -> int:
     if args.trajectory is None and not (bag and args.trajectory_topic is not None):
         raise MapFormatError("give the poses: --trajectory FILE (TUM or KITTI)"
                              + (", or --trajectory-topic TOPIC of the bag" if bag else ""))
-    for name in ("topic", "trajectory_topic"):
+    for name in ("topic", "trajectory_topic", "world_frame"):
         if getattr(args, name) is not None and not bag:
             raise MapFormatError(f"--{name.replace('_', '-')} is for a ROS bag; {args.scans[0]} is not one")
     traj = None if args.trajectory is None else read_trajectory(
@@ -215,7 +215,7 @@ def cmd_assemble(args: argparse.Namespace) -> int:
     try:
         if bag:
             pmap = read_bag(args.scans[0], traj, topic=args.topic, trajectory_topic=args.trajectory_topic,
-                            extrinsic=extrinsic, every=args.every, deskew=args.deskew, time_field=args.time_field,
+                            world_frame=args.world_frame, extrinsic=extrinsic, every=args.every, deskew=args.deskew, time_field=args.time_field,
                             time_unit=args.time_unit, clock_from_first_point=from_first, progress=progress)
         else:
             assert traj is not None
@@ -440,7 +440,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the sensor's poses: TUM (t x y z qx qy qz qw) or KITTI (3x4) with --trajectory-times or --period")
     p.add_argument("--topic", default=None, help="ROS bag: the PointCloud2 topic (default: the only one)")
     p.add_argument("--trajectory-topic", default=None,
-                   help="ROS bag: take the poses from this Odometry / PoseStamped topic instead of --trajectory")
+                   help="ROS bag: take the poses from this Odometry / PoseStamped topic instead of --trajectory, "
+                        "or from the transform tree (/tf, with /tf_static): the clouds' frame looked up in it")
+    p.add_argument("--world-frame", default=None,
+                   help="ROS bag, poses from /tf: the fixed frame to place the clouds in (default: the root of "
+                        "the clouds' frame's tree, as map)")
     p.add_argument("--extrinsic", default=None, metavar="'X Y Z QX QY QZ QW'",
                    help="the sensor's pose in the frame the poses are of (an odometry's body): scans are moved by it first")
     p.add_argument("--every", type=int, default=1, help="ROS bag: keep every N-th cloud (default: all)")

@@ -442,3 +442,146 @@ def test_an_empty_first_cloud_does_not_decide_the_time_unit(tmp_path: Path) -> N
     scans = read_bag_scans(path)
     assert len(scans) == 2  # the empty message is no scan
     np.testing.assert_allclose(scans[0].times_s, T0 + 0.1 + np.arange(1500) * 50e-6, atol=1e-6)
+
+
+def _transform(ts, t: float, parent: str, child: str, pos, quat, *, ros1: bool):
+    g = ts.types
+    return g["geometry_msgs/msg/TransformStamped"](
+        header=_header(ts, t, parent, ros1), child_frame_id=child,
+        transform=g["geometry_msgs/msg/Transform"](
+            translation=g["geometry_msgs/msg/Vector3"](x=pos[0], y=pos[1], z=pos[2]),
+            rotation=g["geometry_msgs/msg/Quaternion"](x=quat[0], y=quat[1], z=quat[2], w=quat[3])))
+
+
+def _tf_bag(path: Path, rng: np.random.Generator) -> tuple[list, object]:
+    """A recording whose poses are only transforms, as Cartographer leaves them: ``map -> odom``
+    (the SLAM's correction: turned 10 degrees, sliding 0.5 m/s along y, at 5 Hz) and ``odom ->
+    base_link`` (the odometry of :func:`_motion`, 20 Hz) on /tf; ``base_link -> mount`` on /tf too
+    but fixed (0.2 m up, published again and again as robot_state_publisher does), ``mount ->
+    velodyne`` on /tf_static (0.1 m up, turned 90 degrees about z). The clouds are in ``velodyne``.
+    Returns the sweeps and the true pose of velodyne in map as a function of time."""
+    from rosbags.typesys import get_types_from_msg
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    ts.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
+    odo = _motion()
+    turn = Rotation.from_euler("z", 10, degrees=True)
+    yaw = Rotation.from_euler("z", 90, degrees=True)
+    msgs = [("/tf_static", "tf2_msgs/msg/TFMessage", T0, ts.types["tf2_msgs/msg/TFMessage"](
+        transforms=[_transform(ts, T0, "mount", "velodyne", [0, 0, 0.1], yaw.as_quat(), ros1=True)]))]
+    for t in T0 + np.arange(0.0, 0.61, 0.2):
+        corr = _transform(ts, t, "map", "odom", [0.0, 0.5 * (t - T0), 0.0], turn.as_quat(), ros1=True)
+        msgs.append(("/tf", "tf2_msgs/msg/TFMessage", t, ts.types["tf2_msgs/msg/TFMessage"](transforms=[corr])))
+    for t, pos, q in zip(odo.times_s, odo.positions_xyz, odo.quats_xyzw):
+        both = [_transform(ts, t, "/odom", "base_link", pos, q, ros1=True),  # a leading slash, as ROS 1 allows
+                _transform(ts, t, "base_link", "mount", [0, 0, 0.2], [0, 0, 0, 1.0], ros1=True)]
+        msgs.append(("/tf", "tf2_msgs/msg/TFMessage", t, ts.types["tf2_msgs/msg/TFMessage"](transforms=both)))
+    sweeps = _sweeps(rng)
+    for stamp, pts, off in sweeps:
+        cols = {"x": pts[:, 0].astype(np.float32), "y": pts[:, 1].astype(np.float32),
+                "z": pts[:, 2].astype(np.float32), "t": np.round(off * 1e9).astype(np.uint32)}
+        cloud = _cloud(ts, stamp, cols, ros1=True)
+        cloud.header.frame_id = "velodyne"
+        msgs.append(("/velodyne_points", "sensor_msgs/msg/PointCloud2", stamp + 0.1, cloud))
+    _write(path, sorted(msgs, key=lambda m: m[2]), ros1=True, ts=ts)
+
+    def truth(t: np.ndarray, pts: np.ndarray) -> np.ndarray:
+        rot, pos = poses_at(odo, t)
+        sensor = yaw.apply(pts) + [0, 0, 0.3]  # velodyne -> base_link
+        in_odom = rot.apply(sensor) + pos
+        return turn.apply(in_odom) + np.c_[np.zeros(t.size), 0.5 * (t - T0), np.zeros(t.size)]
+
+    return sweeps, truth
+
+
+def test_poses_from_the_transform_tree_place_the_clouds_through_the_whole_chain(tmp_path: Path) -> None:
+    """--trajectory-topic /tf: the clouds' frame is looked up in the tree (map -> odom -> base_link
+    moving, base_link -> mount -> velodyne fixed, on /tf and /tf_static), every point deskewed with
+    the chain at its own time, exactly (each link moves linearly at a constant turn rate)."""
+    path = tmp_path / "carto.bag"
+    sweeps, truth = _tf_bag(path, np.random.default_rng(11))
+    pmap = read_bag(path, trajectory_topic="/tf", deskew=True)
+    order = np.argsort(pmap.times_s, kind="stable")
+    t_all = np.concatenate([stamp + off for stamp, _, off in sweeps])
+    pts_all = np.concatenate([pts.astype(np.float32).astype(np.float64) for _, pts, _ in sweeps])
+    want = truth(t_all, pts_all)
+    got = (pmap.points_xyz + pmap.origin_xyz)[order]
+    np.testing.assert_allclose(got, want[np.argsort(t_all, kind="stable")], atol=1e-5)
+    note = pmap.metadata["bag_notes"][0]
+    assert "frame 'base_link' in 'map' along map -> odom -> base_link -> mount -> velodyne (2 moving transforms" in note
+    assert "moved from 'velodyne' into 'base_link'" in note
+    # in the odometry's frame instead: the map -> odom correction is left out
+    in_odom = read_bag(path, trajectory_topic="/tf", world_frame="odom", deskew=True)
+    turn, shift = Rotation.from_euler("z", 10, degrees=True), np.c_[np.zeros(t_all.size), 0.5 * (t_all - T0), 0 * t_all]
+    want_odom = turn.inv().apply(want - shift)
+    np.testing.assert_allclose((in_odom.points_xyz + in_odom.origin_xyz)[np.argsort(in_odom.times_s, kind="stable")],
+                               want_odom[np.argsort(t_all, kind="stable")], atol=1e-5)
+
+
+def test_a_transform_tree_that_cannot_place_the_clouds_is_one_clear_error(tmp_path: Path) -> None:
+    path = tmp_path / "carto.bag"
+    _tf_bag(path, np.random.default_rng(12))
+    with pytest.raises(MapFormatError, match=r"frame 'base' is not above the clouds' frame .*expected one of mount, "
+                                             r"base_link, odom, map"):
+        read_bag(path, trajectory_topic="/tf", world_frame="base")
+    with pytest.raises(MapFormatError, match="nothing moves on the chain base_link -> mount -> velodyne"):
+        read_bag(path, trajectory_topic="/tf", world_frame="base_link")
+    with pytest.raises(MapFormatError, match="nothing moves on the chain mount -> velodyne"):
+        read_bag(path, trajectory_topic="/tf_static")  # the static tree alone
+    with pytest.raises(MapFormatError, match="expected nav_msgs/msg/Odometry or .* \\(or a transform topic such as /tf\\)"):
+        read_bag(path, trajectory_topic="/velodyne_points")
+    odom = tmp_path / "odom.bag"
+    _ouster_bag(odom, ros1=True, rng=np.random.default_rng(12))
+    with pytest.raises(MapFormatError, match="--world-frame is for poses from a transform topic"):
+        read_bag(odom, trajectory_topic="/odom", world_frame="map")
+
+
+def test_the_command_line_takes_poses_from_the_transform_tree_and_says_how(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    path = tmp_path / "carto.bag"
+    _tf_bag(path, np.random.default_rng(13))
+    out = tmp_path / "map.ply"
+    res = subprocess.run([sys.executable, "-m", "mapquality.cli", "assemble", str(path), "--trajectory-topic", "/tf",
+                          "--world-frame", "/map", "--deskew", "-o", str(out)], capture_output=True, text=True,
+                         check=False)
+    assert res.returncode == 0, res.stderr
+    assert "1,200 points from 3 scans" in res.stdout
+    assert "note: poses from /tf: frame 'base_link' in 'map' along map -> odom -> base_link" in res.stderr
+    res = subprocess.run([sys.executable, "-m", "mapquality.cli", "assemble", str(path), "--trajectory-topic", "/tf",
+                          "--world-frame", "world", "-o", str(out)], capture_output=True, text=True, check=False)
+    assert res.returncode == 1 and len(res.stderr.strip().splitlines()) == 1
+    assert "frame 'world' is not above the clouds' frame" in res.stderr
+
+
+def test_a_frame_with_two_parents_or_none_is_named(tmp_path: Path) -> None:
+    from rosbags.typesys import get_types_from_msg
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    ts.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
+    TF = ts.types["tf2_msgs/msg/TFMessage"]
+    pts = np.random.default_rng(14).uniform(-5, 5, (50, 3)).astype(np.float32)
+
+    def bag(name: str, parents: list[str], frame: str) -> Path:
+        msgs = []
+        for k in range(3):
+            t = T0 + 0.1 * k
+            msgs.append(("/tf", "tf2_msgs/msg/TFMessage", t, TF(transforms=[
+                _transform(ts, t, p, "base_link", [0.1 * k, 0, 0], [0, 0, 0, 1.0], ros1=True) for p in parents])))
+        cloud = _cloud(ts, T0 + 0.1, {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2]}, ros1=True)
+        cloud.header.frame_id = frame
+        msgs.append(("/points", "sensor_msgs/msg/PointCloud2", T0 + 0.15, cloud))
+        path = tmp_path / name
+        _write(path, sorted(msgs, key=lambda m: m[2]), ros1=True, ts=ts)
+        return path
+
+    with pytest.raises(MapFormatError, match="frame 'base_link' has two parents in the bag's transforms "
+                                             r"\('odom' and 'map'\)"):
+        read_bag(bag("two.bag", ["odom", "map"], "base_link"), trajectory_topic="/tf")
+    with pytest.raises(MapFormatError, match=r"the clouds' frame 'lidar' is in none of the transforms on /tf or "
+                                             r"/tf_static \(their frames: base_link, odom\)"):
+        read_bag(bag("none.bag", ["odom"], "lidar"), trajectory_topic="/tf")
+    ok = read_bag(bag("ok.bag", ["odom"], "base_link"), trajectory_topic="/tf")  # the clouds of the moving frame
+    np.testing.assert_allclose(ok.points_xyz + ok.origin_xyz, pts + [0.1, 0, 0], atol=1e-6)
+    assert "along odom -> base_link (1 moving transform, 3 poses)" in ok.metadata["bag_notes"][0]

@@ -142,7 +142,7 @@ def bag_summary(path: str | os.PathLike[str]) -> tuple[list[tuple[str, str, int]
 
 
 def _pick_topic(path: Path, topics: list[tuple[str, str, int]], wanted: str | None, types: Sequence[str],
-                what: str) -> str:
+                what: str, hint: str = "") -> str:
     """The topic to read: ``wanted`` (which must have one of ``types``), or the only one of them."""
     of_type = [t for t, m, _ in topics if m in types]
     listing = ", ".join(f"{t} ({m})" for t, m, _ in topics) or "none"
@@ -151,12 +151,12 @@ def _pick_topic(path: Path, topics: list[tuple[str, str, int]], wanted: str | No
         if not found:
             raise MapFormatError(f"{path}: no topic {wanted}; the bag has: {listing}")
         if found[0][1] not in types:
-            raise MapFormatError(f"{path}: topic {wanted} is {found[0][1]}, expected {' or '.join(types)}")
+            raise MapFormatError(f"{path}: topic {wanted} is {found[0][1]}, expected {' or '.join(types)}{hint}")
         return wanted
     if len(of_type) == 1:
         return of_type[0]
     if not of_type:
-        raise MapFormatError(f"{path}: no {what} topic ({' or '.join(types)}); the bag has: {listing}")
+        raise MapFormatError(f"{path}: no {what} topic ({' or '.join(types)}{hint}); the bag has: {listing}")
     raise MapFormatError(f"{path}: several {what} topics ({', '.join(of_type)}): name one")
 
 
@@ -307,7 +307,8 @@ def read_bag_trajectory(path: str | os.PathLike[str], *, topic: str | None = Non
 def _bag_poses(p: Path, topic: str | None) -> tuple[Trajectory, str]:
     """:func:`read_bag_trajectory` and the frame the poses are of (an Odometry's
     ``child_frame_id``; "" when the message type does not say)."""
-    wanted = _pick_topic(p, bag_topics(p), topic, POSE_TYPES, "pose")
+    wanted = _pick_topic(p, bag_topics(p), topic, POSE_TYPES, "pose",
+                         hint=" (or a transform topic such as /tf)")
     times, pos, quat = [], [], []
     frame = ""
     with _reader(p) as reader:
@@ -331,6 +332,8 @@ def _bag_poses(p: Path, topic: str | None) -> tuple[Trajectory, str]:
 
 
 TF_TYPE = "tf2_msgs/msg/TFMessage"
+#: Transform messages: tf2's, and the old ``tf`` package's of early ROS 1 recordings.
+TF_TYPES = (TF_TYPE, "tf/msg/tfMessage")
 
 
 def static_transforms(path: str | os.PathLike[str]) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]:
@@ -350,6 +353,135 @@ def static_transforms(path: str | os.PathLike[str]) -> dict[tuple[str, str], tup
                 out[key] = (np.array([v.x, v.y, v.z], dtype=np.float64),
                             np.array([r.x, r.y, r.z, r.w], dtype=np.float64))
     return out
+
+
+def _tf_series(reader: Any, topic: str) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Every transform on ``topic`` (a ``TFMessage`` topic, as ``/tf``), by edge: ``(parent, child)
+    -> (times s, translations (n, 3), quaternions xyzw (n, 4))`` in time order, one per stamp."""
+    raw_series: dict[tuple[str, str], list[tuple[float, tuple[float, ...]]]] = {}
+    conns = [c for c in reader.connections if c.topic == topic]
+    for conn, bag_ns, raw in reader.messages(connections=conns):
+        for tr in reader.deserialize(raw, conn.msgtype).transforms:
+            v, r = tr.transform.translation, tr.transform.rotation
+            key = (str(tr.header.frame_id).lstrip("/"), str(tr.child_frame_id).lstrip("/"))
+            raw_series.setdefault(key, []).append(
+                (_stamp_s(tr.header, bag_ns), (v.x, v.y, v.z, r.x, r.y, r.z, r.w)))
+    out = {}
+    for key, rows in raw_series.items():
+        t = np.array([r[0] for r in rows])
+        vals = np.array([r[1] for r in rows], dtype=np.float64)
+        order = np.argsort(t, kind="stable")
+        t, vals = t[order], vals[order]
+        _, first = np.unique(t, return_index=True)  # one transform per stamp
+        q = vals[first, 3:]
+        norm = np.linalg.norm(q, axis=1)
+        if not np.all(np.abs(norm - 1.0) < 1e-3):
+            raise MapFormatError(f"{topic}: the transform {key[0]} -> {key[1]} has rotations that are not unit "
+                                 "quaternions")
+        out[key] = (t[first], vals[first, :3], q / norm[:, None])
+    return out
+
+
+def tf_trajectory(
+    path: str | os.PathLike[str],
+    cloud_frame: str,
+    *,
+    topic: str = "/tf",
+    world_frame: str | None = None,
+) -> tuple[Trajectory, str, tuple[np.ndarray, np.ndarray] | None, str]:
+    """The poses of the clouds' frame from the recording's transform tree (``topic``, as ``/tf``,
+    with ``/tf_static``), as a SLAM system that publishes only transforms (Cartographer's
+    ``map -> odom -> base_link``) leaves them.
+
+    The chain of transforms from ``cloud_frame`` up to ``world_frame`` (None = the root of its
+    tree) is split at its last *moving* transform (one whose value changes over the recording):
+    above it, the moving transforms are interpolated, each between its own stamps (positions
+    linear, rotations along the shortest arc, as tf does) and composed at every stamp of any of them
+    within the span they all cover; that is the trajectory of the moving transform's child frame
+    (the robot's body). Below it the transforms are fixed (``/tf_static``, or on ``topic`` with
+    one value): they are the extrinsic that moves the clouds into the body frame.
+
+    Returns:
+        (trajectory of the body frame in the world frame, the body frame's name, the extrinsic
+        ``(translation, quaternion xyzw)`` with ``p_body = R p_cloud + t`` or None when the
+        clouds are of the body frame itself, a one-line description of the chain).
+
+    Raises:
+        MapFormatError: the clouds' frame is in no transform, the world frame is not above it, a
+            frame has two parents, nothing on the chain moves, or the moving transforms share no
+            time.
+    """
+    from scipy.spatial.transform import Rotation
+
+    from mapquality.io.scans import poses_at
+
+    p = Path(path)
+    cloud = cloud_frame.lstrip("/")
+    world_frame = None if world_frame is None else world_frame.lstrip("/")
+    with _reader(p) as reader:
+        series = _tf_series(reader, topic)
+    fixed = static_transforms(p)
+    # child -> (parent, times or None, translations, quaternions); a tf tree has one parent a frame
+    parent_of: dict[str, tuple[str, np.ndarray | None, np.ndarray, np.ndarray]] = {}
+    edges: list[tuple[tuple[str, str], tuple[np.ndarray | None, np.ndarray, np.ndarray]]] = list(series.items())
+    edges += [(k, (None, v[None, :], q[None, :])) for k, (v, q) in fixed.items() if k not in series]
+    for (parent, child), (t, v, q) in edges:
+        if child in parent_of and parent_of[child][0] != parent:
+            raise MapFormatError(f"{p}: frame '{child}' has two parents in the bag's transforms "
+                                 f"('{parent_of[child][0]}' and '{parent}'): expected one tree")
+        moves = t is not None and t.size > 1 and bool(np.ptp(np.c_[v, q], axis=0).max() > 1e-9)
+        parent_of[child] = (parent, t if moves else None, v, q)
+    frames = sorted({f for k, _ in edges for f in k})
+    if cloud not in frames:
+        raise MapFormatError(f"{p}: the clouds' frame '{cloud}' is in none of the transforms on {topic} or "
+                             f"/tf_static (their frames: {', '.join(frames) or 'none'})")
+    up = [cloud]
+    while up[-1] in parent_of and up[-1] != world_frame:
+        nxt = parent_of[up[-1]][0]
+        if nxt in up:
+            raise MapFormatError(f"{p}: the bag's transforms go round in a loop through frame '{nxt}'")
+        up.append(nxt)
+    if world_frame is not None and up[-1] != world_frame:
+        raise MapFormatError(f"{p}: frame '{world_frame}' is not above the clouds' frame in the bag's "
+                             f"transforms (the chain: {' -> '.join(reversed(up))}): expected one of "
+                             f"{', '.join(up[1:]) or 'none'}")
+    chain = [(parent_of[f][0], f, *parent_of[f][1:]) for f in reversed(up[:-1])]  # world first
+    moving = [i for i, e in enumerate(chain) if e[2] is not None]
+    if not moving:
+        raise MapFormatError(f"{p}: nothing moves on the chain {' -> '.join(reversed(up))} of the bag's "
+                             f"transforms ({topic}): expected a moving transform, as odom -> base_link")
+    m = moving[-1]
+    spans = [(float(chain[i][2][0]), float(chain[i][2][-1])) for i in moving]  # type: ignore[index]
+    lo, hi = max(s[0] for s in spans), min(s[1] for s in spans)
+    times = np.unique(np.concatenate([chain[i][2] for i in moving]))  # type: ignore[misc]
+    times = times[(times >= lo) & (times <= hi)]
+    if times.size < 2:
+        raise MapFormatError(f"{p}: the moving transforms of {' -> '.join(reversed(up))} share no span of "
+                             "time: expected them published over the same part of the recording")
+
+    def compose(part: list[Any], n: int) -> tuple[Any, np.ndarray]:
+        rot, pos = Rotation.identity(n), np.zeros((n, 3))
+        for _, _, t_e, v_e, q_e in part:
+            if t_e is None:
+                r_e, p_e = Rotation.from_quat(np.repeat(q_e[:1], n, axis=0)), np.repeat(v_e[:1], n, axis=0)
+            else:
+                r_e, p_e = poses_at(Trajectory(t_e, v_e, q_e), times)
+            pos = rot.apply(p_e) + pos
+            rot = rot * r_e
+        return rot, pos
+
+    rot, pos = compose(chain[: m + 1], times.size)
+    body = chain[m][1]
+    extrinsic = None
+    if m + 1 < len(chain):
+        r_x, p_x = compose(chain[m + 1:], 1)
+        extrinsic = (p_x[0], r_x.as_quat()[0])
+    path_txt = " -> ".join([chain[0][0], *(e[1] for e in chain)])
+    note = (f"poses from {topic}: frame '{body}' in '{chain[0][0]}' along {path_txt} ({len(moving)} moving "
+            f"transform{'s' if len(moving) != 1 else ''}, {times.size:,} poses)"
+            + (f", the clouds moved from '{cloud}' into '{body}' by the fixed transforms below it" if extrinsic
+               is not None else ""))
+    return Trajectory(times, pos, rot.as_quat()), body, extrinsic, note
 
 
 def frame_transform(tf: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]], source: str,
@@ -388,6 +520,7 @@ def read_bag(
     *,
     topic: str | None = None,
     trajectory_topic: str | None = None,
+    world_frame: str | None = None,
     extrinsic: tuple[np.ndarray, np.ndarray] | None = None,
     every: int = 1,
     deskew: bool = False,
@@ -398,7 +531,8 @@ def read_bag(
 ) -> PointMap:
     """One map from a recording: its clouds (:func:`read_bag_scans`) placed with ``trajectory``
     (a file's poses on the stamps' clock) or the poses on ``trajectory_topic``
-    (:func:`read_bag_trajectory`), moved by ``extrinsic`` first, by
+    (:func:`read_bag_trajectory`; for a transform topic such as ``/tf``, the clouds' frame in
+    ``world_frame`` by :func:`tf_trajectory`), moved by ``extrinsic`` first, by
     :func:`mapquality.io.scans.assemble_scans` (``clock_from_first_point``: the file's pose times
     count from the first cloud's first point, a KITTI trajectory ``--period`` apart). Clouds recorded before the first pose or after
     the last (odometry starts after the driver) are left out; ``metadata["bag_scans_outside"]``
@@ -413,9 +547,23 @@ def read_bag(
     scans = read_bag_scans(p, topic=topic, every=every, time_field=time_field, time_unit=time_unit,
                            progress=progress)
     notes: list[str] = []
-    if trajectory is None:
+    cloud = str(scans[0].metadata.get("frame_id", "")).lstrip("/")
+    tf_topic = trajectory is None and any(t == trajectory_topic and m in TF_TYPES for t, m, _ in bag_topics(p))
+    if world_frame is not None and not tf_topic:
+        raise MapFormatError("--world-frame is for poses from a transform topic (--trajectory-topic /tf)")
+    if tf_topic:
+        assert trajectory_topic is not None
+        if not cloud:
+            raise MapFormatError(f"{p}: the clouds carry no frame_id to look up in {trajectory_topic}: expected "
+                                 "the sensor's frame in their header")
+        trajectory, body, found, note = tf_trajectory(p, cloud, topic=trajectory_topic, world_frame=world_frame)
+        notes.append(note)
+        if extrinsic is not None and found is not None:
+            notes.append(f"--extrinsic was used as the pose of the clouds in '{body}' instead of the bag's fixed "
+                         "transforms")
+        extrinsic = found if extrinsic is None else extrinsic
+    elif trajectory is None:
         trajectory, body = _bag_poses(p, trajectory_topic)
-        cloud = str(scans[0].metadata.get("frame_id", "")).lstrip("/")
         if extrinsic is None and body and cloud and body.lstrip("/") != cloud:
             # odometry of the robot's body, clouds of the LiDAR: the static transform between them
             extrinsic = frame_transform(static_transforms(p), cloud, body)
