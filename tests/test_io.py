@@ -617,6 +617,43 @@ def test_tum_trajectory_and_t_min(tmp_path: Path) -> None:
         read_trajectory(tmp_path / "none.txt")
 
 
+def test_trajectory_tables_are_read_by_their_column_names(tmp_path: Path) -> None:
+    """EuRoC's ground truth (ns, w first, velocity columns after), Newer College's (sec + nsec),
+    an odometry topic exported by ``rostopic echo -p`` (strings among the numbers, the header stamp
+    preferred to the receive time): the same two poses from each."""
+    h = np.sqrt(0.5)
+    want_t = np.array([1403636579.5, 1403636579.75])
+    want_p = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+    want_q = np.array([[0, 0, 0, 1.0], [0, 0, h, h]])
+    (tmp_path / "euroc.csv").write_text(
+        "#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], q_RS_y [], q_RS_z [], "
+        "v_RS_R_x [m s^-1], v_RS_R_y [m s^-1], v_RS_R_z [m s^-1]\n"
+        "1403636579500000000,1,2,3,1,0,0,0,9,9,9\n"
+        f"1403636579750000000,4,5,6,{h},0,0,{h},9,9,9\n")
+    (tmp_path / "newer.csv").write_text(
+        "#sec,nsec,x,y,z,qx,qy,qz,qw\n1403636579,500000000,1,2,3,0,0,0,1\n"
+        f"1403636579,750000000,4,5,6,0,0,{h},{h}\n")
+    (tmp_path / "odom.csv").write_text(
+        "%time,field.header.seq,field.header.stamp,field.header.frame_id,field.child_frame_id,"
+        "field.pose.pose.position.x,field.pose.pose.position.y,field.pose.pose.position.z,"
+        "field.pose.pose.orientation.x,field.pose.pose.orientation.y,field.pose.pose.orientation.z,"
+        "field.pose.pose.orientation.w,field.twist.twist.linear.x\n"
+        "1403636579600000000,0,1403636579500000000,map,base_link,1,2,3,0,0,0,1,0.5\n"
+        f"1403636579850000000,1,1403636579750000000,map,base_link,4,5,6,0,0,{h},{h},0.5\n")
+    for name in ("euroc.csv", "newer.csv", "odom.csv"):
+        tr = read_trajectory(tmp_path / name)
+        np.testing.assert_allclose(tr.times_s, want_t, rtol=0, atol=1e-6, err_msg=name)
+        np.testing.assert_array_equal(tr.positions_xyz, want_p, err_msg=name)
+        np.testing.assert_allclose(tr.quats_xyzw, want_q, atol=1e-15, err_msg=name)
+    (tmp_path / "noq.csv").write_text("time,x,y,z,qw\n0,1,2,3,1\n")
+    with pytest.raises(MapFormatError, match="the header names no column for qx, qy, qz \\(its columns: time, x, y, z, "
+                                             "qw\\): expected a time, x y z and qx qy qz qw"):
+        read_trajectory(tmp_path / "noq.csv")
+    (tmp_path / "gap.csv").write_text("time,x,y,z,qx,qy,qz,qw\n0,1,2,3,0,0,0,1\n1,1,,3,0,0,0,1\n")
+    with pytest.raises(MapFormatError, match="line 3 has no number in every pose column"):
+        read_trajectory(tmp_path / "gap.csv")
+
+
 def test_kitti_trajectory_times_and_quaternions(tmp_path: Path) -> None:
     c, s = np.cos(np.pi / 2), np.sin(np.pi / 2)
     rz90 = np.array([[c, -s, 0, 1.0], [s, c, 0, 2.0], [0, 0, 1, 3.0]])

@@ -1,6 +1,12 @@
-"""Trajectories: TUM (``t x y z qx qy qz qw``) and KITTI (3x4 row-major poses plus a times file).
+"""Trajectories: TUM (``t x y z qx qy qz qw``), KITTI (3x4 row-major poses plus a times file) and
+tables with a header that names their columns.
 
-TUM lines may be separated by spaces or commas; ``#`` starts a comment. KITTI poses have no times:
+TUM lines may be separated by spaces or commas; ``#`` starts a comment. A first line of column
+names (``#`` before it or not) is read by the names instead (:func:`named_columns`), in any order
+and with other columns between: EuRoC's ground truth (``#timestamp, p_RS_R_x [m], ..., q_RS_w
+[], q_RS_x [], ...``, w first), Newer College's (``#sec,nsec,x,y,z,qx,qy,qz,qw``), an odometry
+topic exported by ``rostopic echo -p`` (``%time,field.header.seq,field.header.stamp,...,
+field.pose.pose.position.x,...``) or a ``timestamp x y z qx qy qz qw`` header. KITTI poses have no times:
 give a times file (one time per line, KITTI odometry's ``times.txt``; a TUM-style first column of
 a longer line is also accepted) or a constant ``period_s`` between poses. Rotations are converted to
 unit quaternions (x, y, z, w) with Shepperd's method, vectorised.
@@ -10,9 +16,10 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import warnings
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -45,6 +52,146 @@ def _load_table(path: Path, what: str) -> np.ndarray:
         bad = int(np.flatnonzero(~np.isfinite(table).all(axis=1))[0])
         raise MapFormatError(f"{path}: {what} has a non-finite number on data line {bad + 1}")
     return table
+
+
+def _norm_name(token: str) -> str:
+    """A column name as matched: lower case, a unit in brackets and ROS's ``field.`` prefix gone."""
+    name = re.sub(r"\[[^\]]*\]|\([^)]*\)", "", token).strip().lower()
+    name = name.lstrip("#%").strip()
+    return name[len("field."):] if name.startswith("field.") else name
+
+
+def _split(line: str) -> list[str]:
+    line = line.strip()
+    if line.startswith("#"):
+        line = line[1:]
+    return [t.strip() for t in line.split(",")] if "," in line else line.split()
+
+
+def _is_number(token: str) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+#: Time columns by preference: a message's header stamp before the time it was received (%time).
+_TIME_NAMES = ("header.stamp", "stamp", "timestamp", "time_stamp", "time", "t", "times", "ts", "%time")
+
+
+def named_columns(names: list[str]) -> dict[str, int | tuple[int, int]] | None:
+    """Which columns of a header hold the pose: ``"t"`` (an index, or ``(seconds, nanoseconds)``
+    indices), ``"x" "y" "z"`` and ``"qx" "qy" "qz" "qw"``; None when the names show no time and
+    position at all (a comment line, not a header).
+
+    Raises:
+        MapFormatError: a time and position are named but a coordinate or rotation part is not.
+    """
+    raw = [t.strip().lower().lstrip("#").strip() for t in names]
+    norm = [_norm_name(t) for t in names]
+    found: dict[str, int | tuple[int, int]] = {}
+
+    def first(rules: list[Any]) -> int | None:
+        for rule in rules:
+            for i, n in enumerate(norm):
+                if (rule(n) if callable(rule) else n == rule):
+                    return i
+        return None
+
+    sec = first(["sec", "secs", lambda n: n.endswith("stamp.sec") or n.endswith("stamp.secs")])
+    nsec = first(["nsec", "nsecs", "nanosec", lambda n: n.endswith("stamp.nanosec") or n.endswith("stamp.nsecs")])
+    if sec is not None and nsec is not None:
+        found["t"] = (sec, nsec)
+    else:
+        pct = raw.index("%time") if "%time" in raw else None
+        for want in _TIME_NAMES:
+            hits = [i for i, n in enumerate(norm) if n == want and (want != "time" or i != pct)]
+            if want == "%time" and pct is not None:
+                hits = [pct]
+            if hits:
+                found["t"] = hits[0]
+                break
+    for a in "xyz":
+        i = first([lambda n, a=a: n.endswith(f"position.{a}") or n.endswith(f"translation.{a}"), a, f"t{a}", f"p{a}", f"p_{a}", f"pos_{a}",
+                   f"position_{a}", f"translation_{a}", f"trans_{a}",
+                   lambda n, a=a: re.fullmatch(rf"p_[a-z0-9_]*_{a}", n) is not None])
+        if i is not None:
+            found[a] = i
+    for c in "xyzw":
+        i = first([lambda n, c=c: n.endswith(f"orientation.{c}") or n.endswith(f"rotation.{c}"), f"q{c}",
+                   f"q_{c}", f"quat_{c}", f"orientation_{c}", f"rotation_{c}", f"rot_{c}",
+                   lambda n, c=c: re.fullmatch(rf"q_[a-z0-9_]*_{c}", n) is not None])
+        if i is not None:
+            found[f"q{c}"] = i
+    if "t" not in found or not any(a in found for a in "xyz"):
+        return None
+    missing = [k for k in ("t", "x", "y", "z", "qx", "qy", "qz", "qw") if k not in found]
+    if missing:
+        raise MapFormatError(f"the header names no column for {', '.join(missing)} (its columns: "
+                             f"{', '.join(n.strip() for n in names)}): expected a time, x y z and qx qy qz qw")
+    return found
+
+
+def _read_named(p: Path, lines: list[str], header: int, time_unit: TimeUnitArg) -> Trajectory | None:
+    """The trajectory of a table whose line ``header`` names its columns; None when it does not."""
+    names = _split(lines[header])
+    try:
+        cols = named_columns(names)
+    except MapFormatError as exc:
+        raise MapFormatError(f"{p}: {exc}") from None
+    if cols is None:
+        return None
+    idx = [c for v in cols.values() for c in (v if isinstance(v, tuple) else (v,))]
+    rows = []
+    for k, line in enumerate(lines[header + 1:], start=header + 2):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        tok = _split(line)
+        try:
+            rows.append([float(tok[i]) for i in idx])
+        except (ValueError, IndexError):
+            raise MapFormatError(f"{p}: line {k} has no number in every pose column "
+                                 f"({', '.join(names[i].strip() for i in idx)})") from None
+    if not rows:
+        raise MapFormatError(f"{p}: trajectory is empty: expected at least one pose under its header")
+    table = np.asarray(rows, dtype=np.float64)
+    if not np.isfinite(table).all():
+        bad = int(np.flatnonzero(~np.isfinite(table).all(axis=1))[0])
+        raise MapFormatError(f"{p}: trajectory has a non-finite number on data line {bad + 1}")
+    at = {k: i for i, k in enumerate(c for v in cols.values() for c in (v if isinstance(v, tuple) else (v,)))}
+    tcol = cols["t"]
+    if isinstance(tcol, tuple):
+        times = table[:, at[tcol[0]]] + 1e-9 * table[:, at[tcol[1]]]
+    else:
+        name = _norm_name(names[tcol])
+        unit = time_unit
+        if unit == "auto":
+            unit, _ = detect_time_unit(name, table[:, at[tcol]])
+        times = to_seconds(table[:, at[tcol]], unit)
+    pos = table[:, [at[cols[a]] for a in "xyz"]]  # type: ignore[index]
+    q = table[:, [at[cols[c]] for c in ("qx", "qy", "qz", "qw")]]  # type: ignore[index]
+    norms = np.linalg.norm(q, axis=1)
+    if np.any(np.abs(norms - 1) > 1e-3):
+        i = int(np.argmax(np.abs(norms - 1)))
+        raise MapFormatError(f"{p}: quaternion on data line {i + 1} has norm {norms[i]:.4g}; expected 1")
+    order = np.argsort(times, kind="stable")
+    return Trajectory(times[order], pos[order], (q / norms[:, None])[order])
+
+
+def _header_line(p: Path) -> tuple[list[str], int] | None:
+    """The file's lines and the index of its first line if that line is words, not numbers."""
+    if not p.is_file():
+        return None
+    try:
+        lines = p.read_bytes().decode("utf-8").splitlines()
+    except UnicodeDecodeError:
+        return None
+    for i, line in enumerate(lines):
+        if line.strip() and line.strip() != "#":
+            tok = _split(line)
+            return (lines, i) if tok and not all(_is_number(t) for t in tok) else None
+    return None
 
 
 def rotation_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
@@ -90,7 +237,7 @@ def read_trajectory(
     period_s: float | None = None,
     time_unit: TimeUnitArg = "auto",
 ) -> Trajectory:
-    """Read a TUM or KITTI trajectory.
+    """Read a TUM or KITTI trajectory, or a table that names its columns (module docstring).
 
     Args:
         path: the poses file.
@@ -110,6 +257,11 @@ def read_trajectory(
             count, or rotations that are not rotations.
     """
     p = Path(path)
+    head = _header_line(p) if fmt == "auto" else None
+    if head is not None:
+        named = _read_named(p, head[0], head[1], time_unit)
+        if named is not None:
+            return named
     table = _load_table(p, "trajectory")
     cols = table.shape[1]
     if fmt == "auto":
