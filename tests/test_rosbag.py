@@ -141,7 +141,7 @@ def test_a_bag_is_assembled_with_its_odometry_deskewed(tmp_path: Path, ros1: boo
     pts = np.concatenate([p for _, p, _ in sweeps]).astype(np.float32).astype(np.float64)
     rot, pos = poses_at(traj, t)
     np.testing.assert_allclose(pmap.points_xyz + pmap.origin_xyz, rot.apply(pts) + pos, atol=1e-6)
-    np.testing.assert_allclose(pmap.times_s, t, atol=1e-6)
+    np.testing.assert_allclose(pmap.times_s, t, rtol=0, atol=1e-6)
     np.testing.assert_array_equal(pmap.fields["scan"], np.repeat([0, 1, 2], 400))
     np.testing.assert_array_equal(pmap.fields["ring"], np.tile(np.arange(400) % 64, 3))
     assert pmap.fields["intensity"].dtype == np.float32 and pmap.metadata["bag_scans_outside"] == 0
@@ -151,7 +151,7 @@ def test_without_deskew_each_cloud_takes_the_pose_at_its_first_point(tmp_path: P
     path = tmp_path / "drive.bag"
     traj, sweeps = _ouster_bag(path, ros1=True, rng=np.random.default_rng(1))
     pmap = read_bag(path, trajectory_topic="/odom")
-    assert [s.times_s.min() for s in read_bag_scans(path, every=2)] == pytest.approx([sweeps[0][0], sweeps[2][0]])
+    assert [s.times_s.min() for s in read_bag_scans(path, every=2)] == pytest.approx([sweeps[0][0], sweeps[2][0]], rel=0, abs=1e-6)
     world = pmap.points_xyz + pmap.origin_xyz
     for k, (stamp, pts, off) in enumerate(sweeps):
         rot, pos = poses_at(traj, np.array([stamp + off[0]]))
@@ -177,7 +177,7 @@ def test_a_trajectory_file_and_an_extrinsic(tmp_path: Path) -> None:
     rot, pos = poses_at(traj, t_abs)
     body = Rotation.from_quat(ext_q).apply(pts) + ext_t
     np.testing.assert_allclose(pmap.points_xyz + pmap.origin_xyz, rot.apply(body) + pos, atol=1e-6)
-    np.testing.assert_allclose(pmap.times_s, t_abs, atol=1e-6)
+    np.testing.assert_allclose(pmap.times_s, t_abs, rtol=0, atol=1e-6)
 
 
 def test_cloud_columns_read_padded_rows_exactly() -> None:
@@ -309,7 +309,7 @@ def test_the_real_ouster_recording_as_a_bag_is_the_recording_assembled(tmp_path:
     assert got.n_points == want.n_points == 322_536
     order = np.argsort(frame, kind="stable")
     np.testing.assert_allclose(got.world_xyz(), want.world_xyz(), atol=1e-4)
-    np.testing.assert_allclose(got.times_s - start, want.times_s, atol=1e-6)
+    np.testing.assert_allclose(got.times_s - start, want.times_s, rtol=0, atol=1e-6)
     np.testing.assert_array_equal(got.fields["scan"], frame[order])
     # the KITTI file itself, its poses a period apart from the first cloud's first point
     from_file = read_bag(path, read_trajectory(kitti, period_s=0.1), clock_from_first_point=True, deskew=True)
@@ -367,7 +367,7 @@ def test_a_livox_recording_is_assembled_from_its_custom_messages(tmp_path: Path,
     rot, pos = poses_at(traj, t)
     p = np.concatenate([q for _, q, _ in sweeps]).astype(np.float64)
     np.testing.assert_allclose(pmap.points_xyz + pmap.origin_xyz, rot.apply(p) + pos, atol=1e-5)
-    np.testing.assert_allclose(pmap.times_s, t, atol=1e-6)
+    np.testing.assert_allclose(pmap.times_s, t, rtol=0, atol=1e-6)
     np.testing.assert_array_equal(pmap.fields["line"], np.tile(np.arange(300) % 6, 2))
     assert set(np.unique(pmap.fields["reflectivity"])) == {7}
 
@@ -441,7 +441,7 @@ def test_an_empty_first_cloud_does_not_decide_the_time_unit(tmp_path: Path) -> N
     _write(path, msgs, ros1=True)
     scans = read_bag_scans(path)
     assert len(scans) == 2  # the empty message is no scan
-    np.testing.assert_allclose(scans[0].times_s, T0 + 0.1 + np.arange(1500) * 50e-6, atol=1e-6)
+    np.testing.assert_allclose(scans[0].times_s, T0 + 0.1 + np.arange(1500) * 50e-6, rtol=0, atol=1e-6)
 
 
 def _transform(ts, t: float, parent: str, child: str, pos, quat, *, ros1: bool):
@@ -585,3 +585,32 @@ def test_a_frame_with_two_parents_or_none_is_named(tmp_path: Path) -> None:
     ok = read_bag(bag("ok.bag", ["odom"], "base_link"), trajectory_topic="/tf")  # the clouds of the moving frame
     np.testing.assert_allclose(ok.points_xyz + ok.origin_xyz, pts + [0.1, 0, 0], atol=1e-6)
     assert "along odom -> base_link (1 moving transform, 3 poses)" in ok.metadata["bag_notes"][0]
+
+
+def test_the_first_cloud_message_is_read_with_its_channels(tmp_path: Path) -> None:
+    """sensor_msgs/PointCloud (Point32 points, float channels): the same map as the PointCloud2
+    recording of the same sweeps, intensity kept, the time channel read as offsets from the stamp."""
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    g = ts.types
+    rng = np.random.default_rng(15)
+    traj = _motion()
+    msgs = [("/odom", "nav_msgs/msg/Odometry", t, _odometry(ts, t, pos, q, ros1=True))
+            for t, pos, q in zip(traj.times_s, traj.positions_xyz, traj.quats_xyzw)]
+    sweeps = _sweeps(rng)
+    for stamp, pts, off in sweeps:
+        p32 = [g["geometry_msgs/msg/Point32"](x=float(a), y=float(b), z=float(c)) for a, b, c in pts.astype(np.float32)]
+        chans = [g["sensor_msgs/msg/ChannelFloat32"](name="intensity", values=np.arange(len(pts), dtype=np.float32)),
+                 g["sensor_msgs/msg/ChannelFloat32"](name="time", values=off.astype(np.float32)),
+                 g["sensor_msgs/msg/ChannelFloat32"](name="summary", values=np.zeros(3, np.float32))]
+        msgs.append(("/cloud", "sensor_msgs/msg/PointCloud", stamp + 0.1, g["sensor_msgs/msg/PointCloud"](
+            header=_header(ts, stamp, "os_sensor", True), points=p32, channels=chans)))
+    path = tmp_path / "old.bag"
+    _write(path, sorted(msgs, key=lambda m: m[2]), ros1=True, ts=ts)
+    pmap = read_bag(path, trajectory_topic="/odom", deskew=True)
+    assert pmap.n_points == 1200 and "summary" not in pmap.fields
+    np.testing.assert_array_equal(pmap.fields["intensity"][:400], np.arange(400, dtype=np.float32))
+    t_all = np.concatenate([stamp + off.astype(np.float32).astype(np.float64) for stamp, _, off in sweeps])
+    np.testing.assert_allclose(pmap.times_s, t_all, rtol=0, atol=1e-6)
+    rot, pos = poses_at(traj, t_all)
+    body = np.concatenate([pts.astype(np.float32) for _, pts, _ in sweeps]).astype(np.float64)
+    np.testing.assert_allclose(pmap.points_xyz + pmap.origin_xyz, rot.apply(body) + pos, atol=1e-5)

@@ -71,7 +71,7 @@ def test_large_coordinate_laz_gets_a_whole_metre_origin() -> None:
     assert (m.origin_xyz == np.round(m.origin_xyz)).all()
     world = m.world_xyz()
     # LAS stores integers times 0.01 m: local + origin reproduces the centimetre grid
-    np.testing.assert_allclose(world[:, :2] * 100, np.round(world[:, :2] * 100), atol=1e-6)
+    np.testing.assert_allclose(world[:, :2] * 100, np.round(world[:, :2] * 100), rtol=0, atol=1e-6)
     assert {"gps_time"} & set(m.fields) == set() and {"red", "nir", "Deviation"} <= set(m.fields)
 
 

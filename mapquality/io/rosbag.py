@@ -3,7 +3,7 @@
 package (no ROS installation needed).
 
 A SLAM engineer's raw material is often the recording itself: the LiDAR's ``sensor_msgs/PointCloud2``
-messages (or Livox's ``livox_ros_driver/CustomMsg``: its time base plus each point's
+messages (or the older ``sensor_msgs/PointCloud``, its channels as fields; or Livox's ``livox_ros_driver/CustomMsg``: its time base plus each point's
 ``offset_time``, both ns) in the sensor frame, and the poses -- a TUM / KITTI file the SLAM system wrote, or its
 odometry topic in the same bag (``nav_msgs/Odometry``, ``geometry_msgs/PoseStamped`` or
 ``PoseWithCovarianceStamped``). Each cloud message is one scan for
@@ -48,6 +48,9 @@ CLOUD_TYPE = "sensor_msgs/msg/PointCloud2"
 #: Livox's own cloud message (FAST-LIO and other Livox pipelines record it): a time base in ns
 #: and per-point ``offset_time`` (ns), ``x, y, z``, ``reflectivity``, ``tag``, ``line``.
 LIVOX_TYPES = ("livox_ros_driver/msg/CustomMsg", "livox_ros_driver2/msg/CustomMsg")
+#: The first ROS cloud message (older drivers and recordings): ``geometry_msgs/Point32`` points
+#: and float ``channels`` of one value per point (``intensity``, a time ...).
+CLOUD1_TYPE = "sensor_msgs/msg/PointCloud"
 POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped",
               "geometry_msgs/msg/PoseWithCovarianceStamped")
 
@@ -228,7 +231,7 @@ def read_bag_scans(
     p = Path(path)
     if every < 1:
         raise MapFormatError(f"every must be 1 or more, found {every}")
-    wanted = _pick_topic(p, bag_topics(p), topic, (CLOUD_TYPE, *LIVOX_TYPES), "point cloud")
+    wanted = _pick_topic(p, bag_topics(p), topic, (CLOUD_TYPE, CLOUD1_TYPE, *LIVOX_TYPES), "point cloud")
     scans: list[PointMap] = []
     unit: Any = None
     with _reader(p) as reader:
@@ -242,7 +245,8 @@ def read_bag_scans(
             msg = reader.deserialize(raw, conn.msgtype)
             livox = conn.msgtype in LIVOX_TYPES
             try:
-                cols = livox_columns(msg) if livox else cloud_columns(msg)
+                cols = (livox_columns(msg) if livox else cloud1_columns(msg) if conn.msgtype == CLOUD1_TYPE
+                        else cloud_columns(msg))
             except MapFormatError as exc:
                 raise MapFormatError(f"{p}: message {k} on {wanted}: {exc}") from None
             stamp = _stamp_s(msg.header, bag_ns)
@@ -275,6 +279,20 @@ def read_bag_scans(
     if not scans:
         raise MapFormatError(f"{p}: topic {wanted} holds no points")
     return scans
+
+
+def cloud1_columns(msg: Any) -> dict[str, np.ndarray]:
+    """A ``sensor_msgs/PointCloud`` message's ``x, y, z`` (float32) and its channels of one value
+    per point, by name (a channel of another length is not per point: left out)."""
+    pts = msg.points
+    n = len(pts)
+    cols = {a: np.fromiter((getattr(q, a) for q in pts), dtype=np.float32, count=n) for a in "xyz"}
+    for ch in msg.channels:
+        values = np.asarray(ch.values, dtype=np.float32).reshape(-1)
+        name = str(ch.name)
+        if values.size == n and name and name not in cols:
+            cols[name] = values
+    return cols
 
 
 def livox_columns(msg: Any) -> dict[str, np.ndarray]:
