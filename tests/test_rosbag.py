@@ -151,7 +151,8 @@ def test_without_deskew_each_cloud_takes_the_pose_at_its_first_point(tmp_path: P
     path = tmp_path / "drive.bag"
     traj, sweeps = _ouster_bag(path, ros1=True, rng=np.random.default_rng(1))
     pmap = read_bag(path, trajectory_topic="/odom")
-    assert [s.times_s.min() for s in read_bag_scans(path, every=2)] == pytest.approx([sweeps[0][0], sweeps[2][0]], rel=0, abs=1e-6)
+    assert [s.times_s.min() for s in read_bag_scans(path, every=2)] == pytest.approx(
+        [sweeps[0][0] + sweeps[0][2][0], sweeps[2][0] + sweeps[2][2][0]], rel=0, abs=1e-6)  # the first point: stamp + its offset
     world = pmap.points_xyz + pmap.origin_xyz
     for k, (stamp, pts, off) in enumerate(sweeps):
         rot, pos = poses_at(traj, np.array([stamp + off[0]]))
