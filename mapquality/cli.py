@@ -309,17 +309,7 @@ def cmd_classify(args: argparse.Namespace) -> int:
 
     model = _with_overrides(_load_model(args.model), args)
     pmap = _read(args.map, args)
-    tile = args.tile
-    auto_tile = ""
-    if tile is None:
-        from mapquality.pipeline import SERIAL_BYTES_PER_POINT, available_memory_bytes
-        from mapquality.tiles import tile_to_fit
-
-        tile = tile_to_fit(pmap.points_xyz[:, :2], SERIAL_BYTES_PER_POINT, available_memory_bytes(),
-                           margin_m=args.tile_margin)
-        if tile is not None:
-            auto_tile = (f"the map is too large to classify at once in the free memory: it was classified in "
-                         f"tiles of {tile:g} m with a {args.tile_margin:g} m margin (--tile sets their size)")
+    tile, auto_tile = _tile_for(pmap, args)
     progress = TerminalProgress()
     try:
         if tile is None:
@@ -355,6 +345,22 @@ def cmd_classify(args: argparse.Namespace) -> int:
     return 0
 
 
+def _tile_for(pmap: Any, args: argparse.Namespace) -> tuple[float | None, str]:
+    """``--tile``, or the tile size picked when the map would not fit in the free memory at once
+    (with the notice that says so); None = the whole map at once."""
+    if args.tile is not None:
+        return args.tile, ""
+    from mapquality.pipeline import SERIAL_BYTES_PER_POINT, available_memory_bytes
+    from mapquality.tiles import tile_to_fit
+
+    tile = tile_to_fit(pmap.points_xyz[:, :2], SERIAL_BYTES_PER_POINT, available_memory_bytes(),
+                       margin_m=args.tile_margin)
+    if tile is None:
+        return None, ""
+    return tile, (f"the map is too large to classify at once in the free memory: it was classified in "
+                  f"tiles of {tile:g} m with a {args.tile_margin:g} m margin (--tile sets their size)")
+
+
 def _write_html(path: Path, out: Any, rep: dict[str, Any], lines: list[str]) -> None:
     """The classified map as one standalone HTML page (points coloured by label, as the
     inspector's export) with ``classify``'s summary and notes beside it."""
@@ -373,11 +379,19 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     model = _with_overrides(_load_model(args.model), args)
     pmap = _read(args.map, args)
-    res = evaluate_map(pmap, model)
+    tile, auto_tile = _tile_for(pmap, args)
+    progress = TerminalProgress()
+    try:
+        res = evaluate_map(pmap, model, tile_m=tile, margin_m=args.tile_margin, progress=progress)
+    finally:
+        progress.clear()
+    if auto_tile:
+        res["notices"].insert(0, auto_tile)
     if args.json:
         print(json.dumps(res))
         return 0
-    print(f"patches: {res['n_patches']} ({res['n_patches_with_truth']} with truth)")
+    tiles = f" in {res['tiles']['count']} tiles of {tile:g} m" if tile is not None else ""
+    print(f"patches: {res['n_patches']} ({res['n_patches_with_truth']} with truth){tiles}")
     print(f"accuracy {res['accuracy']:.4f}  balanced accuracy {res['balanced_accuracy']:.4f}  "
           f"point accuracy {res['point_accuracy']:.4f}")
     print("confusion (rows truth plausible/local/loop, columns prediction):")
@@ -411,6 +425,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 # ----------------------------------------------------------------------------- parser
+def _add_tile_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--tile", type=_positive("metres", "--tile 200"), default=None, metavar="M",
+                   help="classify the map in squares of M metres, each with a margin of context (a map too "
+                        "large for memory; default: the whole map at once, or tiles when it would not fit)")
+    p.add_argument("--tile-margin", type=_positive("metres", "--tile-margin 20"), default=20.0, metavar="M",
+                   help="the context around each tile, metres (default 20)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mapquality",
@@ -482,11 +504,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report", type=Path, default=None, help="also write a JSON report")
     p.add_argument("--html", type=Path, default=None,
                    help="also write the classified map as one standalone HTML page with the summary (to share)")
-    p.add_argument("--tile", type=_positive("metres", "--tile 200"), default=None, metavar="M",
-                   help="classify the map in squares of M metres, each with a margin of context (a map too "
-                        "large for memory; default: the whole map at once)")
-    p.add_argument("--tile-margin", type=_positive("metres", "--tile-margin 20"), default=20.0, metavar="M",
-                   help="the context around each tile, metres (default 20)")
+    _add_tile_options(p)
     _add_model_options(p)
     _add_map_options(p)
     p.set_defaults(func=cmd_classify)
@@ -494,6 +512,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="score a model on a map with ground-truth `label`")
     p.add_argument("map", type=Path)
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_tile_options(p)
     _add_model_options(p)
     _add_map_options(p)
     p.set_defaults(func=cmd_evaluate)

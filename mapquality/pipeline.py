@@ -1395,9 +1395,20 @@ def odd_points(pm: PreparedMap) -> np.ndarray | None:
 
 
 def evaluate_map(
-    pmap: PointMap, model: MapQualityModel, *, labels: np.ndarray | None = None
+    pmap: PointMap,
+    model: MapQualityModel,
+    *,
+    labels: np.ndarray | None = None,
+    tile_m: float | None = None,
+    margin_m: float | None = None,
+    progress: Progress | None = None,
 ) -> dict[str, Any]:
     """Patch- and point-level scores of ``model`` on a map with ground-truth labels.
+
+    With ``tile_m`` the map is classified in tiles (:func:`mapquality.tiles.classify_tiled`,
+    ``margin_m`` of context, default :data:`mapquality.tiles.TILE_MARGIN_M`) and scored over the
+    tiles' patches (a patch's truth the majority of its own points' labels, as untiled); the
+    result then also has ``tiles``.
 
     Returns the DESIGN keys: ``accuracy`` (patch level), ``balanced_accuracy``, ``confusion``,
     ``confusion_paper``, ``n_patches``, ``point_accuracy``, plus ``per_class``, ``point`` (the
@@ -1406,20 +1417,39 @@ def evaluate_map(
     truth_points = labels if labels is not None else pmap.labels
     if truth_points is None:
         raise TrainingDataError("evaluate needs ground truth: expected a per-point 'label' field")
-    _, pred, pm = classify_map(pmap, model)
-    truth_patch = pm.point_labels_to_patch(truth_points)
-    s_patch = scores(truth_patch, pred.patch_pred)
-    s_point = scores(truth_points, pred.point_pred)
+    extra: dict[str, Any] = {}
+    if tile_m is not None:
+        from mapquality.tiles import TILE_MARGIN_M, classify_tiled
+
+        out, rep = classify_tiled(pmap, model, tile_m, margin_m=TILE_MARGIN_M if margin_m is None else margin_m,
+                                  progress=progress)
+        patch = out.fields["patch"]
+        ids = np.array([r["patch"] for r in rep["patches"]], dtype=np.int64)
+        n_ids = int(ids.max()) + 1 if ids.size else 0
+        patch_pred = np.zeros(n_ids, np.uint8)  # 0: a margin-only id, no own point, no truth
+        patch_pred[ids] = [r["pred"] for r in rep["patches"]]
+        truth_patch = majority_labels(patch, truth_points, n_ids)
+        s_patch = scores(truth_patch, np.where(patch_pred == 0, 1, patch_pred))
+        s_point = scores(truth_points, out.fields["pred"])
+        n_patches, notices, timings = len(rep["patches"]), rep["notices"], rep["timings_s"]
+        extra["tiles"] = {k: v for k, v in rep["tiles"].items() if k != "each"}
+    else:
+        _, pred, pm = classify_map(pmap, model, progress=progress)
+        truth_patch = pm.point_labels_to_patch(truth_points)
+        s_patch = scores(truth_patch, pred.patch_pred)
+        s_point = scores(truth_points, pred.point_pred)
+        n_patches, notices, timings = pm.n_patches, pred.notices, {**pm.timings_s, **pred.timings_s}
     return {
         "accuracy": s_patch["accuracy"],
         "balanced_accuracy": s_patch["balanced_accuracy"],
         "confusion": s_patch["confusion"],
         "confusion_paper": s_patch["confusion_paper"],
         "per_class": s_patch["per_class"],
-        "n_patches": pm.n_patches,
+        "n_patches": n_patches,
         "n_patches_with_truth": s_patch["n"],
         "point_accuracy": s_point["accuracy"],
         "point": s_point,
-        "notices": pred.notices,
-        "timings_s": {**pm.timings_s, **pred.timings_s},
+        "notices": notices,
+        "timings_s": timings,
+        **extra,
     }

@@ -124,3 +124,41 @@ def test_classify_tiles_by_itself_when_the_map_does_not_fit(tmp_path: Path):
     res = subprocess.run([sys.executable, "-m", "mapquality.cli", "classify", str(SAMPLE), "-o", str(tmp_path / "t.ply")],
                          capture_output=True, text=True, check=False, env=env)
     assert res.returncode == 1 and "MAPQUALITY_MEMORY_BYTES must be a number of bytes" in res.stderr
+
+
+def test_evaluate_in_tiles_scores_the_tiles_patches(small_map, tmp_path: Path):
+    """evaluate --tile: one tile larger than the map scores exactly what the whole map does; in
+    30 m tiles the scores are those of the tiled labels against each tiled patch's majority truth
+    (computed here from classify_tiled's own output), and the command line says it tiled."""
+    import json
+    import subprocess
+    import sys
+
+    from mapquality.evaluation import majority_labels, scores
+    from mapquality.pipeline import MapQualityModel, default_model_path, evaluate_map
+
+    model = MapQualityModel.load(default_model_path())
+    whole = evaluate_map(small_map, model)
+    one = evaluate_map(small_map, model, tile_m=1000.0)
+    for key in ("accuracy", "balanced_accuracy", "confusion", "n_patches", "point_accuracy"):
+        assert one[key] == whole[key], key
+    assert one["tiles"] == {"tile_m": 1000.0, "margin_m": TILE_MARGIN_M, "count": 1}
+    tiled = evaluate_map(small_map, model, tile_m=30.0)
+    out, rep = classify_tiled(small_map, model, 30.0)
+    patch = out.fields["patch"]
+    truth = majority_labels(patch, small_map.labels, int(patch.max()) + 1)
+    pred = np.ones(truth.size, np.uint8)
+    for r in rep["patches"]:
+        pred[r["patch"]] = r["pred"]
+    want = scores(truth, pred)
+    assert tiled["confusion"] == want["confusion"] and tiled["n_patches"] == len(rep["patches"])
+    assert tiled["point_accuracy"] == scores(small_map.labels, out.fields["pred"])["accuracy"]
+    assert sum(map(sum, tiled["confusion"])) == want["n"] and tiled["tiles"]["count"] > 1
+    res = subprocess.run([sys.executable, "-m", "mapquality.cli", "evaluate", str(SAMPLE), "--tile", "30", "--json"],
+                         capture_output=True, text=True, check=False)
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout)["confusion"] == tiled["confusion"]
+    res = subprocess.run([sys.executable, "-m", "mapquality.cli", "evaluate", str(SAMPLE), "--tile", "30"],
+                         capture_output=True, text=True, check=False)
+    assert f"patches: {tiled['n_patches']} ({tiled['n_patches_with_truth']} with truth) in " in res.stdout
+    assert "tiles of 30 m" in res.stdout
