@@ -383,19 +383,35 @@ def _without_constant_time(pmap: PointMap) -> tuple[PointMap, list[str]]:
     if t is None or float(t.max()) > float(t.min()):
         return pmap, []
     src = pmap.time_field or "time"
-    name = "time" if "time" not in pmap.fields else f"{src}_constant"
+    name, values = _kept_time(pmap, "constant")
     note = (f"the map's time field '{src}' holds one value for every point, so it is no clock: the map is "
             f"treated as a map without time (the value is kept as the field '{name}')")
-    return _untimed(pmap, name, note)
+    return _untimed(pmap, name, values, note)
 
 
-def _untimed(pmap: PointMap, name: str, note: str) -> tuple[PointMap, list[str]]:
-    """``pmap`` without time, its times kept as the plain field ``name`` (seconds, as the writers
-    store time), and ``note`` -- a time field that is no clock."""
+def _kept_time(pmap: PointMap, suffix: str) -> tuple[str, np.ndarray]:
+    """The name and values a time field that is no clock is kept under as a plain field: the
+    file's own (:meth:`PointMap.raw_time`: written back as the file had it), ``_suffix`` added if
+    a field of that name exists."""
+    raw = pmap.raw_time()
+    assert raw is not None
+    name, values = raw
+    return (f"{name}_{suffix}" if name in pmap.fields else name), values
+
+
+def _untimed(pmap: PointMap, name: str, values: np.ndarray, note: str) -> tuple[PointMap, list[str]]:
+    """``pmap`` without time, its time field kept as the plain field ``name``, and ``note`` -- a
+    time field that is no clock."""
     assert pmap.times_s is not None
     logger.info("%s", note)  # the commands and the inspector show it as a note
-    out = dataclasses.replace(pmap, times_s=None, time_field=None, time_unit=None,
-                              fields={**pmap.fields, name: pmap.times_s})
+    dropped = pmap.dropped
+    if dropped is not None:  # the file's dropped rows keep their time values in the field too
+        every = pmap.file_time()
+        assert every is not None
+        dropped = dataclasses.replace(dropped, times_s=None, time_raw=None,
+                                      fields={**dropped.fields, name: every[1][dropped.index]})
+    out = dataclasses.replace(pmap, times_s=None, time_field=None, time_unit=None, time_raw=None,
+                              fields={**pmap.fields, name: values}, dropped=dropped)
     return out, [note]
 
 
@@ -412,12 +428,12 @@ def _without_restarting_time(pmap: PointMap) -> tuple[PointMap, list[str]]:
         return pmap, []
     assert t is not None
     src = pmap.time_field or "time"
-    name = "time" if "time" not in pmap.fields else f"{src}_offsets"
+    name, values = _kept_time(pmap, "offsets")
     note = (f"the map's time field '{src}' starts again {runs} times in the file's order, each time over "
             f"{float(t.max() - t.min()):.3g} s: offsets within each scan, not one clock, so the map is "
             f"treated as a map without time (the values are kept as the field '{name}'); a map made of "
             "scans gets its time from their poses with 'mapquality assemble'")
-    return _untimed(pmap, name, note)
+    return _untimed(pmap, name, values, note)
 
 
 #: Environment variable: "1" runs :func:`prepare`'s steps one after the other in the calling

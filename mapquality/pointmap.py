@@ -85,6 +85,8 @@ class DroppedRows:
         world_xyz: (K, 3) float64 their coordinates as read (file units, before any origin shift).
         times_s: (K,) float64 their times in seconds as read (may be non-finite), or None.
         fields: their values of the file's own fields, by name.
+        time_raw: (K,) their time values as the file has them, when the map keeps those
+            (:attr:`PointMap.time_raw`), else None.
     """
 
     index: np.ndarray
@@ -92,6 +94,7 @@ class DroppedRows:
     world_xyz: np.ndarray
     times_s: np.ndarray | None = None
     fields: dict[str, np.ndarray] = field(default_factory=dict)
+    time_raw: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.index = np.asarray(self.index, dtype=np.int64).reshape(-1)
@@ -126,6 +129,9 @@ class PointMap:
         dropped: the file's rows a reader left out (non-finite coordinate or time), which
             writers put back in place (:meth:`file_rows`); None when every row is a point.
             A :meth:`subset` is no longer the file, so it has none.
+        time_raw: (N,) the time field's values as the file has them, kept only when ``times_s``
+            cannot give them back exactly (nanosecond ticks of an epoch clock: float64 seconds
+            resolve 0.24 us there); None otherwise (:meth:`raw_time`).
     """
 
     points_xyz: np.ndarray
@@ -140,6 +146,7 @@ class PointMap:
     unit_m: float = 1.0
     file_xyz: np.ndarray | None = None
     dropped: DroppedRows | None = None
+    time_raw: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         pts = np.asarray(self.points_xyz, dtype=np.float64)
@@ -165,6 +172,11 @@ class PointMap:
             if a.shape[0] != n:
                 raise MapFormatError(f"field '{name}' has {a.shape[0]} values for {n} points")
             self.fields[name] = a
+        if self.time_raw is not None:
+            raw = np.asarray(self.time_raw).reshape(-1)
+            if self.times_s is None or raw.shape[0] != n:
+                raise MapFormatError(f"time_raw needs a time per point; found {raw.shape[0]} values for {n} points")
+            self.time_raw = raw
         self.origin_xyz = np.asarray(self.origin_xyz, dtype=np.float64).reshape(3)
         self.unit_m = float(self.unit_m)
         if not (np.isfinite(self.unit_m) and self.unit_m > 0):
@@ -228,6 +240,7 @@ class PointMap:
             trajectory=self.trajectory,
             metadata=dict(self.metadata),
             unit_m=self.unit_m,
+            time_raw=None if self.time_raw is None else self.time_raw[idx],
         )
 
     def with_fields(self, **new_fields: np.ndarray) -> PointMap:
@@ -251,7 +264,52 @@ class PointMap:
             unit_m=self.unit_m,
             file_xyz=self.file_xyz,
             dropped=self.dropped,
+            time_raw=self.time_raw,
         )
+
+    def raw_time(self) -> tuple[str, np.ndarray] | None:
+        """The time field as the map's file has it, one value per point: its name, its unit and
+        number type (``metadata["time_dtype"]``, which the readers set) and its values (exactly:
+        :attr:`time_raw` where seconds do not give them back). A time that is no file's (an
+        assembled, synthetic or in-memory map) is ``time`` in float64 seconds. None without time."""
+        if self.times_s is None:
+            return None
+        from mapquality.io.times import UNIT_SCALE, from_seconds
+
+        dtype, name, unit = self.metadata.get("time_dtype"), self.time_field, self.time_unit
+        if dtype is None or name is None or unit not in UNIT_SCALE or name in self.fields:
+            return "time", self.times_s
+        if self.time_raw is not None:
+            return name, self.time_raw
+        return name, from_seconds(self.times_s, str(unit), dtype)
+
+    def file_time(self) -> tuple[str, np.ndarray] | None:
+        """:meth:`raw_time` over every row of the file, in its order (dropped rows as the file had
+        them): the time column writers write beside :meth:`file_rows`."""
+        own = self.raw_time()
+        if own is None:
+            return None
+        name, values = own
+        d = self.dropped
+        if d is None or d.index.shape[0] == 0:
+            return name, values
+        if values is self.time_raw and d.time_raw is not None:
+            dropped_values = d.time_raw
+        elif d.times_s is None:
+            dropped_values = None
+        elif values is self.times_s:
+            dropped_values = d.times_s
+        else:
+            from mapquality.io.times import from_seconds
+
+            dropped_values = from_seconds(d.times_s, str(self.time_unit), values.dtype)
+        out = np.empty(d.n_file_rows, dtype=values.dtype)
+        kept = np.ones(d.n_file_rows, dtype=bool)
+        kept[d.index] = False
+        out[kept] = values
+        out[d.index] = (dropped_values.astype(values.dtype, copy=False) if dropped_values is not None
+                        else (np.nan if values.dtype.kind == "f" else 0))
+        return name, out
 
     def file_rows(self) -> tuple[np.ndarray, np.ndarray | None, dict[str, np.ndarray]]:
         """Every row of the map's file, in its order: what writers write.

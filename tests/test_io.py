@@ -109,7 +109,7 @@ def ply_bytes(fmt: str, props: list[tuple[str, str]], rows: list[tuple], extra_h
     """A PLY file with one vertex element (binary rows packed with struct)."""
     types = {"char": "b", "int8": "b", "uchar": "B", "uint8": "B", "short": "h", "int16": "h",
              "ushort": "H", "uint16": "H", "int": "i", "int32": "i", "uint": "I", "uint32": "I",
-             "float": "f", "float32": "f", "double": "d", "float64": "d"}  # fmt: skip
+             "float": "f", "float32": "f", "double": "d", "float64": "d", "uint64": "Q", "int64": "q"}  # fmt: skip
     head = f"ply\nformat {fmt} 1.0\ncomment test\n{extra_head}element vertex {len(rows) if count is None else count}\n"
     head += "".join(f"property {t} {n}\n" for n, t in props)
     head_tail = "end_header\n"
@@ -168,6 +168,63 @@ def test_ply_header_written_with_design_dtypes(tmp_path: Path) -> None:
     assert "property double x\nproperty double y\nproperty double z\nproperty double time\n" in head
     for line in ("uchar label", "uchar pred", "int patch", "float confidence", "int surface", "uchar f_bool"):
         assert f"property {line}\n" in head
+
+
+def test_a_maps_time_field_is_written_back_as_the_file_had_it(tmp_path: Path) -> None:
+    """The time field keeps its name, unit and type through segment / classify: uint64 ns of an
+    epoch clock (kept exactly where the format has the type: NPZ; PLY has no 64-bit integer,
+    so double ns there), float32 seconds bit for bit, uint32 ns offsets; a row dropped for a
+    non-finite coordinate keeps its time; a map made in memory writes ``time`` in seconds."""
+    n = 6
+    t_ns = np.uint64(1_700_000_000_123_456_789) + np.arange(n, dtype=np.uint64) * np.uint64(1_000_001)
+    x = np.arange(n, dtype=np.float32)
+    x[2] = np.nan
+    props = [("x", "float"), ("y", "float"), ("z", "float"), ("timestamp", "uint64"), ("t_off", "uint")]
+    rows = [(x[i], 1.0, 2.0, int(t_ns[i]), 1000 * i) for i in range(n)]
+    src = tmp_path / "ns.ply"
+    src.write_bytes(ply_bytes("binary_little_endian", props, rows))
+    with pytest.warns(DroppedPointsWarning):
+        m = read_map(src)
+    assert m.time_field == "timestamp" and m.time_unit == "ns" and m.time_raw is not None
+    write_map(tmp_path / "back.npz", m)
+    with np.load(tmp_path / "back.npz") as z:
+        assert "time" not in z.files and z["timestamp"].dtype == np.uint64
+        np.testing.assert_array_equal(z["timestamp"], t_ns)  # every row, the dropped one too, exactly
+        np.testing.assert_array_equal(z["t_off"], np.arange(n) * 1000)
+    write_map(tmp_path / "back.ply", m)
+    head = (tmp_path / "back.ply").read_bytes().split(b"end_header")[0].decode()
+    assert "property double timestamp\n" in head and "property double time\n" not in head
+    with pytest.warns(DroppedPointsWarning):
+        again = read_map(tmp_path / "back.ply")
+    assert again.time_field == "timestamp" and again.time_unit == "ns"
+    np.testing.assert_allclose(again.times_s, m.times_s, rtol=0, atol=3e-7)  # double ns: 256 ns steps
+    # float32 seconds come back bit for bit; a map made in memory writes `time` in seconds
+    f32 = np.array([0.25, 0.5, 1e-7], dtype=np.float32)
+    (tmp_path / "f.ply").write_bytes(ply_bytes("binary_little_endian", [("x", "float"), ("y", "float"), ("z", "float"),
+                                                                       ("t", "float")], [(0, 0, 0, float(v)) for v in f32]))
+    write_map(tmp_path / "f_out.pcd", read_map(tmp_path / "f.ply"))
+    back32 = read_map(tmp_path / "f_out.pcd")
+    assert back32.time_field == "t" and back32.metadata["time_dtype"] == "<f4"
+    np.testing.assert_array_equal(back32.times_s.astype(np.float32), f32)
+    write_map(tmp_path / "mem.npz", PointMap(np.zeros((2, 3)), np.array([1.5, 2.5])))
+    with np.load(tmp_path / "mem.npz") as z:
+        np.testing.assert_array_equal(z["time"], [1.5, 2.5])
+
+
+def test_time_that_is_no_clock_is_kept_under_its_own_name(tmp_path: Path) -> None:
+    """Per-scan offsets (a uint32 ns field restarting scan after scan) are no clock: the map is
+    classified without time, and the output still has the field as the file had it."""
+    from mapquality.pipeline import _without_restarting_time
+
+    n_scan, per = 12, 40
+    off = np.tile(np.arange(per, dtype=np.uint32) * 2_500_000, n_scan)
+    np.savez(tmp_path / "off.npz", xyz=np.random.default_rng(3).normal(size=(n_scan * per, 3)), t=off)
+    pm = read_map(tmp_path / "off.npz")
+    assert pm.time_field == "t"
+    untimed, notes = _without_restarting_time(pm)
+    assert untimed.times_s is None and "kept as the field 't'" in notes[0]
+    assert untimed.fields["t"].dtype == np.uint32
+    np.testing.assert_array_equal(untimed.fields["t"], off)
 
 
 @pytest.mark.parametrize("fmt", ["binary_little_endian", "binary_big_endian", "ascii"])

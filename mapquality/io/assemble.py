@@ -26,6 +26,7 @@ from mapquality.io.times import (
     TimeUnitArg,
     detect_time_unit,
     find_time_field,
+    from_seconds,
     to_seconds,
 )
 from mapquality.pointmap import DroppedRows, PointMap
@@ -140,6 +141,7 @@ def assemble_map(
     # ---- time
     tname = find_time_field([c for c in names if c not in xyz_names], time_field)
     times_s = None
+    time_raw = None
     unit: str | None = None
     if tname is not None:
         raw = np.asarray(columns[tname])
@@ -156,6 +158,10 @@ def assemble_map(
             raise MapFormatError(f"time unit must be auto, s, ms, us or ns; found '{time_unit}'")
         times_s = to_seconds(raw, unit)
         meta["time_unit_reason"] = reason
+        meta["time_dtype"] = raw.dtype.newbyteorder("=").str  # written back as the file had it
+        back = from_seconds(times_s, unit, raw.dtype)
+        if not np.array_equal(back, raw, equal_nan=raw.dtype.kind == "f"):
+            time_raw = raw.astype(raw.dtype.newbyteorder("="), copy=False)  # ns ticks seconds cannot give back
         if raw.dtype.kind == "f" and raw.dtype.itemsize < 8:
             # a float32 clock far from its zero (epoch seconds) cannot tell nearby times apart
             finite = raw[np.isfinite(raw)]
@@ -184,9 +190,11 @@ def assemble_map(
             index=np.flatnonzero(bad), n_file_rows=n, world_xyz=world[bad],
             times_s=None if times_s is None else times_s[bad],
             fields={k: v[bad] for k, v in fields.items()},
+            time_raw=None if time_raw is None else time_raw[bad],
         )
         world = world[finite]
         times_s = None if times_s is None else times_s[finite]
+        time_raw = None if time_raw is None else time_raw[finite]
         fields = {k: v[finite] for k, v in fields.items()}
         meta["dropped_non_finite"] = n_bad
 
@@ -208,4 +216,5 @@ def assemble_map(
         time_unit=unit,
         metadata=meta,
         dropped=dropped,
+        time_raw=time_raw,
     )

@@ -5,8 +5,9 @@ time field among the other keys under its common names (:mod:`mapquality.io.time
 (N,)-shaped numeric or bool array becomes a field, (N, k) arrays become ``name_0 ..``; arrays of
 other shapes (metadata such as a 4x4 pose) are skipped with a debug note. Pickled objects are refused.
 
-Writing: ``xyz`` (N, 3) float64 world coordinates, ``time`` (N,) float64 seconds when present, and
-every field under its own name and dtype (compressed).
+Writing: ``xyz`` (N, 3) float64 world coordinates, the time field as the file had it (its name, unit
+and dtype, exactly; ``time`` in float64 seconds for a map made here) when present, and every field
+under its own name and dtype (compressed).
 """
 
 from __future__ import annotations
@@ -105,10 +106,11 @@ def write_npz(path: str | os.PathLike[str], pmap: PointMap) -> None:
     Raises:
         MapFormatError: a field named ``xyz`` or ``time``; the destination folder is missing.
     """
-    world, times, fields = pmap.file_rows()  # every row of the file, in its order
+    world, _, fields = pmap.file_rows()  # every row of the file, in its order
     arrays: dict[str, np.ndarray] = {"xyz": world}
-    if times is not None:
-        arrays["time"] = np.asarray(times, dtype=np.float64)
+    time_col = pmap.file_time()  # the file's own time field, name, unit and type, as it was
+    if time_col is not None:
+        arrays[time_col[0]] = time_col[1]
     for name, arr in fields.items():
         if name in arrays:
             raise MapFormatError(f"cannot write NPZ: field name '{name}' clashes with the coordinates/time key")

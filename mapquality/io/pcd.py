@@ -210,7 +210,8 @@ def write_pcd(path: str | os.PathLike[str], pmap: PointMap) -> None:
 
     ``x, y, z`` are float32 -- what PCL's point types hold -- when that keeps every coordinate
     exactly (a map read from a float32 PCD or PLY), else float64 (a survey's large coordinates);
-    the time is ``time`` in seconds (float64); ``red, green, blue`` (uint8, with ``alpha``) are
+    the time field keeps the file's own name, unit and type (``time`` in float64 seconds for a map
+    made here); ``red, green, blue`` (uint8, with ``alpha``) are
     packed into PCL's ``rgb`` (``rgba``) as the reader unpacks them; every other field keeps its
     type (the tool's fields as DESIGN fixes them).
 

@@ -7,8 +7,8 @@ has the same list length, as in triangle meshes); elements after it (faces ...) 
 vertex element must have scalar ``x``, ``y``, ``z``; every other vertex property becomes a field with
 its own dtype. Besides the standard type names, ``int64``/``uint64`` are accepted.
 
-Writing: ``x, y, z`` as double in world coordinates, then ``time`` (double seconds) when the map has
-time, then every field: DESIGN fields with their dtypes (:data:`~mapquality.pointmap.TOOL_FIELDS`),
+Writing: ``x, y, z`` as double in world coordinates, then the time field under the file's own name,
+unit and type (``time`` in double seconds for a map made here) when the map has time, then every field: DESIGN fields with their dtypes (:data:`~mapquality.pointmap.TOOL_FIELDS`),
 bools as uchar, 64-bit integers narrowed to 32 bits when their values fit (double otherwise; PLY has
 no 64-bit integer type), (N, k) fields as ``name_0 .. name_{k-1}``.
 """
@@ -284,18 +284,20 @@ def _narrow_int64(name: str, a: np.ndarray) -> np.ndarray:
 
 
 def ply_columns_for(pmap: PointMap) -> list[tuple[str, np.ndarray]]:
-    """The (name, array) columns a map is written as: x, y, z (world), time, fields.
+    """The (name, array) columns a map is written as: x, y, z (world), the time field under the
+    file's own name, in its unit and type (:meth:`PointMap.file_time`; ``time`` in seconds for a
+    map made here), then the fields; 64-bit integers, which PLY has no type for, as 32-bit when
+    they fit, else as double.
 
     Raises:
         MapFormatError: a field name that is not a single PLY token, a name used twice, or a field of
             a non-numeric dtype.
     """
     # every row of the file (world = local + origin, file units); no copy for the common map
-    world, times, fields = pmap.file_rows()
+    world, _, fields = pmap.file_rows()
     cols: list[tuple[str, np.ndarray]] = [("x", world[:, 0]), ("y", world[:, 1]), ("z", world[:, 2])]
-    if times is not None:
-        cols.append(("time", np.asarray(times, dtype=np.float64)))
-    for name, arr in fields.items():
+    time_col = pmap.file_time()  # the file's own time field, name, unit and type, as it was
+    for name, arr in [*([time_col] if time_col is not None else []), *fields.items()]:
         a = np.asarray(arr)
         if name in TOOL_FIELDS:
             a = a.astype(TOOL_FIELDS[name], copy=False)

@@ -176,6 +176,27 @@ def to_seconds(values: np.ndarray, unit: str) -> np.ndarray:
     return out / scale if scale > 1 else out
 
 
+def from_seconds(seconds: np.ndarray, unit: str, dtype: np.dtype | str) -> np.ndarray:
+    """The raw values :func:`to_seconds` reads as ``seconds``: in ``unit``, as ``dtype`` (an
+    integer type rounded to the nearest tick, whole seconds and the remainder apart so that the
+    remainder is not rounded with the seconds; non-finite seconds give 0 there).
+
+    Raises:
+        MapFormatError: an unknown unit.
+    """
+    if unit not in UNIT_SCALE:
+        raise MapFormatError(f"time unit must be one of s, ms, us, ns; found '{unit}'")
+    scale = UNIT_SCALE[unit]
+    dt = np.dtype(dtype)
+    t = np.asarray(seconds, dtype=np.float64)
+    if dt.kind not in "iu":
+        return (t * scale if scale > 1 else t).astype(dt)
+    t = np.where(np.isfinite(t), t, 0.0)
+    whole = np.floor(t)
+    ticks = whole.astype(np.int64) * np.int64(scale) + np.round((t - whole) * scale).astype(np.int64)
+    return ticks.astype(dt)
+
+
 #: A time field that restarts at least this many times in file order, each run covering most of
 #: its span, is per-scan offsets, not a clock (:func:`restarting_runs`).
 MIN_RESTART_RUNS = 10
