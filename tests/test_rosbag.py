@@ -615,3 +615,16 @@ def test_the_first_cloud_message_is_read_with_its_channels(tmp_path: Path) -> No
     rot, pos = poses_at(traj, t_all)
     body = np.concatenate([pts.astype(np.float32) for _, pts, _ in sweeps]).astype(np.float64)
     np.testing.assert_allclose(pmap.points_xyz + pmap.origin_xyz, rot.apply(body) + pos, atol=1e-5)
+
+
+def test_a_recording_too_large_for_memory_is_refused_with_the_every_that_fits(tmp_path: Path, monkeypatch) -> None:
+    """Three clouds of 400 points (x y z, time, float32 intensity, uint16 ring: 38 bytes a point,
+    twice while put together: 91,200 bytes) in a 60,000-byte budget: refused after the first
+    cloud, naming --every 3 (0.7 of the budget holds a third); --every 3 then fits."""
+    path = tmp_path / "drive.bag"
+    _ouster_bag(path, ros1=True, rng=np.random.default_rng(16))
+    monkeypatch.setenv("MAPQUALITY_MEMORY_BYTES", "60000")
+    with pytest.raises(MapFormatError, match=r"3 clouds of about 400 points make about 1,200 points, about 0.087 MB to "
+                                             r"put together, and 0.057 MB is free: keep fewer clouds \(--every 3\)"):
+        read_bag_scans(path)
+    assert len(read_bag_scans(path, every=3)) == 1
