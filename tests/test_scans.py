@@ -172,3 +172,22 @@ def test_the_assemble_command_writes_a_map_with_time_and_scan(tmp_path: Path) ->
     assert res.returncode == 1 and res.stderr.strip().splitlines() == [
         ("mapquality: 1 scan but 2 poses: expected one pose per scan (in order), or scans whose per-point times "
          "lie on the trajectory's clock (10.000000 .. 10.500000 s)")]
+
+
+def test_scan_files_too_many_for_memory_are_refused_after_the_first(tmp_path: Path, monkeypatch) -> None:
+    """Four scans of 100 points with time (32 bytes a point, twice while put together: 25,600
+    bytes) in a 10,000-byte budget: refused naming how many scans at a time fit (0.7 of the
+    budget holds a quarter of them: one)."""
+    d = tmp_path / "scans"
+    d.mkdir()
+    rng = np.random.default_rng(17)
+    for k in range(4):
+        write_map(d / f"s_{k}.npz", PointMap(rng.normal(size=(100, 3)), np.linspace(0.0, 0.09, 100)))
+    poses = Trajectory(np.arange(4.0) * 0.1, np.zeros((4, 3)), np.tile([0.0, 0, 0, 1], (4, 1)))
+    monkeypatch.setenv("MAPQUALITY_MEMORY_BYTES", "10000")
+    with pytest.raises(MapFormatError, match=r"scans: 4 scans of about 100 points make about 400 points, about "
+                                             r"0.024 MB to put together, and 0.0095 MB is free: give at most 1 of "
+                                             r"them at a time"):
+        read_scans([d], poses)
+    monkeypatch.setenv("MAPQUALITY_MEMORY_BYTES", "1e6")
+    assert read_scans([d], poses).n_points == 400

@@ -42,6 +42,7 @@ from mapquality.io.times import (
     on_clock_of,
     to_seconds,
 )
+from mapquality.io.scans import check_fits
 from mapquality.pointmap import PointMap, Trajectory
 
 CLOUD_TYPE = "sensor_msgs/msg/PointCloud2"
@@ -274,7 +275,7 @@ def read_bag_scans(
                 continue  # a message with no return at all (a blocked sensor): no scan
             fields = {n: v[keep] for n, v in cols.items()}
             if not scans:
-                _check_fits(p, int(keep.sum()), 24 + 8 + sum(v.dtype.itemsize for v in fields.values()),
+                check_fits(p, int(keep.sum()), 24 + 8 + sum(v.dtype.itemsize for v in fields.values()),
                             -(-total // every), every)
             scans.append(PointMap(xyz[keep], t[keep], fields, source=f"{p}:{wanted}#{k}",
                                   time_field="time", time_unit="s",
@@ -296,30 +297,6 @@ def cloud1_columns(msg: Any) -> dict[str, np.ndarray]:
         if values.size == n and name and name not in cols:
             cols[name] = values
     return cols
-
-
-#: Putting a recording's clouds together holds them and the map made of them: about twice the
-#: clouds' own bytes (coordinates and time in float64, their fields).
-ASSEMBLE_COPIES = 2.0
-
-
-def _check_fits(path: Path, first_points: int, bytes_per_point: int, n_clouds: int, every: int) -> None:
-    """Refuse, before reading them all, clouds whose map would not fit in the free memory, with
-    the ``--every`` that would (the clouds estimated by the first one's points)."""
-    from mapquality.pipeline import available_memory_bytes
-
-    avail = available_memory_bytes()
-    need = ASSEMBLE_COPIES * bytes_per_point * first_points * n_clouds
-    if avail is None or need <= avail:
-        return
-    def size(b: float) -> str:
-        return f"{b / 1024.0**3:.1f} GB" if b >= 0.1 * 1024.0**3 else f"{b / 1024.0**2:.2g} MB"
-
-    step = every * int(np.ceil(need / (0.7 * avail)))
-    raise MapFormatError(
-        f"{path}: {n_clouds:,} clouds of about {first_points:,} points make about {first_points * n_clouds:,} "
-        f"points, about {size(need)} to put together, and {size(avail)} is free: keep fewer clouds "
-        f"(--every {step})")
 
 
 def livox_columns(msg: Any) -> dict[str, np.ndarray]:

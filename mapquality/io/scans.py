@@ -300,6 +300,33 @@ def apply_extrinsic(scans: Sequence[PointMap], translation: np.ndarray, quat_xyz
     return out
 
 
+#: Putting scans together holds them and the map made of them: about twice the scans' own bytes
+#: (coordinates and time in float64, their fields).
+ASSEMBLE_COPIES = 2.0
+
+
+def check_fits(path: Path, first_points: int, bytes_per_point: int, n_clouds: int, every: int = 1,
+               what: str = "clouds") -> None:
+    """Refuse, before reading them all, scans (a recording's clouds, scan files) whose map would
+    not fit in the free memory, naming the ``--every`` that would (a bag) or how many scans would;
+    the scans are estimated by the first one's points."""
+    from mapquality.pipeline import available_memory_bytes
+
+    avail = available_memory_bytes()
+    need = ASSEMBLE_COPIES * bytes_per_point * first_points * n_clouds
+    if avail is None or need <= avail:
+        return
+    def size(b: float) -> str:
+        return f"{b / 1024.0**3:.1f} GB" if b >= 0.1 * 1024.0**3 else f"{b / 1024.0**2:.2g} MB"
+
+    step = every * int(np.ceil(need / (0.7 * avail)))
+    fewer = f"keep fewer clouds (--every {step})" if what == "clouds" else \
+        f"give at most {max(1, n_clouds // step):,} of them at a time"
+    raise MapFormatError(
+        f"{path}: {n_clouds:,} {what} of about {first_points:,} points make about {first_points * n_clouds:,} "
+        f"points, about {size(need)} to put together, and {size(avail)} is free: {fewer}")
+
+
 def read_scans(
     inputs: Sequence[str | os.PathLike[str]],
     trajectory: Trajectory,
@@ -328,6 +355,11 @@ def read_scans(
         if progress is not None:
             progress("scans", k / len(paths))
         scans.append(read_map(p, time_field=time_field, time_unit=time_unit))
+        if k == 0:
+            first = scans[0]
+            check_fits(p.parent if len(paths) > 1 else p, first.n_points,
+                       24 + 8 + sum(v.dtype.itemsize for v in first.fields.values()), len(paths),
+                       what="scans")
     if extrinsic is not None:
         scans = apply_extrinsic(scans, *extrinsic)
     src = str(paths[0].parent) if len(paths) > 1 else str(paths[0])
