@@ -159,8 +159,9 @@ def assemble_map(
         times_s = to_seconds(raw, unit)
         meta["time_unit_reason"] = reason
         meta["time_dtype"] = raw.dtype.newbyteorder("=").str  # written back as the file had it
-        back = from_seconds(times_s, unit, raw.dtype)
-        if not np.array_equal(back, raw, equal_nan=raw.dtype.kind == "f"):
+        exact = raw.dtype == np.float64 and unit == "s"  # seconds in double are the values themselves
+        if not exact and not np.array_equal(from_seconds(times_s, unit, raw.dtype), raw,
+                                            equal_nan=raw.dtype.kind == "f"):
             time_raw = raw.astype(raw.dtype.newbyteorder("="), copy=False)  # ns ticks seconds cannot give back
         if raw.dtype.kind == "f" and raw.dtype.itemsize < 8:
             # a float32 clock far from its zero (epoch seconds) cannot tell nearby times apart

@@ -197,6 +197,7 @@ def in_metres(pmap: PointMap, units: str = "auto") -> PointMap:
         origin_xyz=pmap.origin_xyz, source=pmap.source, time_field=pmap.time_field,
         time_unit=pmap.time_unit, trajectory=pmap.trajectory, metadata=meta,
         unit_m=factor, file_xyz=None if factor == 1.0 else file_xyz, dropped=pmap.dropped,
+        time_raw=pmap.time_raw,
     )
 
 
