@@ -3,10 +3,11 @@
 package (no ROS installation needed).
 
 A SLAM engineer's raw material is often the recording itself: the LiDAR's ``sensor_msgs/PointCloud2``
-messages (or the older ``sensor_msgs/PointCloud``, its channels as fields; or Livox's ``livox_ros_driver/CustomMsg``: its time base plus each point's
-``offset_time``, both ns) in the sensor frame, and the poses -- a TUM / KITTI file the SLAM system wrote, or its
-odometry topic in the same bag (``nav_msgs/Odometry``, ``geometry_msgs/PoseStamped`` or
-``PoseWithCovarianceStamped``). Each cloud message is one scan for
+messages (or the older ``sensor_msgs/PointCloud``, its channels as fields; or Livox's
+``livox_ros_driver/CustomMsg``: its time base plus each point's ``offset_time``, both ns) in the
+sensor frame, and the poses -- a TUM / KITTI file the SLAM system wrote, its odometry topic in the
+same bag (``nav_msgs/Odometry``, ``geometry_msgs/PoseStamped`` or ``PoseWithCovarianceStamped``),
+or its transform tree (``/tf``: :func:`tf_trajectory`). Each cloud message is one scan for
 :func:`mapquality.io.scans.assemble_scans`:
 
 * its points are the message's ``x, y, z`` (any numeric ``PointField`` types, either byte order,
@@ -363,18 +364,11 @@ def static_transforms(path: str | os.PathLike[str]) -> dict[tuple[str, str], tup
     quaternion xyzw)``, the pose of ``child`` in ``parent`` (``p_parent = R p_child + t``); empty
     without that topic."""
     p = Path(path)
-    out: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
-    if not any(t == "/tf_static" and m == TF_TYPE for t, m, _ in bag_topics(p)):
-        return out
+    if not any(t == "/tf_static" and m in TF_TYPES for t, m, _ in bag_topics(p)):
+        return {}
     with _reader(p) as reader:
-        conns = [c for c in reader.connections if c.topic == "/tf_static"]
-        for conn, _, raw in reader.messages(connections=conns):
-            for tr in reader.deserialize(raw, conn.msgtype).transforms:
-                v, r = tr.transform.translation, tr.transform.rotation
-                key = (str(tr.header.frame_id).lstrip("/"), str(tr.child_frame_id).lstrip("/"))
-                out[key] = (np.array([v.x, v.y, v.z], dtype=np.float64),
-                            np.array([r.x, r.y, r.z, r.w], dtype=np.float64))
-    return out
+        series = _tf_series(reader, "/tf_static")
+    return {key: (v[-1], q[-1]) for key, (_, v, q) in series.items()}  # the latest of each
 
 
 def _tf_series(reader: Any, topic: str) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray]]:
