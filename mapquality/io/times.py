@@ -149,6 +149,13 @@ def detect_time_unit(name: str, values: np.ndarray) -> tuple[TimeUnit, str]:
     return "s", f"spread {spread:.3g} <= 1e6"
 
 
+def _scale(unit: str) -> int:
+    """Ticks a second of ``unit``; an unknown unit is an error."""
+    if unit not in UNIT_SCALE:
+        raise MapFormatError(f"time unit must be one of s, ms, us, ns; found '{unit}'")
+    return UNIT_SCALE[unit]
+
+
 def to_seconds(values: np.ndarray, unit: str) -> np.ndarray:
     """Convert raw time values to float64 seconds.
 
@@ -165,9 +172,7 @@ def to_seconds(values: np.ndarray, unit: str) -> np.ndarray:
     Raises:
         MapFormatError: an unknown unit.
     """
-    if unit not in UNIT_SCALE:
-        raise MapFormatError(f"time unit must be one of s, ms, us, ns; found '{unit}'")
-    scale = UNIT_SCALE[unit]
+    scale = _scale(unit)
     v = np.asarray(values)
     if v.dtype.kind in "iu" and scale > 1:
         whole, rem = np.divmod(v.astype(np.int64) if v.dtype.kind == "i" else v, scale)
@@ -184,9 +189,7 @@ def from_seconds(seconds: np.ndarray, unit: str, dtype: np.dtype | str) -> np.nd
     Raises:
         MapFormatError: an unknown unit.
     """
-    if unit not in UNIT_SCALE:
-        raise MapFormatError(f"time unit must be one of s, ms, us, ns; found '{unit}'")
-    scale = UNIT_SCALE[unit]
+    scale = _scale(unit)
     dt = np.dtype(dtype)
     t = np.asarray(seconds, dtype=np.float64)
     if dt.kind not in "iu":
