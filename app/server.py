@@ -44,6 +44,8 @@ PICK_TOLERANCE_PX = 8.0
 #: the When dropdown's first entry (no window picked)
 NO_WINDOW = "(pick a time window)"
 NO_SCAN = "(pick a scan)"
+#: the Where dropdown's first entry (no region picked)
+NO_REGION = "(pick a place)"
 MAP_SUFFIXES = READ_EXTENSIONS  # every format read_map reads
 
 
@@ -427,6 +429,11 @@ class InspectorServer:
                 hint="fly to the unvisited, unlabelled flagged patch with the most suspicious points "
                      "(its points times its p(suspicious))")
             h["next_susp"].on_click(lambda e: self._on_next(e.client, suspicious=True))
+            h["where"] = gui.add_dropdown(
+                "Where", (NO_REGION,), initial_value=NO_REGION, visible=False,
+                hint="the places with flagged data (flagged points whose 1 m cells touch), most suspicious "
+                     "points first; pick one to select its flagged patches and fly there")
+            h["where"].on_update(lambda e: self._on_region(e.client))
             h["when"] = gui.add_dropdown(
                 "When", (NO_WINDOW,), initial_value=NO_WINDOW, visible=False,
                 hint="the stretches of the recording whose data is flagged (a local error: a failed "
@@ -783,6 +790,14 @@ class InspectorServer:
                              + ("" if w.get("revisited_from_start_s") is None else f" ↔ {w['revisited_from_start_s']:.1f} s")
                              for k, w in enumerate(s.time_windows())))
 
+    def _region_options(self) -> tuple[str, ...]:
+        s = self.session
+        if s is None:
+            return (NO_REGION,)
+        # short: "1. local error, 6,035 points, 68 x 7 m"
+        return (NO_REGION, *(f"{r['region']}. {LABEL_SHORT_NAMES[r['label']]}, {r['n_points']:,} points, "
+                             f"{r['extent_m'][0]:.0f} x {r['extent_m'][1]:.0f} m" for r in s.regions()))
+
     def _scan_options(self) -> tuple[str, ...]:
         s = self.session
         summary = None if s is None else s.scan_summary()
@@ -799,9 +814,10 @@ class InspectorServer:
                            for k, r in enumerate(summary["scans"])))
 
     def _update_windows(self, ui: ClientUI) -> None:
-        """The When and Scan dropdowns list the current prediction's windows and scans (left as
-        they are if unchanged); each is hidden when it has nothing to list."""
-        for key, opts in (("when", self._window_options()), ("scan", self._scan_options())):
+        """The Where, When and Scan dropdowns list the current prediction's regions, windows and
+        scans (left as they are if unchanged); each is hidden when it has nothing to list."""
+        for key, opts in (("where", self._region_options()), ("when", self._window_options()),
+                          ("scan", self._scan_options())):
             h = ui.handles.get(key)
             if h is None:
                 continue
@@ -810,6 +826,23 @@ class InspectorServer:
             visible = len(opts) > 1  # no time / no scan field, or nothing flagged
             if h.visible != visible:
                 h.visible = visible
+
+    def _on_region(self, client: viser.ClientHandle) -> None:
+        ui = self._ui(client)
+        s = self.session
+        value = str(ui.handles["where"].value)
+        if s is None or value == NO_REGION:
+            return
+        k = int(value.split(".", 1)[0]) - 1
+        ids = s.flagged_patches_of_region(k)
+        if ids.size == 0:
+            self._notify(ui, "Nothing to select", "No flagged patch has most of its points in that place: its "
+                         "flagged points lie in patches that reach beyond it.", color="yellow")
+            return
+        self._select_and_fly(client, ids)
+        from mapquality.regions import describe as describe_region
+
+        self._notify(ui, f"Place {k + 1}", describe_region(s.regions()[k]), color="blue")
 
     def _on_scan(self, client: viser.ClientHandle) -> None:
         ui = self._ui(client)

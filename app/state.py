@@ -303,6 +303,7 @@ class MapSession:
         self._hand_patch = np.zeros(prepared.n_patches, dtype=np.uint8)
         self._windows: tuple[Any, list[dict[str, Any]]] | None = None  # (prediction, its time windows)
         self._scans: tuple[Any, dict[str, Any] | None] | None = None  # (prediction, its scan summary)
+        self._regions: tuple[Any, list[dict[str, Any]], np.ndarray] | None = None  # (prediction, rows, per point)
         self._hand_version = -1
         self.display_patch = prepared.patches.assignment[self.display_idx]
         # neighbours per patch from the stage-1 graph
@@ -453,6 +454,33 @@ class MapSession:
         rows = [] if pred is None else (time_windows(self.prepared, pred) or [])
         self._windows = (pred, rows)
         return rows
+
+    def regions(self) -> list[dict[str, Any]]:
+        """Where the flagged data is (``classify``'s report ``regions``,
+        :func:`mapquality.pipeline.error_regions_of`) for the current prediction, most suspicious
+        points first; [] without a prediction. Computed once per prediction."""
+        return self._region_data()[0]
+
+    def _region_data(self) -> tuple[list[dict[str, Any]], np.ndarray]:
+        from mapquality.pipeline import error_regions_of
+
+        pred = self.prediction
+        if self._regions is not None and self._regions[0] is pred:
+            return self._regions[1], self._regions[2]
+        if pred is None:
+            rows, per_point = [], np.full(self.prepared.pmap.n_points, -1, dtype=np.int64)
+        else:
+            rows, per_point = error_regions_of(self.prepared, pred)
+        self._regions = (pred, rows, per_point)
+        return rows, per_point
+
+    def flagged_patches_of_region(self, k: int, *, min_share: float = 0.5) -> np.ndarray:
+        """(K,) ids of the flagged patches with most (``min_share``) of their points in region
+        ``k`` (an index into :meth:`regions`), by decreasing size."""
+        rows, per_point = self._region_data()
+        if self.prediction is None or not 0 <= k < len(rows):
+            return np.zeros(0, dtype=np.int64)
+        return self._patches_mostly_of(per_point == k, np.asarray(self.prediction.patch_pred) > 1, min_share)
 
     def scan_summary(self) -> dict[str, Any] | None:
         """Which scans (flight lines) hold the flagged data (``classify``'s report ``scans``,

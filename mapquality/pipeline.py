@@ -1348,8 +1348,23 @@ def report(pm: PreparedMap, pred: Prediction, model: MapQualityModel) -> dict[st
         "timings_s": {**pm.timings_s, **pred.timings_s},
         "time_windows": time_windows(pm, pred, odd=odd),
         "scans": scan_summary(pm, pred, odd=odd),
+        "regions": error_regions_of(pm, pred)[0],
         "patches": table,
     }
+
+
+def error_regions_of(pm: PreparedMap, pred: Prediction) -> tuple[list[dict[str, Any]], np.ndarray]:
+    """Where the flagged data is (:func:`mapquality.regions.error_regions`): the report's
+    ``regions`` rows, and the region of each point (-1: none)."""
+    from mapquality.regions import error_regions
+
+    lay = pm.layers
+    # as the report's patch rows give them (what a tiled classification has): p(suspicious) to 4
+    # places, a copy's offset only where the patch has a copy
+    offset = None if lay is None else np.where(lay.doubled_share > 0, lay.doubled_offset_m, np.nan)
+    return error_regions(pm.pmap.points_xyz, pred.point_pred, patch=pm.patches.assignment,
+                         p_suspicious=np.round(pred.p_suspicious, 4), copy_offset_m=offset,
+                         times_s=pm.pmap.times_s, to_world=pm.pmap.to_world)
 
 
 #: "Not given" for the optional ``odd`` below (None is a value: no odd-one-out evidence).

@@ -207,13 +207,23 @@ def patch_line(r: dict[str, Any]) -> str:
 
 def classification_lines(rep: dict[str, Any], flagged: list[dict[str, Any]], *, tiles: str = "") -> list[str]:
     """A classification in words, as ``classify`` prints it: the counts (``tiles`` after the
-    patch count), the most suspicious patches (``flagged``: report rows, most suspicious points
-    first), when the flagged data was built and which scans hold it."""
+    patch count), where the flagged data is (its regions), the most suspicious patches
+    (``flagged``: report rows, most suspicious points first), when the flagged data was built and
+    which scans hold it."""
     from mapquality.per_scan import describe_scans
     from mapquality.timeline import describe
 
+    from mapquality.regions import REGION_CELL_M
+    from mapquality.regions import describe as describe_region
+
     c = {int(k): v for k, v in rep["patch_counts"].items()}
     lines = [f"{rep['n_patches']} patches{tiles}: {c[1]} plausible, {c[2]} local error, {c[3]} loop closure"]
+    regions = rep.get("regions") or []
+    if regions:
+        more = f"; all {len(regions)} in --report" if len(regions) > WORST_SHOWN else ""
+        lines.append(f"where the flagged data is (flagged points whose {REGION_CELL_M:g} m cells touch), most "
+                     f"suspicious points first{more}:")
+        lines += ["  " + describe_region(r) for r in regions[:WORST_SHOWN]]
     if flagged:
         more = f"; all {len(flagged)} in --report" if len(flagged) > WORST_SHOWN else ""
         given = ("; p(loop closure) is stage 2's, given suspicious"

@@ -141,6 +141,22 @@ def merge_notices(per_tile: list[list[str]]) -> list[str]:
     return out
 
 
+def _regions(pmap: PointMap, patch: np.ndarray, pred: np.ndarray, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The whole map's regions of flagged points (:mod:`mapquality.regions`), from the tiles'
+    labels and patch rows: a region does not stop at a tile's edge."""
+    from mapquality.regions import error_regions
+
+    n_ids = 1 + max((r["patch"] for r in rows), default=-1)
+    p_susp = np.zeros(n_ids)
+    offset = np.full(n_ids, np.nan)
+    for r in rows:
+        p_susp[r["patch"]] = r["p_suspicious"]
+        if r.get("copy_offset_m") is not None:
+            offset[r["patch"]] = r["copy_offset_m"]
+    return error_regions(pmap.points_xyz, pred, patch=patch, p_suspicious=p_susp, copy_offset_m=offset,
+                         times_s=pmap.times_s, to_world=pmap.to_world)[0]
+
+
 def classify_tiled(
     pmap: PointMap,
     model: Any,
@@ -246,6 +262,7 @@ def classify_tiled(
         "time_windows": None if t is None else windows_of_points(t, pred, odd_arr,
                                                                  revisited if has_revisit else None),
         "scans": None if name is None else summarize_scans(name, pmap.fields[name], pred, odd_arr, t),
+        "regions": _regions(pmap, out.fields["patch"], pred, rows),
         "tiles": {"tile_m": float(tile_m), "margin_m": float(margin_m), "count": len(tiles_info),
                   "each": tiles_info},
         "patches": rows,

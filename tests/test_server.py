@@ -16,7 +16,7 @@ import pytest
 
 from app import views
 from app.state import spatial_block_folds
-from mapquality.labels import LABEL_COLORS
+from mapquality.labels import LABEL_COLORS, LABEL_SHORT_NAMES
 
 
 def free_port() -> int:
@@ -632,6 +632,41 @@ def test_the_scan_list_names_the_scans_with_flags_and_selects_one(tmp_path: Path
         assert sorted(ui.selection) == sorted(want.tolist()) and len(want) > 0
         for p in ui.selection:  # every selected patch is flagged and mostly the copy's points
             assert s.prediction.patch_pred[p] > 1 and (np.flatnonzero(a == p) >= 4500).mean() >= 0.5
+    finally:
+        srv.stop()
+
+
+def test_the_where_list_names_the_flagged_places_and_selects_one(tmp_path: Path) -> None:
+    """The Where dropdown lists the regions of flagged data as classify reports them; picking one
+    selects exactly the flagged patches in it and says the region in words."""
+    from app.server import NO_REGION, ClientUI, run_server
+    from mapquality.pipeline import error_regions_of
+    from mapquality.regions import describe
+
+    path = copied_wall_map(tmp_path / "copied.ply")
+    srv = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", prior=False)
+    try:
+        assert srv.wait_ready(120), srv.status_text
+        s = srv.session
+        rows, per_point = error_regions_of(s.prepared, s.prediction)
+        assert s.regions() == rows and len(rows) >= 1
+        opts = srv._region_options()
+        r = rows[0]
+        assert opts[0] == NO_REGION and len(opts) == len(rows) + 1
+        assert opts[1] == (f"1. {LABEL_SHORT_NAMES[r['label']]}, {r['n_points']:,} points, "
+                           f"{r['extent_m'][0]:.0f} x {r['extent_m'][1]:.0f} m")
+        ui = ClientUI(_Stub())
+        ui.handles = {k: types.SimpleNamespace(content="", value=True) for k in ("selinfo", "panel", "show_copy")}
+        ui.handles["where"] = types.SimpleNamespace(value=opts[1])
+        srv._uis["stub"] = ui
+        notes: list[tuple[str, str]] = []
+        srv._notify = lambda _ui, title, body, **kw: notes.append((title, body))  # type: ignore[method-assign]
+        srv._on_region(ui.client)
+        a = s.prepared.patches.assignment
+        flagged = np.flatnonzero(np.asarray(s.prediction.patch_pred) > 1)
+        want = [p for p in flagged if (per_point[a == p] == 0).all()]
+        assert sorted(ui.selection) == sorted(want) and want
+        assert notes == [("Place 1", describe(r))]
     finally:
         srv.stop()
 

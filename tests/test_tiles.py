@@ -50,6 +50,7 @@ def test_one_tile_larger_than_the_map_is_the_whole_map(small_map):
     full = report(pm, pred, model)
     assert rep["patches"] == full["patches"] and rep["time_windows"] == full["time_windows"]
     assert rep["scans"] == full["scans"] and rep["tiles"]["count"] == 1
+    assert rep["regions"] == full["regions"] and len(full["regions"]) > 1  # from the per-point labels alike
 
 
 def test_tiles_label_every_point_once_with_unique_patch_ids(small_map):
