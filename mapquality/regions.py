@@ -6,8 +6,10 @@ without its loop closure put twice. A **region** is a set of flagged points (``p
 whose cells touch: the points are binned into cubes of :data:`REGION_CELL_M` (1 m) and cubes
 that share a face, an edge or a corner (26-neighbours) are joined, so flagged patches a metre
 or two apart, or separated by the unflagged points between them (a window, a gap in the
-scan), are one region, and the two sides of a street are two. Each region says what most of its
-points are called (local error or loop closure, and the share of each), where it is (centroid
+scan), are one region, and the two sides of a street are two. Local errors and loop closures
+are joined only to their own kind: a revisit without its loop closure doubles a whole stretch of
+the map, one region however large, and the failed scan matches within it stay places of their
+own. Each region says what its points are called, where it is (centroid
 in the file's frame and unit, extent in metres), how far its copies are (the median copy offset
 of its points' patches, when the classification has the second-layer evidence), when its data
 was built (the passes over it: stretches of the recording :data:`PASS_GAP_S` apart, seconds from
@@ -78,14 +80,17 @@ def error_regions(
     cells = np.floor(pts[flagged] / float(cell_m)).astype(np.int64)
     cells -= cells.min(axis=0) - 1  # >= 1: a neighbour offset never wraps below 0
     span = cells.max(axis=0) + 2
-    key = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
+    # the cause is a fourth coordinate: cells of local errors and of loop closures do not join
+    cause = (pred[flagged] == 3).astype(np.int64)
+    key = ((cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]) * 2 + cause
     ukey, inverse = np.unique(key, return_inverse=True)
     inverse = inverse.reshape(-1)
-    uc = np.stack([ukey // (span[1] * span[2]), (ukey // span[2]) % span[1], ukey % span[2]], axis=1)
+    ucause, ucell = ukey % 2, ukey // 2
+    uc = np.stack([ucell // (span[1] * span[2]), (ucell // span[2]) % span[1], ucell % span[2]], axis=1)
     rows, cols = [np.arange(ukey.size)], [np.arange(ukey.size)]
     for off in _OFFSETS:
         nb = uc + off
-        nkey = (nb[:, 0] * span[1] + nb[:, 1]) * span[2] + nb[:, 2]
+        nkey = ((nb[:, 0] * span[1] + nb[:, 1]) * span[2] + nb[:, 2]) * 2 + ucause
         pos = np.clip(np.searchsorted(ukey, nkey), 0, ukey.size - 1)
         hit = ukey[pos] == nkey
         rows.append(np.flatnonzero(hit))
