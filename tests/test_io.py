@@ -702,6 +702,11 @@ def test_trajectory_tables_are_read_by_their_column_names(tmp_path: Path) -> Non
         np.testing.assert_allclose(tr.times_s, want_t, rtol=0, atol=1e-6, err_msg=name)
         np.testing.assert_array_equal(tr.positions_xyz, want_p, err_msg=name)
         np.testing.assert_allclose(tr.quats_xyzw, want_q, atol=1e-15, err_msg=name)
+    # a spreadsheet's byte-order mark and Windows line ends
+    (tmp_path / "bom.csv").write_bytes(b"\xef\xbb\xbftimestamp,x,y,z,qx,qy,qz,qw\r\n1.5,1,2,3,0,0,0,1\r\n")
+    assert read_trajectory(tmp_path / "bom.csv").times_s.tolist() == [1.5]
+    (tmp_path / "bom.txt").write_bytes(b"\xef\xbb\xbf1.5 1 2 3 0 0 0 1\r\n")
+    assert read_trajectory(tmp_path / "bom.txt").positions_xyz.tolist() == [[1.0, 2.0, 3.0]]
     (tmp_path / "noq.csv").write_text("time,x,y,z,qw\n0,1,2,3,1\n")
     with pytest.raises(MapFormatError, match="the header names no column for qx, qy, qz \\(its columns: time, x, y, z, "
                                              "qw\\): expected a time, x y z and qx qy qz qw"):

@@ -36,7 +36,7 @@ def _load_table(path: Path, what: str) -> np.ndarray:
     if path.is_dir():
         raise MapFormatError(f"{what} path is a folder, expected a file: {path}")
     try:
-        text = path.read_bytes().decode("utf-8")
+        text = path.read_bytes().decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         raise MapFormatError(f"{path}: {what} is not a text file (byte {exc.start} is not UTF-8)") from None
     text = text.replace(",", " ")
@@ -184,7 +184,7 @@ def _header_line(p: Path) -> tuple[list[str], int] | None:
     if not p.is_file():
         return None
     try:
-        lines = p.read_bytes().decode("utf-8").splitlines()
+        lines = p.read_bytes().decode("utf-8-sig").splitlines()
     except UnicodeDecodeError:
         return None
     for i, line in enumerate(lines):
