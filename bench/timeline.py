@@ -25,6 +25,11 @@ the flagged points the truth calls failed-match data, those built during a faile
 wrong side) against those built outside it (the surface the ghost lies on); of those it calls
 loop-closure data, those built after the drift began against those built before.
 
+Where: for each failed scan match of the test maps, the flagged points the truth calls local
+errors built during it, and whether half of them or more lie in one region of
+:mod:`mapquality.regions` (and that region's rank in the list ``classify`` prints); and how much of
+the first five regions is truly suspicious.
+
 ``--other-end``: for the loop-closure windows, the time a window names as the other end of its
 loop (``TimeWindow.revisited_s``: when the copies from another pass over its patches were built)
 against the truth. Each test map is simulated again (``mapquality.synth.simulate``, for the true
@@ -46,7 +51,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import synth_map, synth_metadata, table  # noqa: E402
 
-from mapquality.pipeline import MapQualityModel, default_model_path, odd_points, prepare  # noqa: E402
+from mapquality.pipeline import MapQualityModel, default_model_path, error_regions_of, odd_points, prepare  # noqa: E402
 from mapquality.timeline import MIN_SHARE, error_windows  # noqa: E402
 
 GRID = (0.1, 0.15, 0.2, 0.3, 0.4, 0.5)
@@ -133,7 +138,7 @@ def main() -> None:
         return
     model = MapQualityModel.load(default_model_path())
     sets: dict[str, list[dict]] = {}
-    loop_rows, side_rows = [], []
+    loop_rows, side_rows, where_rows = [], [], []
     for name, seeds in (("train", args.train), ("test", args.test)):
         sets[name] = []
         for seed in seeds:
@@ -164,6 +169,25 @@ def main() -> None:
                 side_rows.append([seed, *(f"{odd[m].mean():.2f} ({int(m.sum()):,})" for m in (
                     flagged & (lab_ == 2) & during, flagged & (lab_ == 2) & ~during,
                     flagged & (lab_ == 3) & drifted, flagged & (lab_ == 3) & ~drifted))])
+                # where: each failed match's flagged displaced data (truly local, built during it),
+                # and the region (mapquality.regions) holding most of it
+                rows_r, region = error_regions_of(pm, pred)
+                one, ranks, caught = 0, [], 0
+                for w0, w1 in sets[name][-1]["truth"]:
+                    mine = flagged & (lab_ == 2) & (pmap.times_s >= w0) & (pmap.times_s < w1)
+                    if not mine.any():
+                        continue
+                    caught += 1
+                    counts = np.bincount(region[mine], minlength=len(rows_r))
+                    best = int(counts.argmax())
+                    ranks.append(best + 1)
+                    one += counts[best] >= 0.5 * mine.sum()
+                top = np.isin(region, np.arange(min(5, len(rows_r))))
+                susp = lab_ >= 2
+                where_rows.append([seed, len(rows_r), f"{caught} / {len(sets[name][-1]['truth'])}", one,
+                                   float(np.median(ranks)) if ranks else float("nan"),
+                                   round(float(susp[top].mean()), 3) if top.any() else float("nan"),
+                                   round(float((top & susp).sum() / max(1, (flagged & susp).sum())), 3)])
                 wins = [w for w in error_windows(pmap.times_s, pred.point_pred) if w.label == 3]
                 lab = pmap.labels
                 t = pmap.times_s
@@ -213,6 +237,12 @@ def main() -> None:
     print("loop-closure windows on the test seeds (no single true time; share of their points the truth "
           "calls loop closures, against the map's share):")
     print(table(loop_rows, ["seed", "windows", "seconds", "truth loop share in them", "map's loop share"]))
+    print()
+    print("where (mapquality.regions) on the test seeds: failed scan matches with flagged data built during them "
+          "(truly local errors), those with half or more of it in one region, that region's rank (median); the "
+          "5 first regions' points truly suspicious, and their share of the flagged truly suspicious points:")
+    print(table(where_rows, ["seed", "regions", "failed matches flagged", "mostly in one region", "its rank (median)",
+                             "top-5 regions: truly suspicious", "share of flagged suspicious"]))
 
 
 if __name__ == "__main__":
