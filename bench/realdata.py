@@ -61,6 +61,7 @@ from _common import table  # noqa: E402
 from mapquality.io import assemble_scans, in_metres, read_map, rotation_to_quat_xyzw  # noqa: E402
 from mapquality.pipeline import (  # noqa: E402
     MapQualityModel,
+    error_regions_of,
     model_path,
     odd_points,
     prepare,
@@ -142,6 +143,15 @@ def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, dou
     # behind a fence, a room seen through a window) than a registration residual
     far_patch = (pred > 1) & (pm.layers.doubled_offset_m * unit_m >= 0.2)
     far = np.where(a >= 0, far_patch[np.maximum(a, 0)], False)
+    # where (mapquality.regions): how many places, the first one's size, and the share of its
+    # points from the moved data
+    places, region = error_regions_of(pm, prediction)
+    if places:
+        r0 = places[0]
+        where = f"{len(places)}: {r0['n_points']:,} pts {r0['extent_m'][0]:.0f}x{r0['extent_m'][1]:.0f} m" + (
+            "" if moved is None else f", moved {moved[region == 0].mean():.2f}")
+    else:
+        where = "-"
     return {
         "flagged": f"{int((pred > 1).sum())} / {pm.n_patches}",
         "local / loop": f"{int((pred == 2).sum())} / {int((pred == 3).sum())}",
@@ -162,6 +172,7 @@ def score(model: MapQualityModel, xyz: np.ndarray, times: np.ndarray | None, dou
         "sigma cm": 100.0 * unit_m * float(pm.patches.sigma_m or float("nan")),
         "estimate cm": 100.0 * unit_m * float(pm.patches.info.get("sigma_estimate_m", float("nan"))),
         "when": when,
+        "places": where,
         "s": time.perf_counter() - t0,
     }
 
@@ -365,7 +376,8 @@ def main() -> None:
     print(f"model: {model_path(args.model)}; visibly doubled = normal offset >= "
           f"{args.visible_m * 100:g} cm to another scan's point within {args.near_m * 100:g} cm\n")
     print(table(rows, ["data", "registration", "time", "flagged patches", "local / loop", "doubled pts",
-                       "recall", "false alarms", "of them far", "FA moved / rest", "odd moved / rest", "copy offset cm", "sigma cm", "estimate cm", "when (from the start)", "s"]))
+                       "recall", "false alarms", "of them far", "FA moved / rest", "odd moved / rest", "copy offset cm", "sigma cm", "estimate cm", "when (from the start)",
+                       "places: first (moved share)", "s"]))
     # which frame to re-check, as `mapquality classify` says it for a map with a scan field
     print("\nper scan (classify's lines; the Ouster frames as scans, sample_c's flight lines):")
     print("\n".join(SCAN_LINES))
