@@ -1249,3 +1249,31 @@ def test_a_time_field_that_restarts_every_scan_is_told_from_a_clock():
     keyframes = np.concatenate([k + np.sort(rng.uniform(0, 0.1, 200)) for k in rng.permutation(20)])
     assert restarting_runs(keyframes) is None
     assert restarting_runs(offsets[:190]) is None  # too few points to say
+
+
+def test_a_map_too_large_to_read_is_refused_from_its_header(tmp_path: Path, monkeypatch) -> None:
+    """A file whose header promises more points than the free memory can read is refused before
+    reading (PLY, PCD, LAS alike), with what to do; with the memory, it reads."""
+    from mapquality.io import las, pcd, ply
+
+    pm = small_map(400)
+    for ext in (".ply", ".pcd", ".laz"):
+        write_map(tmp_path / f"m{ext}", pm)
+    sizes = {ext: mod.read_size(tmp_path / f"m{ext}") for ext, mod in ((".ply", ply), (".pcd", pcd), (".laz", las))}
+    assert all(v is not None and v[0] == 400 for v in sizes.values())
+    # a PLY of x y z float and intensity ushort: its file and 14 + 16 bytes a point; ascii: 4 doubles
+    for fmt, row in (("binary_little_endian", 14), ("ascii", 32)):
+        (tmp_path / "h.ply").write_bytes(ply_bytes(fmt, [("x", "float"), ("y", "float"), ("z", "float"),
+                                                         ("intensity", "ushort")], [(1.0, 2.0, 3.0, 4)] * 3))
+        assert ply.read_size(tmp_path / "h.ply") == (3, (tmp_path / "h.ply").stat().st_size + 3 * (row + 16))
+    monkeypatch.setenv("MAPQUALITY_MEMORY_BYTES", "20000")
+    for ext in (".ply", ".pcd", ".laz"):
+        with pytest.raises(MapFormatError, match=r"its 400 points need about .* MB to read and 0.019 MB is free: "
+                                                 r"split it into parts first"):
+            read_map(tmp_path / f"m{ext}")
+    monkeypatch.setenv("MAPQUALITY_MEMORY_BYTES", "1e9")
+    assert read_map(tmp_path / "m.ply").n_points == 400
+    (tmp_path / "bad.ply").write_bytes(b"not a ply")
+    assert ply.read_size(tmp_path / "bad.ply") is None  # the reader says what is wrong
+    with pytest.raises(MapFormatError, match="not a PLY file"):
+        read_map(tmp_path / "bad.ply")

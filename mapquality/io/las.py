@@ -100,6 +100,20 @@ def linear_unit(vlrs: Any) -> tuple[str, float] | None:
     return found[-1] if found else None
 
 
+def read_size(path: str | os.PathLike[str]) -> tuple[int, int] | None:
+    """``(points, bytes)`` reading the LAS / LAZ file takes, from its header: the file's bytes,
+    its point records decompressed, a copy of each dimension and x, y, z and time in float64;
+    None when laspy cannot read the header (the reader then says why)."""
+    try:
+        import laspy
+
+        with laspy.open(str(path)) as f:
+            n, row = int(f.header.point_count), int(f.header.point_format.size)
+    except Exception:  # noqa: BLE001  (laspy's own errors: the reader reports them)
+        return None
+    return n, Path(path).stat().st_size + n * (2 * row + 32)
+
+
 def read_las(
     path: str | os.PathLike[str],
     *,

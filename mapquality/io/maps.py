@@ -88,6 +88,7 @@ def read_map(
         raise MapFormatError(f"map file not found: {p}")
     if p.is_dir():
         raise MapFormatError(f"map path is a folder, expected a file: {p}")
+    _check_read_fits(p, ext)
     try:
         pmap = _READERS[ext](p, time_field=time_field, time_unit=time_unit, shift_origin=shift_origin)
     except PermissionError as exc:
@@ -95,6 +96,26 @@ def read_map(
     except MemoryError:
         raise MapFormatError(f"{p}: the file's header asks for more memory than there is") from None
     return in_metres(pmap, units)
+
+
+def _check_read_fits(p: Path, ext: str) -> None:
+    """Refuse, from its header, a map file whose reading alone would not fit in the free memory
+    (rather than be killed part way); formats without a cheap header count are not checked."""
+    from mapquality.io import las, pcd, ply
+    from mapquality.memory import available_memory_bytes, format_bytes
+
+    sizers = {".ply": ply.read_size, ".pcd": pcd.read_size, ".las": las.read_size, ".laz": las.read_size}
+    if ext not in sizers:
+        return
+    found = sizers[ext](p)
+    avail = available_memory_bytes() if found is not None else None
+    if found is None or avail is None or found[1] <= avail:
+        return
+    n, need = found
+    raise MapFormatError(
+        f"{p}: its {n:,} points need about {format_bytes(need)} to read and {format_bytes(avail)} is free: "
+        "split it into parts first (PDAL's 'pdal tile', LAStools' 'lastile') and classify each "
+        "part, or read it on a machine with more memory")
 
 
 #: Coordinate units ``read_map`` converts from: name, (metres per unit, what a message calls it).

@@ -64,6 +64,28 @@ def _ints(header: dict[str, list[str]], key: str, src: str) -> list[int]:
         raise MapFormatError(f"{src}: PCD {key} must be integers, found {' '.join(header[key])!r}") from None
 
 
+def read_size(path: str | os.PathLike[str]) -> tuple[int, int] | None:
+    """``(points, bytes)`` reading the PCD file takes, from its header: the file's bytes, the
+    decompressed data of ``binary_compressed``, and per point its columns (ascii: parsed as
+    float64) and 16 more (x, y, z in float64, as :func:`mapquality.io.ply.read_size`); None when
+    the header cannot be read."""
+    p = Path(path)
+    with open(p, "rb") as fh:
+        head = fh.read(1 << 16)
+    try:
+        header, _ = _parse_header(head, str(p))
+        sizes = _ints(header, "SIZE", str(p))
+        counts = _ints(header, "COUNT", str(p)) if "COUNT" in header else [1] * len(sizes)
+        n = (_ints(header, "POINTS", str(p))[0] if "POINTS" in header
+             else _ints(header, "WIDTH", str(p))[0] * _ints(header, "HEIGHT", str(p))[0])
+    except (MapFormatError, KeyError, IndexError):
+        return None
+    fmt = (header.get("DATA") or [""])[0].lower()
+    row = sum((8 if fmt == "ascii" else s) * c for s, c in zip(sizes, counts))
+    raw = n * sum(s * c for s, c in zip(sizes, counts)) if fmt == "binary_compressed" else 0
+    return n, p.stat().st_size + raw + n * (row + 16)
+
+
 def read_pcd_columns(path: str | os.PathLike[str]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Decode a PCD file into per-point columns.
 

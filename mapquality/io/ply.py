@@ -255,6 +255,25 @@ def read_ply_columns(path: str | os.PathLike[str]) -> tuple[dict[str, np.ndarray
     return columns, meta
 
 
+def read_size(path: str | os.PathLike[str]) -> tuple[int, int] | None:
+    """``(points, bytes)`` reading the PLY file takes, from its header: the file's bytes and, per
+    vertex, its columns (ascii: parsed as float64) and 16 more (x, y, z in float64; measured: a
+    10M-point binary PLY of 41-byte rows peaks at 85 bytes a point); None when the header cannot
+    be read (the reader then says why)."""
+    p = Path(path)
+    with open(p, "rb") as fh:
+        head = fh.read(_MAX_HEADER_BYTES)
+    try:
+        fmt, elements, _ = _parse_header(head, str(p))
+    except MapFormatError:
+        return None
+    vert = next((e for e in elements if e.name == "vertex"), None)
+    if vert is None:
+        return None
+    row = sum(8 if fmt == "ascii" else np.dtype(t).itemsize for _, t in vert.scalars)
+    return vert.count, p.stat().st_size + vert.count * (row + 16)
+
+
 def read_ply(
     path: str | os.PathLike[str],
     *,

@@ -310,21 +310,18 @@ def check_fits(path: Path, first_points: int, bytes_per_point: int, n_clouds: in
     """Refuse, before reading them all, scans (a recording's clouds, scan files) whose map would
     not fit in the free memory, naming the ``--every`` that would (a bag) or how many scans would;
     the scans are estimated by the first one's points."""
-    from mapquality.pipeline import available_memory_bytes
+    from mapquality.memory import available_memory_bytes, format_bytes
 
     avail = available_memory_bytes()
     need = ASSEMBLE_COPIES * bytes_per_point * first_points * n_clouds
     if avail is None or need <= avail:
         return
-    def size(b: float) -> str:
-        return f"{b / 1024.0**3:.1f} GB" if b >= 0.1 * 1024.0**3 else f"{b / 1024.0**2:.2g} MB"
-
     step = every * int(np.ceil(need / (0.7 * avail)))
     fewer = f"keep fewer clouds (--every {step})" if what == "clouds" else \
         f"give at most {max(1, n_clouds // step):,} of them at a time"
     raise MapFormatError(
         f"{path}: {n_clouds:,} {what} of about {first_points:,} points make about {first_points * n_clouds:,} "
-        f"points, about {size(need)} to put together, and {size(avail)} is free: {fewer}")
+        f"points, about {format_bytes(need)} to put together, and {format_bytes(avail)} is free: {fewer}")
 
 
 def read_scans(
