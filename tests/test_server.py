@@ -673,18 +673,25 @@ def test_the_where_list_names_the_flagged_places_and_selects_one(tmp_path: Path)
 
 def test_a_map_too_large_for_the_free_memory_is_refused_with_what_to_do(tmp_path: Path, monkeypatch) -> None:
     """The inspector does not tile: a map whose preparation cannot fit is refused with a message
-    that says how to classify it instead, and the server stays up."""
+    that says how to classify it instead, and the server stays up; one it cannot even read is
+    refused from its header, saying to split it."""
     from app.server import run_server
     from mapquality.pipeline import MEMORY_ENV
 
+    from mapquality.io.ply import read_size
+
     path = tiny_map(tmp_path / "tiny.ply")
-    monkeypatch.setenv(MEMORY_ENV, "1e5")  # 100 kB
-    srv = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", prior=False)
-    try:
-        deadline = time.time() + 60
-        while "Could not load" not in srv.status_text and time.time() < deadline:
-            time.sleep(0.1)
-        assert "need about" in srv.status_text and "--tile 100 --html tiny.html" in srv.status_text
-        assert srv.session is None
-    finally:
-        srv.stop()
+    n, read_bytes = read_size(path)
+    # enough to read its points (about 100 bytes each), not to prepare them (300 bytes each)
+    for budget, says in ((2 * read_bytes, "--tile 100 --html tiny.html"), (read_bytes // 2, "split it into parts")):
+        assert read_bytes < 2 * read_bytes < 300 * n
+        monkeypatch.setenv(MEMORY_ENV, str(budget))
+        srv = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", prior=False)
+        try:
+            deadline = time.time() + 60
+            while "Could not load" not in srv.status_text and time.time() < deadline:
+                time.sleep(0.1)
+            assert "need about" in srv.status_text and says in srv.status_text, srv.status_text
+            assert srv.session is None
+        finally:
+            srv.stop()
