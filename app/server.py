@@ -827,13 +827,21 @@ class InspectorServer:
             if h.visible != visible:
                 h.visible = visible
 
+    def _picked(self, ui: ClientUI, key: str, none: str, n: int) -> int | None:
+        """The index a list dropdown's value names ("3. ..." -> 2), None for its first entry
+        (nothing picked), no map, or an index beyond the ``n`` rows it lists now."""
+        value = str(ui.handles[key].value)
+        if self.session is None or value == none:
+            return None
+        k = int(value.split(".", 1)[0]) - 1
+        return k if 0 <= k < n else None
+
     def _on_region(self, client: viser.ClientHandle) -> None:
         ui = self._ui(client)
         s = self.session
-        value = str(ui.handles["where"].value)
-        if s is None or value == NO_REGION:
+        k = None if s is None else self._picked(ui, "where", NO_REGION, len(s.regions()))
+        if s is None or k is None:
             return
-        k = int(value.split(".", 1)[0]) - 1
         ids = s.flagged_patches_of_region(k)
         if ids.size == 0:
             self._notify(ui, "Nothing to select", "No flagged patch has most of its points in that place: its "
@@ -847,12 +855,9 @@ class InspectorServer:
     def _on_scan(self, client: viser.ClientHandle) -> None:
         ui = self._ui(client)
         s = self.session
-        value = str(ui.handles["scan"].value)
         summary = None if s is None else s.scan_summary()
-        if s is None or summary is None or value == NO_SCAN:
-            return
-        k = int(value.split(".", 1)[0]) - 1
-        if not 0 <= k < len(summary["scans"]):
+        k = None if summary is None else self._picked(ui, "scan", NO_SCAN, len(summary["scans"]))
+        if s is None or summary is None or k is None:
             return
         row = summary["scans"][k]
         ids = s.flagged_patches_of_scan(row["scan"])
@@ -879,12 +884,9 @@ class InspectorServer:
     def _on_window(self, client: viser.ClientHandle) -> None:
         ui = self._ui(client)
         s = self.session
-        value = str(ui.handles["when"].value)
-        if s is None or value == NO_WINDOW:
-            return
-        windows = s.time_windows()
-        k = int(value.split(".", 1)[0]) - 1
-        if not 0 <= k < len(windows):
+        windows = [] if s is None else s.time_windows()
+        k = self._picked(ui, "when", NO_WINDOW, len(windows))
+        if s is None or k is None:
             return
         ids = s.patches_built_in(windows[k])
         if ids.size == 0:

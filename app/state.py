@@ -467,9 +467,9 @@ class MapSession:
         pred = self.prediction
         if self._regions is not None and self._regions[0] is pred:
             return self._regions[1], self._regions[2]
-        if pred is None:
-            rows, per_point = [], np.full(self.prepared.pmap.n_points, -1, dtype=np.int64)
-        else:
+        rows: list[dict[str, Any]] = []
+        per_point = np.full(self.prepared.pmap.n_points, -1, dtype=np.int64)
+        if pred is not None:
             rows, per_point = error_regions_of(self.prepared, pred)
         self._regions = (pred, rows, per_point)
         return rows, per_point
