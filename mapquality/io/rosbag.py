@@ -136,14 +136,29 @@ def bag_summary(path: str | os.PathLike[str]) -> tuple[list[tuple[str, str, int]
     """
     p = Path(path)
     try:
+        st = p.stat()
+    except OSError:
+        st = None
+    key = (str(p.resolve()), None if st is None else (st.st_mtime_ns, st.st_size))
+    if key in _SUMMARIES:  # one read of the index for the several lookups of one command
+        topics, span = _SUMMARIES[key]
+        return list(topics), span
+    try:
         with _reader(p) as reader:
             topics = sorted((c.topic, c.msgtype, int(c.msgcount)) for c in reader.connections)
             span = max(0.0, 1e-9 * float(reader.duration)) if topics else 0.0
-            return topics, span
     except MapFormatError:
         raise
     except Exception as exc:  # noqa: BLE001  (rosbags raises its own error types)
         raise MapFormatError(f"{p}: not a readable ROS bag ({type(exc).__name__}: {exc})") from None
+    if st is not None:
+        _SUMMARIES.clear()  # the last bag only
+        _SUMMARIES[key] = (list(topics), span)
+    return topics, span
+
+
+#: :func:`bag_summary`'s last answer, by (path, (modification time, size)).
+_SUMMARIES: dict[tuple[str, Any], tuple[list[tuple[str, str, int]], float]] = {}
 
 
 def _pick_topic(path: Path, topics: list[tuple[str, str, int]], wanted: str | None, types: Sequence[str],
