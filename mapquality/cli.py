@@ -200,10 +200,11 @@ def cmd_assemble(args: argparse.Namespace) -> int:
     from mapquality.io.scans import parse_extrinsic
 
     bag = len(args.scans) == 1 and is_bag(args.scans[0])
-    if args.trajectory is None and not (bag and args.trajectory_topic is not None):
+    if args.trajectory is None and not (bag and (args.trajectory_topic is not None or args.registered)):
         raise MapFormatError("give the poses: --trajectory FILE (TUM or KITTI)"
-                             + (", or --trajectory-topic TOPIC of the bag" if bag else ""))
-    for name in ("topic", "trajectory_topic", "world_frame"):
+                             + (", or --trajectory-topic TOPIC of the bag, or --registered for clouds in the "
+                                "map's frame already" if bag else ""))
+    for name in ("topic", "trajectory_topic", "world_frame", "registered"):
         if getattr(args, name) is not None and not bag:
             raise MapFormatError(f"--{name.replace('_', '-')} is for a ROS bag; {args.scans[0]} is not one")
     traj = None if args.trajectory is None else read_trajectory(
@@ -215,7 +216,7 @@ def cmd_assemble(args: argparse.Namespace) -> int:
     try:
         if bag:
             pmap = read_bag(args.scans[0], traj, topic=args.topic, trajectory_topic=args.trajectory_topic,
-                            world_frame=args.world_frame, extrinsic=extrinsic, every=args.every, deskew=args.deskew, time_field=args.time_field,
+                            world_frame=args.world_frame, registered=bool(args.registered), extrinsic=extrinsic, every=args.every, deskew=args.deskew, time_field=args.time_field,
                             time_unit=args.time_unit, clock_from_first_point=from_first, progress=progress)
         else:
             assert traj is not None
@@ -227,7 +228,8 @@ def cmd_assemble(args: argparse.Namespace) -> int:
     finally:
         progress.clear()
     meta = pmap.metadata
-    how = {"order": "one pose per scan, in order", "time": "poses at the scans' own times"}[meta["pose_match"]]
+    how = ("in the map's frame already, as they are" if meta.get("registered") else
+           {"order": "one pose per scan, in order", "time": "poses at the scans' own times"}[meta["pose_match"]])
     times = {"own": "their own per-point times", "offsets": "pose time + per-point offsets",
              "pose": "their pose's time", "mixed": "per-point offsets where a scan has them, else its pose's time"}
     t = pmap.times_s
@@ -464,6 +466,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trajectory-topic", default=None,
                    help="ROS bag: take the poses from this Odometry / PoseStamped topic instead of --trajectory, "
                         "or from the transform tree (/tf, with /tf_static): the clouds' frame looked up in it")
+    p.add_argument("--registered", action="store_true", default=None,
+                   help="ROS bag: the clouds are in the map's frame already (a SLAM system's registered scans, "
+                        "as FAST-LIO's /cloud_registered): put them together as they are, with no poses")
     p.add_argument("--world-frame", default=None,
                    help="ROS bag, poses from /tf: the fixed frame to place the clouds in (default: the root of "
                         "the clouds' frame's tree, as map)")

@@ -454,7 +454,7 @@ def _transform(ts, t: float, parent: str, child: str, pos, quat, *, ros1: bool):
             rotation=g["geometry_msgs/msg/Quaternion"](x=quat[0], y=quat[1], z=quat[2], w=quat[3])))
 
 
-def _tf_bag(path: Path, rng: np.random.Generator) -> tuple[list, object]:
+def _tf_bag(path: Path, rng: np.random.Generator, frame: str = "velodyne") -> tuple[list, object]:
     """A recording whose poses are only transforms, as Cartographer leaves them: ``map -> odom``
     (the SLAM's correction: turned 10 degrees, sliding 0.5 m/s along y, at 5 Hz) and ``odom ->
     base_link`` (the odometry of :func:`_motion`, 20 Hz) on /tf; ``base_link -> mount`` on /tf too
@@ -482,7 +482,7 @@ def _tf_bag(path: Path, rng: np.random.Generator) -> tuple[list, object]:
         cols = {"x": pts[:, 0].astype(np.float32), "y": pts[:, 1].astype(np.float32),
                 "z": pts[:, 2].astype(np.float32), "t": np.round(off * 1e9).astype(np.uint32)}
         cloud = _cloud(ts, stamp, cols, ros1=True)
-        cloud.header.frame_id = "velodyne"
+        cloud.header.frame_id = frame
         msgs.append(("/velodyne_points", "sensor_msgs/msg/PointCloud2", stamp + 0.1, cloud))
     _write(path, sorted(msgs, key=lambda m: m[2]), ros1=True, ts=ts)
 
@@ -628,3 +628,42 @@ def test_a_recording_too_large_for_memory_is_refused_with_the_every_that_fits(tm
                                              r"put together, and 0.057 MB is free: keep fewer clouds \(--every 3\)"):
         read_bag_scans(path)
     assert len(read_bag_scans(path, every=3)) == 1
+
+
+def test_registered_clouds_are_put_together_as_they_are(tmp_path: Path) -> None:
+    """Clouds in the map's frame already (FAST-LIO's /cloud_registered): --registered stacks them
+    as they are, each point timed by its stamp and offset, with a scan field; clouds in the root
+    frame of the bag's transform tree are taken so by themselves; poses or deskew with them are an
+    error."""
+    import subprocess
+    import sys
+
+    from mapquality.io import read_map
+
+    path = tmp_path / "drive.bag"
+    _, sweeps = _ouster_bag(path, ros1=True, rng=np.random.default_rng(18))
+    pmap = read_bag(path, registered=True)
+    pts = np.concatenate([p for _, p, _ in sweeps]).astype(np.float32).astype(np.float64)
+    np.testing.assert_allclose(pmap.points_xyz + pmap.origin_xyz, pts, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(pmap.times_s, np.concatenate([s + off for s, _, off in sweeps]), rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(pmap.fields["scan"], np.repeat([0, 1, 2], 400))
+    with pytest.raises(MapFormatError, match="registered clouds are in the map's frame already"):
+        read_bag(path, registered=True, deskew=True)
+    out = tmp_path / "reg.ply"
+    res = subprocess.run([sys.executable, "-m", "mapquality.cli", "assemble", str(path), "--registered", "-o", str(out)],
+                         capture_output=True, text=True, check=False)
+    assert res.returncode == 0, res.stderr
+    assert "1,200 points from 3 scans (in the map's frame already, as they are;" in res.stdout
+    np.testing.assert_allclose(read_map(out).world_xyz(), pmap.world_xyz(), rtol=0, atol=1e-9)
+    # clouds published in the transform tree's root frame ('map') are registered ones: as they are
+    tf_path = tmp_path / "carto.bag"
+    tf_sweeps, _ = _tf_bag(tf_path, np.random.default_rng(19), frame="map")
+    in_map = read_bag(tf_path, trajectory_topic="/tf")
+    assert in_map.metadata["registered"] and "the root of the transforms on /tf" in in_map.metadata["bag_notes"][0]
+    want = np.concatenate([p for _, p, _ in tf_sweeps]).astype(np.float32).astype(np.float64)
+    np.testing.assert_allclose(in_map.points_xyz + in_map.origin_xyz, want, rtol=0, atol=1e-9)
+    with pytest.raises(MapFormatError, match="expected no --deskew or --extrinsic"):
+        read_bag(tf_path, trajectory_topic="/tf", deskew=True)
+    moved = tmp_path / "velo.bag"
+    _tf_bag(moved, np.random.default_rng(19))
+    assert read_bag(moved, trajectory_topic="/tf").metadata.get("registered") is None  # velodyne is no root

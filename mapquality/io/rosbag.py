@@ -413,6 +413,20 @@ def _tf_series(reader: Any, topic: str) -> dict[tuple[str, str], tuple[np.ndarra
     return out
 
 
+def _tf_edges(path: Path, topic: str) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """:func:`_tf_series` of the bag's ``topic``, read once for the lookups of one command (the
+    last bag and topic asked, by file version)."""
+    st = path.stat()
+    key = (str(path.resolve()), topic, st.st_mtime_ns, st.st_size)
+    if _TF_EDGES.get("key") != key:
+        with _reader(path) as reader:
+            _TF_EDGES.update(key=key, series=_tf_series(reader, topic))
+    return dict(_TF_EDGES["series"])
+
+
+_TF_EDGES: dict[str, Any] = {}
+
+
 def tf_trajectory(
     path: str | os.PathLike[str],
     cloud_frame: str,
@@ -449,8 +463,7 @@ def tf_trajectory(
     p = Path(path)
     cloud = cloud_frame.lstrip("/")
     world_frame = None if world_frame is None else world_frame.lstrip("/")
-    with _reader(p) as reader:
-        series = _tf_series(reader, topic)
+    series = _tf_edges(p, topic)
     fixed = static_transforms(p)
     # child -> (parent, times or None, translations, quaternions); a tf tree has one parent a frame
     parent_of: dict[str, tuple[str, np.ndarray | None, np.ndarray, np.ndarray]] = {}
@@ -515,6 +528,29 @@ def tf_trajectory(
     return Trajectory(times, pos, rot.as_quat()), body, extrinsic, note
 
 
+def _tf_root(path: Path, topic: str, frame: str) -> bool:
+    """Whether ``frame`` is the root of a transform tree on ``topic`` / ``/tf_static``: a parent
+    in some transform, the child of none."""
+    edges = set(_tf_edges(path, topic)) | set(static_transforms(path))
+    return any(parent == frame for parent, _ in edges) and not any(child == frame for _, child in edges)
+
+
+def _as_registered(path: Path, scans: list[PointMap], notes: list[str]) -> PointMap:
+    """The clouds put together as they are (in the map's frame already), each point timed as
+    read, with a ``scan`` field: identity poses over their time span."""
+    from mapquality.io.scans import assemble_scans
+
+    t0 = min(float(s.times_s.min()) for s in scans if s.times_s is not None)
+    t1 = max(float(s.times_s.max()) for s in scans if s.times_s is not None)
+    still = Trajectory(np.array([t0, max(t1, t0 + 1e-3)]), np.zeros((2, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (2, 1)))
+    pmap = assemble_scans(scans, still, source=str(path), by_time=True)
+    pmap.metadata["bag_scans_outside"] = 0
+    pmap.metadata["registered"] = True
+    if notes:
+        pmap.metadata["bag_notes"] = notes
+    return pmap
+
+
 def frame_transform(tf: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]], source: str,
                     target: str) -> tuple[np.ndarray, np.ndarray] | None:
     """The transform taking points of frame ``source`` into frame ``target`` (``p_target = R
@@ -552,6 +588,7 @@ def read_bag(
     topic: str | None = None,
     trajectory_topic: str | None = None,
     world_frame: str | None = None,
+    registered: bool = False,
     extrinsic: tuple[np.ndarray, np.ndarray] | None = None,
     every: int = 1,
     deskew: bool = False,
@@ -565,7 +602,11 @@ def read_bag(
     (:func:`read_bag_trajectory`; for a transform topic such as ``/tf``, the clouds' frame in
     ``world_frame`` by :func:`tf_trajectory`), moved by ``extrinsic`` first, by
     :func:`mapquality.io.scans.assemble_scans` (``clock_from_first_point``: the file's pose times
-    count from the first cloud's first point, a KITTI trajectory ``--period`` apart). Clouds recorded before the first pose or after
+    count from the first cloud's first point, a KITTI trajectory ``--period`` apart).
+    ``registered``: the clouds are in the map's frame already (a SLAM system's registered
+    scans, as FAST-LIO's ``/cloud_registered``): they are put together as they are, each point
+    timed as read, with no poses; so are clouds whose frame is the root of the transform tree
+    given as ``trajectory_topic``. Clouds recorded before the first pose or after
     the last (odometry starts after the driver) are left out; ``metadata["bag_scans_outside"]``
     counts them.
 
@@ -575,10 +616,15 @@ def read_bag(
     from mapquality.io.scans import CLOCK_SLACK_S, apply_extrinsic, assemble_scans, pose_reach
 
     p = Path(path)
+    if registered and (trajectory is not None or trajectory_topic is not None or deskew or extrinsic is not None):
+        raise MapFormatError("registered clouds are in the map's frame already: expected no poses, extrinsic or "
+                             "deskew with them")
     scans = read_bag_scans(p, topic=topic, every=every, time_field=time_field, time_unit=time_unit,
                            progress=progress)
     notes: list[str] = []
     cloud = str(scans[0].metadata.get("frame_id", "")).lstrip("/")
+    if registered:
+        return _as_registered(p, scans, notes)
     tf_topic = trajectory is None and any(t == trajectory_topic and m in TF_TYPES for t, m, _ in bag_topics(p))
     if world_frame is not None and not tf_topic:
         raise MapFormatError("--world-frame is for poses from a transform topic (--trajectory-topic /tf)")
@@ -587,6 +633,13 @@ def read_bag(
         if not cloud:
             raise MapFormatError(f"{p}: the clouds carry no frame_id to look up in {trajectory_topic}: expected "
                                  "the sensor's frame in their header")
+        if _tf_root(p, trajectory_topic, cloud) and world_frame in (None, cloud):
+            notes.append(f"the clouds are in '{cloud}', the root of the transforms on {trajectory_topic}: put "
+                         "together as they are (registered scans)")
+            if deskew or extrinsic is not None:
+                raise MapFormatError(f"the clouds are in '{cloud}' already, the root of the transforms: expected no "
+                                     "--deskew or --extrinsic with them")
+            return _as_registered(p, scans, notes)
         trajectory, body, found, note = tf_trajectory(p, cloud, topic=trajectory_topic, world_frame=world_frame)
         notes.append(note)
         if extrinsic is not None and found is not None:
