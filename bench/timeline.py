@@ -51,7 +51,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import synth_map, synth_metadata, table  # noqa: E402
 
-from mapquality.pipeline import MapQualityModel, default_model_path, error_regions_of, odd_points, prepare  # noqa: E402
+from mapquality.pipeline import (  # noqa: E402
+    MapQualityModel,
+    default_model_path,
+    error_regions_of,
+    odd_points,
+    prepare,
+)
 from mapquality.timeline import MIN_SHARE, error_windows  # noqa: E402
 
 GRID = (0.1, 0.15, 0.2, 0.3, 0.4, 0.5)

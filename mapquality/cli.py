@@ -352,7 +352,8 @@ def _tile_for(pmap: Any, args: argparse.Namespace) -> tuple[float | None, str]:
     (with the notice that says so); None = the whole map at once."""
     if args.tile is not None:
         return args.tile, ""
-    from mapquality.pipeline import SERIAL_BYTES_PER_POINT, available_memory_bytes
+    from mapquality.memory import available_memory_bytes
+    from mapquality.pipeline import SERIAL_BYTES_PER_POINT
     from mapquality.tiles import tile_to_fit
 
     tile = tile_to_fit(pmap.points_xyz[:, :2], SERIAL_BYTES_PER_POINT, available_memory_bytes(),

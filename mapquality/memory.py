@@ -8,7 +8,6 @@ import os
 
 from mapquality.errors import ConfigError
 
-
 #: Environment variable: a memory budget in bytes (``4e9``) that :func:`available_memory_bytes`
 #: never exceeds, for a machine shared with other work.
 MEMORY_ENV = "MAPQUALITY_MEMORY_BYTES"

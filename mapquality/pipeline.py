@@ -38,15 +38,12 @@ from scipy.spatial import cKDTree
 from mapquality.config import PipelineConfig
 from mapquality.crf import UNUSED, BinaryCRF
 from mapquality.errors import (
-    ConfigError,
     MissingTimeError,
     ModelFormatError,
     NotFittedError,
     TrainingDataError,
 )
 from mapquality.evaluation import majority_labels, scores
-from mapquality.memory import MEMORY_ENV as MEMORY_ENV
-from mapquality.memory import available_memory_bytes as available_memory_bytes
 from mapquality.features import (
     FeatureTransform,
     compute_stage1_features,
@@ -64,6 +61,7 @@ from mapquality.layers import (
     same_instant_sigma,
     second_layer_stats,
 )
+from mapquality.memory import available_memory_bytes
 from mapquality.patches import PatchSet, compute_hulls
 from mapquality.per_scan import scan_field, summarize_scans
 from mapquality.pointmap import PointMap

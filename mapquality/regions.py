@@ -23,6 +23,7 @@ adjacency (13 neighbour offsets each way, looked up by ``np.searchsorted``).
 from __future__ import annotations
 
 from collections.abc import Callable
+from itertools import pairwise
 from typing import Any
 
 import numpy as np
@@ -154,7 +155,7 @@ def _passes(times: np.ndarray) -> list[tuple[float, float]]:
     ts = np.sort(times)
     cut = np.flatnonzero(np.diff(ts) >= PASS_GAP_S) + 1
     bounds = np.concatenate([[0], cut, [ts.size]])
-    runs = [(int(b - a), float(ts[a]), float(ts[b - 1])) for a, b in zip(bounds[:-1], bounds[1:])]
+    runs = [(int(b - a), float(ts[a]), float(ts[b - 1])) for a, b in pairwise(bounds)]
     big = [r for r in runs if r[0] >= PASS_MIN_SHARE * ts.size] or [max(runs)]
     big = sorted(big, key=lambda r: -r[0])[:PASSES_SHOWN]
     return sorted((a, b) for _, a, b in big)

@@ -211,10 +211,9 @@ def classification_lines(rep: dict[str, Any], flagged: list[dict[str, Any]], *, 
     (``flagged``: report rows, most suspicious points first), when the flagged data was built and
     which scans hold it."""
     from mapquality.per_scan import describe_scans
-    from mapquality.timeline import describe
-
     from mapquality.regions import REGION_CELL_M
     from mapquality.regions import describe as describe_region
+    from mapquality.timeline import describe
 
     c = {int(k): v for k, v in rep["patch_counts"].items()}
     lines = [f"{rep['n_patches']} patches{tiles}: {c[1]} plausible, {c[2]} local error, {c[3]} loop closure"]

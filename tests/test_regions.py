@@ -55,7 +55,7 @@ def test_touching_cells_are_one_region_and_an_empty_cell_parts_them():
 
 
 def test_nothing_flagged_is_no_region_and_a_shift_of_the_map_changes_none():
-    xyz, pred, patch, times = _scene()
+    xyz, pred, patch, _ = _scene()
     rows, region = error_regions(xyz, np.ones_like(pred), patch=patch)
     assert rows == [] and (region == -1).all()
     base, _ = error_regions(xyz, pred, patch=patch)

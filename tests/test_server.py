@@ -676,9 +676,8 @@ def test_a_map_too_large_for_the_free_memory_is_refused_with_what_to_do(tmp_path
     that says how to classify it instead, and the server stays up; one it cannot even read is
     refused from its header, saying to split it."""
     from app.server import run_server
-    from mapquality.pipeline import MEMORY_ENV
-
     from mapquality.io.ply import read_size
+    from mapquality.memory import MEMORY_ENV
 
     path = tiny_map(tmp_path / "tiny.ply")
     n, read_bytes = read_size(path)

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from mapquality.errors import MapFormatError
+from mapquality.io.scans import check_fits
 from mapquality.io.times import (
     TimeUnitArg,
     detect_time_unit,
@@ -43,7 +44,6 @@ from mapquality.io.times import (
     on_clock_of,
     to_seconds,
 )
-from mapquality.io.scans import check_fits
 from mapquality.pointmap import PointMap, Trajectory
 
 CLOUD_TYPE = "sensor_msgs/msg/PointCloud2"

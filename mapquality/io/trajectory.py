@@ -57,14 +57,11 @@ def _load_table(path: Path, what: str) -> np.ndarray:
 def _norm_name(token: str) -> str:
     """A column name as matched: lower case, a unit in brackets and ROS's ``field.`` prefix gone."""
     name = re.sub(r"\[[^\]]*\]|\([^)]*\)", "", token).strip().lower()
-    name = name.lstrip("#%").strip()
-    return name[len("field."):] if name.startswith("field.") else name
+    return name.lstrip("#%").strip().removeprefix("field.")
 
 
 def _split(line: str) -> list[str]:
-    line = line.strip()
-    if line.startswith("#"):
-        line = line[1:]
+    line = line.strip().removeprefix("#")
     return [t.strip() for t in line.split(",")] if "," in line else line.split()
 
 
@@ -99,8 +96,8 @@ def named_columns(names: list[str]) -> dict[str, int | tuple[int, int]] | None:
                     return i
         return None
 
-    sec = first(["sec", "secs", lambda n: n.endswith("stamp.sec") or n.endswith("stamp.secs")])
-    nsec = first(["nsec", "nsecs", "nanosec", lambda n: n.endswith("stamp.nanosec") or n.endswith("stamp.nsecs")])
+    sec = first(["sec", "secs", lambda n: n.endswith(("stamp.sec", "stamp.secs"))])
+    nsec = first(["nsec", "nsecs", "nanosec", lambda n: n.endswith(("stamp.nanosec", "stamp.nsecs"))])
     if sec is not None and nsec is not None:
         found["t"] = (sec, nsec)
     else:
@@ -113,13 +110,13 @@ def named_columns(names: list[str]) -> dict[str, int | tuple[int, int]] | None:
                 found["t"] = hits[0]
                 break
     for a in "xyz":
-        i = first([lambda n, a=a: n.endswith(f"position.{a}") or n.endswith(f"translation.{a}"), a, f"t{a}", f"p{a}", f"p_{a}", f"pos_{a}",
+        i = first([lambda n, a=a: n.endswith((f"position.{a}", f"translation.{a}")), a, f"t{a}", f"p{a}", f"p_{a}", f"pos_{a}",
                    f"position_{a}", f"translation_{a}", f"trans_{a}",
                    lambda n, a=a: re.fullmatch(rf"p_[a-z0-9_]*_{a}", n) is not None])
         if i is not None:
             found[a] = i
     for c in "xyzw":
-        i = first([lambda n, c=c: n.endswith(f"orientation.{c}") or n.endswith(f"rotation.{c}"), f"q{c}",
+        i = first([lambda n, c=c: n.endswith((f"orientation.{c}", f"rotation.{c}")), f"q{c}",
                    f"q_{c}", f"quat_{c}", f"orientation_{c}", f"rotation_{c}", f"rot_{c}",
                    lambda n, c=c: re.fullmatch(rf"q_[a-z0-9_]*_{c}", n) is not None])
         if i is not None:
