@@ -1213,8 +1213,7 @@ class InspectorServer:
 def _check_memory(n_points: int, name: str) -> None:
     """Refuse, with what to do instead, a map whose preparation cannot fit in the free memory even
     one step after the other (the inspector does not tile; being killed would lose the session)."""
-    from mapquality.memory import available_memory_bytes
-    from mapquality.pipeline import SERIAL_BYTES_PER_POINT
+    from mapquality.memory import SERIAL_BYTES_PER_POINT, available_memory_bytes
 
     avail = available_memory_bytes()
     need = n_points * SERIAL_BYTES_PER_POINT

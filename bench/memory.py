@@ -1,5 +1,5 @@
 """The memory `prepare` adds to a loaded map, per point, with its steps overlapped and one after
-the other: where `mapquality.pipeline.OVERLAPPED_BYTES_PER_POINT` / `SERIAL_BYTES_PER_POINT`
+the other: where `mapquality.memory.OVERLAPPED_BYTES_PER_POINT` / `SERIAL_BYTES_PER_POINT`
 come from.
 
     .venv/bin/python bench/memory.py [--presets paper large]
@@ -56,7 +56,7 @@ def probe(path: Path, serial: bool) -> dict:
 
 
 def main() -> None:
-    from mapquality.pipeline import OVERLAPPED_BYTES_PER_POINT, SERIAL_BYTES_PER_POINT
+    from mapquality.memory import OVERLAPPED_BYTES_PER_POINT, SERIAL_BYTES_PER_POINT
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--presets", nargs="+", default=["paper", "large"])

@@ -175,8 +175,39 @@ def cmd_info(args: argparse.Namespace) -> int:
         return 0
     pmap = _read(args.map, args)
     summary = describe_map(pmap)
-    print(json.dumps(summary, indent=1) if args.json else format_summary(summary))
+    memory = _memory_needs(pmap)
+    if args.json:
+        print(json.dumps({**summary, "memory": memory}, indent=1))
+        return 0
+    print(format_summary(summary))
+    print(_memory_line(memory))
     return 0
+
+
+def _memory_needs(pmap: Any) -> dict[str, Any]:
+    """What classifying the map takes beside the map itself (steps overlapped / one after the
+    other), what is free, and the tiles ``classify`` would pick (None: the whole map at once)."""
+    from mapquality.memory import OVERLAPPED_BYTES_PER_POINT, SERIAL_BYTES_PER_POINT, available_memory_bytes
+    from mapquality.tiles import TILE_MARGIN_M, tile_to_fit
+
+    avail = available_memory_bytes()
+    return {"overlapped_bytes": pmap.n_points * OVERLAPPED_BYTES_PER_POINT,
+            "serial_bytes": pmap.n_points * SERIAL_BYTES_PER_POINT, "available_bytes": avail,
+            "tile_m": tile_to_fit(pmap.points_xyz[:, :2], SERIAL_BYTES_PER_POINT, avail, margin_m=TILE_MARGIN_M)}
+
+
+def _memory_line(m: dict[str, Any]) -> str:
+    from mapquality.memory import format_bytes
+
+    text = (f"memory: classifying it takes about {format_bytes(m['overlapped_bytes'])} beside the map "
+            f"({format_bytes(m['serial_bytes'])} with its steps one after the other)")
+    if m["available_bytes"] is not None:
+        text += f"; {format_bytes(m['available_bytes'])} is free"
+        if m["tile_m"] is not None:
+            text += f": classify will work in tiles of {m['tile_m']:g} m"
+        elif m["overlapped_bytes"] > m["available_bytes"]:
+            text += ": its steps will run one after the other"
+    return text
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
@@ -352,8 +383,7 @@ def _tile_for(pmap: Any, args: argparse.Namespace) -> tuple[float | None, str]:
     (with the notice that says so); None = the whole map at once."""
     if args.tile is not None:
         return args.tile, ""
-    from mapquality.memory import available_memory_bytes
-    from mapquality.pipeline import SERIAL_BYTES_PER_POINT
+    from mapquality.memory import SERIAL_BYTES_PER_POINT, available_memory_bytes
     from mapquality.tiles import tile_to_fit
 
     tile = tile_to_fit(pmap.points_xyz[:, :2], SERIAL_BYTES_PER_POINT, available_memory_bytes(),

@@ -8,6 +8,13 @@ import os
 
 from mapquality.errors import ConfigError
 
+#: Memory :func:`mapquality.pipeline.prepare` adds to a loaded map, bytes per point, with its steps overlapped and one
+#: after the other: ``bench/memory.py`` prints 482 / 291 on a 1.3M-point paper map and 384 / 267
+#: on a 5M-point large one (rounded up from the larger).
+OVERLAPPED_BYTES_PER_POINT = 500
+SERIAL_BYTES_PER_POINT = 300
+
+
 #: Environment variable: a memory budget in bytes (``4e9``) that :func:`available_memory_bytes`
 #: never exceeds, for a machine shared with other work.
 MEMORY_ENV = "MAPQUALITY_MEMORY_BYTES"

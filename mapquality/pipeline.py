@@ -61,7 +61,11 @@ from mapquality.layers import (
     same_instant_sigma,
     second_layer_stats,
 )
-from mapquality.memory import available_memory_bytes
+from mapquality.memory import (
+    OVERLAPPED_BYTES_PER_POINT,
+    SERIAL_BYTES_PER_POINT,
+    available_memory_bytes,
+)
 from mapquality.patches import PatchSet, compute_hulls
 from mapquality.per_scan import scan_field, summarize_scans
 from mapquality.pointmap import PointMap
@@ -461,11 +465,6 @@ def _workers(n: int, *, serial: bool = False) -> Executor:
     return ThreadPoolExecutor(max_workers=n, thread_name_prefix="mapquality-prepare")
 
 
-#: Memory :func:`prepare` adds to a loaded map, bytes per point, with its steps overlapped and one
-#: after the other: ``bench/memory.py`` prints 482 / 291 on a 1.3M-point paper map and 384 / 267
-#: on a 5M-point large one (rounded up from the larger).
-OVERLAPPED_BYTES_PER_POINT = 500
-SERIAL_BYTES_PER_POINT = 300
 
 
 def serial_notice(n_points: int, available: int | None) -> str | None:

@@ -1,7 +1,7 @@
 """Classifying a map in parts: square tiles of the ground plan, each judged with a margin around it.
 
 A map of tens of millions of points may not fit in memory with the whole pipeline's temporaries
-(:data:`mapquality.pipeline.OVERLAPPED_BYTES_PER_POINT`). :func:`classify_tiled` cuts the map's
+(:data:`mapquality.memory.OVERLAPPED_BYTES_PER_POINT`). :func:`classify_tiled` cuts the map's
 XY extent into ``tile_m`` squares; each is segmented, its features computed and both stages run on
 its points *and those within* ``margin_m`` *around it*, and its own points (the core) take that
 run's labels. The margin gives every core point the context it has in the whole map: the patches

@@ -261,3 +261,24 @@ def test_classify_writes_a_standalone_page_to_share(tmp_path):
     np.testing.assert_array_equal(rgb, colors_for(out.fields["pred"]))
     counts = res.stdout.splitlines()[0].split(": ", 1)[1]
     assert f'<pre id="summary-text">{counts}' in page and "suspicious patches, most suspicious points first" in page
+
+
+def test_info_says_what_classifying_the_map_takes_and_whether_it_will_tile(tmp_path):
+    """`info` prints the memory classify needs beside the map (500 / 300 bytes a point, the
+    bench's constants) against what is free, and the tiles classify would pick; --json has it."""
+    import os
+
+    sample = Path(__file__).resolve().parents[1] / "sample_maps" / "town_small_seed1.ply"
+    env = dict(os.environ, MAPQUALITY_MEMORY_BYTES="2e7")  # less than the 30 MB serial preparation
+    res = subprocess.run([sys.executable, "-m", "mapquality.cli", "info", str(sample)], capture_output=True,
+                         text=True, env=env, check=False)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip().splitlines()[-1] == ("memory: classifying it takes about 48 MB beside the map (29 MB "
+                                                   "with its steps one after the other); 19 MB is free: classify "
+                                                   "will work in tiles of 50 m")
+    env["MAPQUALITY_MEMORY_BYTES"] = "1e10"
+    res = subprocess.run([sys.executable, "-m", "mapquality.cli", "info", str(sample), "--json"], capture_output=True,
+                         text=True, env=env, check=False)
+    mem = json.loads(res.stdout)["memory"]
+    assert mem["overlapped_bytes"] == 100_000 * 500 and mem["serial_bytes"] == 100_000 * 300
+    assert mem["tile_m"] is None and 0 < mem["available_bytes"] <= 1e10
