@@ -187,7 +187,11 @@ def cmd_info(args: argparse.Namespace) -> int:
 def _memory_needs(pmap: Any) -> dict[str, Any]:
     """What classifying the map takes beside the map itself (steps overlapped / one after the
     other), what is free, and the tiles ``classify`` would pick (None: the whole map at once)."""
-    from mapquality.memory import OVERLAPPED_BYTES_PER_POINT, SERIAL_BYTES_PER_POINT, available_memory_bytes
+    from mapquality.memory import (
+        OVERLAPPED_BYTES_PER_POINT,
+        SERIAL_BYTES_PER_POINT,
+        available_memory_bytes,
+    )
     from mapquality.tiles import TILE_MARGIN_M, tile_to_fit
 
     avail = available_memory_bytes()

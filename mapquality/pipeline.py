@@ -1280,6 +1280,10 @@ def patch_table(pm: PreparedMap, pred: Prediction, ids: np.ndarray | None = None
     return table
 
 
+#: "Not given" for the optional ``odd`` of the functions below (None is a value: no odd-one-out evidence).
+_UNSET: Any = object()
+
+
 def report(pm: PreparedMap, pred: Prediction, model: MapQualityModel) -> dict[str, Any]:
     """A JSON-serialisable summary of a classification, with a per-patch table
     (:func:`patch_table`)."""
@@ -1303,27 +1307,28 @@ def report(pm: PreparedMap, pred: Prediction, model: MapQualityModel) -> dict[st
         "timings_s": {**pm.timings_s, **pred.timings_s},
         "time_windows": time_windows(pm, pred, odd=odd),
         "scans": scan_summary(pm, pred, odd=odd),
-        "regions": error_regions_of(pm, pred)[0],
+        "regions": error_regions_of(pm, pred, odd=odd)[0],
         "patches": table,
     }
 
 
-def error_regions_of(pm: PreparedMap, pred: Prediction) -> tuple[list[dict[str, Any]], np.ndarray]:
+def error_regions_of(pm: PreparedMap, pred: Prediction, *,
+                     odd: Any = _UNSET) -> tuple[list[dict[str, Any]], np.ndarray]:
     """Where the flagged data is (:func:`mapquality.regions.error_regions`): the report's
-    ``regions`` rows, and the region of each point (-1: none)."""
+    ``regions`` rows, and the region of each point (-1: none). ``odd`` as for
+    :func:`scan_summary`."""
     from mapquality.regions import error_regions
 
+    odd = odd_points(pm) if odd is _UNSET else odd
     lay = pm.layers
     # as the report's patch rows give them (what a tiled classification has): p(suspicious) to 4
     # places, a copy's offset only where the patch has a copy
     offset = None if lay is None else np.where(lay.doubled_share > 0, lay.doubled_offset_m, np.nan)
     return error_regions(pm.pmap.points_xyz, pred.point_pred, patch=pm.patches.assignment,
                          p_suspicious=np.round(pred.p_suspicious, 4), copy_offset_m=offset,
-                         times_s=pm.pmap.times_s, to_world=pm.pmap.to_world)
+                         times_s=pm.pmap.times_s, odd=odd, to_world=pm.pmap.to_world)
 
 
-#: "Not given" for the optional ``odd`` below (None is a value: no odd-one-out evidence).
-_UNSET: Any = object()
 
 
 def scan_summary(pm: PreparedMap, pred: Prediction, *, odd: Any = _UNSET) -> dict[str, Any] | None:

@@ -13,7 +13,8 @@ own. Each region says what its points are called, where it is (centroid
 in the file's frame and unit, extent in metres), how far its copies are (the median copy offset
 of its points' patches, when the classification has the second-layer evidence), when its data
 was built (the passes over it: stretches of the recording :data:`PASS_GAP_S` apart, seconds from
-its start; a revisit shows as two) and how much there is to look at: regions are ranked by their points times
+its start; a revisit shows as two), how much of it is the odd one out where it is doubled (built
+in fewer seconds of the recording than the copy over it: the likelier wrong side), and how much there is to look at: regions are ranked by their points times
 p(suspicious), as the suspicious patches are.
 
 Vectorised: one ``np.unique`` over the cells and one connected-components pass over their
@@ -52,6 +53,7 @@ def error_regions(
     p_suspicious: np.ndarray | None = None,
     copy_offset_m: np.ndarray | None = None,
     times_s: np.ndarray | None = None,
+    odd: np.ndarray | None = None,
     to_world: Callable[[np.ndarray], np.ndarray] | None = None,
     cell_m: float = REGION_CELL_M,
 ) -> tuple[list[dict[str, Any]], np.ndarray]:
@@ -64,6 +66,8 @@ def error_regions(
         p_suspicious: (P,) per patch, for the ranking (None: every flagged point counts 1).
         copy_offset_m: (P,) per patch, the median offset of its copy (NaN: none).
         times_s: (N,) seconds, or None.
+        odd: (N,) bool, the point's patch is the odd one out where it is doubled
+            (:func:`mapquality.pipeline.odd_points`), or None.
         to_world: local (K, 3) -> world coordinates in the file's unit (None: as they are).
         cell_m: the cubes' edge, metres (> 0).
 
@@ -142,6 +146,8 @@ def error_regions(
                 off = np.asarray(copy_offset_m, dtype=np.float64)[own]
                 off = off[np.isfinite(off)]
                 row["copy_offset_m"] = round(float(np.median(off)), 4) if off.size else None
+        if odd is not None:
+            row["odd_share"] = round(float(np.mean(np.asarray(odd)[flagged[members]])), 4)
         if t is not None and t0 is not None:
             row["built_from_start_s"] = [[round(a - t0, 3), round(b - t0, 3)] for a, b in _passes(t[flagged[members]])]
         out.append(row)
@@ -175,6 +181,8 @@ def describe(row: dict[str, Any]) -> str:
             + f" around ({x:.1f}, {y:.1f}, {z:.1f}), {dx:.0f} x {dy:.0f} x {dz:.0f} m")
     if row.get("copy_offset_m") is not None:
         text += f"; copies {100 * row['copy_offset_m']:.0f} cm off (median)"
+    if row.get("odd_share") is not None:
+        text += f"; {row['odd_share']:.0%} of it the odd one out"
     if row.get("built_from_start_s"):
         text += "; built " + " and ".join(f"{a:.1f}-{b:.1f} s" for a, b in row["built_from_start_s"]) + " from the start"
     return text

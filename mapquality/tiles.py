@@ -141,7 +141,8 @@ def merge_notices(per_tile: list[list[str]]) -> list[str]:
     return out
 
 
-def _regions(pmap: PointMap, patch: np.ndarray, pred: np.ndarray, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def _regions(pmap: PointMap, patch: np.ndarray, pred: np.ndarray, rows: list[dict[str, Any]],
+             odd: np.ndarray | None) -> list[dict[str, Any]]:
     """The whole map's regions of flagged points (:mod:`mapquality.regions`), from the tiles'
     labels and patch rows: a region does not stop at a tile's edge."""
     from mapquality.regions import error_regions
@@ -154,7 +155,7 @@ def _regions(pmap: PointMap, patch: np.ndarray, pred: np.ndarray, rows: list[dic
         if r.get("copy_offset_m") is not None:
             offset[r["patch"]] = r["copy_offset_m"]
     return error_regions(pmap.points_xyz, pred, patch=patch, p_suspicious=p_susp, copy_offset_m=offset,
-                         times_s=pmap.times_s, to_world=pmap.to_world)[0]
+                         times_s=pmap.times_s, odd=odd, to_world=pmap.to_world)[0]
 
 
 def classify_tiled(
@@ -262,7 +263,7 @@ def classify_tiled(
         "time_windows": None if t is None else windows_of_points(t, pred, odd_arr,
                                                                  revisited if has_revisit else None),
         "scans": None if name is None else summarize_scans(name, pmap.fields[name], pred, odd_arr, t),
-        "regions": _regions(pmap, out.fields["patch"], pred, rows),
+        "regions": _regions(pmap, out.fields["patch"], pred, rows, odd_arr),
         "tiles": {"tile_m": float(tile_m), "margin_m": float(margin_m), "count": len(tiles_info),
                   "each": tiles_info},
         "patches": rows,
