@@ -106,6 +106,21 @@ class DroppedRows:
         self.world_xyz = np.asarray(self.world_xyz, dtype=np.float64).reshape(k, 3)
 
 
+def _spread(d: DroppedRows, values: np.ndarray, dropped_values: np.ndarray | None, fill: float) -> np.ndarray:
+    """``values`` of the kept rows and ``dropped_values`` of ``d``'s (``fill`` where there are
+    none, or of another shape) in the file's order."""
+    m = d.n_file_rows
+    kept = np.ones(m, dtype=bool)
+    kept[d.index] = False
+    out = np.empty((m, *values.shape[1:]), dtype=values.dtype)
+    out[kept] = values
+    if dropped_values is not None and dropped_values.shape[1:] == values.shape[1:]:
+        out[d.index] = dropped_values.astype(values.dtype, copy=False)
+    else:
+        out[d.index] = fill
+    return out
+
+
 @dataclass
 class PointMap:
     """A point-cloud map.
@@ -303,13 +318,7 @@ class PointMap:
             from mapquality.io.times import from_seconds
 
             dropped_values = from_seconds(d.times_s, str(self.time_unit), values.dtype)
-        out = np.empty(d.n_file_rows, dtype=values.dtype)
-        kept = np.ones(d.n_file_rows, dtype=bool)
-        kept[d.index] = False
-        out[kept] = values
-        out[d.index] = (dropped_values.astype(values.dtype, copy=False) if dropped_values is not None
-                        else (np.nan if values.dtype.kind == "f" else 0))
-        return name, out
+        return name, _spread(d, values, dropped_values, np.nan if values.dtype.kind == "f" else 0)
 
     def file_rows(self) -> tuple[np.ndarray, np.ndarray | None, dict[str, np.ndarray]]:
         """Every row of the map's file, in its order: what writers write.
@@ -327,25 +336,12 @@ class PointMap:
         d = self.dropped
         if d is None or d.index.shape[0] == 0:
             return world, self.times_s, dict(self.fields)
-        m = d.n_file_rows
-        kept = np.ones(m, dtype=bool)
-        kept[d.index] = False
-
-        def spread(values: np.ndarray, dropped_values: np.ndarray | None, fill: float) -> np.ndarray:
-            out = np.empty((m, *values.shape[1:]), dtype=values.dtype)
-            out[kept] = values
-            if dropped_values is not None and dropped_values.shape[1:] == values.shape[1:]:
-                out[d.index] = dropped_values.astype(values.dtype, copy=False)
-            else:
-                out[d.index] = fill
-            return out
-
-        xyz = spread(world, d.world_xyz, np.nan)
+        xyz = _spread(d, world, d.world_xyz, np.nan)
         times = None
         if self.times_s is not None:
-            times = spread(self.times_s, d.times_s, np.nan)
+            times = _spread(d, self.times_s, d.times_s, np.nan)
         fields: dict[str, np.ndarray] = {}
         for name, arr in self.fields.items():
             fill = _FILL.get(name, np.nan if arr.dtype.kind == "f" else 0)
-            fields[name] = spread(arr, d.fields.get(name), fill)
+            fields[name] = _spread(d, arr, d.fields.get(name), fill)
         return xyz, times, fields

@@ -135,30 +135,41 @@ def bag_summary(path: str | os.PathLike[str]) -> tuple[list[tuple[str, str, int]
         MapFormatError: rosbags is missing, or the file is not a readable bag.
     """
     p = Path(path)
+
+    def read() -> tuple[list[tuple[str, str, int]], float]:
+        try:
+            with _reader(p) as reader:
+                topics = sorted((c.topic, c.msgtype, int(c.msgcount)) for c in reader.connections)
+                return topics, (max(0.0, 1e-9 * float(reader.duration)) if topics else 0.0)
+        except MapFormatError:
+            raise
+        except Exception as exc:  # noqa: BLE001  (rosbags raises its own error types)
+            raise MapFormatError(f"{p}: not a readable ROS bag ({type(exc).__name__}: {exc})") from None
+
+    topics, span = _once(p, "summary", read)
+    return list(topics), span
+
+
+def _once(path: Path, what: Any, compute: Any) -> Any:
+    """``compute()``, done once per version of the bag (its path, modification time and size) for
+    the several lookups one command makes (the topic list, each transform topic's series); the
+    last bag's answers only are kept. A path that cannot be stat'ed is computed every time (the
+    reader then says what is wrong)."""
     try:
-        st = p.stat()
+        st = path.stat()
     except OSError:
-        st = None
-    key = (str(p.resolve()), None if st is None else (st.st_mtime_ns, st.st_size))
-    if key in _SUMMARIES:  # one read of the index for the several lookups of one command
-        topics, span = _SUMMARIES[key]
-        return list(topics), span
-    try:
-        with _reader(p) as reader:
-            topics = sorted((c.topic, c.msgtype, int(c.msgcount)) for c in reader.connections)
-            span = max(0.0, 1e-9 * float(reader.duration)) if topics else 0.0
-    except MapFormatError:
-        raise
-    except Exception as exc:  # noqa: BLE001  (rosbags raises its own error types)
-        raise MapFormatError(f"{p}: not a readable ROS bag ({type(exc).__name__}: {exc})") from None
-    if st is not None:
-        _SUMMARIES.clear()  # the last bag only
-        _SUMMARIES[key] = (list(topics), span)
-    return topics, span
+        return compute()
+    key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
+    if _BAG_CACHE.get("key") != key:
+        _BAG_CACHE.clear()
+        _BAG_CACHE["key"] = key
+    if what not in _BAG_CACHE:
+        _BAG_CACHE[what] = compute()
+    return _BAG_CACHE[what]
 
 
-#: :func:`bag_summary`'s last answer, by (path, (modification time, size)).
-_SUMMARIES: dict[tuple[str, Any], tuple[list[tuple[str, str, int]], float]] = {}
+#: :func:`_once`'s answers for the last bag, and that bag's key.
+_BAG_CACHE: dict[Any, Any] = {}
 
 
 def _pick_topic(path: Path, topics: list[tuple[str, str, int]], wanted: str | None, types: Sequence[str],
@@ -290,12 +301,11 @@ def read_bag_scans(
             if not keep.any():
                 continue  # a message with no return at all (a blocked sensor): no scan
             fields = {n: v[keep] for n, v in cols.items()}
-            if not scans:
-                check_fits(p, int(keep.sum()), 24 + 8 + sum(v.dtype.itemsize for v in fields.values()),
-                            -(-total // every), every)
             scans.append(PointMap(xyz[keep], t[keep], fields, source=f"{p}:{wanted}#{k}",
                                   time_field="time", time_unit="s",
                                   metadata={"format": "rosbag", "frame_id": str(msg.header.frame_id)}))
+            if len(scans) == 1:
+                check_fits(p, scans[0], -(-total // every), every)
     if not scans:
         raise MapFormatError(f"{p}: topic {wanted} holds no points")
     return scans
@@ -381,9 +391,7 @@ def static_transforms(path: str | os.PathLike[str]) -> dict[tuple[str, str], tup
     p = Path(path)
     if not any(t == "/tf_static" and m in TF_TYPES for t, m, _ in bag_topics(p)):
         return {}
-    with _reader(p) as reader:
-        series = _tf_series(reader, "/tf_static")
-    return {key: (v[-1], q[-1]) for key, (_, v, q) in series.items()}  # the latest of each
+    return {key: (v[-1], q[-1]) for key, (_, v, q) in _tf_edges(p, "/tf_static").items()}  # the latest of each
 
 
 def _tf_series(reader: Any, topic: str) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -414,17 +422,13 @@ def _tf_series(reader: Any, topic: str) -> dict[tuple[str, str], tuple[np.ndarra
 
 
 def _tf_edges(path: Path, topic: str) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """:func:`_tf_series` of the bag's ``topic``, read once for the lookups of one command (the
-    last bag and topic asked, by file version)."""
-    st = path.stat()
-    key = (str(path.resolve()), topic, st.st_mtime_ns, st.st_size)
-    if _TF_EDGES.get("key") != key:
+    """:func:`_tf_series` of the bag's ``topic``, read once for the lookups of one command."""
+
+    def read() -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray]]:
         with _reader(path) as reader:
-            _TF_EDGES.update(key=key, series=_tf_series(reader, topic))
-    return dict(_TF_EDGES["series"])
+            return _tf_series(reader, topic)
 
-
-_TF_EDGES: dict[str, Any] = {}
+    return dict(_once(path, ("tf", topic), read))
 
 
 def tf_trajectory(

@@ -305,13 +305,14 @@ def apply_extrinsic(scans: Sequence[PointMap], translation: np.ndarray, quat_xyz
 ASSEMBLE_COPIES = 2.0
 
 
-def check_fits(path: Path, first_points: int, bytes_per_point: int, n_clouds: int, every: int = 1,
-               what: str = "clouds") -> None:
+def check_fits(path: Path, first: PointMap, n_clouds: int, every: int = 1, what: str = "clouds") -> None:
     """Refuse, before reading them all, scans (a recording's clouds, scan files) whose map would
     not fit in the free memory, naming the ``--every`` that would (a bag) or how many scans would;
-    the scans are estimated by the first one's points."""
+    the scans are estimated by the ``first`` one's points (x, y, z and time in float64, its fields)."""
     from mapquality.memory import available_memory_bytes, format_bytes
 
+    first_points = first.n_points
+    bytes_per_point = 24 + 8 + sum(v.dtype.itemsize for v in first.fields.values())
     avail = available_memory_bytes()
     need = ASSEMBLE_COPIES * bytes_per_point * first_points * n_clouds
     if avail is None or need <= avail:
@@ -353,10 +354,7 @@ def read_scans(
             progress("scans", k / len(paths))
         scans.append(read_map(p, time_field=time_field, time_unit=time_unit))
         if k == 0:
-            first = scans[0]
-            check_fits(p.parent if len(paths) > 1 else p, first.n_points,
-                       24 + 8 + sum(v.dtype.itemsize for v in first.fields.values()), len(paths),
-                       what="scans")
+            check_fits(p.parent if len(paths) > 1 else p, scans[0], len(paths), what="scans")
     if extrinsic is not None:
         scans = apply_extrinsic(scans, *extrinsic)
     src = str(paths[0].parent) if len(paths) > 1 else str(paths[0])

@@ -57,7 +57,7 @@ def _load_table(path: Path, what: str) -> np.ndarray:
 def _norm_name(token: str) -> str:
     """A column name as matched: lower case, a unit in brackets and ROS's ``field.`` prefix gone."""
     name = re.sub(r"\[[^\]]*\]|\([^)]*\)", "", token).strip().lower()
-    return name.lstrip("#%").strip().removeprefix("field.")
+    return name.lstrip("#").strip().removeprefix("field.")  # "%time" stays: a receive time
 
 
 def _split(line: str) -> list[str]:
@@ -85,7 +85,6 @@ def named_columns(names: list[str]) -> dict[str, int | tuple[int, int]] | None:
     Raises:
         MapFormatError: a time and position are named but a coordinate or rotation part is not.
     """
-    raw = [t.strip().lower().lstrip("#").strip() for t in names]
     norm = [_norm_name(t) for t in names]
     found: dict[str, int | tuple[int, int]] = {}
 
@@ -101,14 +100,9 @@ def named_columns(names: list[str]) -> dict[str, int | tuple[int, int]] | None:
     if sec is not None and nsec is not None:
         found["t"] = (sec, nsec)
     else:
-        pct = raw.index("%time") if "%time" in raw else None
-        for want in _TIME_NAMES:
-            hits = [i for i, n in enumerate(norm) if n == want and (want != "time" or i != pct)]
-            if want == "%time" and pct is not None:
-                hits = [pct]
-            if hits:
-                found["t"] = hits[0]
-                break
+        t = first(list(_TIME_NAMES))
+        if t is not None:
+            found["t"] = t
     for a in "xyz":
         i = first([lambda n, a=a: n.endswith((f"position.{a}", f"translation.{a}")), a, f"t{a}", f"p{a}", f"p_{a}", f"pos_{a}",
                    f"position_{a}", f"translation_{a}", f"trans_{a}",
