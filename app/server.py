@@ -1213,14 +1213,13 @@ class InspectorServer:
 def _check_memory(n_points: int, name: str) -> None:
     """Refuse, with what to do instead, a map whose preparation cannot fit in the free memory even
     one step after the other (the inspector does not tile; being killed would lose the session)."""
-    from mapquality.memory import SERIAL_BYTES_PER_POINT, available_memory_bytes
+    from mapquality.memory import SERIAL_BYTES_PER_POINT, available_memory_bytes, format_bytes
 
     avail = available_memory_bytes()
     need = n_points * SERIAL_BYTES_PER_POINT
     if avail is not None and need > avail:
-        gb = 1024.0**3
         raise MapQualityError(
-            f"its {n_points:,} points need about {need / gb:.1f} GB to prepare and {avail / gb:.1f} GB is free: "
+            f"its {n_points:,} points need about {format_bytes(need)} to prepare and {format_bytes(avail)} is free: "
             f"classify it in tiles instead ('mapquality classify {name} --tile 100 --html {Path(name).stem}.html' "
             "and open the page)")
 

@@ -65,6 +65,7 @@ from mapquality.memory import (
     OVERLAPPED_BYTES_PER_POINT,
     SERIAL_BYTES_PER_POINT,
     available_memory_bytes,
+    format_bytes,
 )
 from mapquality.patches import PatchSet, compute_hulls
 from mapquality.per_scan import scan_field, summarize_scans
@@ -472,12 +473,11 @@ def serial_notice(n_points: int, available: int | None) -> str | None:
     overlapping them fits in ``available`` bytes (unknown: overlap, as before)."""
     if available is None or n_points * OVERLAPPED_BYTES_PER_POINT <= available:
         return None
-    gb = 1024.0**3
     text = (f"the steps ran one after the other, not overlapped on two threads: overlapped they would need about "
-            f"{n_points * OVERLAPPED_BYTES_PER_POINT / gb:.1f} GB beside the map, and {available / gb:.1f} GB is free")
+            f"{format_bytes(n_points * OVERLAPPED_BYTES_PER_POINT)} beside the map, and {format_bytes(available)} is free")
     need = n_points * SERIAL_BYTES_PER_POINT
     if need > available:
-        text += (f"; even so they need about {need / gb:.1f} GB and may run out of memory "
+        text += (f"; even so they need about {format_bytes(need)} and may run out of memory "
                  "(classify it in tiles: --tile 100)")
     return text
 
