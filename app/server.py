@@ -34,6 +34,7 @@ from mapquality.io.maps import READ_EXTENSIONS
 from mapquality.labels import LABEL_COLORS, LABEL_SHORT_NAMES
 from mapquality.labelstore import LabelStore, load_labels, sidecar_path
 from mapquality.per_scan import describe_scans, pct, scan_word
+from mapquality.regions import format_extent
 
 logger = logging.getLogger(__name__)
 
@@ -796,7 +797,7 @@ class InspectorServer:
             return (NO_REGION,)
         # short: "1. local error, 6,035 points, 68 x 7 m"
         return (NO_REGION, *(f"{r['region']}. {LABEL_SHORT_NAMES[r['label']]}, {r['n_points']:,} points, "
-                             f"{r['extent_m'][0]:.0f} x {r['extent_m'][1]:.0f} m" for r in s.regions()))
+                             f"{format_extent(r['extent_m'][:2])}" for r in s.regions()))
 
     def _scan_options(self) -> tuple[str, ...]:
         s = self.session

@@ -54,6 +54,29 @@ def _positive(unit: str, example: str) -> Any:
 
 
 _metres = _positive("metres", "0.02")
+
+#: Smallest ``--tile``, metres: a tile is judged with its margin of context around it, and
+#: squares smaller than a few patch tiles (3 m) would only repeat the margins' work.
+MIN_TILE_M = 10.0
+
+
+def _tile_size(text: str) -> float:
+    """An argparse type: ``--tile``, metres, at least :data:`MIN_TILE_M`."""
+    value = _positive("metres", "--tile 200")(text)
+    if value < MIN_TILE_M:
+        raise argparse.ArgumentTypeError(f"expected tiles of at least {MIN_TILE_M:g} m (e.g. --tile 100), found {text!r}")
+    return value
+
+
+def _port(text: str) -> int:
+    """An argparse type: a TCP port, 1-65535."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port number 1-65535 (e.g. --port 8080), found {text!r}")
+    return value
 _seconds = _positive("seconds", "0.1")
 
 
@@ -89,6 +112,48 @@ def _read(path: Path, args: argparse.Namespace) -> Any:
     if getattr(args, "trajectory", None) is not None:
         pmap.trajectory = read_trajectory(args.trajectory, times_path=args.trajectory_times)
     return pmap
+
+
+def _check_outputs(inputs: list[Path], outputs: list[tuple[str, Path | None]], *,
+                   may_replace_input: tuple[str, ...] = ()) -> None:
+    """Refuse, before any work, an output that could not be written or would destroy data: a
+    folder, a folder that does not exist or cannot be written to, an input file (except the
+    outputs named in ``may_replace_input``: a classified map written over its own map keeps every
+    field of it), or the same file as another output.
+
+    Args:
+        inputs: the files the command reads.
+        outputs: ``(option, path)`` pairs (``("-o", Path("out.ply"))``; None = not asked for).
+        may_replace_input: the options whose file may be an input.
+
+    Raises:
+        MapFormatError: with which option and what was expected.
+    """
+    from mapquality.errors import MapFormatError
+
+    def same(a: Path, b: Path) -> bool:
+        try:
+            return os.path.samefile(a, b)
+        except OSError:  # one of them does not exist (yet)
+            return os.path.abspath(a) == os.path.abspath(b)
+
+    named = [(opt, path) for opt, path in outputs if path is not None]
+    for k, (opt, path) in enumerate(named):
+        if path.is_dir():
+            raise MapFormatError(f"cannot write {path} ({opt}): expected a file path, found a folder")
+        folder = path.parent if str(path.parent) else Path(".")
+        if not folder.is_dir():
+            raise MapFormatError(f"cannot write {path} ({opt}): folder {folder} does not exist")
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise MapFormatError(f"cannot write {path} ({opt}): folder {folder} is not writable")
+        if opt not in may_replace_input:
+            for src in inputs:
+                if same(path, src):
+                    raise MapFormatError(f"{opt} {path} is the input {src}: it would be overwritten; "
+                                         "expected another file")
+        for other, earlier in named[:k]:
+            if same(path, earlier):
+                raise MapFormatError(f"{other} and {opt} are both {path}: expected two different files")
 
 
 def _config(args: argparse.Namespace) -> Any:
@@ -218,6 +283,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
     from mapquality.io import write_map
     from mapquality.synth import synthesize
 
+    _check_outputs([], [("OUT", args.out)])
     pmap = synthesize(preset=args.preset, seed=args.seed, n_points=args.points)
     write_map(args.out, pmap)
     lab = pmap.labels
@@ -235,6 +301,8 @@ def cmd_assemble(args: argparse.Namespace) -> int:
     from mapquality.io.scans import parse_extrinsic
 
     bag = len(args.scans) == 1 and is_bag(args.scans[0])
+    _check_outputs([*args.scans, *(p for p in (args.trajectory, args.trajectory_times) if p is not None)],
+                   [("-o", args.out)])
     if args.trajectory is None and not (bag and (args.trajectory_topic is not None or args.registered)):
         raise MapFormatError("give the poses: --trajectory FILE (TUM or KITTI)"
                              + (", or --trajectory-topic TOPIC of the bag, or --registered for clouds in the "
@@ -291,6 +359,7 @@ def cmd_segment(args: argparse.Namespace) -> int:
         segment_map,
     )
 
+    _check_outputs([args.map], [("-o", args.out)], may_replace_input=("-o",))
     pmap = _read(args.map, args)
     for note in [*reading_notices(pmap), conversion_notice(pmap)]:
         if note:
@@ -313,6 +382,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from mapquality.labelstore import load_labels
     from mapquality.pipeline import MapQualityModel
 
+    _check_outputs(list(args.maps), [("-o", args.out)])
     maps, labels = [], []
     for path in args.maps:
         pmap = _read(path, args)
@@ -344,6 +414,8 @@ def cmd_classify(args: argparse.Namespace) -> int:
     from mapquality.io import write_map
     from mapquality.pipeline import classify_map, rank_suspicious, report
 
+    _check_outputs([args.map, *(p for p in (args.model, args.trajectory) if p is not None)],
+                   [("-o", args.out), ("--report", args.report), ("--html", args.html)], may_replace_input=("-o",))
     model = _with_overrides(_load_model(args.model), args)
     pmap = _read(args.map, args)
     tile, auto_tile = _tile_for(pmap, args)
@@ -425,7 +497,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if auto_tile:
         res["notices"].insert(0, auto_tile)
     if args.json:
-        print(json.dumps(res))
+        print(json.dumps(_json_safe(res), allow_nan=False))
         return 0
     tiles = f" in {res['tiles']['count']} tiles of {tile:g} m" if tile is not None else ""
     print(f"patches: {res['n_patches']} ({res['n_patches_with_truth']} with truth){tiles}")
@@ -443,13 +515,28 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float as None (JSON has no NaN: strict parsers refuse it)."""
+    import math
+
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     # The library never imports the UI: the inspector registers itself under the entry-point
     # group "mapquality.apps" (pyproject.toml), and is looked up by name here.
     from importlib.metadata import entry_points
 
-    from mapquality.errors import MapQualityError
+    from mapquality.errors import MapFormatError, MapQualityError
 
+    if args.map is not None and not args.map.exists():
+        raise MapFormatError(f"map file not found: {args.map}")
     found = [ep for ep in entry_points(group="mapquality.apps") if ep.name == "inspector"]
     if not found:
         raise MapQualityError(
@@ -463,11 +550,21 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 # ----------------------------------------------------------------------------- parser
 def _add_tile_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--tile", type=_positive("metres", "--tile 200"), default=None, metavar="M",
+    p.add_argument("--tile", type=_tile_size, default=None, metavar="M",
                    help="classify the map in squares of M metres, each with a margin of context (a map too "
                         "large for memory; default: the whole map at once, or tiles when it would not fit)")
     p.add_argument("--tile-margin", type=_positive("metres", "--tile-margin 20"), default=20.0, metavar="M",
                    help="the context around each tile, metres (default 20)")
+
+
+def _version() -> str:
+    """The installed package's version (without importing the package: ``--help`` stays instant)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("mapquality")
+    except PackageNotFoundError:
+        return "(not installed)"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -476,6 +573,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Where is a 3D point-cloud map wrong, and why (plausible / local mapping error / missed loop closure).",
     )
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
+    parser.add_argument("--version", action="version", version=f"mapquality {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("info", help="points, fields, extent, time range, labels")
@@ -562,7 +660,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", type=Path, default=None,
                    help="model JSON, or a bundled model: default or aerial (default: default)")
     p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--port", type=_port, default=8080)
     _add_sigma_option(p)
     _add_units_option(p)
     p.set_defaults(func=cmd_serve)
@@ -594,6 +692,8 @@ def main(argv: list[str] | None = None) -> int:
     # said once as a note by every command (`info`'s "dropped:", the others' notices)
     warnings.filterwarnings("ignore", category=DroppedPointsWarning)
 
+    quiet = _QuietPipe(sys.stdout)
+    sys.stdout = quiet  # type: ignore[assignment]
     try:
         return int(args.func(args))
     except MapQualityError as exc:
@@ -605,6 +705,47 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("mapquality: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if sys.stdout is quiet:
+            sys.stdout = quiet.stream
+
+
+class _QuietPipe:
+    """Standard output that a closed reader (``mapquality classify ... | head -1``) does not
+    stop: once the pipe is gone the rest of the printing is dropped and the command goes on to
+    write its files (Python would raise BrokenPipeError at the next print)."""
+
+    def __init__(self, stream: Any) -> None:
+        self.stream = stream
+        self.broken = False
+
+    def write(self, text: str) -> int:
+        if not self.broken:
+            try:
+                return int(self.stream.write(text))
+            except BrokenPipeError:
+                self._drop()
+        return len(text)
+
+    def flush(self) -> None:
+        if not self.broken:
+            try:
+                self.stream.flush()
+            except BrokenPipeError:
+                self._drop()
+
+    def _drop(self) -> None:
+        self.broken = True
+        # the interpreter flushes stdout once more at exit: point the descriptor at /dev/null
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, self.stream.fileno())
+            os.close(devnull)
+        except (OSError, ValueError, AttributeError):  # no real descriptor (a test's capture)
+            pass
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.stream, name)
 
 
 if __name__ == "__main__":

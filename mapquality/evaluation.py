@@ -49,7 +49,9 @@ def scores(truth: np.ndarray, pred: np.ndarray, *, weights: np.ndarray | None = 
         JSON-serialisable dict: ``accuracy``, ``balanced_accuracy`` (mean recall over the classes
         present in the truth), ``confusion`` (3x3 counts, rows truth, cols prediction),
         ``confusion_paper`` (rows inferred, row-normalised), ``per_class`` (precision, recall, f1,
-        support by class name), ``n`` (items with a truth).
+        support by class name), ``n`` (items with a truth), ``unpredicted`` (per truth class
+        1..3, the items with prediction 0 -- at point level the points in no patch: they are in
+        no column of ``confusion`` but count as misses in the accuracy and the recalls).
     """
     t = np.asarray(truth).astype(np.int64).reshape(-1)
     p = np.asarray(pred).astype(np.int64).reshape(-1)
@@ -85,6 +87,7 @@ def scores(truth: np.ndarray, pred: np.ndarray, *, weights: np.ndarray | None = 
         "confusion_paper": _paper_table(cm),
         "per_class": per_class,
         "n": n,
+        "unpredicted": [int(((t == c) & (p == 0)).sum()) for c in CLASSES],
     }
 
 

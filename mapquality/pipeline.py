@@ -1408,6 +1408,9 @@ def evaluate_map(
     truth_points = labels if labels is not None else pmap.labels
     if truth_points is None:
         raise TrainingDataError("evaluate needs ground truth: expected a per-point 'label' field")
+    if not np.isin(np.asarray(truth_points), (1, 2, 3)).any():
+        raise TrainingDataError("evaluate needs ground truth: no point is labelled 1, 2 or 3 (plausible, local "
+                                "error, loop closure); 0 is unlabelled")
     extra: dict[str, Any] = {}
     if tile_m is not None:
         from mapquality.tiles import TILE_MARGIN_M, classify_tiled
@@ -1430,6 +1433,9 @@ def evaluate_map(
         s_patch = scores(truth_patch, pred.patch_pred)
         s_point = scores(truth_points, pred.point_pred)
         n_patches, notices, timings = pm.n_patches, pred.notices, {**pm.timings_s, **pred.timings_s}
+    if s_patch["n"] == 0:
+        raise TrainingDataError("evaluate needs ground truth on the patches: none of the labelled points is in a "
+                                "plane patch")
     return {
         "accuracy": s_patch["accuracy"],
         "balanced_accuracy": s_patch["balanced_accuracy"],

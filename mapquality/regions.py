@@ -168,6 +168,16 @@ def _passes(times: np.ndarray) -> list[tuple[float, float]]:
     return sorted((a, b) for _, a, b in big)
 
 
+def format_extent(extent_m: list[float]) -> str:
+    """A region's extent for people: ``3.4 x 1 x 0.5 m`` (tenths under 10 m, whole metres above;
+    a place 0.1 m deep does not read as 0 m)."""
+    def metres(v: float) -> str:
+        text = f"{v:.1f}" if v < 9.95 else f"{v:.0f}"
+        return text.removesuffix(".0")
+
+    return " x ".join(metres(float(v)) for v in extent_m) + " m"
+
+
 def describe(row: dict[str, Any]) -> str:
     """One region in words, as ``classify`` prints it."""
     from mapquality.labels import LABEL_SHORT_NAMES
@@ -175,11 +185,10 @@ def describe(row: dict[str, Any]) -> str:
     main, other = (("local_share", "loop_share") if row["label"] == 2 else ("loop_share", "local_share"))
     other_name = LABEL_SHORT_NAMES[3 if row["label"] == 2 else 2]
     x, y, z = row["centroid"]
-    dx, dy, dz = row["extent_m"]
     mixed = f" ({row[main]:.0%} of its points, {row[other]:.0%} {other_name})" if row[other] >= 0.005 else ""
     text = (f"region {row['region']}: {LABEL_SHORT_NAMES[row['label']]}{mixed}, {row['n_points']:,} points"
             + (f" in {row['n_patches']:,} patch{'es' if row['n_patches'] != 1 else ''}" if "n_patches" in row else "")
-            + f" around ({x:.1f}, {y:.1f}, {z:.1f}), {dx:.0f} x {dy:.0f} x {dz:.0f} m")
+            + f" around ({x:.1f}, {y:.1f}, {z:.1f}), {format_extent(row['extent_m'])}")
     if row.get("copy_offset_m") is not None:
         text += f"; copies {100 * row['copy_offset_m']:.0f} cm off (median)"
     if row.get("odd_share") is not None:

@@ -17,7 +17,8 @@ neighbourhood, and a tile's edge cuts it differently.
 
 Patches are the tiles' own: a surface cut by a tile's edge is two patches, one per tile (ids are
 offset tile by tile, so they stay unique); the report lists the patches that hold core points,
-with their statistics in their tile's run. The time windows and the per-scan summary are made
+each row's points and centroid those of its core points (what carries its id in the output), its
+label, probabilities and copy those of the patch in its tile's run. The time windows and the per-scan summary are made
 from the whole map's labels at the end, as without tiles. Peak memory is the map plus one tile's
 run.
 """
@@ -223,8 +224,17 @@ def classify_tiled(
             odd[own], has_odd = o[core], True
         if rv is not None:
             revisited[own], has_revisit = rv[core], True
-        # the rows of the patches holding the tile's own points, ids offset tile by tile
-        rows += [{**r, "patch": r["patch"] + offset} for r in patch_table(pm, pr, np.unique(local[local >= 0]))]
+        # the rows of the patches holding the tile's own points, ids offset tile by tile; their
+        # points and centroid are those of the tile's own points (the ones that carry the id in
+        # the output), the rest (label, probabilities, copy) that of the patch in the tile's run
+        ids, own_n = np.unique(local[local >= 0], return_counts=True)
+        inside = local >= 0
+        sums = np.zeros((pm.n_patches, 3))
+        np.add.at(sums, local[inside], sub.points_xyz[core][inside])
+        own_centroids = sub.to_world(sums[ids] / own_n[:, None])
+        rows += [{**r, "patch": r["patch"] + offset, "n_points": int(k),
+                  "centroid": [round(float(v), 4) for v in c]}
+                 for r, k, c in zip(patch_table(pm, pr, ids), own_n, own_centroids, strict=True)]
         tile_notices.append(list(pr.notices))
         for step, secs in {**pm.timings_s, **pr.timings_s}.items():
             timings[step] = round(timings.get(step, 0.0) + float(secs), 3)

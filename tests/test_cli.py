@@ -282,3 +282,63 @@ def test_info_says_what_classifying_the_map_takes_and_whether_it_will_tile(tmp_p
     mem = json.loads(res.stdout)["memory"]
     assert mem["overlapped_bytes"] == 100_000 * 500 and mem["serial_bytes"] == 100_000 * 300
     assert mem["tile_m"] is None and 0 < mem["available_bytes"] <= 1e10
+
+
+def test_an_output_that_would_overwrite_an_input_or_another_output_is_refused_before_the_work(tmp_path):
+    """`--report` naming the map, `train -o` naming a training map, two outputs on one file, an
+    output in a folder that does not exist or naming a folder: one line, exit 1, before any work,
+    and the input untouched."""
+    m = tmp_path / "m.ply"
+    m.write_bytes((REPO / "sample_maps" / "town_small_seed1.ply").read_bytes())
+    before = m.read_bytes()
+    cases = [
+        (("classify", m, "-o", tmp_path / "o.ply", "--report", m), "--report"),
+        (("classify", m, "-o", tmp_path / "o.ply", "--html", m), "--html"),
+        (("classify", m, "-o", tmp_path / "c.ply", "--report", tmp_path / "c.ply"), "-o and --report are both"),
+        (("classify", m, "-o", tmp_path / "o.ply", "--report", tmp_path / "r.json", "--html", tmp_path / "r.json"),
+         "--report and --html are both"),
+        (("train", m, "-o", m), "is the input"),
+        (("classify", m, "-o", tmp_path / "o.ply", "--report", tmp_path / "nodir" / "r.json"), "does not exist"),
+        (("classify", m, "-o", tmp_path / "o.ply", "--report", tmp_path), "found a folder"),
+        (("assemble", m, "--trajectory", tmp_path / "t.txt", "-o", m), "is the input"),
+    ]
+    for args, says in cases:
+        res = run(*args)
+        assert_one_line_error(res)
+        assert says in res.stderr, (args, res.stderr)
+        assert m.read_bytes() == before
+    assert not (tmp_path / "o.ply").exists() and not (tmp_path / "c.ply").exists()
+
+
+def test_evaluate_without_any_truth_says_so_instead_of_printing_nan(tmp_path):
+    from mapquality.io import read_map, write_map
+
+    pmap = read_map(REPO / "sample_maps" / "town_small_seed1.ply")
+    write_map(tmp_path / "u.ply", pmap.with_fields(label=np.zeros(pmap.n_points, np.uint8)))
+    res = run("evaluate", tmp_path / "u.ply", "--json")
+    assert_one_line_error(res)
+    assert "no point is labelled 1, 2 or 3" in res.stderr and res.stdout == ""
+
+
+def test_ports_tiles_and_version_are_checked_as_usage():
+    res = run("serve", "--port", "99999")
+    assert res.returncode == 2 and "expected a port number 1-65535" in res.stderr
+    res = run("classify", "m.ply", "-o", "o.ply", "--tile", "2")
+    assert res.returncode == 2 and "expected tiles of at least 10 m" in res.stderr
+    res = run("--version")
+    assert res.returncode == 0 and res.stdout.startswith("mapquality ")
+    assert_one_line_error(run("serve", "no_such_map.ply"))
+
+
+def test_a_reader_that_stops_early_does_not_stop_the_files_being_written(tmp_path):
+    """`mapquality classify ... | head -1`: the pipe closes before the summary is printed; the
+    report and the page are still written and the command succeeds."""
+    proc = subprocess.Popen([*MQ, "classify", str(REPO / "sample_maps" / "town_small_seed1.ply"), "-o",
+                             str(tmp_path / "o.ply"), "--report", str(tmp_path / "r.json"), "--html",
+                             str(tmp_path / "p.html")], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()  # the reader is gone before anything is printed
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=300) == 0, err
+    assert "BrokenPipe" not in err
+    assert (tmp_path / "r.json").exists() and (tmp_path / "p.html").exists()

@@ -728,7 +728,7 @@ def test_kitti_trajectory_times_and_quaternions(tmp_path: Path) -> None:
                                atol=1e-15)  # fmt: skip
     np.testing.assert_array_equal(tr.positions_xyz[1], [1, 2, 3])
     assert tr.t_min_s == pytest.approx(0.1)
-    with pytest.raises(MapFormatError, match="pass a times file \\(one time per line\\) or period_s"):
+    with pytest.raises(MapFormatError, match="give a times file, one time per line \\(--trajectory-times\\)"):
         read_trajectory(tmp_path / "p.txt")
     assert read_trajectory(tmp_path / "p.txt", period_s=0.1).times_s.tolist() == [0.0, 0.1, 0.2]
     (tmp_path / "t2.txt").write_text("0\n1\n")

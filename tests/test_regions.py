@@ -47,14 +47,14 @@ def test_touching_cells_are_one_region_and_an_empty_cell_parts_them():
     assert second["n_points"] == 5 and second["n_patches"] == 1 and second["built_from_start_s"] == [[90.0, 90.0]]
     assert third["label"] == 3 and third["n_points"] == 3 and third["loop_share"] == 1.0
     np.testing.assert_array_equal(region, np.r_[np.zeros(25), np.full(10, -1), np.ones(5), np.full(3, 2)])
-    assert describe(first) == ("region 1: local error, 25 points in 2 patches around (1001.9, 0.7, 0.7), 3 x 1 x 1 m; "
+    assert describe(first) == ("region 1: local error, 25 points in 2 patches around (1001.9, 0.7, 0.7), 3.4 x 1 x 1 m; "
                                "copies 30 cm off (median); built 0.0-2.0 s and 30.0-30.0 s and 60.0-62.0 s from the start")
     assert describe(second).startswith("region 2: local error, 5 points in 1 patch around")
     # the odd-one-out share of its flagged points: patch 0's 20 points odd, patch 1's 5 not
     odd = np.r_[np.ones(20, bool), np.zeros(5, bool), np.zeros(10, bool), np.ones(5, bool), np.zeros(3, bool)]
     with_odd, _ = error_regions(xyz, pred, patch=patch, p_suspicious=p_susp, odd=odd)
     assert [r["odd_share"] for r in with_odd] == [0.8, 1.0, 0.0]
-    assert describe(with_odd[0]).endswith("3 x 1 x 1 m; 80% of it the odd one out")
+    assert describe(with_odd[0]).endswith("3.4 x 1 x 1 m; 80% of it the odd one out")
     mixed = {**first, "label": 2, "local_share": 0.8, "loop_share": 0.2}
     assert describe(mixed).startswith("region 1: local error (80% of its points, 20% loop closure), 25 points")
 

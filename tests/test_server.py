@@ -641,7 +641,7 @@ def test_the_where_list_names_the_flagged_places_and_selects_one(tmp_path: Path)
     selects exactly the flagged patches in it and says the region in words."""
     from app.server import NO_REGION, ClientUI, run_server
     from mapquality.pipeline import error_regions_of
-    from mapquality.regions import describe
+    from mapquality.regions import describe, format_extent
 
     path = copied_wall_map(tmp_path / "copied.ply")
     srv = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", prior=False)
@@ -654,7 +654,7 @@ def test_the_where_list_names_the_flagged_places_and_selects_one(tmp_path: Path)
         r = rows[0]
         assert opts[0] == NO_REGION and len(opts) == len(rows) + 1
         assert opts[1] == (f"1. {LABEL_SHORT_NAMES[r['label']]}, {r['n_points']:,} points, "
-                           f"{r['extent_m'][0]:.0f} x {r['extent_m'][1]:.0f} m")
+                           f"{format_extent(r['extent_m'][:2])}")
         ui = ClientUI(_Stub())
         ui.handles = {k: types.SimpleNamespace(content="", value=True) for k in ("selinfo", "panel", "show_copy")}
         ui.handles["where"] = types.SimpleNamespace(value=opts[1])

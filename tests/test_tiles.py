@@ -68,6 +68,14 @@ def test_tiles_label_every_point_once_with_unique_patch_ids(small_map):
     assert rep["point_counts"] == {str(c): int((pred == c).sum()) for c in (0, 1, 2, 3)}
     for r in rep["patches"][:50]:  # each row's label is its points' label
         assert set(np.unique(pred[patch == r["patch"]]).tolist()) == {r["pred"]}
+    # each row's points and centroid are those of the points that carry its id in the output
+    # (not of the patch in its tile's run, margin points of other tiles included)
+    assert sum(r["n_points"] for r in rep["patches"]) == rep["points_in_patches"] == int((patch >= 0).sum())
+    world = small_map.to_world(small_map.points_xyz)
+    for r in rep["patches"]:
+        mine = patch == r["patch"]
+        assert r["n_points"] == int(mine.sum())
+        np.testing.assert_allclose(r["centroid"], world[mine].mean(axis=0), rtol=0, atol=1e-4)
 
 
 def test_the_command_line_classifies_in_tiles(tmp_path: Path):

@@ -293,7 +293,8 @@ def read_trajectory(
         times = np.arange(m, dtype=np.float64) * float(period_s)
     else:
         raise MapFormatError(
-            f"{p}: KITTI poses carry no times: pass a times file (one time per line) or period_s"
+            f"{p}: KITTI poses carry no times: give a times file, one time per line (--trajectory-times), or "
+            "the seconds between poses (assemble's --period; period_s in Python)"
         )
     return Trajectory(times, poses[:, :, 3], rotation_to_quat_xyzw(R))
 
