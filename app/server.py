@@ -543,8 +543,12 @@ class InspectorServer:
         pos, centre, ext = home_view(s.display_xyz, self._fov(ui))
         with ui.client.atomic():
             ui.client.camera.far = 20 * ext
+            # viser moves the target along with the position (keeping the view direction), so
+            # the target is set again after it; the first one only primes a camera the client
+            # has not reported yet (its position cannot be read before)
             ui.client.camera.look_at = centre
             ui.client.camera.position = pos
+            ui.client.camera.look_at = centre
         self.server.initial_camera.position = tuple(pos)
         self.server.initial_camera.look_at = tuple(centre)
 

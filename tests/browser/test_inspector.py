@@ -316,3 +316,41 @@ def test_a_clicked_patch_shows_its_copy_and_the_view_tab_hides_it(browser: Any, 
         page.close()
     finally:
         server.stop()
+
+
+def test_every_tab_opens_on_the_whole_map(browser: Any, tmp_path: Path) -> None:
+    """The first tab, a second one and a reload each open with the map in view (viser moves the
+    camera's target along with its position: a later tab, whose camera starts at viser's default,
+    looked 100 m past the sample map)."""
+    from app.picking import project_points
+    from app.server import run_server
+
+    srv = run_server(Path(__file__).resolve().parents[2] / "sample_maps" / "town_small_seed1.ply", None,
+                     port=free_port(), block=False, work_dir=tmp_path / "work")
+    try:
+        assert srv.wait_ready(180), srv.status_text
+
+        def in_view(ui: Any) -> float:
+            def settled() -> bool:
+                before = np.array(ui.client.camera.position)
+                time.sleep(0.5)
+                return bool(np.allclose(before, ui.client.camera.position))
+
+            wait_for(settled, 20, "the camera to settle")
+            uv, depth = project_points(srv.session.display_xyz, srv.camera_state(ui.client))
+            return float(np.mean((depth > 0) & np.all((uv >= 0) & (uv <= 1), axis=1)))
+
+        a, ua = open_page(browser, srv)
+        b, ub = open_page(browser, srv)
+        shares = [in_view(ua), in_view(ub)]
+        before = set(srv._uis)
+        b.reload()
+        uc = wait_for(lambda: next((u for k, u in srv._uis.items() if k not in before and u.cloud is not None),
+                                   None), 30, "the reloaded tab")
+        wait_for(lambda: _camera_ready(uc), 30, "the reloaded tab's camera")
+        shares.append(in_view(uc))
+        a.close()
+        b.close()
+        assert min(shares) > 0.9, shares
+    finally:
+        srv.stop()
