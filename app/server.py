@@ -305,6 +305,7 @@ class InspectorServer:
             ui.selection.clear()
             ui.visited.clear()
             self._build_scene(ui, move_camera=True)
+            self._update_panel(ui)  # the selection of the map before is gone: say so in every tab
         for ui in uis:
             self._update_notices(ui)
         self.timings["load_s"] = time.perf_counter() - t0
@@ -1140,6 +1141,8 @@ class InspectorServer:
         except Exception as exc:  # any unreadable file: tell the user, keep the current map
             os.unlink(tmp)
             msg = str(exc) if isinstance(exc, MapQualityError) else f"{type(exc).__name__}: {exc}"
+            # the user's file name, not the server's temporary file
+            msg = msg.replace(tmp, name).removeprefix(f"{name}: ")
             self._notify(ui, "Could not open upload", f"{name}: {msg}. The current map is unchanged.", color="red")
             return
         dest = updir / name
@@ -1169,8 +1172,9 @@ class InspectorServer:
         return ".laz" if ext in (".las", ".laz") else ".pcd" if ext == ".pcd" else ".ply"
 
     def labelled_map_bytes(self) -> bytes:
-        """The current map with DESIGN fields label, pred, patch, confidence, in
-        :meth:`labelled_map_suffix`'s format."""
+        """The current map with DESIGN fields label (the hand labels, and the file's own label
+        where a point has none), pred, patch, confidence, in :meth:`labelled_map_suffix`'s
+        format."""
         from mapquality.io import write_map
 
         s = self.session
@@ -1178,8 +1182,12 @@ class InspectorServer:
             raise MapQualityError("no map loaded")
         n = s.prepared.pmap.n_points
         pred = s.prediction
+        # the hand labels over the file's own labels, point by point (as `mapquality train` reads
+        # them): a point nobody labelled here keeps the label the file gave it
+        own = s.prepared.pmap.fields.get("label")
+        hand = s.store.labels
         pm = s.prepared.pmap.with_fields(
-            label=s.store.labels,
+            label=hand if own is None else np.where(hand > 0, hand, own),
             pred=pred.point_pred if pred is not None else np.zeros(n, np.uint8),
             patch=s.prepared.patches.assignment,
             confidence=pred.point_confidence if pred is not None else np.zeros(n, np.float32),

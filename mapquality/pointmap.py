@@ -32,6 +32,27 @@ TOOL_FIELDS: dict[str, np.dtype] = {
 }
 
 
+def design_dtype(name: str, values: np.ndarray) -> np.ndarray:
+    """``values`` in the DESIGN dtype of field ``name`` (:data:`TOOL_FIELDS`) when that keeps
+    every value: a ``label`` field an input gave as int32 with -1 for "unlabelled" stays int32
+    (as uint8 its -1 would read 255), one of 0-3 in any integer or float type becomes uint8.
+    Float DESIGN fields (``confidence``) are always converted; other fields are returned as
+    they are."""
+    a = np.asarray(values)
+    dt = TOOL_FIELDS.get(name)
+    if dt is None or a.dtype == dt:
+        return a
+    if dt.kind in "iu" and a.size:
+        if a.dtype.kind not in "biuf":
+            return a
+        info = np.iinfo(dt)
+        if a.dtype.kind == "f" and not (np.isfinite(a).all() and (a == np.round(a)).all()):
+            return a
+        if a.min() < info.min or a.max() > info.max:
+            return a
+    return a.astype(dt, copy=False)
+
+
 @dataclass
 class Trajectory:
     """Sensor poses over time.
@@ -259,13 +280,11 @@ class PointMap:
         )
 
     def with_fields(self, **new_fields: np.ndarray) -> PointMap:
-        """A shallow copy with fields added or replaced (dtype of DESIGN fields enforced)."""
+        """A shallow copy with fields added or replaced (DESIGN fields in their dtype where that
+        keeps every value: :func:`design_dtype`)."""
         merged = dict(self.fields)
         for name, arr in new_fields.items():
-            a = np.asarray(arr)
-            if name in TOOL_FIELDS:
-                a = a.astype(TOOL_FIELDS[name], copy=False)
-            merged[name] = a
+            merged[name] = design_dtype(name, arr)
         return PointMap(
             points_xyz=self.points_xyz,
             times_s=self.times_s,

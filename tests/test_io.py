@@ -1277,3 +1277,24 @@ def test_a_map_too_large_to_read_is_refused_from_its_header(tmp_path: Path, monk
     assert ply.read_size(tmp_path / "bad.ply") is None  # the reader says what is wrong
     with pytest.raises(MapFormatError, match="not a PLY file"):
         read_map(tmp_path / "bad.ply")
+
+
+@pytest.mark.parametrize("ext", [".ply", ".npz", ".las"])
+def test_a_label_field_keeps_its_type_when_uint8_would_change_it(tmp_path, ext):
+    """DESIGN fields are written in their dtype (label uint8) only where that keeps every value:
+    an input's int32 label with -1 for "unlabelled" comes back as it was, one of 0-3 in float32
+    becomes uint8."""
+    from mapquality.io import read_map, write_map
+    from mapquality.pointmap import PointMap, design_dtype
+
+    xyz = np.random.default_rng(0).uniform(0, 10, (50, 3))
+    lab = np.r_[np.full(10, -1), np.arange(40) % 4].astype(np.int32)
+    write_map(tmp_path / f"a{ext}", PointMap(xyz, None, fields={"label": lab}))
+    back = read_map(tmp_path / f"a{ext}").fields["label"]
+    assert back.dtype.kind == "i" and back.dtype.itemsize >= 2
+    np.testing.assert_array_equal(back, lab)
+    write_map(tmp_path / f"b{ext}", PointMap(xyz, None, fields={"label": (np.arange(50) % 4).astype(np.float32)}))
+    back = read_map(tmp_path / f"b{ext}").fields["label"]
+    assert back.dtype == np.uint8 and back.tolist() == (np.arange(50) % 4).tolist()
+    assert design_dtype("label", np.array([0.5, 1.0])).dtype == np.float64  # not whole numbers: kept
+    assert design_dtype("confidence", np.array([0.25])).dtype == np.float32

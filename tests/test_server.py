@@ -694,3 +694,28 @@ def test_a_map_too_large_for_the_free_memory_is_refused_with_what_to_do(tmp_path
             assert srv.session is None
         finally:
             srv.stop()
+
+
+def test_the_downloaded_map_keeps_the_files_own_labels_where_none_was_made(tmp_path: Path) -> None:
+    """A map that carries its own `label` (int32, -1 = unlabelled, as many tools write it):
+    the download has the hand labels where they were made and the file's labels everywhere
+    else, in the file's type (-1 stays -1, not 255)."""
+    from app.server import run_server
+    from mapquality.io import read_map, write_map
+
+    path = tiny_map(tmp_path / "tiny.ply")
+    pmap = read_map(path)
+    own = np.where(np.arange(pmap.n_points) % 3 == 0, -1, 1 + np.arange(pmap.n_points) % 3).astype(np.int32)
+    write_map(path, pmap.with_fields(label=own))
+    srv = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", prior=False)
+    try:
+        assert srv.wait_ready(120), srv.status_text
+        srv.relabel([0], 2, client="test")
+        hand = srv.session.store.labels
+        (tmp_path / "down.ply").write_bytes(srv.labelled_map_bytes())
+    finally:
+        srv.stop()
+    down = read_map(tmp_path / "down.ply").fields["label"]
+    assert down.dtype == np.int32
+    np.testing.assert_array_equal(down, np.where(hand > 0, hand, own))
+    assert (hand > 0).any() and (down == -1).sum() == ((own == -1) & (hand == 0)).sum() > 0

@@ -191,7 +191,7 @@ def write_las(path: str | os.PathLike[str], pmap: PointMap) -> None:
 
     from mapquality.io.atomic import atomic_write
     from mapquality.io.times import UNIT_SCALE
-    from mapquality.pointmap import TOOL_FIELDS
+    from mapquality.pointmap import design_dtype
 
     p = Path(path)
     world, times, fields = pmap.file_rows()
@@ -211,9 +211,7 @@ def write_las(path: str | os.PathLike[str], pmap: PointMap) -> None:
         time_dim = pmap.time_field if pmap.time_field in dims else "gps_time" if "gps_time" in dims else "time"
     columns: dict[str, np.ndarray] = {}
     for name, arr in fields.items():
-        a = np.asarray(arr)
-        if name in TOOL_FIELDS:
-            a = a.astype(TOOL_FIELDS[name], copy=False)
+        a = design_dtype(name, arr)
         if a.dtype.kind == "b":
             a = a.astype("u1")
         if a.ndim == 2:

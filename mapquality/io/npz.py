@@ -23,7 +23,7 @@ import numpy as np
 from mapquality.errors import MapFormatError
 from mapquality.io.atomic import atomic_write
 from mapquality.io.times import TimeUnitArg
-from mapquality.pointmap import TOOL_FIELDS, PointMap
+from mapquality.pointmap import PointMap, design_dtype
 
 logger = logging.getLogger(__name__)
 
@@ -114,7 +114,6 @@ def write_npz(path: str | os.PathLike[str], pmap: PointMap) -> None:
     for name, arr in fields.items():
         if name in arrays:
             raise MapFormatError(f"cannot write NPZ: field name '{name}' clashes with the coordinates/time key")
-        a = np.asarray(arr)
-        arrays[name] = a.astype(TOOL_FIELDS[name], copy=False) if name in TOOL_FIELDS else a
+        arrays[name] = design_dtype(name, arr)
     with atomic_write(Path(path)) as fh:
         np.savez_compressed(fh, **arrays)  # type: ignore[arg-type]

@@ -28,7 +28,7 @@ import numpy as np
 from mapquality.errors import MapFormatError
 from mapquality.io.atomic import atomic_write
 from mapquality.io.times import TimeUnitArg
-from mapquality.pointmap import TOOL_FIELDS, PointMap
+from mapquality.pointmap import PointMap, design_dtype
 
 logger = logging.getLogger(__name__)
 
@@ -317,9 +317,7 @@ def ply_columns_for(pmap: PointMap) -> list[tuple[str, np.ndarray]]:
     cols: list[tuple[str, np.ndarray]] = [("x", world[:, 0]), ("y", world[:, 1]), ("z", world[:, 2])]
     time_col = pmap.file_time()  # the file's own time field, name, unit and type, as it was
     for name, arr in [*([time_col] if time_col is not None else []), *fields.items()]:
-        a = np.asarray(arr)
-        if name in TOOL_FIELDS:
-            a = a.astype(TOOL_FIELDS[name], copy=False)
+        a = design_dtype(name, arr)
         if a.ndim == 1:
             parts = [(name, a)]
         elif a.ndim == 2:

@@ -169,6 +169,9 @@ def test_garbage_upload_keeps_server(browser: Any, srv: Any, tmp_path: Path) -> 
     page.locator("input[type=file]").first.set_input_files(str(junk))
     page.get_by_text("Could not open upload").first.wait_for(timeout=20_000)
     page.screenshot(path=str(SHOTS / "bad_upload.png"))
+    # the message names the user's file, not the server's temporary copy of it
+    page.get_by_text("junk.ply: not a").first.wait_for(timeout=5_000)
+    assert page.get_by_text(".upload-").count() == 0
     assert srv.session is before
     # over the size limit: refused before it is read
     limit = srv.upload_limit_bytes
