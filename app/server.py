@@ -756,8 +756,12 @@ class InspectorServer:
                 self._notify(self._ui(client), "Not saved", str(exc), color="red")
                 return
             if edit is None:
-                self._notify(self._ui(client), "Nothing to " + ("redo" if redo else "undo"), "", color="yellow")
+                self._notify(self._ui(client), "Nothing to " + ("redo" if redo else "undo"),
+                             "Undo and redo take back this tab's own labels.", color="yellow")
                 return
+            if edit.indices.size == 0:
+                self._notify(self._ui(client), ("Redone" if redo else "Undone") + ": nothing changed",
+                             "another tab has labelled those points since", color="yellow")
             self._after_edit(edit.indices)
 
     def _on_next(self, client: viser.ClientHandle, suspicious: bool = False) -> None:

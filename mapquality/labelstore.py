@@ -20,8 +20,10 @@ map are never applied to another. A sidecar with another key (or one that cannot
 aside to ``<sidecar>.mismatch-<timestamp>.npz`` (resp. ``.unreadable-``) and the store starts empty;
 :attr:`LabelStore.notices` says so.
 
-Undo and redo act on one history shared by every client (the last edit anyone made is undone first);
-the history lives in memory, the labels themselves are always on disk.
+Undo and redo are each client's own: a client's undo reverts the last edit *it* made, on the points
+no one has labelled since (another browser's later labels are never undone from here), and a new
+edit clears only its own redo. The history lives in memory, the labels themselves are always on
+disk.
 """
 
 from __future__ import annotations
@@ -293,28 +295,52 @@ class LabelStore:
                 return None
             edit = self._apply(idx, np.full(idx.size, label, dtype=np.uint8), client, "label")
             self._undo.append(edit)
-            self._redo.clear()
+            self._redo = [e for e in self._redo if e.client != client]
             return edit
 
+    @staticmethod
+    def _last_of(stack: list[Edit], client: str) -> Edit | None:
+        """Take the most recent edit of ``client`` off ``stack`` (None: it has none)."""
+        for k in range(len(stack) - 1, -1, -1):
+            if stack[k].client == client:
+                return stack.pop(k)
+        return None
+
     def undo(self, *, client: str = "") -> Edit | None:
-        """Revert the most recent edit (by anyone); None when there is nothing to undo."""
+        """Revert the most recent edit ``client`` made, on its points that no edit has changed
+        since (another client's later labels stay); None when the client has nothing to undo.
+        Returns the edit as it was undone (those points only)."""
         with self._lock:
-            if not self._undo:
+            last = self._last_of(self._undo, client)
+            if last is None:
                 return None
-            last = self._undo.pop()
-            self._apply(last.indices, last.old_labels, client, "undo", restore_seq=last.old_seq)
+            keep = self._edit_seq[last.indices] == last.seq
+            last = Edit(last.seq, last.indices[keep], last.old_labels[keep], last.new_labels[keep],
+                        last.old_seq[keep], last.client, last.time_s, last.kind)
+            try:
+                self._apply(last.indices, last.old_labels, client, "undo", restore_seq=last.old_seq)
+            except BaseException:
+                self._undo.append(last)
+                raise
             self._redo.append(last)
             return last
 
     def redo(self, *, client: str = "") -> Edit | None:
-        """Re-apply the most recently undone edit; None when there is nothing to redo."""
+        """Re-apply the most recent edit ``client`` undid, on its points that no edit has changed
+        since; None when the client has nothing to redo."""
         with self._lock:
-            if not self._redo:
+            last = self._last_of(self._redo, client)
+            if last is None:
                 return None
-            last = self._redo.pop()
-            self._apply(last.indices, last.new_labels, client, "redo")
-            self._undo.append(last)
-            return last
+            keep = (self._edit_seq[last.indices] == last.old_seq) & (self._labels[last.indices] == last.old_labels)
+            idx, new = last.indices[keep], last.new_labels[keep]
+            try:
+                edit = self._apply(idx, new, client, "redo")
+            except BaseException:
+                self._redo.append(last)
+                raise
+            self._undo.append(edit)  # undone again by the points' new sequence number
+            return edit
 
     def _as_indices(self, indices: np.ndarray) -> np.ndarray:
         a = np.asarray(indices)

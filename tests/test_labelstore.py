@@ -192,3 +192,25 @@ def test_edit_numbers_are_stored_narrow_while_they_fit_and_wide_after(tmp_path: 
     again = _store(tmp_path, pts)
     assert again.edit_seq[4] == 70_000 and again.edit_seq[5] == 70_001
     assert list(again.labels[[4, 5]]) == [2, 1]
+
+
+def test_undo_takes_back_only_the_clients_own_labels(tmp_path: Path) -> None:
+    """Two browsers: A's undo reverts A's last edit, never B's later one; on points B has
+    relabelled since, A's undo leaves B's labels; a new edit clears only its client's redo."""
+    pts = _points()
+    s = _store(tmp_path, pts)
+    s.set_labels(np.array([0, 1, 2]), 1, client="A")
+    s.set_labels(np.array([5, 6]), 3, client="B")
+    s.set_labels(np.array([2, 3]), 2, client="B")  # B relabels one of A's points
+    assert list(s.labels[:7]) == [1, 1, 2, 2, 0, 3, 3]
+    undone = s.undo(client="A")
+    assert undone is not None and undone.indices.tolist() == [0, 1]  # point 2 is B's now
+    assert list(s.labels[:7]) == [0, 0, 2, 2, 0, 3, 3]
+    assert s.undo(client="A") is None  # A has nothing more to undo; B's edits stand
+    s.set_labels(np.array([9]), 1, client="B")  # clears B's redo, not A's
+    redone = s.redo(client="A")
+    assert redone is not None and redone.indices.tolist() == [0, 1]
+    assert list(s.labels[:7]) == [1, 1, 2, 2, 0, 3, 3]
+    assert s.undo(client="B") is not None and s.labels[9] == 0  # B's last edit
+    assert s.undo(client="B") is not None and list(s.labels[2:4]) == [1, 0]  # point 2 back to A's label
+    assert list(_store(tmp_path, pts).labels[:10]) == list(s.labels[:10])  # all on disk
