@@ -14,6 +14,10 @@ paper seeds 21 and 22 they scored accuracy 0.825-0.833 against 0.808 for this re
 0.778-0.786 against 0.776), but on the real Ouster frames as posed (``bench/realdata.py --model
 M``) they flagged 35-41 patches, 1.1-1.4% of the points, against 3 patches, 0.07%: more flags on
 a map that has no known error, so this recipe stays.
+
+The bundled file was fitted on 2026-12-14 by an earlier version of the features and is not what
+this script makes today (README, "Accuracy", row (f): the spread of three of today's draws on
+the real scans, and where the bundled model lies in it).
 """
 
 from __future__ import annotations
