@@ -42,7 +42,7 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
         "size"} (world coordinates, file units), "origin", "time": None | {"field", "unit",
         "min_s", "max_s", "span_s", "resolution_s", "restarts"}, "time_note": None | why a file's times were not used,
         "labels": None | {code: {"name", "count"}}, "pred": same,
-        "dropped_non_finite", "flight_lines": None | {"count", "gap_s"}, "scans": the same for a
+        "dropped_non_finite" (of them "dropped_stray_time": a time far outside the rest), "flight_lines": None | {"count", "gap_s"}, "scans": the same for a
         ``scan`` field}``, and ``unit`` ({name, metres, converted}) when the file says its
         coordinate unit or the map was read in another unit than metres (``converted``: analysed
         in metres, written back in that unit). Time values are seconds; ``pred`` counts appear when the map carries the
@@ -81,6 +81,7 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
         "labels": _code_counts(pmap.fields["label"]) if "label" in pmap.fields else None,
         "pred": _code_counts(pmap.fields["pred"]) if "pred" in pmap.fields else None,
         "dropped_non_finite": int(pmap.metadata.get("dropped_non_finite", 0)),
+        "dropped_stray_time": int(pmap.metadata.get("dropped_stray_time", 0)),
         "flight_lines": _sources(pmap, "point_source_id"),
         "scans": _sources(pmap, "scan"),
     }
@@ -177,7 +178,10 @@ def format_summary(d: dict[str, Any]) -> str:
     if d.get("pred") is not None:
         lines.append("pred: " + _fmt_counts(d["pred"], n))
     if d.get("dropped_non_finite"):
-        lines.append(f"dropped: {d['dropped_non_finite']} points with a non-finite coordinate or time")
+        stray = d.get("dropped_stray_time", 0)
+        k = d["dropped_non_finite"]
+        lines.append(f"dropped: {k} point{'s' if k != 1 else ''} with a non-finite coordinate or time"
+                     + (f", {stray} of them a stray time far outside the rest" if stray else ""))
     return "\n".join(lines)
 
 

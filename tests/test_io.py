@@ -1298,3 +1298,38 @@ def test_a_label_field_keeps_its_type_when_uint8_would_change_it(tmp_path, ext):
     assert back.dtype == np.uint8 and back.tolist() == (np.arange(50) % 4).tolist()
     assert design_dtype("label", np.array([0.5, 1.0])).dtype == np.float64  # not whole numbers: kept
     assert design_dtype("confidence", np.array([0.25])).dtype == np.float32
+
+
+def test_one_stray_time_stamp_neither_decides_the_unit_nor_stays_in_the_analysis(tmp_path):
+    """A garbage stamp among 20 s of seconds (1e12: "microseconds" by the spread) does not make
+    the map's times microseconds; the point is left out like a non-finite time, with a notice,
+    and written back in place with its own value."""
+    from mapquality.io import read_map, write_map
+    from mapquality.io.maps import dropped_notice
+    from mapquality.io.times import STRAY_MIN_S, detect_time_unit, stray_times
+    from mapquality.pointmap import PointMap
+
+    n = 5000
+    t = np.linspace(0.0, 20.0, n)
+    assert detect_time_unit("time", t)[0] == "s"
+    for bad in (1e7, 1.7e9, 1e12):
+        tt = t.copy()
+        tt[7] = bad
+        assert detect_time_unit("time", tt)[0] == "s", bad
+        assert np.flatnonzero(stray_times(tt)).tolist() == [7]
+    near = t.copy()
+    near[7] = 20.0 + STRAY_MIN_S - 1.0  # within a minute of the recording: a time of it
+    assert not stray_times(near).any()
+    assert not stray_times(np.r_[t[:100], 1e12]).any()  # too few times to tell a stray
+    xyz = np.random.default_rng(1).uniform(0, 10, (n, 3))
+    tt = t.copy()
+    tt[7] = 1e12
+    write_map(tmp_path / "a.ply", PointMap(xyz, tt))
+    pmap = read_map(tmp_path / "a.ply")
+    assert pmap.n_points == n - 1 and pmap.time_unit == "s" and pmap.metadata["dropped_stray_time"] == 1
+    note = dropped_notice(pmap)
+    assert note is not None and note.startswith("1 of the file's 5,000 points has a time far outside the rest")
+    write_map(tmp_path / "b.ply", pmap)
+    back = read_map(tmp_path / "b.ply")  # the stray is in place again, with its value
+    np.testing.assert_array_equal(back.file_rows()[0], xyz)
+    assert back.dropped is not None and back.dropped.index.tolist() == [7] and back.dropped.times_s[0] == 1e12

@@ -25,6 +25,7 @@ from mapquality.io.times import (
     UNIT_SCALE,
     TimeUnitArg,
     detect_time_unit,
+    stray_times,
     find_time_field,
     from_seconds,
     to_seconds,
@@ -176,6 +177,11 @@ def assemble_map(
     finite = np.isfinite(world[:, 0]) & np.isfinite(world[:, 1]) & np.isfinite(world[:, 2])
     if times_s is not None:
         finite &= np.isfinite(times_s)
+        stray = stray_times(times_s)  # a lost or garbage stamp: no time of this recording
+        n_stray = int(np.count_nonzero(stray & finite))
+        if n_stray:
+            finite &= ~stray
+            meta["dropped_stray_time"] = n_stray
     n_bad = int(n - np.count_nonzero(finite))
     if n_bad == n:
         raise EmptyMapError(f"{source}: all {n} points have a non-finite coordinate or time")
@@ -184,7 +190,7 @@ def assemble_map(
     }
     dropped = None
     if n_bad:
-        msg = f"{source}: dropped {n_bad} of {n} points with a non-finite coordinate or time"
+        msg = f"{source}: dropped {n_bad} of {n} points with a non-finite coordinate or time, or a stray time"
         warnings.warn(msg, DroppedPointsWarning, stacklevel=3)
         bad = ~finite
         dropped = DroppedRows(

@@ -166,8 +166,16 @@ def dropped_notice(pmap: PointMap) -> str | None:
     if d is None or d.index.shape[0] == 0:
         return None
     k = d.index.shape[0]
+    stray = int(pmap.metadata.get("dropped_stray_time", 0))
     have, were = ("has", "was") if k == 1 else ("have", "were")
-    return (f"{k:,} of the file's {d.n_file_rows:,} points {have} a non-finite coordinate or time and {were} "
+    why = "a non-finite coordinate or time"
+    if stray:
+        from mapquality.io.times import STRAY_SPANS
+
+        far = (f"a time far outside the rest of the recording (more than {STRAY_SPANS:g} times its span away: a lost "
+               f"or garbage stamp)")
+        why = far if stray == k else f"{why}, or {far}: {stray:,} of them"
+    return (f"{k:,} of the file's {d.n_file_rows:,} points {have} {why} and {were} "
             f"left out of the analysis; files written keep them in place (patch -1, pred 0)")
 
 

@@ -16,6 +16,14 @@ Detection order (DESIGN.md, "Files"):
    d. otherwise the *spread* (max - min) decides, assuming a map is recorded over less than about
       11 days: spread > 1e12 -> ns, > 1e9 -> us, > 1e6 -> ms, else s.
 
+   Rules b-d look at the middle 99.9% of the values (:data:`BULK_SHARE`) when there are enough of
+   them (:data:`BULK_MIN_POINTS`): one lost or garbage stamp of a driver packet (1e12 among
+   seconds of a recording) must not turn the whole map's seconds into microseconds.
+3. **Stray times** (:func:`stray_times`): a time farther from the middle 99.9% of the map's times
+   than :data:`STRAY_SPANS` times their span (at least :data:`STRAY_MIN_S`) is no time of this
+   recording; readers leave such points out of the analysis like a non-finite time (kept in
+   every file written, with a notice).
+
    The rule that decided is recorded (``PointMap.metadata["time_unit_reason"]``) so a wrong guess is
    easy to spot and to override with ``time_unit=``.
 """
@@ -95,6 +103,42 @@ def find_time_field(names: list[str], requested: str | None = None) -> str | Non
     return None
 
 
+#: The share of the values, in the middle, that rules 2b-2d and the stray test go by.
+BULK_SHARE = 0.999
+#: ... when there are at least this many (fewer: all of them; a stray among a few cannot be told).
+BULK_MIN_POINTS = 2000
+#: A time farther than this many spans of the bulk from it is a stray (rule 3) ...
+STRAY_SPANS = 10.0
+#: ... and at least this far, seconds (a recording of a fraction of a second still has a clock).
+STRAY_MIN_S = 60.0
+
+
+def _bulk(values: np.ndarray) -> tuple[float, float]:
+    """The lowest and highest of the middle :data:`BULK_SHARE` of ``values`` (finite, 1-D), or
+    their min and max when there are fewer than :data:`BULK_MIN_POINTS`."""
+    if values.size < BULK_MIN_POINTS:
+        return float(values.min()), float(values.max())
+    cut = 0.5 * (1.0 - BULK_SHARE)
+    lo, hi = np.quantile(values, [cut, 1.0 - cut], method="nearest")
+    return float(lo), float(hi)
+
+
+def stray_times(times_s: np.ndarray) -> np.ndarray:
+    """(N,) bool: the times of ``times_s`` (seconds; non-finite ones are not strays) that lie
+    farther from the middle of the map's times than :data:`STRAY_SPANS` times its span, and at
+    least :data:`STRAY_MIN_S` (module docstring, rule 3). All False for fewer than
+    :data:`BULK_MIN_POINTS` finite times."""
+    t = np.asarray(times_s, dtype=np.float64)
+    fin = np.isfinite(t)
+    out = np.zeros(t.shape, dtype=bool)
+    if int(fin.sum()) < BULK_MIN_POINTS:
+        return out
+    lo, hi = _bulk(t[fin] if not fin.all() else t)
+    reach = max(STRAY_SPANS * (hi - lo), STRAY_MIN_S)
+    out[fin] = (t[fin] < lo - reach) | (t[fin] > hi + reach)
+    return out
+
+
 def unit_from_name(name: str) -> TimeUnit | None:
     """The unit a field name states, or None (rule 2a of the module docstring)."""
     n = name.lower().removeprefix(_SCALAR_PREFIX)
@@ -131,8 +175,7 @@ def detect_time_unit(name: str, values: np.ndarray) -> tuple[TimeUnit, str]:
             v = v[fin]
     if v.size == 0:
         return "s", "no finite values (seconds assumed)"
-    lo = float(v.min())
-    hi = float(v.max())
+    lo, hi = _bulk(v)  # the middle 99.9%: a stray stamp does not decide the unit
     for unit in ("s", "ms", "us", "ns"):
         scale = UNIT_SCALE[unit]
         if _UNIX_LOW_S * scale <= lo and hi <= _UNIX_HIGH_S * scale:
