@@ -60,11 +60,14 @@ def _static_text(name: str) -> str:
     return resources.files("app.static").joinpath(name).read_text(encoding="utf-8")
 
 
-SAMPLE_MAP = "town_small_seed1.ply"
+#: The sample map ``mapquality serve`` opens with no MAP: the one of the three on which the
+#: bundled model shows all three kinds (158 local-error and 20 loop-closure patches of 742; on
+#: ``town_small_seed1.ply`` it calls none a loop closure, README "The inspector").
+SAMPLE_MAP = "town_small_seed2.ply"
 
 
 def bundled_sample_map() -> Path | None:
-    """The sample map ``mapquality serve`` opens with no MAP: ``town_small_seed1.ply`` shipped in
+    """The sample map ``mapquality serve`` opens with no MAP: :data:`SAMPLE_MAP` shipped in
     ``mapquality.sample_maps`` (else the first ``*.ply`` there), or None."""
     try:
         root = resources.files("mapquality.sample_maps")
@@ -366,7 +369,13 @@ class InspectorServer:
                 logger.debug("status update failed for client %s", ui.client.client_id, exc_info=True)
 
     def _notices_markdown(self) -> str:
-        return "\n\n".join(f"⚠ {n}" for n in [*self.notices, *self.map_notices])
+        notes = [*self.notices, *self.map_notices]
+        text = "\n\n".join(f"⚠ {n}" for n in notes)
+        if any(opt in n for n in notes for opt in ("--units", "--model", "--sigma")):
+            # the notes are the command line's; in the browser those options are the server's
+            text += ("\n\n_Options such as `--units`, `--model` and `--sigma` are given when the inspector is "
+                     "started: `mapquality serve MAP --units ft --model aerial`._")
+        return text
 
     def _update_notices(self, ui: ClientUI) -> None:
         try:
@@ -943,7 +952,11 @@ class InspectorServer:
         src = self.model_path.name if self.model_path is not None else "in memory"
         lines = [f"**Model v{self.model.version}** ({src})"]
         if "trained_at" in prov:
-            lines.append(f"trained {prov['trained_at']} on {prov.get('n_patches', '?')} patches")
+            labelled = prov.get("labelled_patches")
+            n_lab = sum(int(v) for v in labelled.values()) if isinstance(labelled, dict) else None
+            lines.append(f"trained {prov['trained_at']} on {n_lab:,} labelled patches (of {prov.get('n_patches', '?'):,} "
+                         "in its maps)" if n_lab is not None and isinstance(prov.get("n_patches"), int) else
+                         f"trained {prov['trained_at']} on {prov.get('n_patches', '?')} patches")
         r = self.last_retrain
         if r is not None:
             ev = r.evaluation

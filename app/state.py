@@ -565,6 +565,8 @@ class MapSession:
                 "confirmed_share": float("nan") if lay.confirmed_share is None else float(lay.confirmed_share[p]),
             }
         if pred is not None and pred.stage2_features is not None and np.isfinite(pred.stage2_features[p]).any():
-            names = [f"t{k + 1}" for k in range(pred.stage2_features.shape[1])]
+            k = pred.stage2_features.shape[1]
+            names = (pred.stage2_feature_names if len(pred.stage2_feature_names) == k
+                     else [f"t{j + 1}" for j in range(k)])
             info["stage2_features"] = list(zip(names, pred.stage2_features[p].tolist()))
         return info

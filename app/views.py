@@ -172,6 +172,24 @@ def evidence_sentence(ev: dict[str, float]) -> str:
     return f"no copy: nothing off the surface within {MAX_OFFSET_M:g} m"
 
 
+def _margin_note(pred: Any, p_suspicious: Any) -> str:
+    """Why a patch's label and its p(suspicious) seem to disagree (flagged below 0.5, or called
+    plausible above it), or "" when they do not."""
+    try:
+        p = float(p_suspicious)
+        code = int(pred)
+    except (TypeError, ValueError):
+        return ""
+    if code in (2, 3) and p < 0.5:
+        return ("_Flagged though p(suspicious) is under 0.5: the decision counts a missed error as much as a "
+                "false alarm (errors are the rarer kind) and weighs its neighbours' labels; the probability is "
+                "how often patches like it are truly suspicious._")
+    if code == 1 and p >= 0.5:
+        return ("_Called plausible though p(suspicious) is 0.5 or more: its neighbours' labels outweighed its "
+                "own evidence._")
+    return ""
+
+
 def patch_panel_markdown(info: dict[str, Any]) -> str:
     """Markdown for the patch panel from :meth:`app.state.InspectorState.patch_info`."""
     if not info:
@@ -181,6 +199,9 @@ def patch_panel_markdown(info: dict[str, Any]) -> str:
         f"predicted **{info['pred_name']}** ({_fmt_p(info['confidence'])}) · hand: **{info['hand_name']}**",
         f"p(suspicious) {_fmt_p(info['p_suspicious'])} · p(loop | susp.) {_fmt_p(info['p_loop'])}",
     ]
+    why = _margin_note(info.get("pred"), info.get("p_suspicious"))
+    if why:
+        head.append(why)
     if info.get("evidence") is not None:
         text = evidence_sentence(info["evidence"])
         if info.get("copy_shown"):
@@ -196,7 +217,7 @@ def patch_panel_markdown(info: dict[str, Any]) -> str:
     for name, raw, tr in info["features"]:
         table.append(f"| {html.escape(name)} | {_fmt(raw)} | {_fmt(tr)} |")
     for name, tr in info.get("stage2_features", []):
-        table.append(f"| {html.escape(name)} (stage 2) | | {_fmt(tr)} |")
+        table.append(f"| {html.escape(name)} (stage 2) | – | {_fmt(tr)} |")
     return "\n\n".join(head) + "\n\n" + "\n".join(table)
 
 

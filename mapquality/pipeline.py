@@ -687,6 +687,7 @@ class Prediction:
         stage2_features: (P, F2) transformed stage-2 node features, nan outside stage 2 (or None).
         notices: plain sentences for the user (e.g. "stage 2 needs time").
         timings_s: seconds per stage.
+        stage2_feature_names: the names of ``stage2_features``' columns (empty without them).
     """
 
     patch_pred: np.ndarray
@@ -699,6 +700,7 @@ class Prediction:
     stage2_features: np.ndarray | None
     notices: list[str] = field(default_factory=list)
     timings_s: dict[str, float] = field(default_factory=dict)
+    stage2_feature_names: list[str] = field(default_factory=list)
 
     def counts(self) -> dict[str, dict[int, int]]:
         """Patches and points per predicted label code."""
@@ -1070,6 +1072,7 @@ class MapQualityModel:
             point_confidence=point_conf,
             stage1_features=phi1,
             stage2_features=phi2_full,
+            stage2_feature_names=list(self.stage2_.node_names) if phi2_full is not None and self.stage2_ is not None else [],
             notices=notices,
             timings_s=timings,
         )

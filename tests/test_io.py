@@ -667,6 +667,8 @@ def test_tum_trajectory_and_t_min(tmp_path: Path) -> None:
     (tmp_path / "q.txt").write_text("0 1 2 3 0 0 0 2\n")
     with pytest.raises(MapFormatError, match="norm 2; expected 1"):
         read_trajectory(tmp_path / "q.txt")
+    (tmp_path / "r.txt").write_text("0 1 2 3 0.71 0 0 0.71\n")  # written with two decimals: norm 1.004
+    np.testing.assert_allclose(read_trajectory(tmp_path / "r.txt").quats_xyzw, [[0.5**0.5, 0, 0, 0.5**0.5]])
     (tmp_path / "e.txt").write_text("# nothing\n")
     with pytest.raises(MapFormatError, match="empty"):
         read_trajectory(tmp_path / "e.txt")

@@ -178,6 +178,12 @@ def test_patch_panel_says_where_the_copy_is() -> None:
     assert paragraphs[6] == "| feature | raw | transformed |\n|---|---:|---:|\n| x1_inv_mse | 2 | 0.5 |"
     shown = views.patch_panel_markdown(dict(info, copy_shown=4321)).split("\n\n")
     assert shown[3] == views.evidence_sentence(ev) + " — the copy's 4,321 points drawn in magenta"
+    # a label and a probability that seem to disagree are explained, once, under the probabilities
+    margin = views.patch_panel_markdown(dict(info, pred=2, p_suspicious=0.27, confidence=0.13)).split("\n\n")
+    assert margin[3].startswith("_Flagged though p(suspicious) is under 0.5:") and margin[4].startswith("copy:")
+    kept = views.patch_panel_markdown(dict(info, pred=1, p_suspicious=0.6)).split("\n\n")
+    assert kept[3].startswith("_Called plausible though p(suspicious) is 0.5 or more")
+    assert views.patch_panel_markdown(dict(info, pred=2)) == md  # flagged at 0.8: nothing to explain
 
 
 @pytest.mark.slow

@@ -163,7 +163,7 @@ def _read_named(p: Path, lines: list[str], header: int, time_unit: TimeUnitArg) 
     pos = table[:, [at[cols[a]] for a in "xyz"]]  # type: ignore[index]
     q = table[:, [at[cols[c]] for c in ("qx", "qy", "qz", "qw")]]  # type: ignore[index]
     norms = np.linalg.norm(q, axis=1)
-    if np.any(np.abs(norms - 1) > 1e-3):
+    if np.any(np.abs(norms - 1) > QUAT_NORM_TOL):
         i = int(np.argmax(np.abs(norms - 1)))
         raise MapFormatError(f"{p}: quaternion on data line {i + 1} has norm {norms[i]:.4g}; expected 1")
     order = np.argsort(times, kind="stable")
@@ -212,6 +212,12 @@ def rotation_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     q *= np.where(q[:, 3:4] < 0, -1.0, 1.0)
     return q
+
+
+#: How far from 1 a pose's quaternion norm may be (it is normalised): quaternions written with
+#: two or three decimals are off by up to about this; one far off (0.5, 2) is a wrong column order
+#: or format, refused.
+QUAT_NORM_TOL = 0.01
 
 
 def _times_to_seconds(t: np.ndarray, unit: TimeUnitArg) -> np.ndarray:
@@ -267,7 +273,7 @@ def read_trajectory(
             raise MapFormatError(f"{p}: TUM trajectory lines need 8 numbers (t x y z qx qy qz qw); found {cols}")
         q = table[:, 4:8]
         norms = np.linalg.norm(q, axis=1)
-        if np.any(np.abs(norms - 1) > 1e-3):
+        if np.any(np.abs(norms - 1) > QUAT_NORM_TOL):
             i = int(np.argmax(np.abs(norms - 1)))
             raise MapFormatError(f"{p}: TUM quaternion on data line {i + 1} has norm {norms[i]:.4g}; expected 1")
         return Trajectory(_times_to_seconds(table[:, 0], time_unit), table[:, 1:4], q / norms[:, None])
