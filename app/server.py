@@ -145,6 +145,7 @@ class InspectorServer:
         self.units = units  # the coordinate unit of every map it reads (--units; read_map's)
         self.work_dir = Path(work_dir) if work_dir is not None else default_work_dir()
         self.upload_limit_bytes = int(upload_limit_bytes)
+        self.map_line = ""  # "**name**: N points, P patches" of the map shown
         self.n_folds = int(n_folds)
         self.prior = bool(prior)
         self._prior: dict[str, list[tuple[Any, np.ndarray]]] = {}  # prepared prior maps by settings
@@ -313,9 +314,8 @@ class InspectorServer:
             self._update_notices(ui)
         self.timings["load_s"] = time.perf_counter() - t0
         self.timings["first_coloured_s"] = time.perf_counter() - self._t_start
-        self._set_status(
-            f"**{path.name}**: {pmap.n_points:,} points, {session.n_patches:,} patches "
-            f"(ready in {self.timings['load_s']:.1f} s)", 100)
+        self.map_line = f"**{path.name}**: {pmap.n_points:,} points, {session.n_patches:,} patches"
+        self._set_status(f"{self.map_line} (ready in {self.timings['load_s']:.1f} s)", 100)
         for n in self.map_notices:
             self._notify_all("Note", n, color="yellow")
         self.ready.set()
@@ -367,6 +367,11 @@ class InspectorServer:
                 ui.handles["progress"].visible = 0 < self.progress < 100 or bool(self.busy)
             except Exception:  # a tab that is closing must not stop the others from updating
                 logger.debug("status update failed for client %s", ui.client.client_id, exc_info=True)
+
+    def _with_map(self, event: str) -> str:
+        """A finished step's status with the map it is about before it (a tab opened later reads
+        the map's line first, not only the last thing that happened)."""
+        return f"{self.map_line} · {event}" if self.map_line else event[:1].upper() + event[1:]
 
     def _notices_markdown(self) -> str:
         notes = [*self.notices, *self.map_notices]
@@ -1084,7 +1089,7 @@ class InspectorServer:
                                          "label_maps": [str(s.map_path), *[e for e in extra_text.split(",") if e.strip()],
                                                         *synthetic]})
         except (MapQualityError, OSError) as exc:
-            self._set_status(f"Retrain failed: {exc}", 0)
+            self._set_status(self._with_map(f"retrain failed: {exc}"), 0)
             if ui is not None:
                 self._notify(ui, "Retrain failed", str(exc), color="red")
             return None
@@ -1100,8 +1105,8 @@ class InspectorServer:
         fig = confusion_figure(result.evaluation)
         for u in list(self._uis.values()):
             self._show_metrics(u, fig)
-        self._set_status(f"Retrained: model v{version} saved as {path.name if path else '?'} "
-                         f"({result.seconds:.1f} s; applied after {result.fit_seconds:.1f} s)", 100)
+        self._set_status(self._with_map(f"retrained: model v{version} saved as {path.name if path else '?'} "
+                                        f"({result.seconds:.1f} s; applied after {result.fit_seconds:.1f} s)"), 100)
         return result
 
     def _show_metrics(self, ui: ClientUI, fig: Any) -> None:
@@ -1129,7 +1134,7 @@ class InspectorServer:
         self._recolour_all()
         for u in list(self._uis.values()):
             self._show_metrics(u, None)
-        self._set_status(f"Reverted to model v{self.model.version}", 100)
+        self._set_status(self._with_map(f"reverted to model v{self.model.version}"), 100)
 
     # ================================================================ files
     def _on_upload(self, client: viser.ClientHandle, uploaded: Any) -> None:

@@ -338,6 +338,13 @@ def cmd_assemble(args: argparse.Namespace) -> int:
     t = pmap.times_s
     span = 0.0 if t is None else float(t.max() - t.min())
     scans = f"{meta['scans']} scan{'s' if meta['scans'] != 1 else ''}"
+    if "scan" in pmap.fields:
+        import numpy as np
+
+        ids = int(np.unique(pmap.fields["scan"]).size)
+        if ids != meta["scans"]:  # one file spanning several poses: its scans are the poses' intervals
+            scans = (f"{meta['scans']} file{'s' if meta['scans'] != 1 else ''}, {ids} scans by the poses' "
+                     "intervals")
     print(f"wrote {args.out}: {pmap.n_points:,} points from {scans} ({how}; times: "
           f"{times[meta['scan_times']]}, {span:.3f} s){'; deskewed' if meta['deskewed'] else ''}")
     if meta.get("bag_scans_outside"):

@@ -184,7 +184,7 @@ def test_the_assemble_command_deskews_a_real_recording_saved_as_one_file(tmp_pat
     res = subprocess.run([*cmd, "--deskew", "-o", str(tmp_path / "deskewed.ply")], capture_output=True, text=True,
                          timeout=300, check=False)
     assert res.returncode == 0, res.stderr
-    assert "322,536 points from 1 scan (poses at the scans' own times" in res.stdout
+    assert "322,536 points from 1 file, 3 scans by the poses' intervals (poses at the scans' own times" in res.stdout
     out = read_map(tmp_path / "deskewed.ply")
     d = np.load(rec)
     t = (d["t_ns"] - d["t_ns"].min()) / 1e9
