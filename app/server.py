@@ -14,6 +14,7 @@ import logging
 import math
 import os
 import shutil
+import sys
 import tempfile
 import threading
 import time
@@ -1342,7 +1343,10 @@ def run_server(
     srv = InspectorServer(map_path, model_path, host, port, work_dir=work_dir, sigma_m=sigma_m, prior=prior,
                           units=units)
     logger.info("inspector at http://%s:%d", host, srv.port)
-    if block:
+    if block:  # the command line: say where, and when the port asked for was taken
+        taken = f" (port {port} is in use)" if srv.port != port else ""
+        print(f"mapquality: the inspector is at http://{host}:{srv.port}{taken}; Ctrl-C stops it",
+              file=sys.stderr, flush=True)
         try:
             while True:
                 time.sleep(3600)

@@ -1335,3 +1335,16 @@ def test_one_stray_time_stamp_neither_decides_the_unit_nor_stays_in_the_analysis
     back = read_map(tmp_path / "b.ply")  # the stray is in place again, with its value
     np.testing.assert_array_equal(back.file_rows()[0], xyz)
     assert back.dropped is not None and back.dropped.index.tolist() == [7] and back.dropped.times_s[0] == 1e12
+
+
+def test_an_unwritable_folder_is_named_not_the_temporary_file(tmp_path, monkeypatch):
+    from mapquality.io import atomic as atomic_mod
+    from mapquality.io.atomic import atomic_write
+
+    def refuse(*args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(tmp_path / ".out.ply.abc.tmp"))
+
+    monkeypatch.setattr(atomic_mod.tempfile, "mkstemp", refuse)
+    with pytest.raises(MapFormatError, match=f"cannot write {tmp_path / 'out.ply'}: folder {tmp_path} is not writable$"):
+        with atomic_write(tmp_path / "out.ply") as fh:
+            fh.write(b"x")

@@ -20,7 +20,8 @@ def atomic_write(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
     temporary file is removed).
 
     Raises:
-        MapFormatError: the destination folder does not exist or ``path`` is a folder.
+        MapFormatError: the destination folder does not exist or cannot be written to, or
+            ``path`` is a folder.
     """
     dest = Path(path)
     if dest.is_dir():
@@ -28,7 +29,10 @@ def atomic_write(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
     folder = dest.parent if str(dest.parent) else Path(".")
     if not folder.is_dir():
         raise MapFormatError(f"cannot write {dest}: folder {folder} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=folder)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=folder)
+    except PermissionError:  # named by the file asked for, not the temporary one beside it
+        raise MapFormatError(f"cannot write {dest}: folder {folder} is not writable") from None
     try:
         with os.fdopen(fd, "wb") as fh:
             yield fh
