@@ -613,7 +613,7 @@ class InspectorServer:
             return
         ui.handles["legend"].content = views.legend_markdown(
             None if s.prediction is None else s.prediction.patch_pred, s.patch_hand_labels(), ui.mode,
-            n_points=s.prepared.pmap.n_points, n_patches=s.n_patches)
+            n_points=s.prepared.pmap.n_points, n_patches=s.n_patches, time_span_s=s.time_span_s)
         self._update_windows(ui)
 
     def _recolour_all(self) -> None:

@@ -300,6 +300,9 @@ class MapSession:
         self.all_displayed = self.display_idx.size == n
         self.display_xyz = pmap.points_xyz[self.display_idx].astype(np.float32)
         self.point_spacing_m = estimate_spacing(self.display_xyz)
+        t = pmap.times_s
+        #: the map's last point time minus its first (the time colours' span), None without time
+        self.time_span_s = None if t is None or t.size == 0 else float(t.max() - t.min())
         self._hand_patch = np.zeros(prepared.n_patches, dtype=np.uint8)
         self._windows: tuple[Any, list[dict[str, Any]]] | None = None  # (prediction, its time windows)
         self._scans: tuple[Any, dict[str, Any] | None] | None = None  # (prediction, its scan summary)

@@ -111,9 +111,12 @@ def point_colors(
 
 
 def legend_markdown(
-    patch_pred: np.ndarray | None, patch_hand: np.ndarray, mode: str, *, n_points: int, n_patches: int
+    patch_pred: np.ndarray | None, patch_hand: np.ndarray, mode: str, *, n_points: int, n_patches: int,
+    time_span_s: float | None = None,
 ) -> str:
-    """The legend: a colour swatch, name and patch counts (predicted / hand-labelled) per class."""
+    """The legend: a colour swatch, name and patch counts (predicted / hand-labelled) per class;
+    in the time mode the seconds the colours span (``time_span_s``: the map's last point time
+    minus its first)."""
     rows = ["| | class | predicted | hand |", "|---|---|---:|---:|"]
     for code in (1, 2, 3, 0):
         r, g, b = (int(x) for x in LABEL_COLORS[code])
@@ -124,9 +127,10 @@ def legend_markdown(
     note = {
         "predicted": "Bright: hand label. Muted: prediction.",
         "hand label": "Dark: no hand label.",
-        "time": "Purple → yellow: early → late point time.",
+        "time": ("Purple → yellow: early → late point time" + (
+            f" (0 → {_fmt(time_span_s)} s from the map's first point)." if time_span_s is not None else ".")),
         "patch id": "One colour per patch.",
-        "confidence": "Purple → yellow: low → high confidence.",
+        "confidence": "Purple → yellow: low (0) → high (1) confidence of the predicted label.",
         "scan": "One colour per scan or flight line (grey: the map has none).",
     }.get(mode, "")
     return "\n".join(rows) + f"\n\n{n_points:,} points · {n_patches:,} patches · {note}"

@@ -146,6 +146,8 @@ def test_export_html_is_standalone() -> None:
 def test_legend_counts() -> None:
     md = views.legend_markdown(np.array([1, 1, 2]), np.array([0, 3, 0]), "predicted", n_points=10, n_patches=3)
     assert "| plausible | 2 | 0 |" in md and "| loop closure | 0 | 1 |" in md and "| unlabelled | – | 2 |" in md
+    timed = views.legend_markdown(None, np.zeros(3, np.uint8), "time", n_points=10, n_patches=3, time_span_s=163.5)
+    assert timed.endswith("Purple → yellow: early → late point time (0 → 163.5 s from the map's first point).")
 
 
 def test_patch_panel_says_where_the_copy_is() -> None:
