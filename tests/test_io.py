@@ -1345,6 +1345,6 @@ def test_an_unwritable_folder_is_named_not_the_temporary_file(tmp_path, monkeypa
         raise PermissionError(13, "Permission denied", str(tmp_path / ".out.ply.abc.tmp"))
 
     monkeypatch.setattr(atomic_mod.tempfile, "mkstemp", refuse)
-    with pytest.raises(MapFormatError, match=f"cannot write {tmp_path / 'out.ply'}: folder {tmp_path} is not writable$"):
-        with atomic_write(tmp_path / "out.ply") as fh:
-            fh.write(b"x")
+    with (pytest.raises(MapFormatError, match=f"cannot write {tmp_path / 'out.ply'}: folder {tmp_path} is not writable$"),
+          atomic_write(tmp_path / "out.ply") as fh):
+        fh.write(b"x")

@@ -25,9 +25,9 @@ from mapquality.io.times import (
     UNIT_SCALE,
     TimeUnitArg,
     detect_time_unit,
-    stray_times,
     find_time_field,
     from_seconds,
+    stray_times,
     to_seconds,
 )
 from mapquality.pointmap import DroppedRows, PointMap
