@@ -1279,6 +1279,14 @@ def test_a_map_too_large_to_read_is_refused_from_its_header(tmp_path: Path, monk
     assert ply.read_size(tmp_path / "bad.ply") is None  # the reader says what is wrong
     with pytest.raises(MapFormatError, match="not a PLY file"):
         read_map(tmp_path / "bad.ply")
+    # a header promising 1e11 points in a file of a few bytes is a truncated file, not a big one
+    head = (b"ply\nformat binary_little_endian 1.0\nelement vertex 100000000000\nproperty float x\n"
+            b"property float y\nproperty float z\nend_header\n")
+    (tmp_path / "cut.ply").write_bytes(head + b"\x00" * 24)
+    assert ply.read_size(tmp_path / "cut.ply") is None
+    with pytest.raises(MapFormatError) as err:
+        read_map(tmp_path / "cut.ply")
+    assert "need about" not in str(err.value)
 
 
 @pytest.mark.parametrize("ext", [".ply", ".npz", ".las"])

@@ -109,9 +109,13 @@ def read_size(path: str | os.PathLike[str]) -> tuple[int, int] | None:
 
         with laspy.open(str(path)) as f:
             n, row = int(f.header.point_count), int(f.header.point_format.size)
+            compressed = bool(f.header.are_points_compressed)
     except Exception:  # noqa: BLE001  (laspy's own errors: the reader reports them)
         return None
-    return n, Path(path).stat().st_size + n * (2 * row + 32)
+    size = Path(path).stat().st_size
+    if not compressed and size < n * row:
+        return None  # fewer bytes than the header's points: a truncated file, which the reader says
+    return n, size + n * (2 * row + 32)
 
 
 def read_las(

@@ -83,7 +83,10 @@ def read_size(path: str | os.PathLike[str]) -> tuple[int, int] | None:
     fmt = (header.get("DATA") or [""])[0].lower()
     row = sum((8 if fmt == "ascii" else s) * c for s, c in zip(sizes, counts))
     raw = n * sum(s * c for s, c in zip(sizes, counts)) if fmt == "binary_compressed" else 0
-    return n, p.stat().st_size + raw + n * (row + 16)
+    size = p.stat().st_size
+    if fmt == "binary" and size < n * row:
+        return None  # fewer bytes than the header's points: a truncated file, which the reader says
+    return n, size + raw + n * (row + 16)
 
 
 def read_pcd_columns(path: str | os.PathLike[str]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:

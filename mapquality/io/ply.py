@@ -271,7 +271,10 @@ def read_size(path: str | os.PathLike[str]) -> tuple[int, int] | None:
     if vert is None:
         return None
     row = sum(8 if fmt == "ascii" else np.dtype(t).itemsize for _, t in vert.scalars)
-    return vert.count, p.stat().st_size + vert.count * (row + 16)
+    size = p.stat().st_size
+    if fmt != "ascii" and size < vert.count * row:
+        return None  # fewer bytes than the header's points: a truncated file, which the reader says
+    return vert.count, size + vert.count * (row + 16)
 
 
 def read_ply(
