@@ -33,7 +33,7 @@ from mapquality.errors import MapQualityError
 from mapquality.export import export_html
 from mapquality.io.maps import READ_EXTENSIONS
 from mapquality.labels import LABEL_COLORS, LABEL_SHORT_NAMES
-from mapquality.labelstore import LabelStore, load_labels, sidecar_path
+from mapquality.labelstore import LabelStore, labels_of, sidecar_path
 from mapquality.per_scan import describe_scans, pct, scan_word
 from mapquality.regions import format_extent
 
@@ -248,10 +248,7 @@ class InspectorServer:
             return dest
         p = Path(map_path).resolve()
         if not os.access(p.parent, os.W_OK):
-            self.work_dir.mkdir(parents=True, exist_ok=True)
-            dest = self.work_dir / p.name
-            if not dest.exists():
-                shutil.copyfile(p, dest)
+            dest = _kept_copy(p, self.work_dir / "copies")
             self.notices.append(f"{p.parent} is read-only: labels are kept next to a copy at {dest}")
             return dest
         return p
@@ -767,7 +764,7 @@ class InspectorServer:
             who = f"client {client.client_id}"
             try:
                 edit = s.store.redo(client=who) if redo else s.store.undo(client=who)
-            except OSError as exc:
+            except (OSError, MapQualityError) as exc:  # a folder gone or read-only: nothing changed
                 self._notify(self._ui(client), "Not saved", str(exc), color="red")
                 return
             if edit is None:
@@ -998,9 +995,7 @@ class InspectorServer:
         out = []
         for part in [p.strip() for p in text.split(",") if p.strip()]:
             pm = read_map(Path(part), units=self.units)
-            lab = load_labels(Path(part), pm.file_local_xyz(), pm.origin_xyz)
-            if lab is None:
-                lab = pm.labels
+            lab = labels_of(Path(part), pm)  # hand labels over the file's, as `mapquality train`
             if lab is None:
                 raise MapQualityError(f"extra map {part} has no labels: expected a 'label' field or a label sidecar")
             out.append((prepare(pm, self._config()), lab))
@@ -1168,8 +1163,12 @@ class InspectorServer:
             msg = msg.replace(tmp, name).removeprefix(f"{name}: ")
             self._notify(ui, "Could not open upload", f"{name}: {msg}. The current map is unchanged.", color="red")
             return
-        dest = updir / name
-        os.replace(tmp, dest)
+        dest = _upload_place(updir, name, content)
+        if dest.exists():  # this very file uploaded before: its labels are next to it
+            os.unlink(tmp)
+        else:
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(tmp, dest)
         self._notify(ui, "Opening upload", f"{name}: {pmap.n_points:,} points", color="blue")
         self._worker(self._load, dest, pmap, name="load")
 
@@ -1244,6 +1243,49 @@ class InspectorServer:
                 client.send_file_download(f"{stem}_scene.html", page.encode())
         except (MapQualityError, OSError) as exc:
             self._notify(ui, "Download failed", str(exc), color="red")
+
+
+def _same_bytes(a: Path, b: Path) -> bool:
+    import filecmp
+
+    try:
+        return a.stat().st_size == b.stat().st_size and filecmp.cmp(a, b, shallow=False)
+    except OSError:
+        return False
+
+
+def _upload_place(updir: Path, name: str, content: bytes) -> Path:
+    """Where an upload is kept: a folder of its own per content (the first 16 hex digits of its
+    SHA-256), so an upload of another file under the same name -- refused or not -- never
+    replaces a map whose labels are kept beside it, and the same file uploaded again finds its
+    labels. (An identical file kept directly in ``updir`` by an earlier version is used as it is.)"""
+    import hashlib
+
+    legacy = updir / name
+    if legacy.is_file() and legacy.stat().st_size == len(content) and legacy.read_bytes() == content:
+        return legacy
+    return updir / hashlib.sha256(content).hexdigest()[:16] / name
+
+
+def _kept_copy(src: Path, copies: Path) -> Path:
+    """A copy of ``src`` (in a read-only folder) to keep labels beside: one per file *and*
+    version (its path, size and modification time), so two maps of the same name in different
+    folders, or a map changed since, never share a copy and its labels. An identical copy made
+    by an earlier version directly in the work folder is used as it is."""
+    import hashlib
+
+    legacy = copies.parent / src.name
+    if legacy.is_file() and _same_bytes(src, legacy):
+        return legacy
+    st = src.stat()
+    tag = hashlib.sha256(f"{src}\0{st.st_size}\0{st.st_mtime_ns}".encode()).hexdigest()[:16]
+    dest = copies / tag / src.name
+    if not dest.exists():
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        tmp = dest.with_name(f".{dest.name}.partial")
+        shutil.copyfile(src, tmp)
+        os.replace(tmp, dest)
+    return dest
 
 
 def _check_memory(n_points: int, name: str) -> None:

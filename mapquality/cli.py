@@ -384,22 +384,15 @@ def cmd_segment(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from mapquality.labelstore import load_labels
+    from mapquality.labelstore import labels_of
     from mapquality.pipeline import MapQualityModel
 
     _check_outputs(list(args.maps), [("-o", args.out)])
     maps, labels = [], []
     for path in args.maps:
         pmap = _read(path, args)
-        # hand labels from the sidecar take precedence, point by point, over the file's `label`
-        lab = pmap.labels
-        hand = load_labels(path, pmap.file_local_xyz(), pmap.origin_xyz)
-        if hand is not None:
-            lab = hand if lab is None else np.where(hand > 0, hand, lab).astype(np.uint8)
         maps.append(pmap)
-        labels.append(lab)
+        labels.append(labels_of(path, pmap))  # the sidecar's hand labels over the file's, point by point
     progress = TerminalProgress()
     try:
         model = MapQualityModel(_config(args)).fit(maps, labels, progress=progress,

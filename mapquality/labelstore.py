@@ -389,4 +389,19 @@ def load_labels(
             f"label sidecar {path.name} belongs to another map (expected {pts.shape[0]} points with "
             f"matching coordinates, found {labels.shape[0]} labels with key {key[:19]}…)"
         )
-    return labels
+    return np.where(labels <= 3, labels, 0).astype(np.uint8)  # as LabelStore reads them
+
+
+def labels_of(map_path: str | os.PathLike[str], pmap: Any) -> np.ndarray | None:
+    """A map's training labels: its hand labels (the sidecar) over the file's own ``label``
+    field, point by point (a point nobody labelled by hand keeps the file's label); None when it
+    has neither. What ``mapquality train`` and the inspector's extra labelled maps learn from.
+
+    Raises:
+        LabelStoreError: the sidecar is unreadable or belongs to another map.
+    """
+    own = pmap.labels
+    hand = load_labels(map_path, pmap.file_local_xyz(), pmap.origin_xyz)
+    if hand is None:
+        return own
+    return hand if own is None else np.where(hand > 0, hand, own).astype(np.uint8)

@@ -214,3 +214,30 @@ def test_undo_takes_back_only_the_clients_own_labels(tmp_path: Path) -> None:
     assert s.undo(client="B") is not None and s.labels[9] == 0  # B's last edit
     assert s.undo(client="B") is not None and list(s.labels[2:4]) == [1, 0]  # point 2 back to A's label
     assert list(_store(tmp_path, pts).labels[:10]) == list(s.labels[:10])  # all on disk
+
+
+def test_training_labels_are_the_hand_labels_over_the_files_own(tmp_path: Path) -> None:
+    """labels_of (train, the inspector's extra maps): a sidecar's hand labels win point by point
+    and every other point keeps the file's label; a sidecar value above 3 reads as unlabelled."""
+    from mapquality.io import read_map, write_map
+    from mapquality.labelstore import labels_of
+    from mapquality.pointmap import PointMap
+
+    xyz = np.random.default_rng(2).uniform(0, 10, (40, 3))
+    own = (np.arange(40) % 3 + 1).astype(np.uint8)
+    write_map(tmp_path / "m.ply", PointMap(xyz, None, fields={"label": own}))
+    pmap = read_map(tmp_path / "m.ply")
+    assert np.array_equal(labels_of(tmp_path / "m.ply", pmap), own)  # no sidecar: the file's
+    store = LabelStore.for_map(tmp_path / "m.ply", pmap.file_local_xyz(), pmap.origin_xyz)
+    store.set_labels(np.arange(5), 2)
+    want = own.copy()
+    want[:5] = 2
+    np.testing.assert_array_equal(labels_of(tmp_path / "m.ply", pmap), want)
+    side = sidecar_path(tmp_path / "m.ply")
+    with np.load(side, allow_pickle=False) as z:
+        parts = {k: z[k] for k in z.files}
+    parts["labels"] = parts["labels"].copy()
+    parts["labels"][0] = 7  # not a label code: unlabelled, as LabelStore reads it
+    np.savez(side, **parts)
+    want[0] = own[0]
+    np.testing.assert_array_equal(labels_of(tmp_path / "m.ply", pmap), want)

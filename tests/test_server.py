@@ -727,3 +727,31 @@ def test_the_downloaded_map_keeps_the_files_own_labels_where_none_was_made(tmp_p
     assert down.dtype == np.int32
     np.testing.assert_array_equal(down, np.where(hand > 0, hand, own))
     assert (hand > 0).any() and (down == -1).sum() == ((own == -1) & (hand == 0)).sum() > 0
+
+
+def test_uploads_and_read_only_copies_never_share_a_file_across_maps(tmp_path: Path) -> None:
+    """An upload is kept in a folder of its own per content: another file under the same name
+    (refused or not) never replaces a map whose labels lie beside it, and the same file uploaded
+    again finds its place (and labels) again. A read-only map's copy is one per file and version:
+    two maps both named map.ply in different folders get two copies."""
+    from app.server import _kept_copy, _upload_place
+
+    up = tmp_path / "uploads"
+    a, b = _upload_place(up, "up.ply", b"map A"), _upload_place(up, "up.ply", b"map B")
+    assert a != b and a.name == b.name == "up.ply" and a == _upload_place(up, "up.ply", b"map A")
+    up.mkdir()
+    (up / "up.ply").write_bytes(b"map A")  # kept by an earlier version: used as it is
+    assert _upload_place(up, "up.ply", b"map A") == up / "up.ply" and _upload_place(up, "up.ply", b"map B") == b
+    for k in (1, 2):
+        (tmp_path / f"survey{k}").mkdir()
+        (tmp_path / f"survey{k}" / "map.ply").write_bytes(f"survey {k}".encode())
+    copies = tmp_path / "work" / "copies"
+    c1, c2 = (_kept_copy(tmp_path / f"survey{k}" / "map.ply", copies) for k in (1, 2))
+    assert c1 != c2 and c1.read_bytes() == b"survey 1" and c2.read_bytes() == b"survey 2"
+    assert _kept_copy(tmp_path / "survey1" / "map.ply", copies) == c1  # the same file: the same copy
+    import os
+
+    (tmp_path / "survey1" / "map.ply").write_bytes(b"survey 1, changed")
+    os.utime(tmp_path / "survey1" / "map.ply", ns=(1, 1))
+    c3 = _kept_copy(tmp_path / "survey1" / "map.ply", copies)
+    assert c3 != c1 and c3.read_bytes() == b"survey 1, changed" and c1.read_bytes() == b"survey 1"
