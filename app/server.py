@@ -1205,7 +1205,10 @@ class InspectorServer:
         n = s.prepared.pmap.n_points
         pred = s.prediction
         # the hand labels over the file's own labels, point by point (as `mapquality train` reads
-        # them): a point nobody labelled here keeps the label the file gave it
+        # them): a point nobody labelled here keeps the label the file gave it; with what another
+        # inspector on this map has saved since taken over first
+        if s.store.refresh():
+            self._recolour_all()
         own = s.prepared.pmap.fields.get("label")
         hand = s.store.labels
         pm = s.prepared.pmap.with_fields(
@@ -1234,7 +1237,7 @@ class InspectorServer:
                 client.send_file_download(f"{stem}_model_v{self.model.version}.json",
                                           json.dumps(self.model.to_json(), indent=1).encode())
             elif key == "dl_labels":
-                s.store.save()
+                s.store.save()  # (takes over another inspector's labels first)
                 client.send_file_download(sidecar_path(s.map_path).name, sidecar_path(s.map_path).read_bytes())
             elif key == "dl_html":
                 colors = self._colors_for(ui, s)

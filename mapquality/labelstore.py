@@ -13,7 +13,10 @@ The sidecar of ``scan.ply`` is ``scan.ply.labels.npz``. It holds:
 Every edit rewrites the whole file atomically: it is written to a temporary file in the same folder,
 flushed and fsynced, then moved over the old one with :func:`os.replace`. A crash at any moment
 leaves either the old or the new file, never a half-written one. All edits go through one lock, so
-edits from several threads (browser clients) all land.
+edits from several threads (browser clients) all land; and through a lock on the sidecar's folder
+(``flock``), under which a sidecar another process (a second inspector on the same map) wrote
+since this store last read or wrote it is read first: its labels and log are taken over and the
+edit applied on top, so neither process's labels are lost.
 
 Labels are keyed to the map: the key is a SHA-256 of the point coordinates, so labels made on one
 map are never applied to another. A sidecar with another key (or one that cannot be read) is moved
@@ -28,12 +31,15 @@ disk.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import logging
 import os
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO, Literal
@@ -127,7 +133,10 @@ class LabelStore:
         self._undo: list[Edit] = []
         self._redo: list[Edit] = []
         self._version = 0
+        self._stamp: tuple[int, int, int] | None = None  # the sidecar as this store last read or wrote it
+        self._disk_depth = 0
         self._load()
+        self._stamp = self._disk_stamp()
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -152,6 +161,63 @@ class LabelStore:
         msg = f"label sidecar {self.path.name} {detail}; kept it aside as {aside.name} and started empty"
         logger.warning(msg)
         self.notices.append(msg)
+
+    def _disk_stamp(self) -> tuple[int, int, int] | None:
+        try:
+            st = self.path.stat()
+        except OSError:
+            return None
+        return (st.st_ino, st.st_size, st.st_mtime_ns)
+
+    @contextlib.contextmanager
+    def _on_disk(self) -> Iterator[None]:
+        """Hold this store's lock and the folder's ``flock`` (once per store: edits call saves),
+        and take over first what another process wrote to the sidecar since this store last read
+        or wrote it."""
+        with self._lock:
+            if self._disk_depth:
+                self._disk_depth += 1
+                try:
+                    yield
+                finally:
+                    self._disk_depth -= 1
+                return
+            fd = None
+            try:
+                fd = os.open(self.path.parent, os.O_RDONLY)
+                fcntl.flock(fd, fcntl.LOCK_EX)
+            except OSError:  # a file system without flock: this process's own lock only
+                if fd is not None:
+                    os.close(fd)
+                fd = None
+            self._disk_depth = 1
+            try:
+                if self._disk_stamp() != self._stamp and self.path.exists():
+                    self._take_over()
+                yield
+            finally:
+                self._disk_depth = 0
+                if fd is not None:
+                    fcntl.flock(fd, fcntl.LOCK_UN)
+                    os.close(fd)
+
+    def refresh(self) -> bool:
+        """Take over what another process wrote to the sidecar since this store last read or
+        wrote it (before a download, say); True when the labels changed."""
+        before = self._version
+        with self._on_disk():
+            pass
+        return self._version != before
+
+    def _take_over(self) -> None:
+        """Adopt the sidecar another process wrote (its labels, who set them, its log); one of
+        another map or unreadable is kept aside as on opening."""
+        before = self._labels.copy()
+        self._load()
+        self._stamp = self._disk_stamp()
+        if not np.array_equal(before, self._labels):
+            self._version += 1
+        logger.info("took over %s as another process wrote it", self.path)
 
     def _load(self) -> None:
         if not self.path.exists():
@@ -235,8 +301,10 @@ class LabelStore:
     def save(self) -> None:
         """Write the sidecar atomically (every edit calls this): into a temporary file in the same
         folder, fsynced, then moved over the old one."""
-        with self._lock, atomic_write(self.path) as fh:
-            self._write(fh)
+        with self._on_disk():
+            with atomic_write(self.path) as fh:
+                self._write(fh)
+            self._stamp = self._disk_stamp()
 
     def _apply(
         self,
@@ -289,7 +357,7 @@ class LabelStore:
         if int(label) not in (0, 1, 2, 3):
             raise LabelStoreError(f"label must be one of 0, 1, 2, 3, found {label}")
         idx = self._as_indices(indices)
-        with self._lock:
+        with self._on_disk():
             idx = idx[self._labels[idx] != label]
             if idx.size == 0:
                 return None
@@ -310,7 +378,7 @@ class LabelStore:
         """Revert the most recent edit ``client`` made, on its points that no edit has changed
         since (another client's later labels stay); None when the client has nothing to undo.
         Returns the edit as it was undone (those points only)."""
-        with self._lock:
+        with self._on_disk():
             last = self._last_of(self._undo, client)
             if last is None:
                 return None
@@ -328,7 +396,7 @@ class LabelStore:
     def redo(self, *, client: str = "") -> Edit | None:
         """Re-apply the most recent edit ``client`` undid, on its points that no edit has changed
         since; None when the client has nothing to redo."""
-        with self._lock:
+        with self._on_disk():
             last = self._last_of(self._redo, client)
             if last is None:
                 return None

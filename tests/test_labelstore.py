@@ -241,3 +241,22 @@ def test_training_labels_are_the_hand_labels_over_the_files_own(tmp_path: Path) 
     np.savez(side, **parts)
     want[0] = own[0]
     np.testing.assert_array_equal(labels_of(tmp_path / "m.ply", pmap), want)
+
+
+def test_two_inspectors_on_one_map_keep_each_others_labels(tmp_path: Path) -> None:
+    """Two stores on one sidecar (two inspector processes on the same map): each edit first
+    takes over what the other wrote, so the file ends with every label and one log of both,
+    numbered without clashes; each one's undo still takes back its own last edit."""
+    pts = _points()
+    a, b = _store(tmp_path, pts), _store(tmp_path, pts)
+    a.set_labels(np.array([0, 1, 2]), 1, client="A")
+    b.set_labels(np.array([5, 6]), 3, client="B")  # B had not seen A's labels: it takes them over
+    a.set_labels(np.array([8]), 2, client="A")
+    want = [1, 1, 1, 0, 0, 3, 3, 0, 2, 0]
+    assert list(_store(tmp_path, pts).labels) == want == list(a.labels)
+    assert [(x["seq"], x["client"]) for x in _store(tmp_path, pts).log] == [(1, "A"), (2, "B"), (3, "A")]
+    assert b.undo(client="B") is not None  # B's own, on the merged file
+    assert list(_store(tmp_path, pts).labels) == [1, 1, 1, 0, 0, 0, 0, 0, 2, 0]
+    a.set_labels(np.array([9]), 1, client="A")  # A takes over B's undo, does not bring 5, 6 back
+    assert list(_store(tmp_path, pts).labels) == [1, 1, 1, 0, 0, 0, 0, 0, 2, 1]
+    assert b.refresh() and list(b.labels) == [1, 1, 1, 0, 0, 0, 0, 0, 2, 1] and not b.refresh()
