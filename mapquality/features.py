@@ -878,6 +878,16 @@ class FeatureTransform:
             t.thresholds_ = [np.asarray(v, dtype=np.float64).reshape(-1) for v in d.get("thresholds", [])]
             if t.thresholds_ and len(t.thresholds_) != F:
                 raise ValueError(f"{len(t.thresholds_)} threshold lists for {F} columns")
+            # a hand-edited or damaged file must not classify quietly wrong (non-finite values
+            # would be read as 0 further on)
+            for name, arr in (("offsets", t.offsets_), ("mean", t.mean_), ("scale", t.scale_),
+                              *(("thresholds", v) for v in t.thresholds_)):
+                if not np.isfinite(arr).all():
+                    raise ValueError(f"{name} has non-finite values")
+            if (t.scale_ <= 0).any():
+                raise ValueError("scale has values <= 0")
+            if not np.isfinite(t.log_ratio) or (t.clip is not None and not (np.isfinite(t.clip) and t.clip > 0)):
+                raise ValueError("log_ratio / clip must be finite (clip > 0)")
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise ModelFormatError(
                 f"feature transform is invalid: expected a saved FeatureTransform ({exc})"

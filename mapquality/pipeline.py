@@ -21,6 +21,7 @@ import dataclasses
 import getpass
 import json
 import logging
+import math
 import os
 import platform
 import threading
@@ -1117,9 +1118,14 @@ class MapQualityModel:
             sp = data.get("stage1_spatial")
             model.stage1_spatial_ = None if sp is None else _Stage.from_dict(sp)
             model.stage2_ = None if data.get("stage2") is None else _Stage.from_dict(data["stage2"])
-            model.version_ = int(data.get("version", 1))
+            version = data.get("version", 1)
+            if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+                raise ValueError(f"version must be a whole number >= 1, found {version!r}")
+            model.version_ = version
             rec = data.get("training_recording_s")
             model.training_recording_s_ = None if rec is None else float(rec)
+            if rec is not None and not (math.isfinite(model.training_recording_s_) and model.training_recording_s_ > 0):
+                raise ValueError(f"training_recording_s must be seconds > 0, found {rec!r}")
             model.provenance_ = dict(data.get("provenance", {}))
             model.notices_ = []
         except ModelFormatError:

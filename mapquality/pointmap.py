@@ -257,9 +257,28 @@ class PointMap:
 
     @property
     def labels(self) -> np.ndarray | None:
-        """(N,) uint8 hand / ground-truth labels (field ``label``), or None."""
+        """(N,) uint8 hand / ground-truth labels (field ``label``), or None.
+
+        Raises:
+            MapFormatError: the field holds values other than the label codes 0-3 (a -1 for
+                "unlabelled", a 7 of another tool's scheme, 1.5): training or scoring on them
+                would quietly read them as something else.
+        """
         lab = self.fields.get("label")
-        return None if lab is None else lab.astype(np.uint8, copy=False)
+        if lab is None:
+            return None
+        a = np.asarray(lab)
+        ok = (a >= 0) & (a <= 3)
+        if a.dtype.kind == "f":
+            ok &= a == np.round(a)
+        if not ok.all():
+            bad = np.unique(a[~ok])
+            shown = ", ".join(f"{v:g}" for v in bad[:5].astype(np.float64)) + (", ..." if bad.size > 5 else "")
+            raise MapFormatError(
+                f"the 'label' field has values other than the label codes 0-3 (0 unlabelled, 1 plausible, "
+                f"2 local error, 3 loop closure): {shown} on {int((~ok).sum()):,} points; recode them "
+                "(an 'unlabelled' -1 as 0)")
+        return a.astype(np.uint8, copy=False)
 
     def subset(self, index: np.ndarray) -> PointMap:
         """A new map with the points selected by ``index`` (bool mask or integer indices)."""

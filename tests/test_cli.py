@@ -342,3 +342,23 @@ def test_a_reader_that_stops_early_does_not_stop_the_files_being_written(tmp_pat
     assert proc.wait(timeout=300) == 0, err
     assert "BrokenPipe" not in err
     assert (tmp_path / "r.json").exists() and (tmp_path / "p.html").exists()
+
+
+def test_label_values_other_than_the_codes_are_refused_by_train_and_evaluate(tmp_path):
+    """A `label` field of another scheme (-1 for unlabelled, 7 for a class) is one line, exit 1,
+    by train and evaluate, not quietly read as unlabelled or as 255; classify ignores it and
+    keeps it as it was."""
+    from mapquality.io import read_map, write_map
+
+    pmap = read_map(REPO / "sample_maps" / "town_small_seed1.ply")
+    lab = pmap.fields["label"].astype(np.int32)
+    lab[::7] = -1
+    write_map(tmp_path / "m.ply", pmap.with_fields(label=lab))
+    for args in (("train", tmp_path / "m.ply", "-o", tmp_path / "model.json"), ("evaluate", tmp_path / "m.ply")):
+        res = run(*args)
+        assert_one_line_error(res)
+        assert "values other than the label codes 0-3" in res.stderr and "-1 on 14,286 points" in res.stderr
+    assert not (tmp_path / "model.json").exists()
+    res = run("classify", tmp_path / "m.ply", "-o", tmp_path / "out.ply")
+    assert res.returncode == 0, res.stderr
+    np.testing.assert_array_equal(read_map(tmp_path / "out.ply").fields["label"], lab)

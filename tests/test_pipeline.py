@@ -318,6 +318,28 @@ def test_unfitted_and_bad_model_files(tmp_path, prepared):
         MapQualityModel.load(tmp_path / "missing.json")
 
 
+@pytest.mark.parametrize("edit, says", [
+    (lambda m: m["stage1"]["transform"]["mean"].__setitem__(0, float("nan")), "mean has non-finite values"),
+    (lambda m: m["stage1"]["transform"]["scale"].__setitem__(3, 0.0), "scale has values <= 0"),
+    (lambda m: m["stage1"]["transform"]["offsets"].__setitem__(1, float("inf")), "offsets has non-finite"),
+    (lambda m: m["stage1_spatial"]["transform"]["thresholds"][0].__setitem__(0, float("nan")), "thresholds"),
+    (lambda m: m["stage2"]["transform"].__setitem__("clip", -1.0), "clip must be finite"),
+    (lambda m: m.__setitem__("training_recording_s", float("nan")), "training_recording_s must be seconds"),
+    (lambda m: m.__setitem__("version", 2.7), "version must be a whole number"),
+])
+def test_a_damaged_model_file_is_refused_not_used(tmp_path, edit, says):
+    """A hand-edited or damaged model file (non-finite feature statistics, a zero scale, a bad
+    clip or recording length, a fractional version) is refused with what is wrong: it used to
+    classify quietly differently (non-finite values read as 0)."""
+    from mapquality.pipeline import default_model_path
+
+    data = json.loads(default_model_path().read_text())
+    edit(data)
+    (tmp_path / "m.json").write_text(json.dumps(data))
+    with pytest.raises(ModelFormatError, match=says):
+        MapQualityModel.load(tmp_path / "m.json")
+
+
 def test_config_round_trip_and_validation():
     cfg = PipelineConfig(flavour="paper")
     assert PipelineConfig.from_dict(cfg.to_dict()) == cfg
