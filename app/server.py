@@ -177,7 +177,10 @@ class InspectorServer:
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
         self._register_pointer()
-        self._worker(self._load, self._resolve_map(map_path), name="load")
+        first = self._resolve_map(map_path)
+        if model_path is None:  # no --model: the model last retrained on this map, if any
+            self._adopt_retrained(first)
+        self._worker(self._load, first, name="load")
 
     # ================================================================ lifecycle
     @property
@@ -221,6 +224,25 @@ class InspectorServer:
             self.notices.append(
                 f"No model: {exc}. The map is shown unclassified; label patches of every class and retrain.")
         self.model_history = [(self.model, self.model_path)] if self.model is not None else []
+
+    def _adopt_retrained(self, map_path: Path) -> None:
+        """Start from the newest model retrained on this map in an earlier session (its
+        ``<map>.models/model_vN.json``), the bundled one before it in the history (Revert goes
+        back to it), with a notice; a file that cannot be read is left, with a log line."""
+        from mapquality.pipeline import MapQualityModel
+
+        found = sorted(map_path.with_name(map_path.name + ".models").glob("model_v*.json"), key=_version_of)
+        for path in reversed(found):
+            try:
+                model = MapQualityModel.load(path)
+            except MapQualityError as exc:
+                logger.warning("retrained model %s not used: %s", path, exc)
+                continue
+            self.model, self.model_path = model, path
+            self.model_history.append((model, path))
+            self.notices.append(f"Using model v{model.version}, retrained on this map before ({path.name}); "
+                                "Revert goes back to the bundled model.")
+            return
 
     def _config(self) -> Any:
         """The current model's settings (defaults without a model), with a given --sigma."""

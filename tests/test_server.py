@@ -755,3 +755,35 @@ def test_uploads_and_read_only_copies_never_share_a_file_across_maps(tmp_path: P
     os.utime(tmp_path / "survey1" / "map.ply", ns=(1, 1))
     c3 = _kept_copy(tmp_path / "survey1" / "map.ply", copies)
     assert c3 != c1 and c3.read_bytes() == b"survey 1, changed" and c1.read_bytes() == b"survey 1"
+
+
+def test_a_restart_keeps_the_model_retrained_on_the_map(tmp_path: Path) -> None:
+    """Without --model, a restarted inspector starts from the newest model retrained on this map
+    (its .models/model_vN.json), says so, and Revert goes back to the bundled one; with --model
+    the model given is used."""
+    from app.server import run_server
+    from mapquality.pipeline import default_model_path
+
+    path = tiny_map(tmp_path / "tiny.ply")
+    with served(tmp_path) as srv:
+        big = np.argsort(-srv.session.prepared.patches.n_points)
+        for k, lab in zip(big[:6], [1, 2, 1, 2, 1, 2]):
+            srv.relabel([int(k)], lab, client="test")
+        assert srv.retrain_now(prior=False) is not None
+        retrained = srv.model.to_json()
+        assert srv.model.version >= 2
+    srv = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", prior=False)
+    try:
+        assert srv.wait_ready(120), srv.status_text
+        assert srv.model.to_json() == retrained and len(srv.model_history) == 2
+        assert any(n.startswith(f"Using model v{srv.model.version}, retrained on this map") for n in srv.notices)
+        srv._on_revert(types.SimpleNamespace(client_id=-1))
+        assert srv.model_path == default_model_path()
+    finally:
+        srv.stop()
+    srv = run_server(path, default_model_path(), port=free_port(), block=False, work_dir=tmp_path / "work",
+                     prior=False)
+    try:
+        assert srv.wait_ready(120) and srv.model_path == default_model_path() and len(srv.model_history) == 1
+    finally:
+        srv.stop()
