@@ -307,7 +307,7 @@ def cmd_assemble(args: argparse.Namespace) -> int:
         raise MapFormatError("give the poses: --trajectory FILE (TUM or KITTI)"
                              + (", or --trajectory-topic TOPIC of the bag, or --registered for clouds in the "
                                 "map's frame already" if bag else ""))
-    for name in ("topic", "trajectory_topic", "world_frame", "registered"):
+    for name in ("topic", "trajectory_topic", "world_frame", "registered", "every"):
         if getattr(args, name) is not None and not bag:
             raise MapFormatError(f"--{name.replace('_', '-')} is for a ROS bag; {args.scans[0]} is not one")
     traj = None if args.trajectory is None else read_trajectory(
@@ -319,7 +319,7 @@ def cmd_assemble(args: argparse.Namespace) -> int:
     try:
         if bag:
             pmap = read_bag(args.scans[0], traj, topic=args.topic, trajectory_topic=args.trajectory_topic,
-                            world_frame=args.world_frame, registered=bool(args.registered), extrinsic=extrinsic, every=args.every, deskew=args.deskew, time_field=args.time_field,
+                            world_frame=args.world_frame, registered=bool(args.registered), extrinsic=extrinsic, every=args.every or 1, deskew=args.deskew, time_field=args.time_field,
                             time_unit=args.time_unit, clock_from_first_point=from_first, progress=progress)
         else:
             assert traj is not None
@@ -607,7 +607,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "the clouds' frame's tree, as map)")
     p.add_argument("--extrinsic", default=None, metavar="'X Y Z QX QY QZ QW'",
                    help="the sensor's pose in the frame the poses are of (an odometry's body): scans are moved by it first")
-    p.add_argument("--every", type=int, default=1, help="ROS bag: keep every N-th cloud (default: all)")
+    p.add_argument("--every", type=int, default=None, help="ROS bag: keep every N-th cloud (default: all)")
     p.add_argument("--trajectory-times", type=Path, default=None, help="times file for a KITTI trajectory")
     p.add_argument("--period", type=_seconds, default=None,
                    help="KITTI without a times file: seconds between poses (the first pose at the scans' first point)")

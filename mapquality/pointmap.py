@@ -66,6 +66,8 @@ class Trajectory:
     times_s: np.ndarray
     positions_xyz: np.ndarray
     quats_xyzw: np.ndarray | None = None
+    #: poses given twice (same time, same pose) and kept once
+    duplicates_dropped: int = 0
 
     def __post_init__(self) -> None:
         self.times_s = np.asarray(self.times_s, dtype=np.float64).reshape(-1)
@@ -81,6 +83,23 @@ class Trajectory:
         self.positions_xyz = self.positions_xyz[order]
         if self.quats_xyzw is not None:
             self.quats_xyzw = np.asarray(self.quats_xyzw, dtype=np.float64).reshape(-1, 4)[order]
+        # the same pose written twice (a logger's repeated line) is one pose; two different poses
+        # at one time cannot both be where the sensor was
+        same = np.flatnonzero(np.diff(self.times_s) == 0)
+        if same.size:
+            pose = self.positions_xyz if self.quats_xyzw is None else np.c_[self.positions_xyz, self.quats_xyzw]
+            differ = same[np.any(pose[same] != pose[same + 1], axis=1)]
+            if differ.size:
+                raise MapFormatError(
+                    f"trajectory has two different poses at time {float(self.times_s[differ[0]])!r} s"
+                    + (f" (and {differ.size - 1} more times)" if differ.size > 1 else "")
+                    + ": expected one pose per time")
+            keep = np.ones(self.times_s.shape[0], dtype=bool)
+            keep[same + 1] = False
+            self.times_s, self.positions_xyz = self.times_s[keep], self.positions_xyz[keep]
+            if self.quats_xyzw is not None:
+                self.quats_xyzw = self.quats_xyzw[keep]
+            self.duplicates_dropped = int(same.size)
 
     @property
     def t_min_s(self) -> float | None:

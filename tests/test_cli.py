@@ -362,3 +362,10 @@ def test_label_values_other_than_the_codes_are_refused_by_train_and_evaluate(tmp
     res = run("classify", tmp_path / "m.ply", "-o", tmp_path / "out.ply")
     assert res.returncode == 0, res.stderr
     np.testing.assert_array_equal(read_map(tmp_path / "out.ply").fields["label"], lab)
+
+
+def test_bag_only_assemble_options_are_refused_for_scan_files(tmp_path):
+    res = run("assemble", REPO / "sample_maps" / "town_small_seed1.ply", "--trajectory", tmp_path / "t.txt",
+              "--every", "3", "-o", tmp_path / "o.ply")
+    assert_one_line_error(res)
+    assert "--every is for a ROS bag" in res.stderr

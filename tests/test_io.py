@@ -667,6 +667,16 @@ def test_tum_trajectory_and_t_min(tmp_path: Path) -> None:
     (tmp_path / "q.txt").write_text("0 1 2 3 0 0 0 2\n")
     with pytest.raises(MapFormatError, match="norm 2; expected 1"):
         read_trajectory(tmp_path / "q.txt")
+    # a line written twice is one pose; two different poses at one time are refused; a period
+    # or times file with a file that has its own times would be ignored: refused
+    (tmp_path / "dup.txt").write_text("0 1 2 3 0 0 0 1\n0.1 1 2 4 0 0 0 1\n0.1 1 2 4 0 0 0 1\n0.2 1 2 5 0 0 0 1\n")
+    dup = read_trajectory(tmp_path / "dup.txt")
+    assert dup.times_s.tolist() == [0.0, 0.1, 0.2] and dup.duplicates_dropped == 1
+    (tmp_path / "dup2.txt").write_text("0 1 2 3 0 0 0 1\n0.1 1 2 4 0 0 0 1\n0.1 1 2 9 0 0 0 1\n")
+    with pytest.raises(MapFormatError, match="two different poses at time 0.1 s: expected one pose per time"):
+        read_trajectory(tmp_path / "dup2.txt")
+    with pytest.raises(MapFormatError, match="has a time for every pose: a period"):
+        read_trajectory(tmp_path / "dup.txt", period_s=0.1)
     (tmp_path / "r.txt").write_text("0 1 2 3 0.71 0 0 0.71\n")  # written with two decimals: norm 1.004
     np.testing.assert_allclose(read_trajectory(tmp_path / "r.txt").quats_xyzw, [[0.5**0.5, 0, 0, 0.5**0.5]])
     (tmp_path / "e.txt").write_text("# nothing\n")

@@ -160,6 +160,24 @@ def test_without_deskew_each_cloud_takes_the_pose_at_its_first_point(tmp_path: P
                                    atol=1e-5)
 
 
+def test_deskewing_clouds_without_a_time_per_point_is_refused(tmp_path: Path) -> None:
+    """A cloud with no time field has one time, its stamp: asked to deskew it, the command says
+    it cannot, rather than print "deskewed"."""
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    traj = _motion()
+    msgs = [("/odom", "nav_msgs/msg/Odometry", t, _odometry(ts, t, pos, q, ros1=True))
+            for t, pos, q in zip(traj.times_s, traj.positions_xyz, traj.quats_xyzw)]
+    pts = np.random.default_rng(3).uniform(-5, 5, (50, 3)).astype(np.float32)
+    cols = {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2]}
+    msgs.append(("/points", "sensor_msgs/msg/PointCloud2", T0 + 0.3, _cloud(ts, T0 + 0.2, cols, ros1=True)))
+    msgs.sort(key=lambda m: m[2])
+    path = tmp_path / "notime.bag"
+    _write(path, msgs, ros1=True)
+    assert read_bag(path, trajectory_topic="/odom").n_points == 50
+    with pytest.raises(MapFormatError, match="deskewing needs a time per point, and the clouds have no time field"):
+        read_bag(path, trajectory_topic="/odom", deskew=True)
+
+
 def test_a_trajectory_file_and_an_extrinsic(tmp_path: Path) -> None:
     """Poses of the robot's body from a file, the LiDAR 0.3 m above and turned 90 degrees in it:
     world = pose(t) (R_e p + t_e). Per-point absolute times (float64 seconds, as Hesai writes

@@ -148,6 +148,19 @@ def test_bad_trajectories_and_scan_lists_say_what_was_expected(tmp_path: Path) -
         scan_paths([tmp_path / "empty"])
     with pytest.raises(MapFormatError, match="is a folder: give one folder of scans, or scan files"):
         scan_paths([tmp_path / "empty", tmp_path / "scan_9.ply"])
+    # files named by their time stamps go by the time (natural order would put .1 before .05)
+    stamped = tmp_path / "stamped"
+    stamped.mkdir()
+    for name in ("1700000000.1.pcd", "1700000000.05.pcd", "1700000000.15.pcd", "1700000000.2.pcd"):
+        (stamped / name).write_text("x")
+    assert [p.name for p in scan_paths([stamped])] == [
+        "1700000000.05.pcd", "1700000000.1.pcd", "1700000000.15.pcd", "1700000000.2.pcd"]
+    ns = tmp_path / "ns"  # sec_nsec
+    ns.mkdir()
+    for name in ("1700000000_900000000.ply", "1700000001_50000000.ply", "1700000000_100000000.ply"):
+        (ns / name).write_text("x")
+    assert [p.name for p in scan_paths([ns])] == [
+        "1700000000_100000000.ply", "1700000000_900000000.ply", "1700000001_50000000.ply"]
 
 
 def test_the_assemble_command_writes_a_map_with_time_and_scan(tmp_path: Path) -> None:

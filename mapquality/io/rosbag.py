@@ -278,6 +278,7 @@ def read_bag_scans(
             except MapFormatError as exc:
                 raise MapFormatError(f"{p}: message {k} on {wanted}: {exc}") from None
             stamp = _stamp_s(msg.header, bag_ns)
+            no_time = False
             xyz = np.column_stack([cols.pop(c).astype(np.float64) for c in ("x", "y", "z")])
             try:
                 tname = None if livox else find_time_field(list(cols), time_field)
@@ -297,13 +298,15 @@ def read_bag_scans(
                     t = stamp + t  # offsets from the stamp, as the drivers write them
             else:
                 t = np.full(xyz.shape[0], stamp)
+                no_time = True
             keep = np.isfinite(xyz).all(axis=1) & np.isfinite(t) & np.any(xyz != 0.0, axis=1)
             if not keep.any():
                 continue  # a message with no return at all (a blocked sensor): no scan
             fields = {n: v[keep] for n, v in cols.items()}
             scans.append(PointMap(xyz[keep], t[keep], fields, source=f"{p}:{wanted}#{k}",
                                   time_field="time", time_unit="s",
-                                  metadata={"format": "rosbag", "frame_id": str(msg.header.frame_id)}))
+                                  metadata={"format": "rosbag", "frame_id": str(msg.header.frame_id),
+                                            **({"bag_no_point_time": True} if no_time else {})}))
             if len(scans) == 1:
                 check_fits(p, scans[0], -(-total // every), every)
     if not scans:
@@ -667,6 +670,9 @@ def read_bag(
         start = min(float(s.times_s.min()) for s in scans if s.times_s is not None)
         trajectory = Trajectory(trajectory.times_s - trajectory.times_s[0] + start, trajectory.positions_xyz,
                                 trajectory.quats_xyzw)
+    if deskew and any(s.metadata.get("bag_no_point_time") for s in scans):
+        raise MapFormatError(f"{p}: deskewing needs a time per point, and the clouds have no time field (time, t, "
+                             "timestamp, ...): leave out --deskew, or name the field with --time-field")
     T = trajectory.times_s
     # a cloud takes the pose at its first point, or deskewed each point its own: those must lie
     # where the poses reach

@@ -61,7 +61,8 @@ CLOCK_SLACK_S = 1.0
 
 def scan_paths(inputs: Sequence[str | os.PathLike[str]]) -> list[Path]:
     """The scan files: the files given, in the order given, or every map file of one folder in
-    natural order (``scan_9`` before ``scan_10``).
+    order: by the time stamps their names state when all are named so, else natural order
+    (``scan_9`` before ``scan_10``).
 
     Raises:
         MapFormatError: a missing path, a folder among several inputs, or a folder without map files.
@@ -79,7 +80,7 @@ def scan_paths(inputs: Sequence[str | os.PathLike[str]]) -> list[Path]:
         if not found:
             raise MapFormatError(
                 f"{paths[0]}: folder holds no scan files; expected files ending {', '.join(READ_EXTENSIONS)}")
-        return sorted(found, key=_natural_key)
+        return _in_order(found)
     folders = [str(p) for p in paths if p.is_dir()]
     if folders:
         raise MapFormatError(f"{folders[0]} is a folder: give one folder of scans, or scan files")
@@ -88,6 +89,32 @@ def scan_paths(inputs: Sequence[str | os.PathLike[str]]) -> list[Path]:
 
 def _natural_key(p: Path) -> list[Any]:
     return [int(s) if s.isdigit() else s.lower() for s in re.split(r"(\d+)", p.name)]
+
+
+#: A scan file named by its time stamp: ``1700000000.05.pcd``, ``1700000000_050000000.ply``
+#: (seconds and nanoseconds), ``1700000000050000000.bin``.
+_STAMP_NAME = re.compile(r"^(\d+)(?:([._])(\d+))?$")
+
+
+def _stamp_of(p: Path) -> float | None:
+    """The time a scan file's name states (seconds, or ``sec_nsec``), or None."""
+    m = _STAMP_NAME.match(p.stem)
+    if m is None:
+        return None
+    whole, sep, frac = m.groups()
+    if sep == "_":  # sec_nsec: the fraction is nanoseconds, whatever its width
+        return int(whole) + int(frac) * 1e-9
+    return float(f"{whole}.{frac}" if frac else whole)
+
+
+def _in_order(found: list[Path]) -> list[Path]:
+    """A folder's scan files in order: by the time stamps their names state when every name is
+    one (``1700000000.05`` before ``1700000000.1``, which natural order would reverse), else in
+    natural order (``scan_9`` before ``scan_10``)."""
+    stamps = [_stamp_of(p) for p in found]
+    if all(t is not None for t in stamps) and len(found) > 1:
+        return [p for _, p in sorted(zip(stamps, found, strict=True), key=lambda tp: (tp[0], tp[1].name))]
+    return sorted(found, key=_natural_key)
 
 
 def poses_at(trajectory: Trajectory, times_s: np.ndarray) -> tuple[Any, np.ndarray]:

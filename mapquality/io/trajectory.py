@@ -254,10 +254,17 @@ def read_trajectory(
             count, or rotations that are not rotations.
     """
     p = Path(path)
+
+    def own_times() -> None:  # a file with its own times: a period or a times file would be ignored
+        if period_s is not None or times_path is not None:
+            raise MapFormatError(f"{p} has a time for every pose: a period (--period) or a times file "
+                                 "(--trajectory-times) is for KITTI poses without times; leave it out")
+
     head = _header_line(p) if fmt == "auto" else None
     if head is not None:
         named = _read_named(p, head[0], head[1], time_unit)
         if named is not None:
+            own_times()
             return named
     table = _load_table(p, "trajectory")
     cols = table.shape[1]
@@ -271,6 +278,7 @@ def read_trajectory(
     if fmt == "tum":
         if cols != 8:
             raise MapFormatError(f"{p}: TUM trajectory lines need 8 numbers (t x y z qx qy qz qw); found {cols}")
+        own_times()
         q = table[:, 4:8]
         norms = np.linalg.norm(q, axis=1)
         if np.any(np.abs(norms - 1) > QUAT_NORM_TOL):
