@@ -350,7 +350,7 @@ def cmd_assemble(args: argparse.Namespace) -> int:
     if meta.get("bag_scans_outside"):
         print(f"note: {meta['bag_scans_outside']} clouds recorded outside the poses' times were left out",
               file=sys.stderr)
-    for note in meta.get("bag_notes", []):
+    for note in [*meta.get("bag_notes", []), *meta.get("assemble_notes", [])]:
         print(f"note: {note}", file=sys.stderr)
     from mapquality.io import reading_notices
 

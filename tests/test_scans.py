@@ -204,3 +204,27 @@ def test_scan_files_too_many_for_memory_are_refused_after_the_first(tmp_path: Pa
         read_scans([d], poses)
     monkeypatch.setenv("MAPQUALITY_MEMORY_BYTES", "1e6")
     assert read_scans([d], poses).n_points == 400
+
+
+def test_an_empty_scan_is_left_out_with_its_pose(tmp_path: Path) -> None:
+    """A scan with no point (a blocked sensor) among scans paired with poses in order is left out
+    with its pose, so the others keep theirs, and a note says so; a folder of only empty scans
+    is one line."""
+    from mapquality.pointmap import Trajectory
+
+    d = tmp_path / "scans"
+    d.mkdir()
+    write_map(d / "s_1.ply", PointMap(SCAN_A, np.array([0.02, 0.0, 0.05])))
+    (d / "s_2.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 0\nproperty float x\n"
+                                b"property float y\nproperty float z\nend_header\n")
+    write_map(d / "s_3.ply", PointMap(SCAN_B, np.array([0.0, 0.01])))
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (3, 1))
+    three = Trajectory(np.array([10.0, 10.5, 11.0]), np.array([[0.0, 0, 0], [5, 0, 0], [9, 0, 0]]), q)
+    m = read_scans([d], three)
+    np.testing.assert_allclose(m.times_s, [10.02, 10.0, 10.05, 11.0, 11.01])  # s_3 keeps pose 3
+    np.testing.assert_allclose(m.world_xyz()[3:], SCAN_B + [9, 0, 0])
+    assert m.metadata["assemble_notes"] == ["1 scan with no point left out, with its pose: s_2.ply"]
+    for f in ("s_1.ply", "s_3.ply"):
+        (d / f).unlink()
+    with pytest.raises(MapFormatError, match="none of the 1 scans holds a point"):
+        read_scans([d], three)

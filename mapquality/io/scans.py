@@ -46,7 +46,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from mapquality.errors import MapFormatError
+from mapquality.errors import EmptyMapError, MapFormatError
 from mapquality.io.assemble import assemble_map
 from mapquality.io.times import TimeUnitArg
 from mapquality.pointmap import PointMap, Trajectory
@@ -376,14 +376,37 @@ def read_scans(
 
     paths = scan_paths(inputs)
     scans = []
+    empty: list[int] = []  # scans with no point (a blocked sensor, every return non-finite)
     for k, p in enumerate(paths):
         if progress is not None:
             progress("scans", k / len(paths))
-        scans.append(read_map(p, time_field=time_field, time_unit=time_unit))
-        if k == 0:
+        try:
+            scans.append(read_map(p, time_field=time_field, time_unit=time_unit))
+        except EmptyMapError:
+            empty.append(k)
+            continue
+        if len(scans) == 1:
             check_fits(p.parent if len(paths) > 1 else p, scans[0], len(paths), what="scans")
+    if not scans:
+        raise EmptyMapError(f"none of the {len(paths)} scans holds a point")
+    notes = []
+    if empty:
+        names = ", ".join(paths[k].name for k in empty[:3]) + (", ..." if len(empty) > 3 else "")
+        if trajectory.times_s.size == len(paths):
+            # one pose per scan, in order: the empty scans' poses go with them, the rest keep theirs
+            keep = np.ones(len(paths), dtype=bool)
+            keep[empty] = False
+            trajectory = Trajectory(trajectory.times_s[keep], trajectory.positions_xyz[keep],
+                                    None if trajectory.quats_xyzw is None else trajectory.quats_xyzw[keep])
+            notes.append(f"{len(empty)} scan{'s' if len(empty) != 1 else ''} with no point left out, with "
+                         f"{'their poses' if len(empty) != 1 else 'its pose'}: {names}")
+        else:
+            notes.append(f"{len(empty)} scan{'s' if len(empty) != 1 else ''} with no point left out: {names}")
     if extrinsic is not None:
         scans = apply_extrinsic(scans, *extrinsic)
     src = str(paths[0].parent) if len(paths) > 1 else str(paths[0])
-    return assemble_scans(scans, trajectory, deskew=deskew, pose_stamp=pose_stamp,
+    pmap = assemble_scans(scans, trajectory, deskew=deskew, pose_stamp=pose_stamp,
                           clock_from_first_point=clock_from_first_point, source=src)
+    if notes:
+        pmap.metadata["assemble_notes"] = notes
+    return pmap
