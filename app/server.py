@@ -133,6 +133,7 @@ class InspectorServer:
         sigma_m: float | None = None,
         prior: bool = True,
         units: str = "auto",
+        pmap: Any = None,
     ) -> None:
         if sigma_m is not None and not (math.isfinite(sigma_m) and sigma_m > 0):
             raise ValueError(f"sigma must be a finite number of metres > 0, found {sigma_m!r}")
@@ -180,7 +181,7 @@ class InspectorServer:
         first = self._resolve_map(map_path)
         if model_path is None:  # no --model: the model last retrained on this map, if any
             self._adopt_retrained(first)
-        self._worker(self._load, first, name="load")
+        self._worker(self._load, first, pmap, name="load")
 
     # ================================================================ lifecycle
     @property
@@ -1402,13 +1403,15 @@ def run_server(
     sigma_m: float | None = None,
     prior: bool = True,
     units: str = "auto",
+    pmap: Any = None,
 ) -> InspectorServer:
     """Start the inspector; with ``block`` serve until Ctrl-C, else return the running server.
     ``sigma_m``: the sensor's range noise (metres) for every map it loads, else estimated;
     ``prior``: see :class:`InspectorServer`; ``units``: the maps' coordinate unit (``auto``, ``m``,
-    ``ft``, ``us-ft``: :func:`mapquality.io.read_map`)."""
+    ``ft``, ``us-ft``: :func:`mapquality.io.read_map`); ``pmap``: ``map_path`` already read
+    (the command line reads it first, to refuse a map it cannot read before serving)."""
     srv = InspectorServer(map_path, model_path, host, port, work_dir=work_dir, sigma_m=sigma_m, prior=prior,
-                          units=units)
+                          units=units, pmap=pmap)
     logger.info("inspector at http://%s:%d", host, srv.port)
     if block:  # the command line: say where, and when the port asked for was taken
         taken = f" (port {port} is in use)" if srv.port != port else ""

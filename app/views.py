@@ -17,8 +17,6 @@ from mapquality.layers import MAX_OFFSET_M, NEAR_OFFSET_M
 ColorMode = Literal["predicted", "hand label", "time", "patch id", "confidence", "scan"]
 COLOR_MODES: tuple[str, ...] = ("predicted", "hand label", "time", "patch id", "confidence", "scan")
 
-#: brightness of a prediction's colour where a hand label is shown at full strength (mode "predicted")
-PRED_DIM = 0.45
 SELECTION_COLOR = (255, 200, 0)
 #: The second layer of the selected patches (the copy their evidence counts): magenta, no class's
 #: colour nor the selection's.
@@ -79,19 +77,18 @@ def point_colors(
             (:data:`mapquality.per_scan.SCAN_FIELDS`), or None.
 
     Returns:
-        (N, 3) uint8. In ``"predicted"`` mode hand-labelled points show their hand label at full
-        colour and every other point its prediction dimmed to :data:`PRED_DIM`, so what a person
-        said stands apart from what the model guessed.
+        (N, 3) uint8, in the label colours of DESIGN ("one encoding everywhere") in the
+        ``"predicted"`` and ``"hand label"`` modes: in ``"predicted"`` a hand-labelled point shows
+        its hand label (what a person said wins over the model's guess), every other point its
+        prediction; in ``"hand label"`` an unlabelled point is the unlabelled grey.
     """
     if mode == "predicted":
-        out = (LABEL_COLORS[np.minimum(pred, 3)].astype(np.float32) * PRED_DIM + 255 * 0.12).astype(np.uint8)
+        out = LABEL_COLORS[np.minimum(pred, 3)].copy()
         lab = hand > 0
         out[lab] = LABEL_COLORS[hand[lab]]
         return out
     if mode == "hand label":
-        out = LABEL_COLORS[np.minimum(hand, 3)].copy()
-        out[hand == 0] = (70, 70, 70)
-        return out
+        return LABEL_COLORS[np.minimum(hand, 3)].copy()
     if mode == "time":
         if times_s is None:
             return np.broadcast_to(LABEL_COLORS[0], (pred.shape[0], 3)).copy()
@@ -125,8 +122,8 @@ def legend_markdown(
         nhand = str(int((patch_hand == code).sum()))
         rows.append(f"| {sw} | {LABEL_SHORT_NAMES[code]} | {npred} | {nhand} |")
     note = {
-        "predicted": "Bright: hand label. Muted: prediction.",
-        "hand label": "Dark: no hand label.",
+        "predicted": "A hand-labelled patch in its hand label's colour, every other its prediction's.",
+        "hand label": "Grey: no hand label.",
         "time": ("Purple → yellow: early → late point time" + (
             f" (0 → {_fmt(time_span_s)} s from the map's first point)." if time_span_s is not None else ".")),
         "patch id": "One colour per patch.",

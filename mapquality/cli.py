@@ -68,6 +68,21 @@ def _tile_size(text: str) -> float:
     return value
 
 
+def _whole(least: int, example: str) -> Any:
+    """An argparse type: a whole number of at least ``least``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = least - 1
+        if value < least:
+            raise argparse.ArgumentTypeError(f"expected a whole number >= {least} (e.g. {example}), found {text!r}")
+        return value
+
+    return parse
+
+
 def _port(text: str) -> int:
     """An argparse type: a TCP port, 1-65535."""
     try:
@@ -537,6 +552,20 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     if args.map is not None and not args.map.exists():
         raise MapFormatError(f"map file not found: {args.map}")
+    if args.port is not None:  # a port asked for must be the one served on
+        import socket
+
+        with socket.socket() as sock:
+            try:
+                sock.bind((args.host, args.port))
+            except OSError as exc:
+                raise MapFormatError(f"cannot serve on {args.host}:{args.port} ({exc.strerror or exc}): expected a "
+                                     "free port (leave out --port to take the next free one)") from None
+    pmap = None
+    if args.map is not None:  # a map that cannot be read is refused here, not after the server started
+        from mapquality.io import read_map
+
+        pmap = read_map(args.map, units=args.units)
     found = [ep for ep in entry_points(group="mapquality.apps") if ep.name == "inspector"]
     if not found:
         raise MapQualityError(
@@ -544,7 +573,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
             "'mapquality.apps' (install the mapquality package with its app/ folder)"
         )
     run_server = found[0].load()
-    run_server(args.map, args.model, host=args.host, port=args.port, sigma_m=args.sigma, units=args.units)
+    run_server(args.map, args.model, host=args.host, port=8080 if args.port is None else args.port,
+               sigma_m=args.sigma, units=args.units, pmap=pmap)
     return 0
 
 
@@ -584,9 +614,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("synth", help="write a synthetic urban map with known errors and truth labels")
     p.add_argument("out", type=Path)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_whole(0, "--seed 7"), default=0)
     p.add_argument("--preset", choices=("small", "paper", "large", "aerial"), default="small")  # synth.PRESETS
-    p.add_argument("--points", type=int, default=None, help="approximate number of points")
+    p.add_argument("--points", type=_whole(1000, "--points 200000"), default=None, help="approximate number of points")
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("assemble", help="one map with time from scans in the sensor frame and their poses")
@@ -660,7 +690,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", type=Path, default=None,
                    help="model JSON, or a bundled model: default or aerial (default: default)")
     p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=_port, default=8080)
+    p.add_argument("--port", type=_port, default=None,
+                   help="the port to serve on (default 8080, or the next free one when it is taken)")
     _add_sigma_option(p)
     _add_units_option(p)
     p.set_defaults(func=cmd_serve)
@@ -692,8 +723,8 @@ def main(argv: list[str] | None = None) -> int:
     # said once as a note by every command (`info`'s "dropped:", the others' notices)
     warnings.filterwarnings("ignore", category=DroppedPointsWarning)
 
-    quiet = _QuietPipe(sys.stdout)
-    sys.stdout = quiet  # type: ignore[assignment]
+    quiet, quiet_err = _QuietPipe(sys.stdout), _QuietPipe(sys.stderr)
+    sys.stdout, sys.stderr = quiet, quiet_err  # type: ignore[assignment]
     try:
         return int(args.func(args))
     except MapQualityError as exc:
@@ -708,6 +739,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if sys.stdout is quiet:
             sys.stdout = quiet.stream
+        if sys.stderr is quiet_err:
+            sys.stderr = quiet_err.stream
 
 
 class _QuietPipe:

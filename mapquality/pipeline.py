@@ -1123,9 +1123,9 @@ class MapQualityModel:
                 raise ValueError(f"version must be a whole number >= 1, found {version!r}")
             model.version_ = version
             rec = data.get("training_recording_s")
-            model.training_recording_s_ = None if rec is None else float(rec)
-            if rec is not None and not (math.isfinite(model.training_recording_s_) and model.training_recording_s_ > 0):
+            if rec is not None and not (math.isfinite(float(rec)) and float(rec) > 0):
                 raise ValueError(f"training_recording_s must be seconds > 0, found {rec!r}")
+            model.training_recording_s_ = None if rec is None else float(rec)
             model.provenance_ = dict(data.get("provenance", {}))
             model.notices_ = []
         except ModelFormatError:

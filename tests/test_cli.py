@@ -328,6 +328,23 @@ def test_ports_tiles_and_version_are_checked_as_usage():
     res = run("--version")
     assert res.returncode == 0 and res.stdout.startswith("mapquality ")
     assert_one_line_error(run("serve", "no_such_map.ply"))
+    assert run("synth", "x.ply", "--points", "0").returncode == 2 and run("synth", "x.ply", "--seed", "-1").returncode == 2
+
+
+def test_serve_refuses_a_map_it_cannot_read_and_a_port_in_use_before_serving(tmp_path):
+    import socket
+
+    (tmp_path / "junk.ply").write_text("junk")
+    res = run("serve", tmp_path / "junk.ply", timeout=60)
+    assert_one_line_error(res)
+    assert "not a PLY file" in res.stderr
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        res = run("serve", "--port", str(port), timeout=60)
+    assert_one_line_error(res)
+    assert f"cannot serve on 127.0.0.1:{port}" in res.stderr
 
 
 def test_a_reader_that_stops_early_does_not_stop_the_files_being_written(tmp_path):
@@ -342,6 +359,17 @@ def test_a_reader_that_stops_early_does_not_stop_the_files_being_written(tmp_pat
     assert proc.wait(timeout=300) == 0, err
     assert "BrokenPipe" not in err
     assert (tmp_path / "r.json").exists() and (tmp_path / "p.html").exists()
+    # `... 2>&1 | head`: the notes (a map without time has one) go to the closed pipe too
+    from mapquality.io import read_map, write_map
+    from mapquality.pointmap import PointMap
+
+    pm = read_map(REPO / "sample_maps" / "town_small_seed1.ply")
+    write_map(tmp_path / "notime.ply", PointMap(pm.points_xyz + pm.origin_xyz, None))
+    proc = subprocess.Popen([*MQ, "classify", str(tmp_path / "notime.ply"), "-o", str(tmp_path / "o2.ply")],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    assert proc.stdout is not None
+    proc.stdout.close()
+    assert proc.wait(timeout=300) == 0 and (tmp_path / "o2.ply").exists()
 
 
 def test_label_values_other_than_the_codes_are_refused_by_train_and_evaluate(tmp_path):

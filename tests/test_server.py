@@ -112,11 +112,10 @@ def test_point_colors_modes() -> None:
     conf = np.array([1.0, 0.5, 0.0, 0.0], dtype=np.float32)
     kw = dict(pred=pred, hand=hand, patch=patch, confidence=conf, times_s=np.array([0.0, 1, 2, 4]))
     c = views.point_colors("predicted", **kw)
-    np.testing.assert_array_equal(c[1], LABEL_COLORS[3])  # the hand label wins, at full colour
-    assert np.all(c[0] < LABEL_COLORS[1].astype(int) + 40) and c[0, 2] > c[0, 0]  # muted blue
+    # DESIGN's label colours, exactly: the hand label wins, every other point its prediction
+    np.testing.assert_array_equal(c, LABEL_COLORS[[1, 3, 3, 0]])
     h = views.point_colors("hand label", **kw)
-    np.testing.assert_array_equal(h[1], LABEL_COLORS[3])
-    np.testing.assert_array_equal(h[0], [70, 70, 70])
+    np.testing.assert_array_equal(h, LABEL_COLORS[[0, 3, 0, 0]])
     t = views.point_colors("time", **kw)
     np.testing.assert_array_equal(t[0], [68, 1, 84])
     np.testing.assert_array_equal(t[3], [253, 231, 37])
