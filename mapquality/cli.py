@@ -54,6 +54,7 @@ def _positive(unit: str, example: str) -> Any:
 
 
 _metres = _positive("metres", "0.02")
+_seconds = _positive("seconds", "0.1")
 
 #: Smallest ``--tile``, metres: a tile is judged with its margin of context around it, and
 #: squares smaller than a few patch tiles (3 m) would only repeat the margins' work.
@@ -92,7 +93,6 @@ def _port(text: str) -> int:
     if not 1 <= value <= 65535:
         raise argparse.ArgumentTypeError(f"expected a port number 1-65535 (e.g. --port 8080), found {text!r}")
     return value
-_seconds = _positive("seconds", "0.1")
 
 
 def _add_units_option(p: argparse.ArgumentParser) -> None:
