@@ -228,3 +228,18 @@ def test_an_empty_scan_is_left_out_with_its_pose(tmp_path: Path) -> None:
         (d / f).unlink()
     with pytest.raises(MapFormatError, match="none of the 1 scans holds a point"):
         read_scans([d], three)
+
+
+def test_what_reading_a_scan_said_is_said_by_assemble(tmp_path: Path) -> None:
+    """Rows a scan file drops (a non-finite coordinate) are told with the scan's name, as `info`
+    tells them for the one file."""
+    d = tmp_path / "scans"
+    d.mkdir()
+    write_map(d / "s_1.ply", PointMap(SCAN_A, np.array([0.02, 0.0, 0.05])))
+    # SCAN_B and a row with a NaN coordinate, as a driver writes a no-return
+    (d / "s_2.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nproperty double x\nproperty double y\n"
+                                b"property double z\nproperty double time\nend_header\n1 1 0 0\n2 0 1 0.01\nnan 0 0 0.02\n")
+    m = read_scans([d], two_poses())
+    assert m.n_points == 5
+    notes = m.metadata["assemble_notes"]
+    assert len(notes) == 1 and notes[0].startswith("s_2.ply: 1 of the file's 3 points has a non-finite coordinate")

@@ -372,11 +372,12 @@ def read_scans(
         MapFormatError: see :func:`scan_paths`, :func:`mapquality.io.read_map` and
             :func:`assemble_scans`.
     """
-    from mapquality.io.maps import read_map
+    from mapquality.io.maps import read_map, reading_notices
 
     paths = scan_paths(inputs)
     scans = []
     empty: list[int] = []  # scans with no point (a blocked sensor, every return non-finite)
+    said: list[str] = []  # what reading a scan told (rows left out, a coarse time field), as `info` says it
     for k, p in enumerate(paths):
         if progress is not None:
             progress("scans", k / len(paths))
@@ -385,6 +386,7 @@ def read_scans(
         except EmptyMapError:
             empty.append(k)
             continue
+        said += [f"{p.name}: {n}" for n in reading_notices(scans[-1])]
         if len(scans) == 1:
             check_fits(p.parent if len(paths) > 1 else p, scans[0], len(paths), what="scans")
     if not scans:
@@ -402,6 +404,7 @@ def read_scans(
                          f"{'their poses' if len(empty) != 1 else 'its pose'}: {names}")
         else:
             notes.append(f"{len(empty)} scan{'s' if len(empty) != 1 else ''} with no point left out: {names}")
+    notes += said[:3] + ([f"... and {len(said) - 3} more such notes of other scans"] if len(said) > 3 else [])
     if extrinsic is not None:
         scans = apply_extrinsic(scans, *extrinsic)
     src = str(paths[0].parent) if len(paths) > 1 else str(paths[0])
