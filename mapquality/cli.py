@@ -248,7 +248,7 @@ def cmd_info(args: argparse.Namespace) -> int:
             print(f"{args.map}: ROS recording of {span:.1f} s, {len(topics)} topic{'s' if len(topics) != 1 else ''}")
             for t, m, n in topics:
                 hz = rate(n)
-                print(f"  {t}  {m}  {n:,} messages" + (f" (about {hz:g} a second over the recording)"
+                print(f"  {t}  {m}  {n:,} message{'s' if n != 1 else ''}" + (f" (about {hz:g} a second over the recording)"
                                                         if hz is not None else ""))
             print(f"put its clouds together with: mapquality assemble {args.map} --topic CLOUDS "
                   "--trajectory-topic POSES (an odometry topic, or /tf; or --trajectory FILE) -o map.ply")
