@@ -7,6 +7,7 @@ from __future__ import annotations
 import base64
 import html
 import json
+import re
 from importlib import resources
 
 import numpy as np
@@ -46,5 +47,7 @@ def export_html(points_xyz: np.ndarray, colors: np.ndarray, *, title: str, budge
         ],
     }
     text = html.escape("\n".join(summary or []))
-    return (template.replace("__TITLE__", html.escape(title)).replace("__SUMMARY__", text)
-            .replace("__DATA__", json.dumps(data)))
+    # one pass over the template: a title or summary that itself says __DATA__ (a file's name)
+    # is text, not another place to fill
+    fill = {"__TITLE__": html.escape(title), "__SUMMARY__": text, "__DATA__": json.dumps(data)}
+    return re.sub("__TITLE__|__SUMMARY__|__DATA__", lambda m: fill[m.group(0)], template)

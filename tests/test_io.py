@@ -1222,6 +1222,13 @@ def test_a_map_written_as_pcd_reads_back_exactly_and_opens_in_open3d(tmp_path: P
     pc = o3d.io.read_point_cloud(str(dest))
     np.testing.assert_allclose(np.asarray(pc.points), xyz32, atol=1e-6)
     np.testing.assert_allclose(np.asarray(pc.colors)[:, 0] * 255, red, atol=0.5)
+    # double coordinates of a map near its zero (a SLAM map) as float32, within a tenth of a mm:
+    # Open3D's legacy reader returns zeros for float64 ones
+    near = PointMap(rng.uniform(-90, 90, (50, 3)))
+    write_map(tmp_path / "near.pcd", near)
+    assert b"SIZE 4 4 4" in (tmp_path / "near.pcd").read_bytes()[:300]
+    np.testing.assert_allclose(np.asarray(o3d.io.read_point_cloud(str(tmp_path / "near.pcd")).points),
+                               near.points_xyz, rtol=0, atol=1e-4)
     # a survey's large coordinates need float64 to come back exactly
     big = PointMap(np.c_[6.0e5 + rng.random(10), 6.8e6 + rng.random(10), rng.random(10)])
     write_map(tmp_path / "big.pcd", big)
@@ -1366,3 +1373,22 @@ def test_an_unwritable_folder_is_named_not_the_temporary_file(tmp_path, monkeypa
     with (pytest.raises(MapFormatError, match=f"cannot write {tmp_path / 'out.ply'}: folder {tmp_path} is not writable$"),
           atomic_write(tmp_path / "out.ply") as fh):
         fh.write(b"x")
+
+
+def test_las_bit_fields_too_narrow_for_the_values_keep_them_beside(tmp_path):
+    """A PLY's classification up to 39 (a LAS 1.2 classification holds 5 bits) or return number
+    up to 9 (3 bits) is written, the values kept exactly as `<name>_value` (it failed after the
+    whole computation, blaming the coordinates)."""
+    from mapquality.pointmap import PointMap
+
+    xyz = np.random.default_rng(0).uniform(0, 10, (40, 3))
+    cls, rn = (np.arange(40) % 40).astype(np.uint8), (np.arange(40) % 10).astype(np.uint8)
+    write_map(tmp_path / "a.las", PointMap(xyz, None, fields={"classification": cls, "return_number": rn}))
+    back = read_map(tmp_path / "a.las").fields
+    np.testing.assert_array_equal(back["classification_value"], cls)
+    np.testing.assert_array_equal(back["return_number_value"], rn)
+    small = (np.arange(40) % 5).astype(np.uint8)  # fits: the standard field itself
+    write_map(tmp_path / "b.las", PointMap(xyz, None, fields={"classification": small}))
+    back = read_map(tmp_path / "b.las").fields
+    np.testing.assert_array_equal(back["classification"], small)
+    assert "classification_value" not in back

@@ -140,6 +140,8 @@ def test_export_html_is_standalone() -> None:
     assert '<pre id="summary-text"></pre>' in page  # no summary: the panel stays hidden
     with_text = export_html(pts, np.zeros((1000, 3), np.uint8), title="m", summary=["a <b>", "c"])
     assert '<pre id="summary-text">a &lt;b&gt;\nc</pre>' in with_text
+    named = export_html(pts, np.zeros((1000, 3), np.uint8), title="a__DATA__b.ply", budget=100)
+    assert named.count('"xyz"') == 1 and "a__DATA__b.ply" in named  # a name is text, not a placeholder
 
 
 def test_legend_counts() -> None:

@@ -242,7 +242,7 @@ def write_las(path: str | os.PathLike[str], pmap: PointMap) -> None:
             dim, name = None, f"{name}_value"
         if dim is not None:
             want = np.dtype(dim.dtype) if getattr(dim, "dtype", None) is not None else None
-            if want is None or _fits(a, want):
+            if _fits(a, want) if want is not None else _fits_bits(a, int(getattr(dim, "num_bits", 8) or 8)):
                 standard[name] = a
                 continue
             name = f"{name}_value"  # values the dimension cannot hold: kept beside it, as they are
@@ -268,6 +268,17 @@ def write_las(path: str | os.PathLike[str], pmap: PointMap) -> None:
         raise
     except (OverflowError, ValueError) as exc:
         raise MapFormatError(f"cannot write {p}: {exc} (coordinates beyond the header's integer range?)") from None
+
+
+def _fits_bits(a: np.ndarray, bits: int) -> bool:
+    """Whether every value of ``a`` is held exactly by an unsigned bit field of ``bits`` bits (a
+    LAS 1.2 classification has 5, a return number 3)."""
+    if a.size == 0:
+        return True
+    if a.dtype.kind not in "biuf" or (a.dtype.kind == "f" and not np.isfinite(a).all()):
+        return False
+    lo, hi = a.min(), a.max()
+    return bool(lo >= 0 and hi <= (1 << bits) - 1 and np.all(a == np.round(a)))
 
 
 def _fits(a: np.ndarray, dtype: np.dtype) -> bool:

@@ -229,12 +229,20 @@ def read_pcd(
 _PCD_TYPES = {"f": "F", "i": "I", "u": "U"}
 
 
+#: The largest change of a coordinate (file units) that writing it as float32 in a PCD may make:
+#: a tenth of a millimetre, far below any scanner's noise.
+FLOAT32_TOLERANCE = 1e-4
+
+
 def write_pcd(path: str | os.PathLike[str], pmap: PointMap) -> None:
     """Write a map as binary PCD (v0.7), atomically, in the map's point order, for PCL and the
     tools around it.
 
-    ``x, y, z`` are float32 -- what PCL's point types hold -- when that keeps every coordinate
-    exactly (a map read from a float32 PCD or PLY), else float64 (a survey's large coordinates);
+    ``x, y, z`` are float32 -- what PCL's point types hold, and all Open3D's legacy reader can
+    read (it returns zeros for float64 coordinates, without a word) -- when that keeps every
+    coordinate within :data:`FLOAT32_TOLERANCE` (a map within about 1.6 km of its zero: a SLAM
+    map, a map read from a float32 PCD or PLY), else float64, exact (a survey's large coordinates;
+    ``open3d.t.io`` reads those);
     the time field keeps the file's own name, unit and type (``time`` in float64 seconds for a map
     made here); ``red, green, blue`` (uint8, with ``alpha``) are
     packed into PCL's ``rgb`` (``rgba``) as the reader unpacks them; every other field keeps its
@@ -247,11 +255,11 @@ def write_pcd(path: str | os.PathLike[str], pmap: PointMap) -> None:
     from mapquality.io.ply import ply_columns_for
 
     cols = dict(ply_columns_for(pmap))
-    for axis in ("x", "y", "z"):
-        c = cols[axis]
-        narrow = c.astype(np.float32)
-        if np.array_equal(narrow.astype(np.float64), c, equal_nan=True):
-            cols[axis] = narrow
+    narrow = {axis: cols[axis].astype(np.float32) for axis in ("x", "y", "z")}
+    err = max((float(np.nanmax(np.abs(narrow[a].astype(np.float64) - cols[a]), initial=0.0))
+               for a in narrow), default=0.0)
+    if err <= FLOAT32_TOLERANCE:  # one type for the three, as PCL's point types have
+        cols.update(narrow)
     if all(k in cols and cols[k].dtype == np.uint8 for k in ("red", "green", "blue")):
         r, g, b = (cols.pop(k).astype(np.uint32) for k in ("red", "green", "blue"))
         packed = (r << 16) | (g << 8) | b
