@@ -148,6 +148,7 @@ class InspectorServer:
         self.work_dir = Path(work_dir) if work_dir is not None else default_work_dir()
         self.upload_limit_bytes = int(upload_limit_bytes)
         self.map_line = ""  # "**name**: N points, P patches" of the map shown
+        self.announce = False  # say on stderr when a map is ready (the command line's server)
         self.n_folds = int(n_folds)
         self.prior = bool(prior)
         self._prior: dict[str, list[tuple[Any, np.ndarray]]] = {}  # prepared prior maps by settings
@@ -337,6 +338,9 @@ class InspectorServer:
         self.timings["first_coloured_s"] = time.perf_counter() - self._t_start
         self.map_line = f"**{path.name}**: {pmap.n_points:,} points, {session.n_patches:,} patches"
         self._set_status(f"{self.map_line} (ready in {self.timings['load_s']:.1f} s)", 100)
+        if self.announce:  # the command line: the terminal hears when the map is ready too
+            print(f"mapquality: {path.name} ready: {pmap.n_points:,} points, {session.n_patches:,} patches "
+                  f"({self.timings['load_s']:.1f} s)", file=sys.stderr, flush=True)
         for n in self.map_notices:
             self._notify_all("Note", n, color="yellow")
         self.ready.set()
@@ -633,7 +637,8 @@ class InspectorServer:
             return
         ui.handles["legend"].content = views.legend_markdown(
             None if s.prediction is None else s.prediction.patch_pred, s.patch_hand_labels(), ui.mode,
-            n_points=s.prepared.pmap.n_points, n_patches=s.n_patches, time_span_s=s.time_span_s)
+            n_points=s.prepared.pmap.n_points, n_patches=s.n_patches, time_span_s=s.time_span_s,
+            n_shown=int(s.display_idx.size))
         self._update_windows(ui)
 
     def _recolour_all(self) -> None:
@@ -1412,6 +1417,7 @@ def run_server(
     (the command line reads it first, to refuse a map it cannot read before serving)."""
     srv = InspectorServer(map_path, model_path, host, port, work_dir=work_dir, sigma_m=sigma_m, prior=prior,
                           units=units, pmap=pmap)
+    srv.announce = block
     logger.info("inspector at http://%s:%d", host, srv.port)
     if block:  # the command line: say where, and when the port asked for was taken
         taken = f" (port {port} is in use)" if srv.port != port else ""

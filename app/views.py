@@ -109,11 +109,11 @@ def point_colors(
 
 def legend_markdown(
     patch_pred: np.ndarray | None, patch_hand: np.ndarray, mode: str, *, n_points: int, n_patches: int,
-    time_span_s: float | None = None,
+    time_span_s: float | None = None, n_shown: int | None = None,
 ) -> str:
     """The legend: a colour swatch, name and patch counts (predicted / hand-labelled) per class;
     in the time mode the seconds the colours span (``time_span_s``: the map's last point time
-    minus its first)."""
+    minus its first); ``n_shown``: how many of the points are drawn, when not all."""
     rows = ["| | class | predicted | hand |", "|---|---|---:|---:|"]
     for code in (1, 2, 3, 0):
         r, g, b = (int(x) for x in LABEL_COLORS[code])
@@ -130,7 +130,9 @@ def legend_markdown(
         "confidence": "Purple → yellow: low (0) → high (1) confidence of the predicted label.",
         "scan": "One colour per scan or flight line (grey: the map has none).",
     }.get(mode, "")
-    return "\n".join(rows) + f"\n\n{n_points:,} points · {n_patches:,} patches · {note}"
+    shown = (f" (a uniform sample of {n_shown:,} drawn; every point is classified and labelled)"
+             if n_shown is not None and n_shown < n_points else "")
+    return "\n".join(rows) + f"\n\n{n_points:,} points{shown} · {n_patches:,} patches · {note}"
 
 
 def _fmt(x: Any) -> str:

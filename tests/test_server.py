@@ -149,6 +149,11 @@ def test_legend_counts() -> None:
     assert "| plausible | 2 | 0 |" in md and "| loop closure | 0 | 1 |" in md and "| unlabelled | – | 2 |" in md
     timed = views.legend_markdown(None, np.zeros(3, np.uint8), "time", n_points=10, n_patches=3, time_span_s=163.5)
     assert timed.endswith("Purple → yellow: early → late point time (0 → 163.5 s from the map's first point).")
+    sampled = views.legend_markdown(None, np.zeros(3, np.uint8), "predicted", n_points=5_000_000, n_patches=3,
+                                    n_shown=2_000_000)
+    assert "5,000,000 points (a uniform sample of 2,000,000 drawn; every point is classified" in sampled
+    assert "sample" not in views.legend_markdown(None, np.zeros(3, np.uint8), "predicted", n_points=10,
+                                                 n_patches=3, n_shown=10)
 
 
 def test_patch_panel_says_where_the_copy_is() -> None:
