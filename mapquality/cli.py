@@ -365,6 +365,9 @@ def cmd_assemble(args: argparse.Namespace) -> int:
     if meta.get("bag_scans_outside"):
         print(f"note: {meta['bag_scans_outside']} clouds recorded outside the poses' times were left out",
               file=sys.stderr)
+    if traj is not None and traj.duplicates_dropped:
+        print(f"note: {traj.duplicates_dropped} pose line{'s' if traj.duplicates_dropped != 1 else ''} of "
+              f"{args.trajectory} written twice (same time, same pose) taken once", file=sys.stderr)
     for note in [*meta.get("bag_notes", []), *meta.get("assemble_notes", [])]:
         print(f"note: {note}", file=sys.stderr)
     from mapquality.io import reading_notices
@@ -550,8 +553,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     from mapquality.errors import MapFormatError, MapQualityError
 
-    if args.map is not None and not args.map.exists():
-        raise MapFormatError(f"map file not found: {args.map}")
+    found = [ep for ep in entry_points(group="mapquality.apps") if ep.name == "inspector"]
+    if not found:
+        raise MapQualityError(
+            "the inspector is not installed: expected an entry point 'inspector' in group "
+            "'mapquality.apps' (install the mapquality package with its app/ folder)"
+        )
     if args.port is not None:  # a port asked for must be the one served on
         import socket
 
@@ -562,16 +569,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
                 raise MapFormatError(f"cannot serve on {args.host}:{args.port} ({exc.strerror or exc}): expected a "
                                      "free port (leave out --port to take the next free one)") from None
     pmap = None
-    if args.map is not None:  # a map that cannot be read is refused here, not after the server started
+    if args.map is not None:  # a map that cannot be read (or is missing) is refused here, not after serving
         from mapquality.io import read_map
 
         pmap = read_map(args.map, units=args.units)
-    found = [ep for ep in entry_points(group="mapquality.apps") if ep.name == "inspector"]
-    if not found:
-        raise MapQualityError(
-            "the inspector is not installed: expected an entry point 'inspector' in group "
-            "'mapquality.apps' (install the mapquality package with its app/ folder)"
-        )
     run_server = found[0].load()
     run_server(args.map, args.model, host=args.host, port=8080 if args.port is None else args.port,
                sigma_m=args.sigma, units=args.units, pmap=pmap)

@@ -32,24 +32,36 @@ TOOL_FIELDS: dict[str, np.dtype] = {
 }
 
 
+def holds_exactly(a: np.ndarray, dtype: np.dtype | str, *, bits: int | None = None) -> bool:
+    """Whether every value of ``a`` is held exactly by ``dtype`` -- or, with ``bits``, by an
+    unsigned bit field of that many bits (a LAS 1.2 classification holds 5, a return number 3)."""
+    want = np.dtype(dtype)
+    if bits is None and (a.dtype == want or np.can_cast(a.dtype, want, casting="safe")):
+        return True
+    if a.dtype.kind not in "biuf":
+        return False
+    if bits is None and want.kind == "f":
+        return bool(np.all(a.astype(want) == a))
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
+        return False
+    if a.size == 0:
+        return True
+    lo, hi = (0, (1 << bits) - 1) if bits is not None else (np.iinfo(want).min, np.iinfo(want).max)
+    return bool(a.min() >= lo and a.max() <= hi and np.all(a == np.round(a)))
+
+
 def design_dtype(name: str, values: np.ndarray) -> np.ndarray:
     """``values`` in the DESIGN dtype of field ``name`` (:data:`TOOL_FIELDS`) when that keeps
-    every value: a ``label`` field an input gave as int32 with -1 for "unlabelled" stays int32
-    (as uint8 its -1 would read 255), one of 0-3 in any integer or float type becomes uint8.
-    Float DESIGN fields (``confidence``) are always converted; other fields are returned as
-    they are."""
+    every value (:func:`holds_exactly`): a ``label`` field an input gave as int32 with -1 for
+    "unlabelled" stays int32 (as uint8 its -1 would read 255), one of 0-3 in any integer or float
+    type becomes uint8. Float DESIGN fields (``confidence``) are always converted; other fields
+    are returned as they are."""
     a = np.asarray(values)
     dt = TOOL_FIELDS.get(name)
     if dt is None or a.dtype == dt:
         return a
-    if dt.kind in "iu" and a.size:
-        if a.dtype.kind not in "biuf":
-            return a
-        info = np.iinfo(dt)
-        if a.dtype.kind == "f" and not (np.isfinite(a).all() and (a == np.round(a)).all()):
-            return a
-        if a.min() < info.min or a.max() > info.max:
-            return a
+    if dt.kind in "iu" and not holds_exactly(a, dt):
+        return a
     return a.astype(dt, copy=False)
 
 

@@ -227,10 +227,11 @@ def classify_tiled(
         # the rows of the patches holding the tile's own points, ids offset tile by tile; their
         # points and centroid are those of the tile's own points (the ones that carry the id in
         # the output), the rest (label, probabilities, copy) that of the patch in the tile's run
-        ids, own_n = np.unique(local[local >= 0], return_counts=True)
         inside = local >= 0
-        sums = np.zeros((pm.n_patches, 3))
-        np.add.at(sums, local[inside], sub.points_xyz[core][inside])
+        ids, own_n = np.unique(local[inside], return_counts=True)
+        own_xyz = sub.points_xyz[core][inside]
+        sums = np.column_stack([np.bincount(local[inside], weights=own_xyz[:, j], minlength=pm.n_patches)
+                                for j in range(3)])
         own_centroids = sub.to_world(sums[ids] / own_n[:, None])
         rows += [{**r, "patch": r["patch"] + offset, "n_points": int(k),
                   "centroid": [round(float(v), 4) for v in c]}

@@ -195,7 +195,7 @@ def write_las(path: str | os.PathLike[str], pmap: PointMap) -> None:
 
     from mapquality.io.atomic import atomic_write
     from mapquality.io.times import UNIT_SCALE
-    from mapquality.pointmap import design_dtype
+    from mapquality.pointmap import design_dtype, holds_exactly
 
     p = Path(path)
     world, times, fields = pmap.file_rows()
@@ -242,7 +242,8 @@ def write_las(path: str | os.PathLike[str], pmap: PointMap) -> None:
             dim, name = None, f"{name}_value"
         if dim is not None:
             want = np.dtype(dim.dtype) if getattr(dim, "dtype", None) is not None else None
-            if _fits(a, want) if want is not None else _fits_bits(a, int(getattr(dim, "num_bits", 8) or 8)):
+            # a bit field (no dtype of its own) holds num_bits bits
+            if holds_exactly(a, want) if want is not None else holds_exactly(a, "u1", bits=int(dim.num_bits)):
                 standard[name] = a
                 continue
             name = f"{name}_value"  # values the dimension cannot hold: kept beside it, as they are
@@ -270,27 +271,3 @@ def write_las(path: str | os.PathLike[str], pmap: PointMap) -> None:
         raise MapFormatError(f"cannot write {p}: {exc} (coordinates beyond the header's integer range?)") from None
 
 
-def _fits_bits(a: np.ndarray, bits: int) -> bool:
-    """Whether every value of ``a`` is held exactly by an unsigned bit field of ``bits`` bits (a
-    LAS 1.2 classification has 5, a return number 3)."""
-    if a.size == 0:
-        return True
-    if a.dtype.kind not in "biuf" or (a.dtype.kind == "f" and not np.isfinite(a).all()):
-        return False
-    lo, hi = a.min(), a.max()
-    return bool(lo >= 0 and hi <= (1 << bits) - 1 and np.all(a == np.round(a)))
-
-
-def _fits(a: np.ndarray, dtype: np.dtype) -> bool:
-    """Whether every value of ``a`` is held exactly by ``dtype``."""
-    if a.dtype == dtype or np.can_cast(a.dtype, dtype, casting="safe"):
-        return True
-    if dtype.kind == "f":
-        return a.dtype.kind in "iuf" and bool(np.all(a.astype(dtype) == a))
-    if a.dtype.kind == "f" and not np.isfinite(a).all():
-        return False
-    if a.size == 0:
-        return True
-    info = np.iinfo(dtype)
-    lo, hi = a.min(), a.max()
-    return bool(lo >= info.min and hi <= info.max and np.all(a == np.round(a)))

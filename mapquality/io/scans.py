@@ -112,7 +112,7 @@ def _in_order(found: list[Path]) -> list[Path]:
     one (``1700000000.05`` before ``1700000000.1``, which natural order would reverse), else in
     natural order (``scan_9`` before ``scan_10``)."""
     stamps = [_stamp_of(p) for p in found]
-    if all(t is not None for t in stamps) and len(found) > 1:
+    if all(t is not None for t in stamps):
         return [p for _, p in sorted(zip(stamps, found, strict=True), key=lambda tp: (tp[0], tp[1].name))]
     return sorted(found, key=_natural_key)
 
@@ -394,16 +394,15 @@ def read_scans(
     notes = []
     if empty:
         names = ", ".join(paths[k].name for k in empty[:3]) + (", ..." if len(empty) > 3 else "")
+        with_pose = ""
         if trajectory.times_s.size == len(paths):
             # one pose per scan, in order: the empty scans' poses go with them, the rest keep theirs
             keep = np.ones(len(paths), dtype=bool)
             keep[empty] = False
             trajectory = Trajectory(trajectory.times_s[keep], trajectory.positions_xyz[keep],
                                     None if trajectory.quats_xyzw is None else trajectory.quats_xyzw[keep])
-            notes.append(f"{len(empty)} scan{'s' if len(empty) != 1 else ''} with no point left out, with "
-                         f"{'their poses' if len(empty) != 1 else 'its pose'}: {names}")
-        else:
-            notes.append(f"{len(empty)} scan{'s' if len(empty) != 1 else ''} with no point left out: {names}")
+            with_pose = ", with their poses" if len(empty) != 1 else ", with its pose"
+        notes.append(f"{len(empty)} scan{'s' if len(empty) != 1 else ''} with no point left out{with_pose}: {names}")
     notes += said[:3] + ([f"... and {len(said) - 3} more such notes of other scans"] if len(said) > 3 else [])
     if extrinsic is not None:
         scans = apply_extrinsic(scans, *extrinsic)
