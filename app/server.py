@@ -43,6 +43,8 @@ NotificationColor = Literal["blue", "red", "green", "yellow", "gray", "orange"]
 
 UPLOAD_LIMIT_BYTES = 512 * 1024 * 1024
 PICK_TOLERANCE_PX = 8.0
+#: Seconds between looks at the label sidecar for labels another inspector saved.
+SIDECAR_POLL_S = 2.0
 #: the When dropdown's first entry (no window picked)
 NO_WINDOW = "(pick a time window)"
 NO_SCAN = "(pick a scan)"
@@ -168,6 +170,7 @@ class InspectorServer:
         self._t_start = time.perf_counter()
         self._lock = threading.RLock()  # guards session/model swaps and the UI registry
         self._edit_lock = threading.Lock()  # every label edit goes through this one lock
+        self._stopped = threading.Event()
         self._uis: dict[int, ClientUI] = {}
         self._load_model(model_path)
 
@@ -183,6 +186,7 @@ class InspectorServer:
         if model_path is None:  # no --model: the model last retrained on this map, if any
             self._adopt_retrained(first)
         self._worker(self._load, first, pmap, name="load")
+        threading.Thread(target=self._watch_sidecar, daemon=True, name="mapquality-sidecar").start()
 
     # ================================================================ lifecycle
     @property
@@ -191,7 +195,26 @@ class InspectorServer:
 
     def stop(self) -> None:
         """Stop the viser server (labels are already on disk)."""
+        self._stopped.set()
         self.server.stop()
+
+    def _watch_sidecar(self) -> None:
+        """Every :data:`SIDECAR_POLL_S`, take over the labels another inspector (another process
+        on this map: ``serve`` takes the next free port) saved to the sidecar, and show them in
+        every tab: before, they appeared only at this inspector's next edit or download."""
+        while not self._stopped.wait(SIDECAR_POLL_S):
+            s = self.session
+            if s is None or not s.store.changed_on_disk():
+                continue
+            try:
+                with self._edit_lock:
+                    if s is not self.session or not s.store.refresh():
+                        continue
+                    self._recolour_all()
+                self._set_status(self._with_map("labels another inspector saved on this map are shown"),
+                                 self.progress)
+            except Exception:  # a sidecar being replaced, a tab closing: the next poll tries again
+                logger.debug("taking over the sidecar failed", exc_info=True)
 
     def wait_ready(self, timeout: float = 60.0) -> bool:
         """Block until the first map is loaded and coloured (or ``timeout`` seconds pass)."""

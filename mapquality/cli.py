@@ -382,6 +382,7 @@ def cmd_segment(args: argparse.Namespace) -> int:
     from mapquality.segmentation import (  # not pipeline's: no scipy on this path
         floor_notice,
         segment_map,
+        sparse_notice,
     )
 
     _check_outputs([args.map], [("-o", args.out)], may_replace_input=("-o",))
@@ -389,15 +390,17 @@ def cmd_segment(args: argparse.Namespace) -> int:
     for note in [*reading_notices(pmap), conversion_notice(pmap)]:
         if note:
             print(f"note: {note}", file=sys.stderr)
-    out, res = segment_map(pmap, _config(args).segmentation)
+    seg_cfg = _config(args).segmentation
+    out, res = segment_map(pmap, seg_cfg)
     write_map(args.out, out)
     print(
         f"wrote {args.out}: {res.n_patches} patches covering {res.points_in_patches} of {pmap.n_points} "
         f"points (noise sigma {res.sigma_m:.4f} m, {res.sigma_source})"
     )
-    note = floor_notice(res.sigma_m, res.sigma_source, res.info)
-    if note:
-        print(f"note: {note}", file=sys.stderr)
+    for note in (floor_notice(res.sigma_m, res.sigma_source, res.info),
+                 sparse_notice(res.sigma_m, res.sigma_source, res.info, seg_cfg.voxel_size_m)):
+        if note:
+            print(f"note: {note}", file=sys.stderr)
     return 0
 
 
@@ -518,7 +521,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         print(json.dumps(_json_safe(res), allow_nan=False))
         return 0
     tiles = f" in {res['tiles']['count']} tiles of {tile:g} m" if tile is not None else ""
-    print(f"patches: {res['n_patches']} ({res['n_patches_with_truth']} with truth){tiles}")
+    sigma = res.get("sigma_m")
+    noise = f"; noise sigma {100 * sigma:.2g} cm, {res.get('sigma_source')}" if sigma else ""
+    print(f"patches: {res['n_patches']} ({res['n_patches_with_truth']} with truth){tiles}{noise}")
     print(f"accuracy {res['accuracy']:.4f}  balanced accuracy {res['balanced_accuracy']:.4f}  "
           f"point accuracy {res['point_accuracy']:.4f}")
     print("confusion (rows truth plausible/local/loop, columns prediction):")

@@ -677,11 +677,14 @@ class BinaryCRF:
 
         Neighbours labelled 0 are left out, as in :meth:`fit`.
         """
+        return scipy.special.expit(self._conditional_logit(graph, y))
+
+    def _conditional_logit(self, graph: GraphSample, y: np.ndarray) -> np.ndarray:
+        """(N,) log-odds of :meth:`conditional_proba`."""
         g, up, _, _, _ = self._potentials(graph)
         yy = _check_labels(y, g.n, allow_unknown=True)
         p, m = _neighbour_sums(g, yy, self.pairwise)
-        d = 2.0 * up + p @ self.edge_weights_pos_ - m @ self.edge_weights_neg_
-        return scipy.special.expit(d)
+        return np.asarray(2.0 * up + p @ self.edge_weights_pos_ - m @ self.edge_weights_neg_)
 
     def pseudo_log_likelihood(
         self,
@@ -694,10 +697,11 @@ class BinaryCRF:
         total = 0.0
         for graph, lab in zip(g_list, l_list):
             y = np.asarray(lab)
-            prob = self.conditional_proba(graph, y)
+            d = self._conditional_logit(graph, y)
             known = y != 0
-            p_obs = np.where(y[known] == 1, prob[known], 1.0 - prob[known])
-            total += float(np.sum(np.log(p_obs)))
+            # log expit(y d) = -log(1 + exp(-y d)), finite however confident (log(1 - p)
+            # underflowed to -inf past d = 37)
+            total -= float(np.sum(np.logaddexp(0.0, -np.sign(y[known]) * d[known])))
         return total
 
     # -- serialisation ---------------------------------------------------------------------------

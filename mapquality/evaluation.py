@@ -29,7 +29,8 @@ def confusion_matrix(truth: np.ndarray, pred: np.ndarray) -> np.ndarray:
 
 
 def _paper_table(cm: np.ndarray) -> list[list[float]]:
-    """The paper's Table 1 form: rows = inferred class, columns = truth, each row sums to 1."""
+    """The paper's Table 1 form: rows = inferred class, columns = truth, each row sums to 1 --
+    but a row of zeros for a class never inferred (nothing to normalise)."""
     inferred_by_truth = cm.T.astype(np.float64)
     sums = inferred_by_truth.sum(axis=1, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):

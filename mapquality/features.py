@@ -307,15 +307,19 @@ def _directed_terms(
     n_own = np.bincount(ed, weights=own.astype(np.float64), minlength=D)
     use_all = n_own == 0  # too small to have an interior: every cell counts
     n_ref = np.where(use_all, cnt, n_own)
-    xyz = cells.cell_xyz[ci]
-    reach = cfg.max_offset_m + cells.cell_m[dst[ed]][:, None]
-    near = np.all(
-        (xyz >= patches.bbox_min[dst[ed]] - reach) & (xyz <= patches.bbox_max[dst[ed]] + reach),
-        axis=1,
-    )
-    xyz, ed, own = xyz[near], ed[near], own[near]
     tgt = dst[ed]
-    d, uv = plane_coordinates(patches, tgt, xyz)
+    d, uv = plane_coordinates(patches, tgt, cells.cell_xyz[ci])
+    # only cells within max_offset_m and a cell of the other plane take part, in either term,
+    # and of them only those over its grid or one cell off it (no other can land on an occupied
+    # cell, one of slack included): the other plane's own frame, so the terms do not change with
+    # the map's heading (a box of the map's axes around the other patch cut a crossing's depth by
+    # how the two lay against the axes); deeper cells would not change R, saturated within it
+    ij = np.floor(uv / cells.cell_m[tgt, None]).astype(np.int64) - cells.cmin[tgt]
+    near = (
+        (np.abs(d) <= cfg.max_offset_m + cells.cell_m[tgt])
+        & np.all(ij >= -1, axis=1) & np.all(ij <= cells.dims[tgt], axis=1)
+    )
+    d, uv, ed, own, tgt = d[near], uv[near], ed[near], own[near], tgt[near]
     ad = np.abs(d)
     par = parallel[ed]
     # A: parallel pairs; only cells off the other plane by (tol_a, max_offset] can count.

@@ -10,7 +10,8 @@ The search is vectorised throughout:
 1. *Prune by bounding boxes*: only pairs whose axis-aligned boxes lie within ``radius_m`` of each
    other can be neighbours (a sweep along x, then the 3D box gap).
 2. *Voxel subsamples*: every patch is thinned to one real point per voxel of side
-   ``subsample_m`` (the patch's first point in the voxel); every point lies in its
+   ``subsample_m``, picked by a hash of its coordinates (not the first in the voxel: the
+   distances are the same whatever order the map's points come in); every point lies in its
    representative's voxel, within ``sqrt(3) * subsample_m`` of it. The voxel grid is anchored at
    the lowest corner of all the map's patches, whichever patches a graph is built over, so a
    pair's distance depends on the pair alone: :class:`GraphCache` keeps the pair distances of a
@@ -43,6 +44,7 @@ import numpy as np
 
 from mapquality.errors import FeatureInputError
 from mapquality.patches import PatchSet
+from mapquality.voxels import coordinate_hash
 
 logger = logging.getLogger(__name__)
 
@@ -207,7 +209,7 @@ def _subsample(
     origin: np.ndarray,
 ) -> _Subsample:
     """One representative per voxel of side ``h`` (grid anchored at ``origin``) and node: the
-    node's first point in that voxel, in the order given."""
+    node's point in that voxel of least :func:`~mapquality.voxels.coordinate_hash`."""
     n = lo.shape[0]
     counts_node = np.bincount(node_of_pt, minlength=n)
     if h <= 0:
@@ -237,7 +239,12 @@ def _subsample(
     m1 = dims[:, 2]
     off = base - (gmin[:, 0] * m0 + gmin[:, 1] * m1 + gmin[:, 2])
     key = off[node_of_pt] + g[:, 0] * m0[node_of_pt] + g[:, 1] * m1[node_of_pt] + g[:, 2]
-    order = np.argsort(key, kind="stable")
+    # each voxel's point of least coordinate hash: a point picked as if at random (as the
+    # first in the voxel was, so the closest of many representatives is about as close as the
+    # points; a voxel's mean over-estimated every touching pair's distance by about half a
+    # voxel), but the same whatever order the map's points come in (the first point moved a
+    # distance by up to the voxel's diagonal when a map was saved in another order)
+    order = np.lexsort((coordinate_hash(pts), key))
     ks = key[order]
     first = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
     rep_idx = order[first]
@@ -442,7 +449,10 @@ def _pair_setup(
     if h > 0 and pa.size:
         coarse = _subsample(sub.rep_pts, sub.rep_node, lo, hi, 2.0 * h, origin)
         slack = sub.err + coarse.err  # a point lies within this of its coarse representative
-        rho1, _ = _pair_rho(pa, pb, coarse, lo, hi, np.full(pa.shape[0], cfg.radius_m), spacing)
+        # measured as far as a fine distance within the radius can lie (a pair whose coarse
+        # distance was beyond the radius was dropped though its points were within it)
+        reach = cfg.radius_m + slack[pa] + slack[pb]
+        rho1, _ = _pair_rho(pa, pb, coarse, lo, hi, reach, spacing)
         keep = np.isfinite(rho1) & (rho1 - slack[pa] - slack[pb] <= cfg.radius_m)
     else:
         rho1 = np.full(pa.shape[0], cfg.radius_m)

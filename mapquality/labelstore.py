@@ -201,6 +201,11 @@ class LabelStore:
                     fcntl.flock(fd, fcntl.LOCK_UN)
                     os.close(fd)
 
+    def changed_on_disk(self) -> bool:
+        """Whether the sidecar is not as this store last read or wrote it (another process saved
+        labels since): one ``stat``, no lock, no reading."""
+        return self._disk_stamp() != self._stamp and self.path.exists()
+
     def refresh(self) -> bool:
         """Take over what another process wrote to the sidecar since this store last read or
         wrote it (before a download, say); True when the labels changed."""

@@ -71,9 +71,10 @@ from mapquality.memory import (
 from mapquality.patches import PatchSet, compute_hulls
 from mapquality.per_scan import scan_field, summarize_scans
 from mapquality.pointmap import PointMap
-from mapquality.segmentation import SegmentResult, floor_notice, segment
+from mapquality.segmentation import SegmentResult, floor_notice, segment, sparse_notice
 from mapquality.segmentation import segment_map as _segment_map
 from mapquality.timeline import MERGE_GAP_SLOTS, error_windows
+from mapquality.voxels import coordinate_hash
 
 logger = logging.getLogger(__name__)
 
@@ -258,6 +259,9 @@ def prepare(
     pmap, restart = _without_restarting_time(pmap)
     notices += restart
     notices += reading_notices(pmap) + _unit_notices(pmap, cfg)
+    dup = duplicate_notice(pmap)
+    if dup:
+        notices.append(dup)
     pts, times = pmap.points_xyz, pmap.times_s
     serial = serial_notice(pmap.n_points, available_memory_bytes())
     if serial:
@@ -274,9 +278,11 @@ def prepare(
         timings["segment"] = time.perf_counter() - t0
         if patches.n_patches == 0:
             notices.append(_no_patch_notice(pts, cfg))
-        floored = floor_notice(patches.sigma_m, patches.sigma_source, patches.info)
-        if floored:
-            notices.append(floored)
+        for note in (floor_notice(patches.sigma_m, patches.sigma_source, patches.info),
+                     sparse_notice(patches.sigma_m, patches.sigma_source, patches.info,
+                                   cfg.segmentation.voxel_size_m)):
+            if note:
+                notices.append(note)
         logger.info(
             "segmented %d points into %d patches (sigma %.4g m, %s)",
             pmap.n_points, patches.n_patches, patches.sigma_m or float("nan"), patches.sigma_source,
@@ -364,6 +370,31 @@ def _unit_notices(pmap: PointMap, cfg: PipelineConfig) -> list[str]:
             f"it was read as metres, so mapquality's distances ({tiles}{cfg.graph.radius_m:g} m "
             f"neighbourhood, the {seg.sigma_floor_m * 100:g} cm noise floor) are in its unit: "
             f"leave out --units m to have it converted"]
+
+
+#: Exact repeats of other points are reported when at least this share of a map is one.
+DUPLICATE_SHARE = 0.01
+
+
+def duplicate_notice(pmap: PointMap) -> str | None:
+    """The sentence telling the user that many of ``pmap``'s points repeat another exactly (the
+    same coordinates, and time when it has one), or None.
+
+    A map saved with its points twice (accumulated twice, two exports merged) is analysed as
+    denser than it is: on the fast_gicp pair voxel-filtered at 0.1 m, every point written twice
+    gave 227 patches against 126 and 37 flagged against 18, and a noise estimate of 3.0 mm
+    against 4.6. Told, not removed: the output keeps every row of the file.
+    """
+    cols = pmap.points_xyz if pmap.times_s is None else np.column_stack([pmap.points_xyz, pmap.times_s])
+    h = np.sort(coordinate_hash(cols))
+    dup = int(np.count_nonzero(h[1:] == h[:-1]))
+    if dup == 0 or dup < DUPLICATE_SHARE * pmap.n_points:
+        return None
+    same = "coordinates and time" if pmap.times_s is not None else "coordinates"
+    return (f"{dup:,} of the map's {pmap.n_points:,} points ({dup / pmap.n_points:.0%}) repeat another point exactly "
+            f"(the same {same}): each counts again in its patch, so the map is analysed as denser than it is "
+            "(more, smaller patches, a lower noise estimate, other flags); if they are not real, remove the "
+            "duplicates first")
 
 
 def _no_patch_notice(points_xyz: np.ndarray, cfg: PipelineConfig) -> str:
@@ -1435,6 +1466,7 @@ def evaluate_map(
         s_patch = scores(truth_patch, np.where(patch_pred == 0, 1, patch_pred))
         s_point = scores(truth_points, out.fields["pred"])
         n_patches, notices, timings = len(rep["patches"]), rep["notices"], rep["timings_s"]
+        sigma, sigma_source = rep.get("sigma_m"), rep.get("sigma_source")
         extra["tiles"] = {k: v for k, v in rep["tiles"].items() if k != "each"}
     else:
         _, pred, pm = classify_map(pmap, model, progress=progress)
@@ -1442,6 +1474,7 @@ def evaluate_map(
         s_patch = scores(truth_patch, pred.patch_pred)
         s_point = scores(truth_points, pred.point_pred)
         n_patches, notices, timings = pm.n_patches, pred.notices, {**pm.timings_s, **pred.timings_s}
+        sigma, sigma_source = pm.patches.sigma_m, pm.patches.sigma_source
     if s_patch["n"] == 0:
         raise TrainingDataError("evaluate needs ground truth on the patches: none of the labelled points is in a "
                                 "plane patch")
@@ -1455,6 +1488,10 @@ def evaluate_map(
         "n_patches_with_truth": s_patch["n"],
         "point_accuracy": s_point["accuracy"],
         "point": s_point,
+        # the noise sigma the patches were cut with, and where it came from (patch scores of one
+        # map differ with it: README, "What to expect on your own map")
+        "sigma_m": sigma,
+        "sigma_source": sigma_source,
         "notices": notices,
         "timings_s": timings,
         **extra,

@@ -1106,6 +1106,31 @@ def floor_notice(sigma_m: float | None, sigma_source: str, info: dict[str, float
     )
 
 
+def sparse_notice(sigma_m: float | None, sigma_source: str, info: dict[str, float | int | str],
+                  voxel_size_m: float) -> str | None:
+    """The sentence for the user when the noise sigma was estimated on cells grown past
+    ``voxel_size_m`` because the map is sparse (``info["voxel_size_m"]``, segmentation's adapted
+    grid), else None.
+
+    Such cells hold edges, corners and doubled surfaces as well as noise, so the estimate runs
+    high: 4.6 cm for the 2 cm noise of a 150k-point synthetic ``small`` map (2.2 cm at 600k
+    points of the same scene), 2.8 cm on a real Ouster map voxel-filtered at 0.2 m against
+    1.5 cm unfiltered -- and an offset under 3 sigma is not seen as a doubled surface.
+    """
+    used = info.get("voxel_size_m")
+    if sigma_source != "estimated" or sigma_m is None or not isinstance(used, (int, float)):
+        return None
+    if float(used) <= 1.01 * voxel_size_m:
+        return None
+    return (
+        f"the map is sparse for estimating its noise (cells had to grow to {float(used):.2g} m to hold "
+        f"enough points, and cells that large hold edges and doubled surfaces as well as noise): the "
+        f"noise sigma estimated, {sigma_m * 100:.2g} cm, may be well above the sensor's (2-3 times on "
+        f"sparse or voxel-filtered test maps), and offsets under about {3 * sigma_m * 100:.0f} cm are not "
+        "judged errors; if the sensor's range noise is known, give it with --sigma"
+    )
+
+
 def _no_planes() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.zeros((0, 3)), np.zeros(0), np.zeros(0)
 

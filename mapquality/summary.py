@@ -39,7 +39,8 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
 
     Returns:
         ``{"source", "format", "n_points", "fields": {name: dtype}, "extent": {"min", "max",
-        "size"} (world coordinates, file units), "origin", "time": None | {"field", "unit",
+        "size"} (world coordinates, file units), "coordinate_resolution_m" (None, or the step of
+        coordinates stored in single precision far from their zero, when coarser than 1 cm), "origin", "time": None | {"field", "unit",
         "min_s", "max_s", "span_s", "resolution_s", "restarts"}, "time_note": None | why a file's times were not used,
         "labels": None | {code: {"name", "count"}}, "pred": same,
         "dropped_non_finite" (of them "dropped_stray_time": a time far outside the rest), "flight_lines": None | {"count", "gap_s"}, "scans": the same for a
@@ -73,6 +74,7 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
         "n_points": pmap.n_points,
         "fields": {name: str(np.asarray(a).dtype) for name, a in pmap.fields.items()},
         "extent": {"min": lo.tolist(), "max": hi.tolist(), "size": (hi - lo).tolist()},
+        "coordinate_resolution_m": pmap.metadata.get("coordinate_resolution_m"),
         "origin": pmap.origin_xyz.tolist(),
         "unit": unit,
         "unit_undeclared": unit_undeclared(pmap),
@@ -136,6 +138,9 @@ def format_summary(d: dict[str, Any]) -> str:
         "extent: " + " ".join(f"{a} {l:.3f}..{h:.3f}" for a, l, h in zip("xyz", lo, hi))
         + f"  (size {size[0]:.2f} x {size[1]:.2f} x {size[2]:.2f})"
     )
+    if d.get("coordinate_resolution_m"):
+        lines.append(f"coordinates: stored in single precision: at these values they resolve only "
+                     f"{100 * d['coordinate_resolution_m']:.3g} cm, too coarse to judge the map by (store them as double)")
     if any(d["origin"]):
         lines.append("local origin: " + " ".join(f"{v:.0f}" for v in d["origin"]))
     if d.get("unit_undeclared"):
@@ -200,7 +205,8 @@ def patch_line(r: dict[str, Any]) -> str:
     # with balanced class weights and the neighbours' edges, the probability is calibrated to the
     # training maps' frequencies: README, "Confidence")
     cause = "" if r.get("p_loop") is None or int(r["pred"]) == 1 else f", p(loop closure) {r['p_loop']:.2f}"
-    text = (f"patch {r['patch']}: {name} (p(suspicious) {r['p_suspicious']:.2f}{cause}), {r['n_points']:,} points "
+    margin = ": flagged at the margin" if int(r["pred"]) != 1 and r["p_suspicious"] < 0.5 else ""
+    text = (f"patch {r['patch']}: {name} (p(suspicious) {r['p_suspicious']:.2f}{margin}{cause}), {r['n_points']:,} points "
             f"at ({x:.1f}, {y:.1f}, {z:.1f})")
     if r.get("copy_offset_m") is not None:
         text += f"; a copy over {r['copy_share']:.0%} of it, {100 * r['copy_offset_m']:.0f} cm off"
@@ -220,7 +226,10 @@ def classification_lines(rep: dict[str, Any], flagged: list[dict[str, Any]], *, 
     from mapquality.timeline import describe
 
     c = {int(k): v for k, v in rep["patch_counts"].items()}
-    lines = [f"{rep['n_patches']} patches{tiles}: {c[1]} plausible, {c[2]} local error, {c[3]} loop closure"]
+    sigma = rep.get("sigma_m")
+    noise = (f" (noise sigma {100 * sigma:.2g} cm, {rep.get('sigma_source') or 'estimated'})"
+             if isinstance(sigma, (int, float)) and sigma > 0 else "")
+    lines = [f"{rep['n_patches']} patches{tiles}{noise}: {c[1]} plausible, {c[2]} local error, {c[3]} loop closure"]
     regions = rep.get("regions") or []
     if regions:
         more = f"; all {len(regions)} in --report" if len(regions) > WORST_SHOWN else ""

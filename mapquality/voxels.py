@@ -16,6 +16,20 @@ import numpy as np
 
 from mapquality.errors import SegmentationError
 
+def coordinate_hash(pts: np.ndarray) -> np.ndarray:
+    """(N,) uint64 hash of each row's bits ((N, k) float64; equal rows, equal hash): an
+    order-free, well-mixed key of a point (a pseudo-random pick among points, duplicates)."""
+    bits = np.ascontiguousarray(pts, dtype=np.float64).view(np.uint64).reshape(pts.shape[0], -1)
+    h = np.zeros(bits.shape[0], dtype=np.uint64)
+    for k in range(bits.shape[1]):  # column by column, each mixed (splitmix64's finaliser)
+        h ^= bits[:, k]
+        h *= np.uint64(0x9E3779B97F4A7C15)
+        h ^= h >> np.uint64(29)
+        h *= np.uint64(0xBF58476D1CE4E5B9)
+        h ^= h >> np.uint64(32)
+    return h
+
+
 #: The 26 neighbour offsets (face, edge and vertex neighbours) plus (0, 0, 0) first.
 OFFSETS_27: np.ndarray = np.array(
     [(0, 0, 0)]

@@ -47,6 +47,35 @@ def test_an_output_map_no_writer_understands_is_refused_before_the_work(tmp_path
     assert not (tmp_path / "out.xyz").exists()
 
 
+@pytest.mark.parametrize(("exc", "said"), [
+    ("format", "mapquality: bad header at line 3\n"),
+    ("disk", "mapquality: OSError: [Errno 28] No space left on device\n"),
+])
+def test_a_failure_is_one_line_on_stderr_and_exit_1(monkeypatch, capsys, exc, said):
+    # a library's message over several lines is joined; a system error (a full disk) is told
+    # by name, not as a traceback
+    from mapquality import cli
+    from mapquality.errors import MapFormatError
+
+    def boom(args):
+        raise MapFormatError("bad header\n  at line 3") if exc == "format" else OSError(28, "No space left on device")
+
+    parser = cli.build_parser
+    monkeypatch.setattr(cli, "build_parser", lambda: _with_func(parser(), "info", boom))
+    assert cli.main(["info", "m.ply"]) == 1
+    assert capsys.readouterr().err == said
+
+
+def _with_func(parser, command, fn):
+    """``parser`` with ``command`` run by ``fn`` (set_defaults of its sub-parser)."""
+    import argparse
+
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            action.choices[command].set_defaults(func=fn)
+    return parser
+
+
 def test_help_and_usage_errors():
     assert run("--help").returncode == 0
     assert run().returncode == 2

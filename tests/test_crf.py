@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 
 import numpy as np
 import pytest
@@ -249,6 +250,34 @@ def test_predict_equals_brute_force_of_energy(pairwise) -> None:
         energies = np.array([model.energy((phi, e, ef), y) for y in ys])
         y = model.predict((phi, e, ef))
         assert model.energy((phi, e, ef), y) == pytest.approx(energies.min(), abs=1e-9)
+
+
+def test_the_bias_is_not_regularised() -> None:
+    # the L2 term pulls the feature and edge weights to 0, never the bias (a rare class's
+    # offset is not evidence to shrink)
+    rng = np.random.default_rng(0)
+    phi = rng.normal(size=(6, 2))
+    e = np.array([[0, 1], [2, 3]])
+    ef = np.array([[0.5], [1.0]])
+    y = np.array([1, -1, 1, 1, -1, 1])
+    d = build_pl_design((phi, e, ef), y)
+    assert d.regularised.tolist() == [True, True, False, True, True]
+    bias_only = np.array([0.0, 0.0, 0.7, 0.0, 0.0])
+    f0, g0 = pseudo_likelihood_objective(bias_only, d, 0.0)
+    f1, g1 = pseudo_likelihood_objective(bias_only, d, 100.0)
+    assert f1 == pytest.approx(f0, rel=1e-12)
+    np.testing.assert_allclose(g1, g0, rtol=1e-12, atol=1e-15)
+
+
+def test_pseudo_likelihood_of_a_confident_wrong_node_is_finite() -> None:
+    # log(1 - expit(d)) underflowed to -inf past d = 37; the exact value is -log(1 + e^d)
+    model = model_from_weights([30.0, 0.0], [0.0], [0.0])
+    phi = np.array([[1.0], [1.0]])
+    e = np.zeros((0, 2), dtype=np.int64)
+    ef = np.zeros((0, 1))
+    got = model.pseudo_log_likelihood((phi, e, ef), np.array([-1, 1]))
+    d = 2.0 * 30.0
+    assert got == pytest.approx(-(d + math.log1p(math.exp(-d))) - math.log1p(math.exp(-d)), rel=1e-12)
 
 
 @pytest.mark.parametrize("pairwise", ["agreement", "ising"])
@@ -619,6 +648,7 @@ def test_json_round_trip_is_exact() -> None:
         ({"node_weights": [1.0]}, "node and"),
         ({"edge_weights_pos": [-1.0, 0.0]}, ">= 0"),
         ({"params": {"l2": -2.0}}, "to_dict"),
+        ({"calibration": [0.0, 0.0]}, r"calibration \[a > 0, b\]"),  # a flat map of every patch to one p
     ],
 )
 def test_from_dict_rejects_bad_models(change, match) -> None:

@@ -24,6 +24,20 @@ def test_confusion_and_scores_exact():
     assert np.allclose(paper[0], [2 / 3, 1 / 3, 0.0])
 
 
+def test_confusion_orientation_on_an_asymmetric_case():
+    # rows truth, columns prediction; precision over a column, recall over a row; the paper's
+    # table rows = inferred (a column of `confusion`, normalised), a class never inferred all zero
+    truth = np.array([1, 1, 1, 2, 3])
+    pred = np.array([1, 2, 2, 2, 1])
+    s = scores(truth, pred)
+    assert s["confusion"] == [[1, 2, 0], [0, 1, 0], [1, 0, 0]]
+    pc = s["per_class"]
+    assert (pc["plausible"]["precision"], pc["plausible"]["recall"]) == (0.5, 1 / 3)
+    assert (pc["local error"]["precision"], pc["local error"]["recall"]) == (1 / 3, 1.0)
+    assert (pc["loop closure"]["precision"], pc["loop closure"]["recall"]) == (None, 0.0)
+    np.testing.assert_allclose(s["confusion_paper"], [[0.5, 0.0, 0.5], [2 / 3, 1 / 3, 0.0], [0.0, 0.0, 0.0]])
+
+
 def test_balanced_accuracy_ignores_absent_classes():
     s = scores(np.array([1, 1, 2]), np.array([1, 1, 1]))
     assert s["balanced_accuracy"] == 0.5

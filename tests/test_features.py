@@ -96,6 +96,43 @@ def test_x_crossing_is_incompatible() -> None:
     assert t.R_cross[0] > 0.9999 and x < 1e-4  # depths 2 m, counted up to ~1 m
 
 
+def test_parallel_surfaces_beyond_max_offset_are_not_doubled() -> None:
+    # a floor 1.05 m over another (a table top, a mezzanine): beyond max_offset_m (1 m)
+    pts_parts = [rect([0, 0, 0], X, Y, 4, 4), rect([0, 0, 1.05], X, Y, 4, 4)]
+    pts = np.concatenate(pts_parts)
+    lab = np.concatenate([np.full(len(p), i) for i, p in enumerate(pts_parts)])
+    ps = build_patches(pts, lab, sigma_m=SIGMA)
+    g = build_graph(ps, pts, GraphConfig(k=4, radius_m=2.0, subsample_m=0.0))
+    t = spatial_edge_terms(ps, pts, g, sigma_m=SIGMA)
+    assert t.A[0] == 0.0 and float(paper_edge_feature(t)[0]) == 1.0
+
+
+def test_a_surface_split_within_the_noise_band_is_not_doubled() -> None:
+    # one floor in two overlapping patches 2 cm apart (under 3 sigma = 3 cm): the same surface
+    t, x = terms_of([rect([0, 0, 0], X, Y, 4, 4), rect([1, 1, 0.02], X, Y, 2, 2)])
+    assert t.A[0] == 0.0 and x == 1.0
+
+
+@pytest.mark.parametrize("yaw_deg", [20.0, 45.0, 70.0])
+def test_crossing_terms_do_not_change_with_the_heading(yaw_deg: float) -> None:
+    # a tilted slab crossing a wall (an X): the same scene turned about the vertical gives the
+    # same crossing depths (a box of the map's axes around the other patch once cut the depth
+    # by how the two lay against the axes: R_pass 0.959 at 0 degrees, 0.991 at 20)
+    rng = np.random.default_rng(0)
+    wall = rect([0, -1, 0], Y, Z, 2, 3, step=0.1)
+    a, b = np.meshgrid(np.arange(-2.5, 2.5, 0.1), np.arange(-1, 1, 0.1))
+    slab = np.c_[a.ravel(), b.ravel(), 1.5 + 0.3 * a.ravel()]
+    parts0 = [p + rng.normal(0, SIGMA, p.shape) for p in (wall, slab)]
+    c, s_ = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
+    rot = np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]])
+    t0, x0 = terms_of(parts0)
+    t1, x1 = terms_of([p @ rot.T for p in parts0])
+    assert t0.R_cross[0] > 0.9 and x0 < 0.1
+    for name in ("A", "R_cross", "R_pass", "rho"):
+        assert getattr(t1, name)[0] == pytest.approx(getattr(t0, name)[0], abs=1e-9), name
+    assert x1 == pytest.approx(x0, abs=1e-9)
+
+
 def test_far_apart_patches_are_compatible() -> None:
     t, x = terms_of(
         [rect([0, 0, 0], X, Z, 4, 2.5), rect([4.9, 0, 0], X, Z, 4, 2.5)]

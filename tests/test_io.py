@@ -613,7 +613,21 @@ def test_choose_origin_exact_rule() -> None:
 
 
 # ----------------------------------------------------------------------------- time
+def test_integer_ns_stamps_are_rounded_once() -> None:
+    # whole seconds and the remainder converted apart: each stamp is the float64 nearest to its
+    # exact value (a plain division rounded twice, off by up to 0.24 us on 274 of these)
+    from fractions import Fraction
+
+    from mapquality.io.times import to_seconds
+
+    v = np.array([1_700_000_000_123_456_789 + k * 7919 for k in range(1000)], dtype=np.int64)
+    got = to_seconds(v, "ns")
+    assert [float(Fraction(int(x), 10**9)) for x in v] == got.tolist()
+
+
 def test_time_unit_detection_rules() -> None:
+    assert detect_time_unit("time_ms", np.array([0, 1]))[0] == "ms"
+    assert detect_time_unit("timestamp_ms", np.array([0.0, 1.0]))[0] == "ms"
     assert detect_time_unit("t_ns", np.array([0.0, 1.0]))[0] == "ns"
     assert detect_time_unit("gps_time", np.array([0, 1e9]))[0] == "s"
     assert detect_time_unit("utime", np.array([0, 1]))[0] == "us"
@@ -1113,6 +1127,39 @@ def test_a_single_precision_clock_far_from_zero_is_reported(tmp_path: Path) -> N
     double = [(float(i), 0.0, 0.0, 1.7e9 + 0.01 * i) for i in range(5)]
     (tmp_path / "d.ply").write_bytes(ply_bytes("binary_little_endian", props[:3] + [("time", "double")], double))
     assert time_resolution_notice(read_map(tmp_path / "d.ply")) is None
+
+
+def test_single_precision_coordinates_far_from_zero_are_reported(tmp_path: Path) -> None:
+    """float32 UTM-like coordinates (x 5e5 m) resolve 3.125 cm: `info` and every command say so;
+    float32 near zero, or float64 far from it, are fine. Large negative coordinates too."""
+    from mapquality.io import coordinate_resolution_notice
+
+    props = [("x", "float"), ("y", "float"), ("z", "float")]
+    for x0, step in ((5.0e5, 0.03125), (-5.0e5, 0.03125), (1.0e3, None)):
+        rows = [(x0 + i, 0.5 * i, 0.0) for i in range(5)]
+        (tmp_path / "c.ply").write_bytes(ply_bytes("binary_little_endian", props, rows))
+        m = read_map(tmp_path / "c.ply")
+        assert m.metadata.get("coordinate_resolution_m") == step
+        text = format_summary(describe_map(m))
+        assert ("at these values they resolve only 3.12 cm" in text) == (step is not None), text
+        note = coordinate_resolution_notice(m)
+        assert (note is not None) == (step is not None)
+        if note:
+            assert note.startswith("the map's coordinates are stored in single precision (float32), which at "
+                                   "their values resolves only 3.12 cm")
+    double = [(5.0e5 + i, 0.0, 0.0) for i in range(5)]
+    (tmp_path / "d.ply").write_bytes(ply_bytes("binary_little_endian", [(a, "double") for a in "xyz"], double))
+    assert coordinate_resolution_notice(read_map(tmp_path / "d.ply")) is None
+
+
+def test_large_negative_coordinates_are_shifted_and_round_trip(tmp_path: Path) -> None:
+    xyz = np.array([[-6.0e5 + 0.123, -5.2e6 + 0.5, 10.25], [-6.0e5 + 1.5, -5.2e6, 11.0]])
+    m = PointMap(points_xyz=xyz)
+    write_map(tmp_path / "n.ply", m)
+    back = read_map(tmp_path / "n.ply")
+    assert np.all(back.origin_xyz[:2] < -1e5)
+    assert np.abs(back.points_xyz).max() < 1e3
+    np.testing.assert_array_equal(back.points_xyz + back.origin_xyz, xyz)
 
 
 def test_a_las_map_is_written_back_as_las_with_its_header_and_every_dimension(tmp_path: Path) -> None:

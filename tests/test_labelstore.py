@@ -216,6 +216,20 @@ def test_undo_takes_back_only_the_clients_own_labels(tmp_path: Path) -> None:
     assert list(_store(tmp_path, pts).labels[:10]) == list(s.labels[:10])  # all on disk
 
 
+def test_redo_leaves_a_point_another_tab_set_and_cleared_since(tmp_path: Path) -> None:
+    """A labels a point and undoes; B labels it and clears it again: the point is B's (cleared),
+    so A's redo brings nothing back on it, though it holds the value A's edit found there."""
+    pts = _points()
+    s = _store(tmp_path, pts)
+    s.set_labels(np.array([0]), 1, client="A")
+    s.undo(client="A")
+    s.set_labels(np.array([0]), 2, client="B")
+    s.set_labels(np.array([0]), 0, client="B")
+    redone = s.redo(client="A")
+    assert redone is None or redone.indices.size == 0
+    assert s.labels[0] == 0
+
+
 def test_training_labels_are_the_hand_labels_over_the_files_own(tmp_path: Path) -> None:
     """labels_of (train, the inspector's extra maps): a sidecar's hand labels win point by point
     and every other point keeps the file's label; a sidecar value above 3 reads as unlabelled."""

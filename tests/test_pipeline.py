@@ -287,12 +287,40 @@ def test_a_recording_far_shorter_than_the_training_ones_gets_the_spatial_stage_1
     assert not any("geometry alone" in n for n in older.predict(squeezed(0.5 * limit)).notices)
 
 
-def test_evaluate_map_has_design_keys(model, maps):
+def test_evaluate_map_has_design_keys(model, maps, prepared):
     res = evaluate_map(maps[2], model)
     for key in ("accuracy", "balanced_accuracy", "confusion", "confusion_paper", "n_patches", "point_accuracy"):
         assert key in res
-    assert np.array(res["confusion"]).shape == (3, 3)
+    cm = np.array(res["confusion"])
+    assert cm.shape == (3, 3)
+    # the figures are of one confusion: accuracy its diagonal, each recall its row
+    assert res["accuracy"] == pytest.approx(np.trace(cm) / cm.sum())
+    assert cm.sum() == res["n_patches_with_truth"] <= res["n_patches"]
+    for k, name in enumerate(("plausible", "local error", "loop closure")):
+        if cm[k].sum():
+            assert res["per_class"][name]["recall"] == pytest.approx(cm[k, k] / cm[k].sum())
+    # and the noise the patches were cut with
+    assert res["sigma_m"] == prepared[2].patches.sigma_m and res["sigma_source"] == prepared[2].patches.sigma_source
     json.dumps(res)
+
+
+def test_points_repeated_exactly_are_told() -> None:
+    from mapquality.pipeline import duplicate_notice
+    from mapquality.pointmap import PointMap
+
+    rng = np.random.default_rng(0)
+    xyz = rng.uniform(0, 10, (1000, 3))
+    assert duplicate_notice(PointMap(points_xyz=xyz)) is None
+    twice = np.concatenate([xyz, xyz[:30]])
+    note = duplicate_notice(PointMap(points_xyz=twice))
+    assert note is not None and note.startswith(
+        "30 of the map's 1,030 points (3%) repeat another point exactly (the same coordinates):")
+    assert duplicate_notice(PointMap(points_xyz=np.concatenate([xyz, xyz[:5]]))) is None  # under 1%
+    # with time, a point seen again later at the same spot is no duplicate
+    t = np.arange(1030, dtype=np.float64)
+    assert duplicate_notice(PointMap(points_xyz=twice, times_s=t)) is None
+    note = duplicate_notice(PointMap(points_xyz=twice, times_s=np.r_[t[:1000], t[:30]]))
+    assert note is not None and "(the same coordinates and time)" in note
 
 
 def test_training_needs_both_stage1_classes(prepared):
@@ -338,6 +366,18 @@ def test_a_damaged_model_file_is_refused_not_used(tmp_path, edit, says):
     (tmp_path / "m.json").write_text(json.dumps(data))
     with pytest.raises(ModelFormatError, match=says):
         MapQualityModel.load(tmp_path / "m.json")
+
+
+def test_a_model_whose_features_are_not_this_versions_is_refused(tmp_path, model, prepared):
+    """A model of another version's features (one renamed here) is refused when used, with what
+    to do, not applied to columns that mean something else."""
+    data = json.loads(json.dumps(model.to_json()))
+    data["stage1"]["node_feature_names"][1] = "a_feature_of_another_version"
+    (tmp_path / "m.json").write_text(json.dumps(data))
+    m = MapQualityModel.load(tmp_path / "m.json")
+    with pytest.raises(ModelFormatError, match="stage 1 features do not match this version's.*unknown: "
+                                                "a_feature_of_another_version.*retrain it"):
+        m.predict(prepared[2])
 
 
 def test_config_round_trip_and_validation():
@@ -564,3 +604,16 @@ def test_a_map_whose_time_restarts_every_scan_is_classified_without_time(maps, m
     np.testing.assert_array_equal(pm.pmap.fields["time"], offsets)
     assert any("starts again" in n and "not one clock" in n for n in pm.notices)
     assert "offsets within each scan, no clock" in format_summary(describe_map(sawtooth))
+
+
+def test_the_summary_gives_the_noise_and_says_which_flags_are_at_the_margin():
+    from mapquality.summary import classification_lines, patch_line
+
+    row = {"patch": 7, "pred": 2, "p_suspicious": 0.36, "p_loop": 0.16, "n_points": 540, "centroid": [20.0, 58.0, 2.9]}
+    assert patch_line(row) == ("patch 7: local error (p(suspicious) 0.36: flagged at the margin, p(loop closure) 0.16), "
+                               "540 points at (20.0, 58.0, 2.9)")
+    assert ": flagged at the margin" not in patch_line({**row, "p_suspicious": 0.5})
+    assert ": flagged at the margin" not in patch_line({**row, "pred": 1, "p_suspicious": 0.2})
+    rep = {"n_patches": 3, "patch_counts": {"1": 2, "2": 1, "3": 0}, "sigma_m": 0.0461, "sigma_source": "estimated"}
+    assert classification_lines(rep, [])[0] == ("3 patches (noise sigma 4.6 cm, estimated): 2 plausible, 1 local error, "
+                                                "0 loop closure")

@@ -621,3 +621,29 @@ def test_coarse_levels_recover_a_sparse_plane() -> None:
     default = segment(pts, config=base)  # levels at 1.2 .. 2.49 voxels
     assert default.n_patches == 1
     assert segmentation_scores(default.assignment, surface)["coverage"] > 0.95
+
+
+def test_min_patch_points_is_inclusive() -> None:
+    a, b = np.meshgrid(np.arange(0, 1.0001, 0.05), np.arange(0, 1.0001, 0.05))
+    pts = np.c_[a.ravel(), b.ravel(), np.zeros(a.size)]  # 441 points, one plane
+
+    def cfg(m: int) -> SegmentationConfig:
+        return SegmentationConfig(sigma_m=0.01, tile_size_m=None, min_patch_points=m)
+
+    assert segment(pts, config=cfg(441)).n_patches == 1
+    ps = segment(pts, config=cfg(442))
+    assert ps.n_patches == 0 and bool(np.all(ps.assignment == -1))
+
+
+def test_a_noise_estimate_on_grown_cells_is_told_as_possibly_high() -> None:
+    from mapquality.segmentation import sparse_notice
+
+    info = {"voxel_size_m": 1.0}
+    note = sparse_notice(0.046, "estimated", info, 0.5)
+    assert note is not None and note.startswith(
+        "the map is sparse for estimating its noise (cells had to grow to 1 m to hold enough points")
+    assert "the noise sigma estimated, 4.6 cm, may be well above the sensor's" in note
+    assert "offsets under about 14 cm are not judged errors" in note and note.endswith("give it with --sigma")
+    assert sparse_notice(0.046, "estimated", {"voxel_size_m": 0.5}, 0.5) is None  # cells as configured
+    assert sparse_notice(0.046, "config", info, 0.5) is None  # given: nothing estimated
+    assert sparse_notice(0.01, "floor", info, 0.5) is None  # the floor's own note says it

@@ -194,6 +194,29 @@ def test_patch_panel_says_where_the_copy_is() -> None:
     assert views.patch_panel_markdown(dict(info, pred=2)) == md  # flagged at 0.8: nothing to explain
 
 
+def test_a_second_inspector_on_the_map_shows_the_labels_the_first_saves(tmp_path: Path) -> None:
+    """Two inspectors on one map (``serve`` takes the next free port): what one saves appears in
+    the other within a few seconds, without an edit or a download there."""
+    from app.server import SIDECAR_POLL_S, run_server
+
+    path = tiny_map(tmp_path / "tiny.ply")
+    a = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", prior=False)
+    b = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", prior=False)
+    try:
+        assert a.wait_ready(120) and b.wait_ready(120)
+        a.relabel([0], 3, client="test")
+        want = a.session.store.labels
+        deadline = time.monotonic() + 5 * SIDECAR_POLL_S + 5
+        while time.monotonic() < deadline and not np.array_equal(b.session.store.labels, want):
+            time.sleep(0.2)
+        np.testing.assert_array_equal(b.session.store.labels, want)
+        assert b.session.patch_hand_labels()[0] == 3
+        assert "labels another inspector saved on this map are shown" in b.status_text
+    finally:
+        a.stop()
+        b.stop()
+
+
 @pytest.mark.slow
 def test_server_start_label_restart_stop(tmp_path: Path) -> None:
     pytest.importorskip("mapquality.pipeline", reason="needs the library pipeline (mapquality.pipeline)")
@@ -217,7 +240,7 @@ def test_server_start_label_restart_stop(tmp_path: Path) -> None:
         assert data.startswith(b"ply") and b"property uchar label" in data and b"property int patch" in data
         # the exported page's summary is classify's
         lines = srv.summary_lines()
-        assert lines[0].startswith(f"{s.n_patches} patches: ") and lines[0].endswith("loop closure")
+        assert lines[0].startswith(f"{s.n_patches} patches (noise sigma ") and lines[0].endswith("loop closure")
     finally:
         srv.stop()
     assert_reopened_with(path, tmp_path, labels)

@@ -17,6 +17,7 @@ from mapquality.io.maps import in_metres as in_metres
 from mapquality.io.maps import read_map as read_map
 from mapquality.io.maps import reading_notices as reading_notices
 from mapquality.io.maps import time_resolution_notice as time_resolution_notice
+from mapquality.io.maps import coordinate_resolution_notice as coordinate_resolution_notice
 from mapquality.io.maps import unit_undeclared as unit_undeclared
 from mapquality.io.maps import write_map as write_map
 from mapquality.io.npz import read_npz as read_npz
@@ -63,6 +64,7 @@ __all__ = [
     "reading_notices",
     "rotation_to_quat_xyzw",
     "scan_paths",
+    "coordinate_resolution_notice",
     "time_resolution_notice",
     "to_seconds",
     "unit_undeclared",

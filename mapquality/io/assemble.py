@@ -83,6 +83,11 @@ def _native(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
+#: A file's coordinates stored in steps coarser than this (m; single precision beyond 131 km
+#: from its zero) are reported (``metadata["coordinate_resolution_m"]``).
+COORDINATE_RESOLUTION_M = 0.01
+
+
 def assemble_map(
     columns: dict[str, np.ndarray],
     *,
@@ -124,9 +129,11 @@ def assemble_map(
                 f"{source}: expected x, y, z point fields, found: {', '.join(names) or 'none'}"
             )
         xyz_names = [lower["x"], lower["y"], lower["z"]]
+        xyz_dtypes = [np.asarray(columns[n]).dtype for n in xyz_names]
         world = np.column_stack([np.asarray(columns[n], dtype=np.float64) for n in xyz_names])
     else:
         xyz_names = []
+        xyz_dtypes = [np.asarray(xyz).dtype]
         world = np.asarray(xyz, dtype=np.float64)
         if world.ndim != 2 or world.shape[1] != 3:
             raise MapFormatError(f"{source}: expected (N, 3) coordinates, found shape {world.shape}")
@@ -172,6 +179,15 @@ def assemble_map(
                 if step > TIME_RESOLUTION_S:
                     meta["time_resolution_s"] = step
         logger.info("%s: time field '%s' in %s (%s)", source, tname, unit, reason)
+
+    # ---- coordinates stored too coarsely: float32 far from its zero (UTM eastings and northings
+    # in single precision resolve 0.25-0.5 m) makes every surface a staircase of that step
+    if n and any(dt.kind == "f" and dt.itemsize < 8 for dt in xyz_dtypes):
+        big = world[np.isfinite(world).all(axis=1)]
+        if big.size:
+            step = float(np.spacing(np.float32(np.abs(big).max())))
+            if step > COORDINATE_RESOLUTION_M:
+                meta["coordinate_resolution_m"] = step
 
     # ---- non-finite points
     finite = np.isfinite(world[:, 0]) & np.isfinite(world[:, 1]) & np.isfinite(world[:, 2])

@@ -191,12 +191,25 @@ def time_resolution_notice(pmap: PointMap) -> str | None:
             "or from the recording's start")
 
 
+def coordinate_resolution_notice(pmap: PointMap) -> str | None:
+    """The sentence telling the user that ``pmap``'s file stored its coordinates too coarsely
+    for the analysis (single precision far from the file's zero), or None."""
+    step = pmap.metadata.get("coordinate_resolution_m")
+    if not isinstance(step, (int, float)):
+        return None
+    return (f"the map's coordinates are stored in single precision (float32), which at their values resolves "
+            f"only {100 * step:.3g} cm: every surface is a staircase of that step and the results are not "
+            "reliable; store coordinates as double (float64) or relative to a local origin")
+
+
 def reading_notices(pmap: PointMap) -> list[str]:
     """What every command tells the user about how ``pmap`` was read: rows left out
-    (:func:`dropped_notice`), a time field too coarse to use (:func:`time_resolution_notice`) and
+    (:func:`dropped_notice`), coordinates or a time field stored too coarsely
+    (:func:`coordinate_resolution_notice`, :func:`time_resolution_notice`) and
     an E57 file's times that could not be put on one clock (``metadata["e57_time_note"]``)."""
     e57 = str(pmap.metadata.get("e57_time_note", ""))
-    return [n for n in (dropped_notice(pmap), time_resolution_notice(pmap), e57) if n]
+    return [n for n in (coordinate_resolution_notice(pmap), dropped_notice(pmap), time_resolution_notice(pmap), e57)
+            if n]
 
 
 def in_metres(pmap: PointMap, units: str = "auto") -> PointMap:
