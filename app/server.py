@@ -224,9 +224,11 @@ class InspectorServer:
         def run() -> None:
             try:
                 fn(*args)
-            except Exception:  # a worker must never take the server down; the user is told
+            except Exception as exc:  # a worker must never take the server down; the user is told
                 logger.exception("%s failed", name)
-                self._set_status(f"{name} failed: see the server log", 0.0)
+                said = " ".join(str(exc).split())[:200]
+                self._set_status(f"{name} failed ({type(exc).__name__}{': ' + said if said else ''}); the "
+                                 "server's log has the details", 0.0)
 
         t = threading.Thread(target=run, name=f"mapquality-{name}", daemon=True)
         t.start()
@@ -483,52 +485,52 @@ class InspectorServer:
                 b.on_click(self._label_callback(code))
                 h[f"label{code}"] = b
             h["undo"] = gui.add_button("Undo", icon=viser.Icon.ARROW_BACK_UP)
-            h["undo"].on_click(lambda e: self._on_undo(e.client, redo=False))
+            h["undo"].on_click(self._by_user(lambda c: self._on_undo(c, redo=False)))
             h["redo"] = gui.add_button("Redo", icon=viser.Icon.ARROW_FORWARD_UP)
-            h["redo"].on_click(lambda e: self._on_undo(e.client, redo=True))
+            h["redo"].on_click(self._by_user(lambda c: self._on_undo(c, redo=True)))
             h["next"] = gui.add_button("Next most uncertain", icon=viser.Icon.PLAYER_TRACK_NEXT)
-            h["next"].on_click(lambda e: self._on_next(e.client))
+            h["next"].on_click(self._by_user(lambda c: self._on_next(c)))
             h["next_susp"] = gui.add_button(
                 "Next suspicious", icon=viser.Icon.ALERT_TRIANGLE,
                 hint="fly to the unvisited, unlabelled flagged patch with the most suspicious points "
                      "(its points times its p(suspicious))")
-            h["next_susp"].on_click(lambda e: self._on_next(e.client, suspicious=True))
+            h["next_susp"].on_click(self._by_user(lambda c: self._on_next(c, suspicious=True)))
             h["where"] = gui.add_dropdown(
                 "Where", (NO_REGION,), initial_value=NO_REGION, visible=False,
                 hint="the places with flagged data (flagged points whose 1 m cells touch), most suspicious "
                      "points first; pick one to select its flagged patches and fly there")
-            h["where"].on_update(lambda e: self._on_region(e.client))
+            h["where"].on_update(self._by_user(lambda c: self._on_region(c)))
             h["when"] = gui.add_dropdown(
                 "When", (NO_WINDOW,), initial_value=NO_WINDOW, visible=False,
                 hint="the stretches of the recording whose data is flagged (a local error: a failed "
                      "scan match then; a loop closure: a revisit); pick one to select the flagged "
                      "patches built in it and fly there")
-            h["when"].on_update(lambda e: self._on_window(e.client))
+            h["when"].on_update(self._by_user(lambda c: self._on_window(c)))
             h["scan"] = gui.add_dropdown(
                 "Scan", (NO_SCAN,), initial_value=NO_SCAN, visible=False,
                 hint="the scans (flight lines) of the map with flagged data, likeliest wrong first: the "
                      "share of a scan's flags that is the odd one out marks the wrong side; pick one to "
                      "select the flagged patches mostly from it and fly there")
-            h["scan"].on_update(lambda e: self._on_scan(e.client))
+            h["scan"].on_update(self._by_user(lambda c: self._on_scan(c)))
             h["clear"] = gui.add_button("Clear selection", icon=viser.Icon.X)
-            h["clear"].on_click(lambda e: self._select(e.client, [], "replace"))
+            h["clear"].on_click(self._by_user(lambda c: self._select(c, [], "replace")))
             h["panel"] = gui.add_markdown(views.patch_panel_markdown({}))
         with tabs.add_tab("View", viser.Icon.EYE):
             h["mode"] = gui.add_dropdown("Colour by", views.COLOR_MODES, initial_value="predicted")
-            h["mode"].on_update(lambda e: self._on_view(e.client))
+            h["mode"].on_update(self._by_user(lambda c: self._on_view(c)))
             h["show"] = gui.add_dropdown(
                 "Show", ("all", "plausible", "local error", "loop closure", "hand-labelled", "unlabelled"),
                 initial_value="all", hint="other points are drawn dark")
-            h["show"].on_update(lambda e: self._on_view(e.client))
+            h["show"].on_update(self._by_user(lambda c: self._on_view(c)))
             h["size"] = gui.add_slider("Point size", min=0.2, max=4.0, step=0.1, initial_value=1.0)
-            h["size"].on_update(lambda e: self._on_size(e.client))
+            h["size"].on_update(self._by_user(lambda c: self._on_size(c)))
             h["show_copy"] = gui.add_checkbox(
                 "Show the copy", True,
                 hint="draw the second layer of the selected patches in magenta: the points in front "
                      "of or behind them that their copy evidence counts")
-            h["show_copy"].on_update(lambda e: self._on_show_copy(e.client))
+            h["show_copy"].on_update(self._by_user(lambda c: self._on_show_copy(c)))
             h["reset"] = gui.add_button("Reset camera", icon=viser.Icon.HOME)
-            h["reset"].on_click(lambda e: self._move_camera_home(self._ui(e.client)))
+            h["reset"].on_click(self._by_user(lambda c: self._move_camera_home(self._ui(c))))
         with tabs.add_tab("Train", viser.Icon.BRAIN):
             h["extra"] = gui.add_text("Extra labelled maps", "", hint="comma-separated paths of maps with a label field or sidecar")
             h["prior"] = gui.add_checkbox(
@@ -537,22 +539,38 @@ class InspectorServer:
                      "a retrain on a few labels of one map alone is unstable; beside these it keeps "
                      "what they teach and your labels adjust it")
             h["retrain"] = gui.add_button("Retrain from hand labels", icon=viser.Icon.REFRESH, color="blue")
-            h["retrain"].on_click(lambda e: self._on_retrain(e.client))
+            h["retrain"].on_click(self._by_user(lambda c: self._on_retrain(c)))
             h["revert"] = gui.add_button("Revert to previous model", icon=viser.Icon.ARROW_BACK_UP,
                                          disabled=len(self.model_history) < 2)
-            h["revert"].on_click(lambda e: self._on_revert(e.client))
+            h["revert"].on_click(self._by_user(lambda c: self._on_revert(c)))
             h["metrics"] = gui.add_markdown(self._model_markdown())
             h["plot_holder"] = gui.add_folder("Validation confusion matrix", visible=False)
         with tabs.add_tab("Files", viser.Icon.FILE):
             h["upload"] = gui.add_upload_button("Open a map (upload)", icon=viser.Icon.UPLOAD,
                                                 hint=f"PLY, PCD, LAS/LAZ, NPZ, E57 up to {self.upload_limit_bytes // 2**20} MB")
             h["upload"].on_upload(lambda e: self._on_upload(e.client, e.target.value))
-            for key, label in (("dl_map", "Download labelled map (PLY; PCD, LAZ for those maps)"), ("dl_model", "Download model (JSON)"),
-                               ("dl_labels", "Download labels (NPZ)"), ("dl_html", "Export scene (HTML)")):
-                h[key] = gui.add_button(label, icon=viser.Icon.DOWNLOAD)
+            for key, label, hint in (
+                    ("dl_map", "Download labelled map", ("PLY with label, pred, patch, confidence; a PCD map as PCD, a "
+                                                         "LAS map as LAZ with its header and dimensions")),
+                    ("dl_model", "Download model (JSON)", None), ("dl_labels", "Download labels (NPZ)", None),
+                    ("dl_html", "Export scene (HTML)", "one standalone page with classify's summary")):
+                h[key] = gui.add_button(label, icon=viser.Icon.DOWNLOAD, hint=hint)
                 h[key].on_click(lambda e, k=key: self._on_download(e.client, k))
         with tabs.add_tab("Help", viser.Icon.HELP):
             gui.add_markdown(_static_text("help.md"))
+
+    @staticmethod
+    def _by_user(fn: Callable[[viser.ClientHandle], object]) -> Callable[[Any], None]:
+        """A GUI callback that runs ``fn(client)`` for what a user did in a tab, and nothing for
+        an update the server made itself: setting a dropdown's options (a new prediction's Where,
+        When and Scan lists) fires its update callback with no client, which once failed a
+        retrain or revert half way (the map recoloured, the panel naming the model before)."""
+
+        def callback(event: Any) -> None:
+            if event.client is not None:
+                fn(event.client)
+
+        return callback
 
     def _ui(self, client: viser.ClientHandle) -> ClientUI:
         with self._lock:
@@ -661,7 +679,7 @@ class InspectorServer:
         ui.handles["legend"].content = views.legend_markdown(
             None if s.prediction is None else s.prediction.patch_pred, s.patch_hand_labels(), ui.mode,
             n_points=s.prepared.pmap.n_points, n_patches=s.n_patches, time_span_s=s.time_span_s,
-            n_shown=int(s.display_idx.size))
+            n_shown=int(s.display_idx.size), has_time=s.prepared.pmap.times_s is not None)
         self._update_windows(ui)
 
     def _recolour_all(self) -> None:
@@ -1020,12 +1038,10 @@ class InspectorServer:
                 f"**{r.n_changed} predictions changed** · {r.seconds:.1f} s")
             if r.before is not None:
                 b = r.before
-                worse = (b.get("balanced_accuracy") or 0.0) > (ev.get("balanced_accuracy") or 0.0)
                 lines.append(
                     f"\nthe model before, on the same patches: accuracy {_pct(b.get('accuracy'))}, "
                     f"balanced {_pct(b.get('balanced_accuracy'))}"
-                    + (" — **better than the retrain**: label more (a second map helps most) or "
-                       "revert" if worse else ""))
+                    + _verdict(b.get("balanced_accuracy"), ev.get("balanced_accuracy"), r.n_validated))
             lines.append("\n| class | precision | recall | support |\n|---|---:|---:|---:|")
             for name, pc in (ev.get("per_class") or {}).items():
                 lines.append(f"| {name} | {_pct(pc.get('precision'))} | {_pct(pc.get('recall'))} | {pc.get('support', '')} |")
@@ -1354,6 +1370,20 @@ def _check_memory(n_points: int, name: str) -> None:
             f"its {n_points:,} points need about {format_bytes(need)} to prepare and {format_bytes(avail)} is free: "
             f"classify it in tiles instead ('mapquality classify {name} --tile 100 --html {Path(name).stem}.html' "
             "and open the page)")
+
+
+def _verdict(before: float | None, after: float | None, n: int) -> str:
+    """How the retrain's balanced accuracy compares with the model's before, on ``n`` patches:
+    a difference under ``1 / sqrt(n)`` (about two standard errors of a share of ``n``) is within
+    what that many patches can tell apart, and is said so rather than called better or worse."""
+    if before is None or after is None or n < 1:
+        return ""
+    tol = 1.0 / math.sqrt(n)
+    if before - after > tol:
+        return " — **better than the retrain**: label more (a second map helps most) or revert"
+    if after - before > tol:
+        return " — the retrain is better"
+    return f" — the same within what {n} patches can tell apart (±{100 * tol:.0f} points)"
 
 
 def _pct(x: Any) -> str:

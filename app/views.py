@@ -109,11 +109,12 @@ def point_colors(
 
 def legend_markdown(
     patch_pred: np.ndarray | None, patch_hand: np.ndarray, mode: str, *, n_points: int, n_patches: int,
-    time_span_s: float | None = None, n_shown: int | None = None,
+    time_span_s: float | None = None, n_shown: int | None = None, has_time: bool = True,
 ) -> str:
     """The legend: a colour swatch, name and patch counts (predicted / hand-labelled) per class;
     in the time mode the seconds the colours span (``time_span_s``: the map's last point time
-    minus its first); ``n_shown``: how many of the points are drawn, when not all."""
+    minus its first; ``has_time``: False for a map without per-point time); ``n_shown``: how
+    many of the points are drawn, when not all."""
     rows = ["| | class | predicted | hand |", "|---|---|---:|---:|"]
     for code in (1, 2, 3, 0):
         r, g, b = (int(x) for x in LABEL_COLORS[code])
@@ -122,10 +123,12 @@ def legend_markdown(
         nhand = str(int((patch_hand == code).sum()))
         rows.append(f"| {sw} | {LABEL_SHORT_NAMES[code]} | {npred} | {nhand} |")
     note = {
-        "predicted": "A hand-labelled patch in its hand label's colour, every other its prediction's.",
+        "predicted": ("A hand-labelled patch in its hand label's colour, every other its prediction's; grey: "
+                      "points in no patch (not classified)."),
         "hand label": "Grey: no hand label.",
         "time": ("Purple → yellow: early → late point time" + (
-            f" (0 → {_fmt(time_span_s)} s from the map's first point)." if time_span_s is not None else ".")),
+            f" (0 → {_fmt(time_span_s)} s from the map's first point)." if time_span_s is not None else
+            ".") if has_time else "Grey: the map has no per-point time."),
         "patch id": "One colour per patch.",
         "confidence": "Purple → yellow: low (0) → high (1) confidence of the predicted label.",
         "scan": "One colour per scan or flight line (grey: the map has none).",

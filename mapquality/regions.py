@@ -9,7 +9,7 @@ or two apart, or separated by the unflagged points between them (a window, a gap
 scan), are one region, and the two sides of a street are two. Local errors and loop closures
 are joined only to their own kind: a revisit without its loop closure doubles a whole stretch of
 the map, one region however large, and the failed scan matches within it stay places of their
-own. Each region says what its points are called, where it is (centroid in the file's frame
+own. A patch is in one region, that of most of its flagged points. Each region says what its points are called, where it is (centroid in the file's frame
 and unit, extent in metres), how far its copies are (the median copy offset of its points'
 patches, when the classification has the second-layer evidence), when its data was built (the
 passes over it: stretches of the recording :data:`PASS_GAP_S` apart, seconds from its start; a
@@ -107,6 +107,23 @@ def error_regions(
     comp = comp_of_cell[inverse]  # per flagged point
 
     pid = None if patch is None else np.asarray(patch, dtype=np.int64)[flagged]
+    if pid is not None and np.any(pid >= 0):
+        # a patch is in one place: the region of most of its flagged points (a few of its points
+        # more than a cell from the rest made places of a point or two, "1 points, 0 x 0 m",
+        # with no patch to select)
+        inp = pid >= 0
+        key2 = pid[inp] * n_comp + comp[inp]
+        uk, cnt = np.unique(key2, return_counts=True)
+        up, uc2 = uk // n_comp, uk % n_comp
+        best = np.lexsort((uc2, -cnt, up))  # per patch: most points first, then the lower region
+        first = np.r_[True, up[best][1:] != up[best][:-1]]
+        home = np.zeros(int(up.max()) + 1, dtype=np.int64)
+        home[up[best][first]] = uc2[best][first]
+        comp = comp.copy()
+        comp[inp] = home[pid[inp]]
+        _, comp = np.unique(comp, return_inverse=True)
+        comp = comp.reshape(-1)
+        n_comp = int(comp.max()) + 1
     weight = np.ones(flagged.size)
     if p_suspicious is not None and pid is not None:
         ps = np.asarray(p_suspicious, dtype=np.float64)

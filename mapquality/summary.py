@@ -43,7 +43,8 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
         coordinates stored in single precision far from their zero, when coarser than 1 cm), "origin", "time": None | {"field", "unit",
         "min_s", "max_s", "span_s", "resolution_s", "restarts"}, "time_note": None | why a file's times were not used,
         "labels": None | {code: {"name", "count"}}, "pred": same,
-        "dropped_non_finite" (of them "dropped_stray_time": a time far outside the rest), "flight_lines": None | {"count", "gap_s"}, "scans": the same for a
+        "dropped_non_finite" (of them "dropped_stray_time": a time far outside the rest, and
+        "dropped_at_origin": exactly (0, 0, 0), a driver's no-return placeholder), "flight_lines": None | {"count", "gap_s"}, "scans": the same for a
         ``scan`` field}``, and ``unit`` ({name, metres, converted}) when the file says its
         coordinate unit or the map was read in another unit than metres (``converted``: analysed
         in metres, written back in that unit). Time values are seconds; ``pred`` counts appear when the map carries the
@@ -84,6 +85,7 @@ def describe_map(pmap: PointMap) -> dict[str, Any]:
         "pred": _code_counts(pmap.fields["pred"]) if "pred" in pmap.fields else None,
         "dropped_non_finite": int(pmap.metadata.get("dropped_non_finite", 0)),
         "dropped_stray_time": int(pmap.metadata.get("dropped_stray_time", 0)),
+        "dropped_at_origin": int(pmap.metadata.get("dropped_at_origin", 0)),
         "flight_lines": _sources(pmap, "point_source_id"),
         "scans": _sources(pmap, "scan"),
     }
@@ -184,9 +186,13 @@ def format_summary(d: dict[str, Any]) -> str:
         lines.append("pred: " + _fmt_counts(d["pred"], n))
     if d.get("dropped_non_finite"):
         stray = d.get("dropped_stray_time", 0)
+        zero = d.get("dropped_at_origin", 0)
         k = d["dropped_non_finite"]
-        lines.append(f"dropped: {k} point{'s' if k != 1 else ''} with a non-finite coordinate or time"
-                     + (f", {stray} of them a stray time far outside the rest" if stray else ""))
+        whys = [(k - stray - zero, "with a non-finite coordinate or time"), (stray, "with a stray time far outside the rest"),
+                (zero, "at exactly (0, 0, 0): no-return placeholders")]
+        whys = [(c, w) for c, w in whys if c]
+        lines.append(f"dropped: {k} point{'s' if k != 1 else ''} " + (
+            whys[0][1] if len(whys) == 1 else "(" + ", ".join(f"{c} {w}" for c, w in whys) + ")"))
     return "\n".join(lines)
 
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from mapquality.errors import SegmentationError
 
+
 def coordinate_hash(pts: np.ndarray) -> np.ndarray:
     """(N,) uint64 hash of each row's bits ((N, k) float64; equal rows, equal hash): an
     order-free, well-mixed key of a point (a pseudo-random pick among points, duplicates)."""

@@ -579,6 +579,35 @@ def test_dropped_rows_are_written_back_in_place(tmp_path: Path) -> None:
     assert dropped_notice(one) is None
 
 
+def test_no_return_placeholders_at_the_origin_are_left_out_and_written_back(tmp_path: Path) -> None:
+    """A driver's (0, 0, 0) for a beam without a return (7% of each fast_gicp scan): two or more
+    of them are left out like non-finite rows, told, and written back in place; one point at
+    the origin is a point."""
+    props = [("x", "float"), ("y", "float"), ("z", "float"), ("intensity", "float")]
+    rows = [(1.0, 2.0, 3.0, 5.0), (0.0, 0.0, 0.0, 0.0), (2.0, 2.0, 3.0, 6.0), (0.0, 0.0, 0.0, 0.0),
+            (float("nan"), 0.0, 0.0, 0.0), (3.0, 2.0, 3.0, 7.0)]
+    (tmp_path / "z.ply").write_bytes(ply_bytes("binary_little_endian", props, rows))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DroppedPointsWarning)
+        m = read_map(tmp_path / "z.ply")
+    assert m.n_points == 3 and m.metadata["dropped_at_origin"] == 2
+    assert m.dropped is not None and m.dropped.index.tolist() == [1, 3, 4]
+    assert dropped_notice(m) == (
+        "3 of the file's 6 points have a non-finite coordinate or time (1), or coordinates exactly (0, 0, 0) (a "
+        "driver's placeholder for a beam without a return) (2) and were left out of the analysis; files written "
+        "keep them in place (patch -1, pred 0)")
+    assert "dropped: 3 points (1 with a non-finite coordinate or time, 2 at exactly (0, 0, 0): no-return " \
+           "placeholders)" in format_summary(describe_map(m))
+    write_map(tmp_path / "back.ply", m)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DroppedPointsWarning)
+        back = read_map(tmp_path / "back.ply")
+    assert back.dropped is not None and back.dropped.n_file_rows == 6 and back.dropped.index.tolist() == [1, 3, 4]
+    (tmp_path / "one.ply").write_bytes(ply_bytes("binary_little_endian", props, rows[:3]))
+    one = read_map(tmp_path / "one.ply")
+    assert one.n_points == 3 and "dropped_at_origin" not in one.metadata
+
+
 # ----------------------------------------------------------------------------- origin
 def test_large_coordinates_round_trip_lossless(tmp_path: Path) -> None:
     rng = np.random.default_rng(2)

@@ -70,3 +70,16 @@ def test_nothing_flagged_is_no_region_and_a_shift_of_the_map_changes_none():
     plain, _ = error_regions(xyz, pred)
     assert [r["score"] for r in plain] == [25.0, 5.0, 3.0] and "n_patches" not in plain[0]
     assert "built_from_start_s" not in plain[0]
+
+
+def test_a_patch_is_in_one_region_that_of_most_of_its_points():
+    # patch 0's 20 points in cells 0-2 and one more 9 m away: one place of 21 points, not a
+    # second place of one point with no patch mostly in it (the inspector's Where selected nothing)
+    a = np.c_[np.linspace(0.1, 2.9, 20), np.full(20, 0.5), np.full(20, 0.5)]
+    xyz = np.vstack([a, [[12.0, 0.5, 0.5]]])
+    rows, region = error_regions(xyz, np.full(21, 2), patch=np.zeros(21, dtype=np.int64))
+    assert [r["n_points"] for r in rows] == [21]
+    assert region.tolist() == [0] * 21
+    # without patches, the lone point is a place of its own
+    rows, _ = error_regions(xyz, np.full(21, 2))
+    assert [r["n_points"] for r in rows] == [20, 1]

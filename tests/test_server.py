@@ -149,6 +149,19 @@ def test_legend_counts() -> None:
     assert "| plausible | 2 | 0 |" in md and "| loop closure | 0 | 1 |" in md and "| unlabelled | – | 2 |" in md
     timed = views.legend_markdown(None, np.zeros(3, np.uint8), "time", n_points=10, n_patches=3, time_span_s=163.5)
     assert timed.endswith("Purple → yellow: early → late point time (0 → 163.5 s from the map's first point).")
+    untimed = views.legend_markdown(None, np.zeros(3, np.uint8), "time", n_points=10, n_patches=3, has_time=False)
+    assert untimed.endswith("Grey: the map has no per-point time.")
+    assert md.endswith("grey: points in no patch (not classified).")
+
+
+def test_a_retrain_is_called_better_or_worse_only_past_what_its_patches_can_tell() -> None:
+    from app.server import _verdict
+
+    assert _verdict(0.66, 0.66, 23) == " — the same within what 23 patches can tell apart (±21 points)"
+    assert _verdict(0.70, 0.60, 23) == " — the same within what 23 patches can tell apart (±21 points)"
+    assert _verdict(0.90, 0.60, 23).startswith(" — **better than the retrain**")
+    assert _verdict(0.60, 0.70, 400) == " — the retrain is better"
+    assert _verdict(None, 0.7, 10) == ""
     sampled = views.legend_markdown(None, np.zeros(3, np.uint8), "predicted", n_points=5_000_000, n_patches=3,
                                     n_shown=2_000_000)
     assert "5,000,000 points (a uniform sample of 2,000,000 drawn; every point is classified" in sampled

@@ -48,7 +48,10 @@ def test_every_map_file_is_listed() -> None:
 def test_shared_map_loads(name: str) -> None:
     n, span, shifted = EXPECTED[name]
     m = read_map(DATA / name)
-    assert m.n_points == n
+    assert m.n_points + (0 if m.dropped is None else m.dropped.index.size) == n
+    # the fast_gicp scans' beams without a return are (0, 0, 0) rows, left out; no other file has any
+    assert m.metadata.get("dropped_at_origin", 0) == {"mobile/fast_gicp_251370668.pcd": 5_032,
+                                                       "mobile/fast_gicp_251371071.pcd": 5_107}.get(name, 0)
     assert np.isfinite(m.points_xyz).all()
     assert bool(m.origin_xyz.any()) == shifted
     assert np.abs(m.points_xyz).max() < 1e4  # local coordinates
@@ -58,7 +61,7 @@ def test_shared_map_loads(name: str) -> None:
         assert m.times_s is not None and m.time_unit in ("s", "ns")
         assert np.ptp(m.times_s) == pytest.approx(span, rel=0.02)
     text = format_summary(describe_map(m))
-    assert f"{n:,} points" in text
+    assert f"{m.n_points:,} points" in text
     if m.times_s is not None:  # a clock, not per-scan offsets
         from mapquality.io.times import restarting_runs
 

@@ -12,12 +12,12 @@ from mapquality.io.maps import UNITS_CHOICES as UNITS_CHOICES
 from mapquality.io.maps import WRITE_EXTENSIONS as WRITE_EXTENSIONS
 from mapquality.io.maps import check_units as check_units
 from mapquality.io.maps import conversion_notice as conversion_notice
+from mapquality.io.maps import coordinate_resolution_notice as coordinate_resolution_notice
 from mapquality.io.maps import dropped_notice as dropped_notice
 from mapquality.io.maps import in_metres as in_metres
 from mapquality.io.maps import read_map as read_map
 from mapquality.io.maps import reading_notices as reading_notices
 from mapquality.io.maps import time_resolution_notice as time_resolution_notice
-from mapquality.io.maps import coordinate_resolution_notice as coordinate_resolution_notice
 from mapquality.io.maps import unit_undeclared as unit_undeclared
 from mapquality.io.maps import write_map as write_map
 from mapquality.io.npz import read_npz as read_npz
@@ -49,6 +49,7 @@ __all__ = [
     "check_units",
     "choose_origin",
     "conversion_notice",
+    "coordinate_resolution_notice",
     "detect_time_unit",
     "dropped_notice",
     "find_time_field",
@@ -64,7 +65,6 @@ __all__ = [
     "reading_notices",
     "rotation_to_quat_xyzw",
     "scan_paths",
-    "coordinate_resolution_notice",
     "time_resolution_notice",
     "to_seconds",
     "unit_undeclared",

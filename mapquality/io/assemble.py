@@ -198,6 +198,14 @@ def assemble_map(
         if n_stray:
             finite &= ~stray
             meta["dropped_stray_time"] = n_stray
+    # ---- no-return placeholders: many drivers write a beam without a return as (0, 0, 0) (the
+    # fast_gicp Velodyne scans hold 5,032 and 5,107 of them, 7%); no surface lies at the sensor,
+    # and a point exactly there twice is none of a map
+    at_origin = finite & (world[:, 0] == 0.0) & (world[:, 1] == 0.0) & (world[:, 2] == 0.0)
+    n_origin = int(np.count_nonzero(at_origin))
+    if n_origin >= 2:
+        finite &= ~at_origin
+        meta["dropped_at_origin"] = n_origin
     n_bad = int(n - np.count_nonzero(finite))
     if n_bad == n:
         raise EmptyMapError(f"{source}: all {n} points have a non-finite coordinate or time")
@@ -206,7 +214,8 @@ def assemble_map(
     }
     dropped = None
     if n_bad:
-        msg = f"{source}: dropped {n_bad} of {n} points with a non-finite coordinate or time, or a stray time"
+        msg = (f"{source}: dropped {n_bad} of {n} points with a non-finite coordinate or time, a stray time, "
+               "or at (0, 0, 0)")
         warnings.warn(msg, DroppedPointsWarning, stacklevel=3)
         bad = ~finite
         dropped = DroppedRows(

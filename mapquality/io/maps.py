@@ -167,14 +167,20 @@ def dropped_notice(pmap: PointMap) -> str | None:
         return None
     k = d.index.shape[0]
     stray = int(pmap.metadata.get("dropped_stray_time", 0))
+    zero = int(pmap.metadata.get("dropped_at_origin", 0))
     have, were = ("has", "was") if k == 1 else ("have", "were")
-    why = "a non-finite coordinate or time"
+    reasons = []
+    if k - stray - zero:
+        reasons.append("a non-finite coordinate or time" + (f" ({k - stray - zero:,})" if stray or zero else ""))
     if stray:
         from mapquality.io.times import STRAY_SPANS
 
-        far = (f"a time far outside the rest of the recording (more than {STRAY_SPANS:g} times its span away: a lost "
-               f"or garbage stamp)")
-        why = far if stray == k else f"{why}, or {far}: {stray:,} of them"
+        reasons.append(f"a time far outside the rest of the recording (more than {STRAY_SPANS:g} times its span away: "
+                       "a lost or garbage stamp)" + (f" ({stray:,})" if len(reasons) or zero else ""))
+    if zero:
+        reasons.append("coordinates exactly (0, 0, 0) (a driver's placeholder for a beam without a return)"
+                       + (f" ({zero:,})" if reasons else ""))
+    why = reasons[0] if len(reasons) == 1 else ", ".join(reasons[:-1]) + ", or " + reasons[-1]
     return (f"{k:,} of the file's {d.n_file_rows:,} points {have} {why} and {were} "
             f"left out of the analysis; files written keep them in place (patch -1, pred 0)")
 

@@ -129,8 +129,11 @@ def test_load_select_label_undo_reload(browser: Any, srv: Any) -> None:
 
     page.get_by_role("button", name="Undo").click()
     wait_for(lambda: patch_labels(srv, p) == {0}, 15, "undo")
+    # what the user sees follows: the patch's colours as before the label, then red again
+    wait_for(lambda: np.array_equal(np.array(ui.cloud.colors)[mask], colours_before[mask]), 10, "undone colours")
     page.get_by_role("button", name="Redo").click()
     wait_for(lambda: patch_labels(srv, p) == {2}, 15, "redo")
+    wait_for(lambda: np.all(np.array(ui.cloud.colors)[mask] == [220, 40, 40]), 10, "redone colours")
 
     page.reload()
     page.wait_for_selector("canvas", timeout=30_000)
@@ -246,6 +249,47 @@ def test_the_when_list_selects_the_data_of_a_window_and_flies_there(browser: Any
     finally:
         pm.pmap.times_s = times
         s.prediction = before
+
+
+def test_retrain_and_revert_with_a_window_picked_finish(browser: Any, srv: Any) -> None:
+    """A pick in the When list, then Retrain and Revert: each new prediction's list replaces the
+    dropdown's options, which fired its callback with no client and failed both half way (the
+    map recoloured, the panel naming the model before, the status "retrain failed")."""
+    import dataclasses
+
+    s = srv.session
+    pm = s.prepared
+    before, times = s.prediction, pm.pmap.times_s
+    a = pm.patches.assignment
+    table = np.unique(a[(times >= 300) & (a >= 0)])
+    on_table = np.isin(a, table)
+    t = times.copy()
+    t[on_table] = 300.0 + 5.0 * np.argsort(np.argsort(t[on_table])) / on_table.sum()
+    pred = np.ones(pm.n_patches, dtype=np.uint8)
+    pred[table] = 2
+    pm.pmap.times_s = t
+    s.prediction = dataclasses.replace(before, patch_pred=pred,
+                                       point_pred=np.where(a >= 0, pred[np.maximum(a, 0)], 0).astype(np.uint8))
+    model_before = srv.model_path
+    try:
+        page, ui = open_page(browser, srv)
+        page.locator("input[value='(pick a time window)']").first.click()
+        page.get_by_role("option", name="1. local error 300.0-305.0 s").first.click()
+        wait_for(lambda: sorted(ui.selection) == sorted(table.tolist()), 15, "the window's patches to be selected")
+        big = np.argsort(-pm.patches.n_points)
+        srv.relabel([int(big[0]), int(big[3])], 1, client="test")
+        srv.relabel([int(big[1]), int(big[2])], 2, client="test")
+        page.get_by_text("Train").first.click()
+        page.get_by_role("button", name="Retrain from hand labels").click()
+        wait_for(lambda: srv.model_path != model_before and not srv.busy, 90, "the retrain to finish")
+        assert "failed" not in srv.status_text, srv.status_text
+        page.get_by_text(f"Model v{srv.model.version}").first.wait_for(timeout=10_000)
+        page.get_by_role("button", name="Revert").first.click()
+        wait_for(lambda: srv.model_path == model_before and not srv.busy, 60, "the revert to finish")
+        assert "failed" not in srv.status_text, srv.status_text
+        page.close()
+    finally:
+        pm.pmap.times_s = times
 
 
 def test_retrain_shows_confusion_matrix(browser: Any, srv: Any) -> None:
