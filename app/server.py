@@ -258,7 +258,16 @@ class InspectorServer:
         back to it), with a notice; a file that cannot be read is left, with a log line."""
         from mapquality.pipeline import MapQualityModel
 
-        found = sorted(map_path.with_name(map_path.name + ".models").glob("model_v*.json"), key=_version_of)
+        folder = map_path.with_name(map_path.name + ".models")
+        found = sorted(folder.glob("model_v*.json"), key=_version_of)
+        chosen = _model_in_use(folder)
+        if chosen == "":  # reverted to the model the inspector starts with: keep to it
+            if found:
+                self.notices.append("Using the model this map was reverted to last time; a retrained one "
+                                    f"(newest: {found[-1].name}) is beside it in {folder.name}.")
+            return
+        if chosen is not None:
+            found = [p for p in found if p.name != chosen] + [p for p in found if p.name == chosen]
         for path in reversed(found):
             try:
                 model = MapQualityModel.load(path)
@@ -774,10 +783,14 @@ class InspectorServer:
     def _update_panel(self, ui: ClientUI) -> None:
         s = self.session
         n = len(ui.selection)
-        ui.handles["selinfo"].content = (
-            "_Nothing selected: click a patch._" if n == 0 else
-            f"**{n} patch{'es' if n > 1 else ''} selected** "
-            f"({int(sum(int(s.prepared.patches.n_points[p]) for p in ui.selection)) if s else 0:,} points)")
+        sel = np.asarray(ui.selection, dtype=np.int64)
+        if s is None or n == 0:
+            ui.handles["selinfo"].content = views.selection_markdown(0, None, np.zeros(0, np.uint8))
+        else:
+            ui.handles["selinfo"].content = views.selection_markdown(
+                int(s.prepared.patches.n_points[sel].sum()),
+                None if s.prediction is None else np.asarray(s.prediction.patch_pred)[sel],
+                s.patch_hand_labels()[sel])
         if s is None or n == 0:
             ui.handles["panel"].content = views.patch_panel_markdown({})
             return
@@ -1099,6 +1112,7 @@ class InspectorServer:
             nonlocal path
             path = self._models_dir() / f"model_v{model.version}.json"
             model.save(path)
+            _record_model_in_use(path.parent, path.name)
             with self._lock:
                 self.model, self.model_path = model, path
                 self.model_history.append((model, path))
@@ -1194,6 +1208,9 @@ class InspectorServer:
             self.model, self.model_path = self.model_history[-1]
             self.last_retrain = None
             s.prediction = self.model.predict(s.prepared)
+            # a restart keeps to it (it adopted the newest retrained model again)
+            in_folder = self.model_path is not None and self.model_path.parent == self._models_dir()
+            _record_model_in_use(self._models_dir(), self.model_path.name if in_folder and self.model_path else "")
         self._recolour_all()
         for u in list(self._uis.values()):
             self._show_metrics(u, None)
@@ -1370,6 +1387,30 @@ def _check_memory(n_points: int, name: str) -> None:
             f"its {n_points:,} points need about {format_bytes(need)} to prepare and {format_bytes(avail)} is free: "
             f"classify it in tiles instead ('mapquality classify {name} --tile 100 --html {Path(name).stem}.html' "
             "and open the page)")
+
+
+#: The file beside a map's retrained models that names the one in use ("" for the model the
+#: inspector was started with), so that a Revert outlives a restart.
+MODEL_IN_USE = "in_use.json"
+
+
+def _model_in_use(folder: Path) -> str | None:
+    """The name of the model a map's inspector used last (``""``: the one it starts with), or None
+    when nothing was recorded (an unreadable record counts as none)."""
+    try:
+        name = json.loads((folder / MODEL_IN_USE).read_text())["model"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return name if isinstance(name, str) else None
+
+
+def _record_model_in_use(folder: Path, name: str) -> None:
+    from mapquality.pipeline import write_text_atomic
+
+    try:
+        write_text_atomic(folder / MODEL_IN_USE, json.dumps({"model": name}))
+    except OSError as exc:  # a read-only folder: the next start takes the newest model, as before
+        logger.warning("could not record the model in use in %s: %s", folder, exc)
 
 
 def _verdict(before: float | None, after: float | None, n: int) -> str:

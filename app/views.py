@@ -196,13 +196,32 @@ def _margin_note(pred: Any, p_suspicious: Any) -> str:
     return ""
 
 
+def selection_markdown(n_points: int, pred: np.ndarray | None, hand: np.ndarray) -> str:
+    """The line over the patch panel: how many patches are selected, their points, and for more
+    than one what they are predicted and hand-labelled (``pred`` / ``hand``: (n,) codes of the
+    selected patches), so a box of patches is not labelled blind."""
+    n = int(hand.shape[0])
+    if n == 0:
+        return "_Nothing selected: click a patch._"
+    text = f"**{n} patch{'es' if n > 1 else ''} selected** ({n_points:,} points)"
+    if n > 1:
+        def counts(codes: np.ndarray, skip_zero: bool) -> str:
+            parts = [f"{int((codes == c).sum())} {LABEL_SHORT_NAMES[c]}" for c in (1, 2, 3, 0)
+                     if (codes == c).any() and not (skip_zero and c == 0)]
+            return ", ".join(parts) or "none"
+        if pred is not None:
+            text += f" · predicted: {counts(pred, False)}"
+        text += f" · hand: {counts(hand, True)}"
+    return text
+
+
 def patch_panel_markdown(info: dict[str, Any]) -> str:
     """Markdown for the patch panel from :meth:`app.state.InspectorState.patch_info`."""
     if not info:
         return "_Click a patch (shift+click adds, ctrl+click removes, shift+drag selects a box)._"
     head = [
         f"**Patch {info['id']}** · {info['n_points']:,} points",
-        f"predicted **{info['pred_name']}** ({_fmt_p(info['confidence'])}) · hand: **{info['hand_name']}**",
+        f"predicted **{info['pred_name']}** (confidence {_fmt_p(info['confidence'])}) · hand: **{info['hand_name']}**",
         f"p(suspicious) {_fmt_p(info['p_suspicious'])} · p(loop | susp.) {_fmt_p(info['p_loop'])}",
     ]
     why = _margin_note(info.get("pred"), info.get("p_suspicious"))
@@ -218,7 +237,7 @@ def patch_panel_markdown(info: dict[str, Any]) -> str:
         head.append(f"time {_fmt(t0)} – {_fmt(t1)} s (span {_fmt(t1 - t0)} s)")
     head.append(f"neighbours: {', '.join(str(n) for n in info['neighbours']) or 'none'}")
     if info.get("n_selected", 1) > 1:
-        head.insert(0, f"_{info['n_selected']} patches selected; showing the last clicked._")
+        head.insert(0, f"_{info['n_selected']} patches selected; showing the last one selected._")
     table = ["| feature | raw | transformed |", "|---|---:|---:|"]
     for name, raw, tr in info["features"]:
         table.append(f"| {html.escape(name)} | {_fmt(raw)} | {_fmt(tr)} |")

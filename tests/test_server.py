@@ -169,6 +169,14 @@ def test_a_retrain_is_called_better_or_worse_only_past_what_its_patches_can_tell
                                                  n_patches=3, n_shown=10)
 
 
+def test_a_selection_of_several_patches_says_what_they_are() -> None:
+    # a box of 14 patches was labelled blind: the line over the panel counts them by class
+    assert views.selection_markdown(0, None, np.zeros(0, np.uint8)) == "_Nothing selected: click a patch._"
+    assert views.selection_markdown(120, np.array([2]), np.array([0], np.uint8)) == "**1 patch selected** (120 points)"
+    assert views.selection_markdown(3210, np.array([1, 1, 2, 3, 2]), np.array([0, 1, 0, 0, 0], np.uint8)) == (
+        "**5 patches selected** (3,210 points) · predicted: 2 plausible, 2 local error, 1 loop closure · hand: 1 plausible")
+
+
 def test_patch_panel_says_where_the_copy_is() -> None:
     ev = {"doubled_share": 0.87, "near_share": 0.5, "loose_share": 0.9, "offset_m": 1.234, "gap_s": 120.0}
     assert views.evidence_sentence(ev) == (
@@ -192,9 +200,9 @@ def test_patch_panel_says_where_the_copy_is() -> None:
             "features": [("x1_inv_mse", 2.0, 0.5)], "time_span": (1.0, 3.0)}
     md = views.patch_panel_markdown(info)
     paragraphs = md.split("\n\n")
-    assert paragraphs[1].startswith("predicted **local error** (0.80)") and paragraphs[2] == "p(suspicious) 0.80 · p(loop | susp.) 0.10"
+    assert paragraphs[1].startswith("predicted **local error** (confidence 0.80)") and paragraphs[2] == "p(suspicious) 0.80 · p(loop | susp.) 0.10"
     tiny = views.patch_panel_markdown(dict(info, p_suspicious=2e-7, p_loop=float("nan"), confidence=0.9999))
-    assert "p(suspicious) <0.01 · p(loop | susp.) –" in tiny and "(>0.99)" in tiny
+    assert "p(suspicious) <0.01 · p(loop | susp.) –" in tiny and "(confidence >0.99)" in tiny
     assert paragraphs[3].startswith("copy: 87%") and paragraphs[5] == "neighbours: 3, 9"
     assert paragraphs[6] == "| feature | raw | transformed |\n|---|---:|---:|\n| x1_inv_mse | 2 | 0.5 |"
     shown = views.patch_panel_markdown(dict(info, copy_shown=4321)).split("\n\n")
@@ -821,6 +829,13 @@ def test_a_restart_keeps_the_model_retrained_on_the_map(tmp_path: Path) -> None:
         assert any(n.startswith(f"Using model v{srv.model.version}, retrained on this map") for n in srv.notices)
         srv._on_revert(types.SimpleNamespace(client_id=-1))
         assert srv.model_path == default_model_path()
+    finally:
+        srv.stop()
+    # the revert outlives a restart (the newest retrained model was taken again)
+    srv = run_server(path, None, port=free_port(), block=False, work_dir=tmp_path / "work", prior=False)
+    try:
+        assert srv.wait_ready(120) and srv.model_path == default_model_path() and len(srv.model_history) == 1
+        assert any(n.startswith("Using the model this map was reverted to last time") for n in srv.notices)
     finally:
         srv.stop()
     srv = run_server(path, default_model_path(), port=free_port(), block=False, work_dir=tmp_path / "work",
