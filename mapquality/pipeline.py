@@ -278,6 +278,9 @@ def prepare(
         timings["segment"] = time.perf_counter() - t0
         if patches.n_patches == 0:
             notices.append(_no_patch_notice(pts, cfg))
+        few = few_in_patches_notice(patches)
+        if few:
+            notices.append(few)
         for note in (floor_notice(patches.sigma_m, patches.sigma_source, patches.info),
                      sparse_notice(patches.sigma_m, patches.sigma_source, patches.info,
                                    cfg.segmentation.voxel_size_m)):
@@ -395,6 +398,23 @@ def duplicate_notice(pmap: PointMap) -> str | None:
             f"(the same {same}): each counts again in its patch, so the map is analysed as denser than it is "
             "(more, smaller patches, a lower noise estimate, other flags); if they are not real, remove the "
             "duplicates first")
+
+
+#: Under this share of a map's points in a patch, the rest is said to be left unjudged.
+FEW_IN_PATCHES = 0.5
+
+
+def few_in_patches_notice(patches: PatchSet) -> str | None:
+    """The sentence telling the user that most of the map is in no plane patch (so neither
+    judged nor flagged), or None: vegetation and clutter, or a map too sparse or too filtered
+    for planes (the fast_gicp pair voxel-filtered at 0.4 m kept 37% of its points in patches)."""
+    n = int(patches.assignment.shape[0])
+    inside = int(np.count_nonzero(patches.assignment >= 0))
+    if n == 0 or patches.n_patches == 0 or inside >= FEW_IN_PATCHES * n:
+        return None
+    return (f"only {inside / n:.0%} of the map's points are in a plane patch; the other {n - inside:,} (vegetation, "
+            "clutter, or surfaces too sparse for planes: a map thinned or voxel-filtered hard) are not judged, "
+            "so no flag there says nothing of them")
 
 
 def _no_patch_notice(points_xyz: np.ndarray, cfg: PipelineConfig) -> str:

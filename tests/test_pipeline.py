@@ -617,3 +617,16 @@ def test_the_summary_gives_the_noise_and_says_which_flags_are_at_the_margin():
     rep = {"n_patches": 3, "patch_counts": {"1": 2, "2": 1, "3": 0}, "sigma_m": 0.0461, "sigma_source": "estimated"}
     assert classification_lines(rep, [])[0] == ("3 patches (noise sigma 4.6 cm, estimated): 2 plausible, 1 local error, "
                                                 "0 loop closure")
+
+
+def test_a_map_mostly_in_no_patch_says_the_rest_is_not_judged():
+    from mapquality.patches import build_patches
+    from mapquality.pipeline import few_in_patches_notice
+
+    xyz = np.random.default_rng(0).uniform(0, 10, (1000, 3))
+    assign = np.full(1000, -1)
+    assign[:300] = 0
+    note = few_in_patches_notice(build_patches(xyz, assign, hulls=False))
+    assert note is not None and note.startswith("only 30% of the map's points are in a plane patch; the other 700 ")
+    assign[:500] = 0
+    assert few_in_patches_notice(build_patches(xyz, assign, hulls=False)) is None
