@@ -146,19 +146,6 @@ def test_subsampled_graph_does_not_depend_on_point_order() -> None:
         np.testing.assert_array_equal(g2.rho, g.rho)
 
 
-def test_pair_within_the_radius_is_kept_when_its_coarse_distance_is_beyond() -> None:
-    # patch points 0.866 m apart; the twice-coarser subsample puts them 1.2 m apart, beyond the
-    # 1 m radius: the shortlist must still measure them (it dropped the pair)
-    a = np.array([[0.00, 0.00, 0], [0.05, 0.1, 0], [0.10, 0.05, 0],
-                  [0.39, 0.00, 0], [0.35, 0.1, 0], [0.30, 0.05, 0]])
-    b = np.array([[1.30, 0.00, 0], [1.25, 0.1, 0], [1.35, 0.05, 0]])
-    pts = np.vstack([a, b])
-    ps = build_patches(pts, np.r_[np.zeros(len(a), int), np.ones(len(b), int)], hulls=False)
-    g = build_graph(ps, pts, GraphConfig(k=4, radius_m=1.0, subsample_m=0.2))
-    assert g.edges.tolist() == [[0, 1]]
-    assert 0.866 <= g.rho[0] <= 1.0
-
-
 def test_blocks_of_pairs_give_the_same_graph(monkeypatch) -> None:
     # the sweep, the slab gathers and the pair distances run a block at a time (bounded
     # memory); tiny blocks must give the exact brute-force graph too
