@@ -384,9 +384,9 @@ def duplicate_notice(pmap: PointMap) -> str | None:
     same coordinates, and time when it has one), or None.
 
     A map saved with its points twice (accumulated twice, two exports merged) is analysed as
-    denser than it is: on the fast_gicp pair voxel-filtered at 0.1 m, every point written twice
-    gave 227 patches against 126 and 37 flagged against 18, and a noise estimate of 3.0 mm
-    against 4.6. Told, not removed: the output keeps every row of the file.
+    denser than it is: the fast_gicp pair voxel-filtered at 0.1 m with every point written twice
+    gave 234 patches against 129 and 45 flagged against 25 (``bench/sparse.py``). Told, not
+    removed: the output keeps every row of the file.
     """
     cols = pmap.points_xyz if pmap.times_s is None else np.column_stack([pmap.points_xyz, pmap.times_s])
     h = np.sort(coordinate_hash(cols))

@@ -9,8 +9,9 @@ or two apart, or separated by the unflagged points between them (a window, a gap
 scan), are one region, and the two sides of a street are two. Local errors and loop closures
 are joined only to their own kind: a revisit without its loop closure doubles a whole stretch of
 the map, one region however large, and the failed scan matches within it stay places of their
-own. A patch is in one region, that of most of its flagged points. Each region says what its points are called, where it is (centroid in the file's frame
-and unit, extent in metres), how far its copies are (the median copy offset of its points'
+own. A patch is in one region, that of most of its flagged points. Each region says what its
+points are called, where it is (centroid in the file's frame and unit, extent in metres), how
+far its copies are (the median copy offset of its points'
 patches, when the classification has the second-layer evidence), when its data was built (the
 passes over it: stretches of the recording :data:`PASS_GAP_S` apart, seconds from its start; a
 revisit shows as two), how much of it is the odd one out where it is doubled (built in fewer

@@ -606,6 +606,8 @@ def test_no_return_placeholders_at_the_origin_are_left_out_and_written_back(tmp_
     (tmp_path / "one.ply").write_bytes(ply_bytes("binary_little_endian", props, rows[:3]))
     one = read_map(tmp_path / "one.ply")
     assert one.n_points == 3 and "dropped_at_origin" not in one.metadata
+    (tmp_path / "only.ply").write_bytes(ply_bytes("binary_little_endian", props, [rows[1], rows[3]]))
+    assert read_map(tmp_path / "only.ply").n_points == 2  # nothing but the origin: no placeholders of points
 
 
 # ----------------------------------------------------------------------------- origin

@@ -200,10 +200,11 @@ def assemble_map(
             meta["dropped_stray_time"] = n_stray
     # ---- no-return placeholders: many drivers write a beam without a return as (0, 0, 0) (the
     # fast_gicp Velodyne scans hold 5,032 and 5,107 of them, 7%); no surface lies at the sensor,
-    # and a point exactly there twice is none of a map
+    # and a point exactly there twice is none of a map (a file of nothing else is left as it is:
+    # there are no points among them to be placeholders of)
     at_origin = finite & (world[:, 0] == 0.0) & (world[:, 1] == 0.0) & (world[:, 2] == 0.0)
     n_origin = int(np.count_nonzero(at_origin))
-    if n_origin >= 2:
+    if 2 <= n_origin < int(np.count_nonzero(finite)):
         finite &= ~at_origin
         meta["dropped_at_origin"] = n_origin
     n_bad = int(n - np.count_nonzero(finite))
