@@ -1,23 +1,30 @@
 """Train the bundled default model (mapquality/models/default_model.json) on synthetic maps.
 
-    .venv/bin/python scripts/train_default_model.py [--out mapquality/models/default_model.json] [--seed-offset K]
+    .venv/bin/python scripts/train_default_model.py [--out mapquality/models/default_model.json] [--seed-offset K ...]
 
-``--seed-offset K`` trains the same recipe on seeds 901+K..905+K instead: another draw of
-training maps, to see how much a model's behaviour depends on which maps it saw (the README's
-"Short recordings" used K = 10 and 20).
+The recipe is two ``paper`` and three ``small`` maps (seeds 901-905), in three draws: seeds
+901+K..905+K for K = 0, 10 and 20, fifteen maps in all (``--seed-offset K`` alone trains one
+draw). Training seeds (900+) are disjoint from every seed the tests, benchmarks and sample maps
+use, so no figure in the README is measured on a map the default model was trained on.
 
-Training seeds (900+) are disjoint from every seed the tests, benchmarks and sample maps use, so
-no figure in the README is measured on a map the default model was trained on.
+Why three draws: one draw's model depended on which maps it saw (three draws flagged 0.11 to
+0.22 of the real fast_gicp pair as registered, in the version before), and the bundled file of
+that recipe could no longer be made again after the features changed. In the runs made while
+choosing (2026-12-22, ``mapquality evaluate --model M`` pooled over the held-out ``paper``
+seeds 11, 12, 21 and 22, and ``bench/realdata.py --model M``) the three draws together scored
+accuracy 0.809, balanced 0.766, against 0.790 / 0.756 for the first draw alone, and found more
+of the fast_gicp pair's 5 cm shift (0.49 against 0.32), with as many flags on the real scans as
+registered (0.19 of the pair's points, 113 of the Ouster frames' 773 patches, against 0.20 and
+105).
 
-More paper maps were tried (seeds 901-904, with and without the small ones): on the held-out
-paper seeds 21 and 22 they scored accuracy 0.825-0.833 against 0.808 for this recipe (balanced
-0.778-0.786 against 0.776), but on the real Ouster frames as posed (``bench/realdata.py --model
-M``) they flagged 35-41 patches, 1.1-1.4% of the points, against 3 patches, 0.07%: more flags on
-a map that has no known error, so this recipe stays.
+More paper maps in one draw were tried before (seeds 901-904, with and without the small ones):
+on the held-out paper seeds they scored higher, but flagged far more of the real Ouster frames as
+posed, a map with no known error (``bench/realdata.py --model M``), so the draw stays two paper
+maps to three small ones.
 
-The bundled file was fitted on 2026-12-14 by an earlier version of the features and is not what
-this script makes today (README, "Accuracy", row (f): the spread of three of today's draws on
-the real scans, and where the bundled model lies in it).
+The file is what this script makes: ``tests/test_pipeline.py`` does not retrain it (eight minutes
+here), but the model's ``provenance`` says the command and the training maps, and the fit is
+deterministic (two runs of the script gave the same model but for ``trained_at``).
 """
 
 from __future__ import annotations
@@ -35,9 +42,10 @@ TRAINING = (("paper", 901), ("paper", 902), ("small", 903), ("small", 904), ("sm
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "mapquality" / "models" / "default_model.json")
-    ap.add_argument("--seed-offset", type=int, default=0, help="train on seeds 901+K..905+K (another draw)")
+    ap.add_argument("--seed-offset", type=int, nargs="+", default=[0, 10, 20],
+                    help="train on seeds 901+K..905+K for each K (default: the three draws 0, 10, 20)")
     args = ap.parse_args()
-    training = [(preset, seed + args.seed_offset) for preset, seed in TRAINING]
+    training = [(preset, seed + k) for k in args.seed_offset for preset, seed in TRAINING]
     t0 = time.perf_counter()
     prepared = []
     for preset, seed in training:
