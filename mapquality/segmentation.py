@@ -1114,8 +1114,9 @@ def sparse_notice(sigma_m: float | None, sigma_source: str, info: dict[str, floa
 
     Such cells hold edges, corners and doubled surfaces as well as noise, so the estimate runs
     high: 4.6 cm for the 2 cm noise of a 150k-point synthetic ``small`` map (2.2 cm at 600k
-    points of the same scene), 2.8 cm on a real Ouster map voxel-filtered at 0.2 m against
-    1.5 cm unfiltered -- and an offset under 3 sigma is not seen as a doubled surface.
+    points of the same scene), 3.2 cm on the real Ouster frames voxel-filtered at 0.2 m and
+    5.4 cm at 0.4 m against 1.5 cm unfiltered (``bench/sparse.py``) -- and an offset under
+    3 sigma is not seen as a doubled surface.
     """
     used = info.get("voxel_size_m")
     if sigma_source != "estimated" or sigma_m is None or not isinstance(used, (int, float)):
@@ -1125,7 +1126,7 @@ def sparse_notice(sigma_m: float | None, sigma_source: str, info: dict[str, floa
     return (
         f"the map is sparse for estimating its noise (cells had to grow to {float(used):.2g} m to hold "
         f"enough points, and cells that large hold edges and doubled surfaces as well as noise): the "
-        f"noise sigma estimated, {sigma_m * 100:.2g} cm, may be well above the sensor's (2-3 times on "
+        f"noise sigma estimated, {sigma_m * 100:.2g} cm, may be well above the sensor's (2-4 times on "
         f"sparse or voxel-filtered test maps), and offsets under about {3 * sigma_m * 100:.0f} cm are not "
         "judged errors; if the sensor's range noise is known, give it with --sigma"
     )
