@@ -544,7 +544,7 @@ class InspectorServer:
             h["extra"] = gui.add_text("Extra labelled maps", "", hint="comma-separated paths of maps with a label field or sidecar")
             h["prior"] = gui.add_checkbox(
                 "Also learn from the synthetic maps (while you have fewer labels)", initial_value=self.prior,
-                hint="the bundled model's three small synthetic training maps, beside your labels: "
+                hint="three of the bundled model's small synthetic training maps, beside your labels: "
                      "a retrain on a few labels of one map alone is unstable; beside these it keeps "
                      "what they teach and your labels adjust it")
             h["retrain"] = gui.add_button("Retrain from hand labels", icon=viser.Icon.REFRESH, color="blue")

@@ -1220,7 +1220,7 @@ def write_text_atomic(path: Path, text: str) -> None:
 
 
 # ----------------------------------------------------------------------------- synthetic prior
-#: Synthetic maps a retrain on a user's own labels also learns from (the bundled model's three
+#: Synthetic maps a retrain on a user's own labels also learns from (three of the bundled model's
 #: small training maps, ~150k points each, ~10 s to make and prepare). Labels of one small map
 #: alone move a model little and noisily; with these beside them, a model of the user's scanner
 #: keeps what the synthetic maps teach and learns what the labels add (``bench/labelling.py``).
