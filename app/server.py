@@ -104,6 +104,8 @@ class ClientUI:
     mode: str = "predicted"
     show: str = "all"
     point_size: float = 0.0
+    home_pos: np.ndarray | None = None  # where the camera was sent when the map was shown
+    home_checked: bool = False  # the client's first camera report was compared with it
 
 
 class InspectorServer:
@@ -471,8 +473,25 @@ class InspectorServer:
         self._build_gui(ui)
         with self._lock:
             self._uis[client.client_id] = ui
+        client.camera.on_update(lambda _cam: self._first_camera_report(ui))
         if self.session is not None:
             self._build_scene(ui, move_camera=True)
+
+    def _first_camera_report(self, ui: ClientUI) -> None:
+        """Send the home view again if the tab's first camera report is not it: a tab that
+        reported its own starting camera after the server set one (a reload on a busy machine)
+        opened looking past the map."""
+        if ui.home_checked or ui.home_pos is None or self.session is None:
+            return
+        ui.home_checked = True
+        try:
+            pos = np.asarray(ui.client.camera.position, dtype=np.float64)
+        except (AssertionError, AttributeError, TypeError, ValueError):
+            return
+        _, _, ext = home_view(self.session.display_xyz, self._fov(ui))
+        if np.linalg.norm(pos - ui.home_pos) > 1e-3 * max(ext, 1e-6):
+            logger.debug("tab %s reported another camera than the home view; sent again", ui.client.client_id)
+            self._move_camera_home(ui)
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
         with self._lock:
@@ -631,6 +650,7 @@ class InspectorServer:
         if s is None:
             return
         pos, centre, ext = home_view(s.display_xyz, self._fov(ui))
+        ui.home_pos = np.asarray(pos, dtype=np.float64)
         with ui.client.atomic():
             ui.client.camera.far = 20 * ext
             # viser moves the target along with the position (keeping the view direction), so
