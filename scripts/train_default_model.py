@@ -24,7 +24,8 @@ maps to three small ones.
 
 The file is what this script makes: ``tests/test_pipeline.py`` does not retrain it (eight minutes
 here), but the model's ``provenance`` says the command and the training maps, and the fit is
-deterministic (two runs of the script gave the same model but for ``trained_at``).
+deterministic (two runs of the script gave the same model but for ``trained_at`` and
+``train_seconds``).
 """
 
 from __future__ import annotations
