@@ -105,6 +105,7 @@ class ClientUI:
     show: str = "all"
     point_size: float = 0.0
     home_pos: np.ndarray | None = None  # where the camera was sent when the map was shown
+    home_tol: float = 0.0  # how far from it a reported camera is another one (metres)
     home_checked: bool = False  # the client's first camera report was compared with it
 
 
@@ -488,8 +489,7 @@ class InspectorServer:
             pos = np.asarray(ui.client.camera.position, dtype=np.float64)
         except (AssertionError, AttributeError, TypeError, ValueError):
             return
-        _, _, ext = home_view(self.session.display_xyz, self._fov(ui))
-        if np.linalg.norm(pos - ui.home_pos) > 1e-3 * max(ext, 1e-6):
+        if np.linalg.norm(pos - ui.home_pos) > ui.home_tol:
             logger.debug("tab %s reported another camera than the home view; sent again", ui.client.client_id)
             self._move_camera_home(ui)
 
@@ -650,7 +650,7 @@ class InspectorServer:
         if s is None:
             return
         pos, centre, ext = home_view(s.display_xyz, self._fov(ui))
-        ui.home_pos = np.asarray(pos, dtype=np.float64)
+        ui.home_pos, ui.home_tol = np.asarray(pos, dtype=np.float64), 1e-3 * max(float(ext), 1e-6)
         with ui.client.atomic():
             ui.client.camera.far = 20 * ext
             # viser moves the target along with the position (keeping the view direction), so
@@ -803,17 +803,15 @@ class InspectorServer:
     def _update_panel(self, ui: ClientUI) -> None:
         s = self.session
         n = len(ui.selection)
-        sel = np.asarray(ui.selection, dtype=np.int64)
         if s is None or n == 0:
             ui.handles["selinfo"].content = views.selection_markdown(0, None, np.zeros(0, np.uint8))
-        else:
-            ui.handles["selinfo"].content = views.selection_markdown(
-                int(s.prepared.patches.n_points[sel].sum()),
-                None if s.prediction is None else np.asarray(s.prediction.patch_pred)[sel],
-                s.patch_hand_labels()[sel])
-        if s is None or n == 0:
             ui.handles["panel"].content = views.patch_panel_markdown({})
             return
+        sel = np.asarray(ui.selection, dtype=np.int64)
+        ui.handles["selinfo"].content = views.selection_markdown(
+            int(s.prepared.patches.n_points[sel].sum()),
+            None if s.prediction is None else np.asarray(s.prediction.patch_pred)[sel],
+            s.patch_hand_labels()[sel])
         info = s.patch_info(ui.selection[-1])
         info["n_selected"] = n
         if self._shows_copy(ui):
@@ -1229,8 +1227,9 @@ class InspectorServer:
             self.last_retrain = None
             s.prediction = self.model.predict(s.prepared)
             # a restart keeps to it (it adopted the newest retrained model again)
-            in_folder = self.model_path is not None and self.model_path.parent == self._models_dir()
-            _record_model_in_use(self._models_dir(), self.model_path.name if in_folder and self.model_path else "")
+            folder = self._models_dir()
+            retrained = self.model_path is not None and self.model_path.parent == folder
+            _record_model_in_use(folder, self.model_path.name if retrained and self.model_path else "")
         self._recolour_all()
         for u in list(self._uis.values()):
             self._show_metrics(u, None)

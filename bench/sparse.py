@@ -54,11 +54,6 @@ def one_per_voxel(xyz: np.ndarray, voxel_m: float) -> np.ndarray:
     return np.sort(order[first])
 
 
-def subset(pmap: PointMap, idx: np.ndarray) -> PointMap:
-    return PointMap(pmap.points_xyz[idx], None if pmap.times_s is None else pmap.times_s[idx],
-                    fields={k: np.asarray(v)[idx] for k, v in pmap.fields.items()})
-
-
 def with_sigma(model: MapQualityModel, sigma_m: float | None) -> MapQualityModel:
     """A copy of ``model`` with ``--sigma`` (None: estimated), as the command line sets it."""
     import copy
@@ -74,7 +69,7 @@ def synthetic_rows(model: MapQualityModel, voxels: list[float]) -> list[list]:
     dense = synth_map("small", 1, 600_000)
     cases += [(f"small, 600k points, voxel {v:g} m" if v else "small, 600k points", dense, v) for v in voxels]
     for name, pmap, v in cases:
-        m = subset(pmap, one_per_voxel(pmap.points_xyz, v))
+        m = pmap.subset(one_per_voxel(pmap.points_xyz, v))
         t0 = time.perf_counter()
         est = evaluate_map(m, model)
         given = evaluate_map(m, with_sigma(model, 0.02))

@@ -192,7 +192,7 @@ class LabelStore:
                 fd = None
             self._disk_depth = 1
             try:
-                if self._disk_stamp() != self._stamp and self.path.exists():
+                if self.changed_on_disk():
                     self._take_over()
                 yield
             finally:
