@@ -278,10 +278,8 @@ def prepare(
         timings["segment"] = time.perf_counter() - t0
         if patches.n_patches == 0:
             notices.append(_no_patch_notice(pts, cfg))
-        few = few_in_patches_notice(patches)
-        if few:
-            notices.append(few)
-        for note in (floor_notice(patches.sigma_m, patches.sigma_source, patches.info),
+        for note in (few_in_patches_notice(patches),
+                     floor_notice(patches.sigma_m, patches.sigma_source, patches.info),
                      sparse_notice(patches.sigma_m, patches.sigma_source, patches.info,
                                    cfg.segmentation.voxel_size_m)):
             if note:
